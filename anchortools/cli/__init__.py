@@ -1,0 +1,1 @@
+"""The Typer command line. The only place in anchortools that imports typer."""

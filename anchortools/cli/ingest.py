@@ -1,0 +1,118 @@
+"""``anchortools ingest``."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from anchortools.cli.common import emit, fail, guarded
+
+
+class OnError(str, Enum):
+    fail = "fail"
+    skip = "skip"
+
+
+class ClockChoice(str, Enum):
+    auto = "auto"
+    header = "header"
+    log = "log"
+
+
+def _parse_mapping(text: str | None) -> dict[str, str] | None:
+    if not text:
+        return None
+    out: dict[str, str] = {}
+    for item in text.split(","):
+        if "=" not in item:
+            raise fail(f"--map: expected FIELD=COLUMN pairs separated by commas, got {item!r}")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def ingest_cmd(
+    inputs: Annotated[list[Path], typer.Argument(help="Log files or folders (searched).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Log store folder to write.")],
+    fmt: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            help="auto (by content), or mcap|ros1|ros2|parquet|csv|feather|kitti|comma2k19.",
+        ),
+    ] = "auto",
+    topic: Annotated[str | None, typer.Option(help="Pose topic (default: the best one).")] = None,
+    clock: Annotated[
+        ClockChoice, typer.Option(help="Stamps: header, log (receive) time, or auto.")
+    ] = ClockChoice.auto,
+    preset: Annotated[
+        str | None,
+        typer.Option(help="Table preset: av2-scenario, av2-city-se3, interaction, euroc, ..."),
+    ] = None,
+    mapping: Annotated[
+        str | None,
+        typer.Option("--map", help="Table columns, e.g. 't_ns=timestamp,x=px,y=py,yaw=heading'."),
+    ] = None,
+    time_unit: Annotated[
+        str, typer.Option(help="Unit of a mapped time column: ns|us|ms|s.")
+    ] = "ns",
+    max_gap: Annotated[
+        float, typer.Option(help="Split a log where a step exceeds max(this, 5x median step), s.")
+    ] = 0.5,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes (one log each).")] = 1,
+    on_error: Annotated[
+        OnError, typer.Option(help="fail: stop at bad input; skip: record it and go on.")
+    ] = OnError.fail,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the manifest as JSON.")] = False,
+) -> None:
+    """Read driving logs (MCAP, ROS1/ROS2 bags, Parquet/CSV/Feather, KITTI, comma2k19) into a
+    log store: ego poses (+ agents, camera-frame references) in each log's own world frame.
+
+    Example:
+
+        anchortools ingest ../shared/data/evo/nav2_turtlebot.mcap -o out/logs
+
+        anchortools ingest my_logs/ -o out/logs --workers 2 --on-error skip
+    """
+    from anchortools.ingest.base import IngestOptions
+    from anchortools.ingest.clean import CleanOptions
+    from anchortools.ingest.pipeline import ingest
+
+    options = IngestOptions(
+        topic=topic,
+        clock=clock.value,  # type: ignore[arg-type]
+        mapping=_parse_mapping(mapping),
+        time_unit=time_unit,
+        preset=preset,
+    )
+    manifest = guarded(
+        lambda: ingest(
+            inputs,
+            output,
+            fmt=fmt,
+            options=options,
+            clean=CleanOptions(max_gap_s=max_gap),
+            workers=workers,
+            on_error=on_error.value,  # type: ignore[arg-type]
+            overwrite=overwrite,
+            progress=not as_json,
+        )
+    )
+    c = manifest["counts"]
+    human = (
+        f"wrote {output}: {c['logs']} logs, {c['poses']} poses in {c['segments']} segments, "
+        f"{c['agent_rows']} agent rows; {c['inputs_skipped']} inputs skipped"
+    )
+    for w in manifest["warnings"]:
+        typer.echo(f"warning: {w}", err=True)
+    for s in manifest["skipped"]:
+        typer.echo(f"skipped: {s['path']}: {s['reason']}", err=True)
+    emit(manifest, as_json, human)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("ingest")(ingest_cmd)

@@ -1,0 +1,51 @@
+"""``anchortools`` root command: composes one module per command (``cli/<command>.py``).
+
+Each module in :data:`COMMANDS` defines ``register(app: typer.Typer) -> None``.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import typer
+
+from anchortools import __version__
+
+#: Command modules under ``anchortools.cli``, in the order of the pipeline.
+COMMANDS: tuple[str, ...] = ("ingest",)
+
+app = typer.Typer(
+    name="anchortools",
+    help=(
+        "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
+        "Pipeline: ingest -> normalize -> build-codebook -> soft-targets -> residual-stats "
+        "-> make-dataset -> train -> eval. Every command: `anchortools CMD INPUT -o OUTPUT`."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"anchortools {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """anchortools: driving logs to decision-anchored VLA planners."""
+
+
+for _name in COMMANDS:
+    importlib.import_module(f"anchortools.cli.{_name}").register(app)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()

@@ -1,0 +1,33 @@
+"""Errors raised by anchortools.
+
+Every error about *input* names the file and says what is wrong in one line; the CLI prints it
+and exits with code 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["AnchortoolsError", "CompatibilityError", "InputError"]
+
+
+class AnchortoolsError(Exception):
+    """Base class of all anchortools errors."""
+
+
+class InputError(AnchortoolsError):
+    """Bad input: the file (or folder) and what is wrong with it.
+
+    Args:
+        path: the offending file or folder.
+        message: what is wrong, one line, no trailing period needed.
+    """
+
+    def __init__(self, path: str | Path, message: str) -> None:
+        self.path = str(path)
+        self.message = " ".join(str(message).split())  # always one line
+        super().__init__(f"{self.path}: {self.message}")
+
+
+class CompatibilityError(InputError):
+    """A store or manifest written with a format version this reader does not know."""

@@ -1,0 +1,53 @@
+"""Small, vectorised rigid-body helpers shared by the readers (SI units, radians)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["quat_to_rotmat", "quat_to_yaw", "rotmat_to_yaw", "wrap_angle"]
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray:
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def quat_to_yaw(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
+    """Heading of the body x axis in the parent's x-y plane (ROS quaternion order x, y, z, w).
+
+    This is the yaw of a Z-Y-X (yaw-pitch-roll) decomposition, counter-clockwise from +x,
+    robust for any roll and pitch short of +-90 degrees.
+    """
+    qx, qy, qz, qw = (np.asarray(v, dtype=np.float64) for v in (qx, qy, qz, qw))
+    return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+def quat_to_rotmat(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) from unit quaternions (normalised here)."""
+    q = np.stack([np.asarray(v, dtype=np.float64) for v in (qx, qy, qz, qw)], axis=-1)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r = np.empty((*q.shape[:-1], 3, 3))
+    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    r[..., 0, 1] = 2 * (x * y - z * w)
+    r[..., 0, 2] = 2 * (x * z + y * w)
+    r[..., 1, 0] = 2 * (x * y + z * w)
+    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    r[..., 1, 2] = 2 * (y * z - x * w)
+    r[..., 2, 0] = 2 * (x * z - y * w)
+    r[..., 2, 1] = 2 * (y * z + x * w)
+    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+def rotmat_to_yaw(r: np.ndarray, forward: np.ndarray | None = None) -> np.ndarray:
+    """Heading, in the parent x-y plane, of the body's forward axis under rotations ``r``.
+
+    Args:
+        r: (..., 3, 3) rotations body -> parent.
+        forward: the body's forward axis (default +x, ROS REP-103). For a camera frame with z
+            forward pass ``[0, 0, 1]``.
+    """
+    f = np.array([1.0, 0.0, 0.0]) if forward is None else np.asarray(forward, dtype=np.float64)
+    d = np.asarray(r) @ f
+    return np.arctan2(d[..., 1], d[..., 0])

@@ -1,0 +1,120 @@
+"""Find logs under a path and tell their format from their content, not only their suffix."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+from anchortools.errors import InputError
+
+__all__ = ["FORMATS", "find_logs", "sniff_format"]
+
+#: Format names accepted by ``--format`` (besides ``auto``).
+FORMATS = ("mcap", "ros1", "ros2", "parquet", "csv", "feather", "kitti", "comma2k19")
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+ROS1_MAGIC = b"#ROSBAG V2.0\n"
+SQLITE_MAGIC = b"SQLite format 3\x00"
+PARQUET_MAGIC = b"PAR1"
+ARROW_MAGIC = b"ARROW1"
+
+_TABLE_SUFFIXES = {".csv": "csv", ".tsv": "csv", ".txt": "csv"}
+
+
+def _head(path: Path, n: int = 4096) -> bytes:
+    with open(path, "rb") as fh:
+        return fh.read(n)
+
+
+def _is_comma_segment(path: Path) -> bool:
+    return path.is_dir() and (path / "global_pose" / "frame_positions").is_file()
+
+
+def _is_ros2_bag_dir(path: Path) -> bool:
+    return path.is_dir() and (path / "metadata.yaml").is_file()
+
+
+def _looks_like_kitti(head: bytes) -> bool:
+    try:
+        lines = [ln for ln in head.decode("ascii").splitlines()[:5] if ln.strip()]
+    except UnicodeDecodeError:
+        return False
+    if not lines:
+        return False
+    try:
+        return all(len([float(v) for v in ln.split()]) == 12 for ln in lines[:-1] or lines)
+    except ValueError:
+        return False
+
+
+def sniff_format(path: str | Path) -> str | None:
+    """The format of one log unit (file or folder), from its content; ``None`` if unknown.
+
+    Raises:
+        InputError: the path is missing, or a zero-byte file.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InputError(p, "no such file or folder")
+    if p.is_dir():
+        if _is_ros2_bag_dir(p):
+            return "ros2"
+        if _is_comma_segment(p):
+            return "comma2k19"
+        return None
+    if p.stat().st_size == 0:
+        raise InputError(p, "file is empty (0 bytes)")
+    head = _head(p)
+    if head.startswith(MCAP_MAGIC):
+        return "mcap"
+    if head.startswith(ROS1_MAGIC):
+        return "ros1"
+    if head.startswith(SQLITE_MAGIC):
+        return "ros2"
+    if head.startswith(PARQUET_MAGIC):
+        return "parquet"
+    if head.startswith(ARROW_MAGIC):
+        return "feather"
+    if _looks_like_kitti(head):
+        return "kitti"
+    suffix = p.suffix.lower()
+    if suffix in _TABLE_SUFFIXES:
+        try:
+            head.decode("utf-8")
+        except UnicodeDecodeError:
+            return None
+        return "csv"
+    return None
+
+
+def _is_sidecar(p: Path) -> bool:
+    """Files read as part of another log (KITTI times, a bag's own storage files)."""
+    if p.name.endswith("_times.txt") or p.name == "times.txt":
+        return True
+    parent = p.parent
+    return _is_ros2_bag_dir(parent) or any(_is_comma_segment(a) for a in p.parents[:3])
+
+
+def find_logs(path: str | Path) -> Iterator[tuple[Path, str | None]]:
+    """Yield ``(log_unit, format)`` for a path: itself if a log, else every log below it.
+
+    Files found while searching a folder that are not logs are yielded with format ``None`` so
+    the caller can list them as ignored. A bag folder or comma2k19 segment is one unit.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InputError(p, "no such file or folder")
+    if p.is_file() or _is_ros2_bag_dir(p) or _is_comma_segment(p):
+        yield p, sniff_format(p)
+        return
+    for child in sorted(p.iterdir()):
+        if child.name.startswith("."):
+            continue
+        if child.is_dir():
+            yield from find_logs(child)
+        elif not _is_sidecar(child):
+            try:
+                fmt = sniff_format(child)
+            except InputError:
+                fmt = "empty"
+            yield child, fmt

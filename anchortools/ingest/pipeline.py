@@ -1,0 +1,385 @@
+"""``ingest``: driving logs of any supported format -> one log store.
+
+The store (DESIGN.md, "Stores"): ``manifest.json``, ``poses/log_id=ID/part-0.parquet``
+(:data:`~anchortools.schema.POSES_SCHEMA`), and where the logs have them ``agents/`` and
+``frames/``, partitioned the same way. One log is one unit of work: :func:`ingest_unit` reads,
+cleans and returns one input's logs as Arrow tables, so a user with thousands of logs can map it
+over machines (Ray, Dask) and write the results with :func:`write_log_tables`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+import threading
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+from tqdm.auto import tqdm
+
+from anchortools.errors import InputError
+from anchortools.ingest.base import IngestOptions, RawLog
+from anchortools.ingest.clean import CleanOptions, clean_agents, clean_poses
+from anchortools.ingest.detect import FORMATS, find_logs, sniff_format
+from anchortools.ingest.registry import reader_for
+from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA
+from anchortools.store import OutputDir, file_sha256, safe_id, write_manifest, write_partition
+
+__all__ = ["LogTables", "discover", "ingest", "ingest_unit", "write_log_tables"]
+
+OnError = Literal["fail", "skip"]
+
+#: Suffixes of files that, found while searching a folder, are expected to be logs: one that
+#: cannot be read is bad input, not an unrelated file to ignore.
+LOG_SUFFIXES = {".mcap", ".bag", ".db3", ".parquet", ".feather", ".arrow"}
+
+
+@dataclass
+class LogTables:
+    """One cleaned log, ready to write: Arrow tables plus its manifest record."""
+
+    log_id: str
+    poses: pa.Table
+    agents: pa.Table | None
+    frames: pa.Table | None
+    record: dict[str, Any] = field(default_factory=dict)
+
+
+def discover(
+    inputs: Sequence[str | Path], fmt: str = "auto"
+) -> tuple[list[tuple[Path, str]], list[dict[str, str]], list[dict[str, str]]]:
+    """Expand inputs into log units.
+
+    Returns:
+        ``(units, bad, ignored)``: ``units`` are ``(path, format)``; ``bad`` are files that look
+        like logs but cannot be identified (``{"path", "reason"}``); ``ignored`` are other files
+        met while searching folders.
+
+    Raises:
+        InputError: an input does not exist, or an input named explicitly is not a log.
+    """
+    if fmt != "auto" and fmt not in FORMATS:
+        raise InputError(fmt, f"unknown --format (choose auto or one of: {', '.join(FORMATS)})")
+    units: list[tuple[Path, str]] = []
+    bad: list[dict[str, str]] = []
+    ignored: list[dict[str, str]] = []
+    for raw in inputs:
+        p = Path(raw)
+        if not p.exists():
+            raise InputError(p, "no such file or folder")
+        explicit = p.is_file() or sniff_format(p) is not None
+        for unit, found in find_logs(p):
+            if fmt != "auto":
+                if explicit or found is not None:
+                    units.append((unit, fmt))
+                continue
+            if found == "empty":
+                bad.append({"path": str(unit), "reason": "file is empty (0 bytes)"})
+            elif found is None:
+                if explicit:
+                    raise InputError(
+                        unit,
+                        "not a driving log anchortools can read (unknown content; try --format)",
+                    )
+                if unit.suffix.lower() in LOG_SUFFIXES:
+                    bad.append({"path": str(unit), "reason": f"not a valid {unit.suffix} file"})
+                else:
+                    ignored.append({"path": str(unit), "reason": "not a log"})
+            else:
+                units.append((unit, found))
+    return units, bad, ignored
+
+
+def _poses_table(log_id: str, result: Any, speed: np.ndarray) -> pa.Table:
+    p = result.poses
+    return pa.Table.from_arrays(
+        [
+            pa.array(np.full(len(p), log_id, dtype=object), pa.string()),
+            pa.array(result.segment, pa.int32()),
+            pa.array(p.t_ns, pa.int64()),
+            pa.array(p.x),
+            pa.array(p.y),
+            pa.array(p.z),
+            pa.array(p.yaw),
+            pa.array(speed, pa.float32(), mask=~np.isfinite(speed)),
+        ],
+        schema=POSES_SCHEMA,
+    )
+
+
+def _agents_table(log_id: str, raw: RawLog) -> tuple[pa.Table | None, dict[str, int] | None]:
+    if raw.agents is None or len(raw.agents) == 0:
+        return None, None
+    a, counts = clean_agents(raw.agents)
+    cols: list[pa.Array] = [pa.array(np.full(len(a), log_id, dtype=object), pa.string())]
+    for name in AGENTS_SCHEMA.names[1:]:
+        v = getattr(a, name)
+        if name in ("agent_id", "category"):
+            cols.append(pa.array(v.tolist(), pa.string()))
+        elif v.dtype == np.float32:
+            cols.append(pa.array(v, pa.float32(), mask=~np.isfinite(v)))
+        else:
+            cols.append(pa.array(v))
+    return pa.Table.from_arrays(cols, schema=AGENTS_SCHEMA), counts
+
+
+def _frames_table(log_id: str, raw: RawLog) -> pa.Table | None:
+    f = raw.frames
+    if f is None or len(f) == 0:
+        return None
+    order = np.argsort(np.asarray(f.t_ns), kind="stable")
+    n = len(f)
+    return pa.Table.from_arrays(
+        [
+            pa.array([log_id] * n, pa.string()),
+            pa.array(np.asarray(f.t_ns, np.int64)[order]),
+            pa.array([f.sensor[i] for i in order], pa.string()),
+            pa.array([str(Path(raw.source).absolute())] * n, pa.string()),
+            pa.array([f.format[i] for i in order], pa.string()),
+            pa.array(np.asarray(f.offset, np.int64)[order]),
+        ],
+        schema=FRAMES_SCHEMA,
+    )
+
+
+def _summary(
+    raw: RawLog, counts: dict[str, int], gap_ns: int, t: np.ndarray, xy: np.ndarray
+) -> dict[str, Any]:
+    length = float(np.sum(np.hypot(*np.diff(xy, axis=0).T))) if len(t) > 1 else 0.0
+    return {
+        "log_id": raw.log_id,
+        "source": str(raw.source),
+        "format": raw.format,
+        **{k: v for k, v in raw.info.items()},
+        "counts": counts,
+        "gap_threshold_s": gap_ns / 1e9,
+        "t_start_ns": int(t[0]),
+        "t_end_ns": int(t[-1]),
+        "duration_s": float((t[-1] - t[0]) / 1e9),
+        "path_length_m": length,
+        "warnings": list(raw.warnings),
+    }
+
+
+def ingest_unit(
+    path: str | Path,
+    fmt: str,
+    options: IngestOptions | None = None,
+    clean: CleanOptions | None = None,
+) -> tuple[list[LogTables], dict[str, Any]]:
+    """Read, check and clean every log in one input (a file or a bag/segment folder).
+
+    Returns:
+        The cleaned logs and the input's record (path, format, size, sha256).
+
+    Raises:
+        InputError: the input is bad (the message names the file and the problem).
+    """
+    path = Path(path)
+    options = options or IngestOptions()
+    clean = clean or CleanOptions()
+    digest: dict[str, str] = {}
+    hasher = threading.Thread(target=lambda: digest.setdefault("sha256", file_sha256(path)))
+    hasher.start()  # hashing overlaps with decoding (hashlib releases the GIL)
+    reader = reader_for(fmt, path)
+    out: list[LogTables] = []
+    try:
+        for raw in reader(path, options):
+            res = clean_poses(raw.poses, raw.source, clean)
+            speed = res.poses.speed
+            poses = _poses_table(raw.log_id, res, speed)
+            agents, agent_counts = _agents_table(raw.log_id, raw)
+            frames = _frames_table(raw.log_id, raw)
+            raw.warnings.extend(res.warnings)
+            xy = np.stack([res.poses.x, res.poses.y], axis=1)
+            record = _summary(raw, res.counts, res.gap_ns, res.poses.t_ns, xy)
+            if agent_counts is not None:
+                record["agents"] = agent_counts
+            if frames is not None:
+                record["frames"] = {"rows": frames.num_rows}
+            out.append(LogTables(raw.log_id, poses, agents, frames, record))
+    except InputError:
+        raise
+    except Exception as err:  # a library choking on damaged bytes is bad input, said in one line
+        raise InputError(
+            path, f"could not be read as {fmt} ({type(err).__name__}: {err})"
+        ) from None
+    finally:
+        hasher.join()
+    if not out:
+        raise InputError(path, "no log found in this input")
+    size = (
+        sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+        if path.is_dir()
+        else path.stat().st_size
+    )
+    return out, {"path": str(path), "format": fmt, "bytes": size, "sha256": digest.get("sha256")}
+
+
+def write_log_tables(folder: str | Path, log: LogTables) -> None:
+    """Write one cleaned log's tables into a (temporary) store folder."""
+    write_partition(folder, "poses", log.log_id, log.poses)
+    if log.agents is not None:
+        write_partition(folder, "agents", log.log_id, log.agents)
+    if log.frames is not None:
+        write_partition(folder, "frames", log.log_id, log.frames)
+
+
+def _unique_id(log_id: str, taken: set[str]) -> str:
+    base = safe_id(log_id)
+    cand, n = base, 1
+    while cand in taken:
+        n += 1
+        cand = f"{base}-{n}"
+    taken.add(cand)
+    return cand
+
+
+def _rename(log: LogTables, new_id: str) -> LogTables:
+    if new_id == log.log_id:
+        return log
+
+    def relabel(t: pa.Table | None) -> pa.Table | None:
+        if t is None:
+            return None
+        return t.set_column(0, "log_id", pa.array([new_id] * t.num_rows, pa.string()))
+
+    log.record["log_id"] = new_id
+    log.record.setdefault("warnings", []).append(f"log id {log.log_id!r} was taken; renamed")
+    return LogTables(
+        new_id, relabel(log.poses), relabel(log.agents), relabel(log.frames), log.record
+    )
+
+
+def ingest(
+    inputs: Iterable[str | Path],
+    out: str | Path,
+    *,
+    fmt: str = "auto",
+    options: IngestOptions | None = None,
+    clean: CleanOptions | None = None,
+    workers: int = 1,
+    on_error: OnError = "fail",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Ingest driving logs into a log store at ``out``.
+
+    Args:
+        inputs: files or folders (folders are searched for logs).
+        out: the store folder to create.
+        fmt: ``auto`` (by content) or a format name forced for every input.
+        options: reader options (topic, clock, table mapping, preset).
+        clean: cleaning thresholds.
+        workers: processes reading inputs in parallel (one input per task).
+        on_error: ``fail`` stops at the first bad input and writes nothing; ``skip`` writes the
+            readable logs and lists each skipped input with its reason in the manifest.
+        overwrite: replace an existing ``out``.
+        progress: show a progress bar on stderr.
+
+    Returns:
+        The manifest written.
+
+    Raises:
+        InputError: bad input (with ``on_error="fail"``), or nothing readable at all.
+    """
+    options = options or IngestOptions()
+    clean = clean or CleanOptions()
+    units, bad, ignored = discover(list(inputs), fmt)
+    if bad and on_error == "fail":
+        raise InputError(bad[0]["path"], bad[0]["reason"])
+    skipped: list[dict[str, str]] = list(bad)
+    if not units:
+        raise InputError(", ".join(str(i) for i in inputs), "no driving logs found")
+
+    with OutputDir(out, overwrite=overwrite) as tmp:
+        results: dict[int, tuple[list[LogTables], dict[str, Any]]] = {}
+        bar = tqdm(total=len(units), desc="ingest", unit="log", disable=None if progress else True)
+
+        def handle(i: int, fut_result: Any) -> None:
+            results[i] = fut_result
+
+        def record_error(i: int, err: InputError) -> None:
+            if on_error == "fail":
+                raise err
+            skipped.append({"path": str(units[i][0]), "reason": err.message})
+
+        if workers <= 1 or len(units) == 1:
+            for i, (path, f) in enumerate(units):
+                bar.set_postfix_str(path.name, refresh=False)
+                try:
+                    handle(i, ingest_unit(path, f, options, clean))
+                except InputError as err:
+                    record_error(i, err)
+                bar.update()
+        else:
+            ctx = mp.get_context("spawn")
+            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                futs = {
+                    pool.submit(ingest_unit, path, f, options, clean): i
+                    for i, (path, f) in enumerate(units)
+                }
+                try:
+                    for fut in cf.as_completed(futs):
+                        i = futs[fut]
+                        try:
+                            handle(i, fut.result())
+                        except InputError as err:
+                            record_error(i, err)
+                        bar.update()
+                except BaseException:
+                    for f_ in futs:
+                        f_.cancel()
+                    raise
+        bar.close()
+
+        if not results:
+            first = skipped[0] if skipped else {"path": str(out), "reason": "nothing read"}
+            raise InputError(first["path"], f"no readable log ({first['reason']})")
+
+        taken: set[str] = set()
+        logs: list[dict[str, Any]] = []
+        input_records: list[dict[str, Any]] = []
+        for i in sorted(results):  # deterministic ids whatever the completion order
+            tables, rec = results[i]
+            rec["logs"] = []
+            for log in tables:
+                log = _rename(log, _unique_id(log.log_id, taken))
+                write_log_tables(tmp, log)
+                logs.append(log.record)
+                rec["logs"].append(log.log_id)
+            input_records.append(rec)
+
+        totals = {
+            "inputs": len(units) + len(bad),
+            "inputs_read": len(results),
+            "inputs_skipped": len(skipped),
+            "logs": len(logs),
+            "poses": sum(r["counts"]["poses"] for r in logs),
+            "segments": sum(r["counts"]["segments"] for r in logs),
+            "agent_rows": sum(r.get("agents", {}).get("rows", 0) for r in logs),
+            "frames": sum(r.get("frames", {}).get("rows", 0) for r in logs),
+        }
+        warnings = [f"{r['log_id']}: {w}" for r in logs for w in r.get("warnings", [])]
+        manifest = write_manifest(
+            tmp,
+            "log_store",
+            params={
+                "format": fmt,
+                "options": asdict(options),
+                "clean": asdict(clean),
+                "on_error": on_error,
+                "workers": workers,
+            },
+            inputs=input_records,
+            counts=totals,
+            logs=logs,
+            skipped=skipped,
+            ignored=ignored,
+            warnings=warnings,
+        )
+    return manifest
