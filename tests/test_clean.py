@@ -50,7 +50,7 @@ def test_small_reordering_is_sorted_large_backstep_is_an_error() -> None:
     assert r.counts["out_of_order"] == 1
     assert np.all(np.diff(r.poses.t_ns) > 0)
     assert r.poses.x.tolist() == [0.0, 2.0, 1.0, 3.0]  # poses travel with their stamps
-    with pytest.raises(InputError, match="time goes backwards by 5.000 s"):
+    with pytest.raises(InputError, match=r"time goes backwards by 5\.000 s"):
         clean_poses(poses([0, 1, 2, 6, 1.0, 1.1]), "log.csv", CleanOptions())
 
 

@@ -33,12 +33,15 @@ def test_overwrite_replaces_and_refuses_without_flag(tmp_path) -> None:
 
 def test_unknown_version_is_refused_naming_both(tmp_path) -> None:
     (tmp_path / "manifest.json").write_text(json.dumps({"format_version": 99, "kind": "x"}))
-    with pytest.raises(CompatibilityError, match="format_version 99.*reads format_version 1"):
+    with pytest.raises(CompatibilityError, match=r"format_version 99.*reads format_version 1"):
         read_manifest(tmp_path)
-    with pytest.raises(InputError, match="no manifest.json"):
+    with pytest.raises(InputError, match=r"no manifest\.json"):
         read_manifest(tmp_path / "nope")
 
 
 def test_safe_id() -> None:
-    assert safe_id("b0c9d2329ad1606b|2018-08-02--08-34-47/40") == "b0c9d2329ad1606b_2018-08-02--08-34-47_40"
+    assert (
+        safe_id("b0c9d2329ad1606b|2018-08-02--08-34-47/40")
+        == "b0c9d2329ad1606b_2018-08-02--08-34-47_40"
+    )
     assert safe_id("..") == "log"

@@ -17,6 +17,7 @@ ROS1_MAGIC = b"#ROSBAG V2.0\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
 PARQUET_MAGIC = b"PAR1"
 ARROW_MAGIC = b"ARROW1"
+LFS_MAGIC = b"version https://git-lfs.github.com/spec/"
 
 _TABLE_SUFFIXES = {".csv": "csv", ".tsv": "csv", ".txt": "csv"}
 
@@ -65,6 +66,8 @@ def sniff_format(path: str | Path) -> str | None:
     if p.stat().st_size == 0:
         raise InputError(p, "file is empty (0 bytes)")
     head = _head(p)
+    if head.startswith(LFS_MAGIC):
+        raise InputError(p, "is a Git LFS pointer, not the log itself (fetch it: git lfs pull)")
     if head.startswith(MCAP_MAGIC):
         return "mcap"
     if head.startswith(ROS1_MAGIC):
@@ -95,17 +98,18 @@ def _is_sidecar(p: Path) -> bool:
     return _is_ros2_bag_dir(parent) or any(_is_comma_segment(a) for a in p.parents[:3])
 
 
-def find_logs(path: str | Path) -> Iterator[tuple[Path, str | None]]:
-    """Yield ``(log_unit, format)`` for a path: itself if a log, else every log below it.
+def find_logs(path: str | Path) -> Iterator[tuple[Path, str | None, str | None]]:
+    """Yield ``(log_unit, format, problem)`` for a path: itself if a log, else every log below.
 
     Files found while searching a folder that are not logs are yielded with format ``None`` so
-    the caller can list them as ignored. A bag folder or comma2k19 segment is one unit.
+    the caller can list them as ignored; files that cannot even be sniffed (empty, a Git LFS
+    pointer) come with the ``problem``. A bag folder or comma2k19 segment is one unit.
     """
     p = Path(path)
     if not p.exists():
         raise InputError(p, "no such file or folder")
     if p.is_file() or _is_ros2_bag_dir(p) or _is_comma_segment(p):
-        yield p, sniff_format(p)
+        yield p, sniff_format(p), None
         return
     for child in sorted(p.iterdir()):
         if child.name.startswith("."):
@@ -114,7 +118,6 @@ def find_logs(path: str | Path) -> Iterator[tuple[Path, str | None]]:
             yield from find_logs(child)
         elif not _is_sidecar(child):
             try:
-                fmt = sniff_format(child)
-            except InputError:
-                fmt = "empty"
-            yield child, fmt
+                yield child, sniff_format(child), None
+            except InputError as err:
+                yield child, None, err.message

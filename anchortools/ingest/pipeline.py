@@ -72,13 +72,12 @@ def discover(
         if not p.exists():
             raise InputError(p, "no such file or folder")
         explicit = p.is_file() or sniff_format(p) is not None
-        for unit, found in find_logs(p):
-            if fmt != "auto":
+        for unit, found, problem in find_logs(p):
+            if problem is not None:
+                bad.append({"path": str(unit), "reason": problem})
+            elif fmt != "auto":
                 if explicit or found is not None:
                     units.append((unit, fmt))
-                continue
-            if found == "empty":
-                bad.append({"path": str(unit), "reason": "file is empty (0 bytes)"})
             elif found is None:
                 if explicit:
                     raise InputError(

@@ -19,8 +19,8 @@ READERS: dict[str, str] = {
     "parquet": "anchortools.ingest.table_reader:read_table_file",
     "csv": "anchortools.ingest.table_reader:read_table_file",
     "feather": "anchortools.ingest.table_reader:read_table_file",
-    "kitti": "anchortools.ingest.table_reader:read_kitti",
-    "comma2k19": "anchortools.ingest.table_reader:read_comma2k19",
+    "kitti": "anchortools.ingest.pose_files:read_kitti",
+    "comma2k19": "anchortools.ingest.pose_files:read_comma2k19",
 }
 
 

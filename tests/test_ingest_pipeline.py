@@ -1,0 +1,148 @@
+"""`anchortools ingest` end to end: the CLI contract, folders, skip mode, workers, the manifest."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from anchortools.cli.main import app
+from anchortools.ingest.pipeline import ingest
+
+REPO = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def _schema() -> dict:
+    return json.loads((REPO / "schemas" / "log_store.manifest.schema.json").read_text())
+
+
+def _only_line(text: str) -> str:
+    lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, text
+    return lines[0]
+
+
+def test_zero_byte_file_is_one_line_exit_2_nothing_written(tmp_path: Path) -> None:
+    bad = tmp_path / "empty.mcap"
+    bad.touch()
+    out = tmp_path / "store"
+    res = runner.invoke(app, ["ingest", str(bad), "-o", str(out)])
+    assert res.exit_code == 2
+    line = _only_line(res.stderr)
+    assert str(bad) in line and "empty" in line
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["empty.mcap"]
+
+
+@pytest.mark.parametrize("name", ["random.mcap", "random.bag", "random.parquet", "random.db3"])
+def test_random_bytes_named_like_a_log(tmp_path: Path, name: str) -> None:
+    bad = tmp_path / name
+    bad.write_bytes(np.random.default_rng(0).integers(0, 256, 5000, dtype=np.uint8).tobytes())
+    out = tmp_path / "store"
+    res = runner.invoke(app, ["ingest", str(bad), "-o", str(out)])
+    assert res.exit_code == 2, res.output
+    assert str(bad) in _only_line(res.stderr)
+    assert not out.exists()
+
+
+def test_skip_mode_writes_readable_logs_and_lists_the_rest(
+    tmp_path: Path, shared_data: Path
+) -> None:
+    empty = tmp_path / "in" / "empty.bag"
+    empty.parent.mkdir()
+    empty.touch()
+    good = shared_data / "evo" / "tf_example.bag"
+    out = tmp_path / "store"
+    res = runner.invoke(
+        app,
+        ["ingest", str(good), str(empty.parent), "-o", str(out), "--on-error", "skip", "--json"],
+    )
+    assert res.exit_code == 0, res.output
+    manifest = json.loads(res.stdout)
+    assert manifest["counts"]["logs"] == 1
+    assert [s["path"] for s in manifest["skipped"]] == [str(empty)]
+    assert "empty" in manifest["skipped"][0]["reason"]
+    jsonschema.validate(manifest, _schema())
+    # and without skip, the same inputs fail and write nothing
+    out2 = tmp_path / "store2"
+    res = runner.invoke(app, ["ingest", str(good), str(empty.parent), "-o", str(out2)])
+    assert res.exit_code == 2 and not out2.exists()
+
+
+def test_whole_shared_data_folder(tmp_path: Path, shared_data: Path) -> None:
+    """Every real log in ../shared/data in one call; the conformance files hold no poses."""
+    out = tmp_path / "store"
+    manifest = ingest([shared_data], out, on_error="skip", progress=False)
+    jsonschema.validate(manifest, _schema())
+    by_source = {Path(r["source"]).name: r for r in manifest["logs"]}
+    expected = {
+        "nav2_turtlebot.mcap",
+        "ROS_example.bag",
+        "tf_example.bag",
+        "tf_example",
+        "test1.bag",
+        "test2.bag",
+        "KITTI_00_gt.txt",
+        "V102_groundtruth.csv",
+        "city_SE3_egovehicle.feather",
+        "vehicle_tracks_000.csv",
+        "40",
+    }
+    assert expected <= set(by_source) | {Path(r["source"]).parent.name for r in manifest["logs"]}
+    skipped = {Path(s["path"]).parent.name for s in manifest["skipped"]}
+    assert skipped == {"mcap-conformance"}, manifest["skipped"][:3]
+    # (here the suite's files are Git LFS pointers, not MCAP: said so, one line each)
+    assert all("Git LFS pointer" in s["reason"] for s in manifest["skipped"])
+    ignored = {Path(i["path"]).suffix for i in manifest["ignored"]}
+    assert ignored <= {".md", ".json"}
+    # the store reads back with a plain glob, and its counts match the manifest
+    poses = pl.read_parquet(out / "poses" / "**" / "*.parquet")
+    assert poses.height == manifest["counts"]["poses"]
+    assert poses["log_id"].n_unique() == manifest["counts"]["logs"]
+    assert poses.group_by("log_id").agg(pl.col("t_ns").is_sorted().all())["t_ns"].all()
+    kitti = next(r for r in manifest["logs"] if Path(r["source"]).name == "KITTI_00_gt.txt")
+    assert kitti["counts"]["poses"] == 4541
+    assert kitti["path_length_m"] == pytest.approx(3724, rel=0.005)
+
+
+def test_two_workers_give_the_same_store(tmp_path: Path, shared_data: Path) -> None:
+    inputs = [
+        shared_data / "evo" / "tf_example.bag",
+        shared_data / "evo" / "KITTI_00_gt.txt",
+        shared_data / "robot_localization" / "test2.bag",
+    ]
+    m1 = ingest(inputs, tmp_path / "a", workers=1, progress=False)
+    m2 = ingest(inputs, tmp_path / "b", workers=2, progress=False)
+    assert [r["log_id"] for r in m1["logs"]] == [r["log_id"] for r in m2["logs"]]
+    for log in m1["logs"]:
+        rel = Path("poses") / f"log_id={log['log_id']}" / "part-0.parquet"
+        a = pl.read_parquet(tmp_path / "a" / rel)
+        b = pl.read_parquet(tmp_path / "b" / rel)
+        assert a.equals(b)
+
+
+def test_same_stem_logs_get_unique_ids(tmp_path: Path, shared_data: Path) -> None:
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        shutil.copy(shared_data / "evo" / "tf_example.bag", tmp_path / d / "drive.bag")
+    m = ingest([tmp_path / "a", tmp_path / "b"], tmp_path / "store", progress=False)
+    assert sorted(r["log_id"] for r in m["logs"]) == ["drive", "drive-2"]
+    assert sorted(p.name for p in (tmp_path / "store" / "poses").iterdir()) == [
+        "log_id=drive",
+        "log_id=drive-2",
+    ]
+
+
+def test_existing_output_needs_overwrite(tmp_path: Path, shared_data: Path) -> None:
+    src = shared_data / "evo" / "tf_example.bag"
+    out = tmp_path / "store"
+    assert runner.invoke(app, ["ingest", str(src), "-o", str(out)]).exit_code == 0
+    res = runner.invoke(app, ["ingest", str(src), "-o", str(out)])
+    assert res.exit_code == 2 and "--overwrite" in res.stderr
+    assert runner.invoke(app, ["ingest", str(src), "-o", str(out), "--overwrite"]).exit_code == 0
