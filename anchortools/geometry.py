@@ -16,10 +16,12 @@ def quat_to_yaw(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) 
     """Heading of the body x axis in the parent's x-y plane (ROS quaternion order x, y, z, w).
 
     This is the yaw of a Z-Y-X (yaw-pitch-roll) decomposition, counter-clockwise from +x,
-    robust for any roll and pitch short of +-90 degrees.
+    robust for any roll and pitch short of +-90 degrees. The quaternion need not be unit: both
+    arguments of the arctangent scale with its squared norm (rounded 6-decimal quaternions, as
+    in EuRoC files, would otherwise cost ~1e-3 rad).
     """
     qx, qy, qz, qw = (np.asarray(v, dtype=np.float64) for v in (qx, qy, qz, qw))
-    return np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    return np.arctan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
 
 
 def quat_to_rotmat(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
