@@ -1,0 +1,347 @@
+"""ROS1 / ROS2 bag reader on the real bags in ../shared/data, conversions and bad input."""
+
+from __future__ import annotations
+
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from anchortools.errors import InputError
+from anchortools.geometry import quat_to_yaw
+from anchortools.ingest.bag_reader import read_ros1, read_ros2
+from anchortools.ingest.base import IngestOptions, RawLog
+
+
+def _one(fn, path: Path, **opts) -> RawLog:
+    logs = list(fn(path, IngestOptions(**opts)))
+    assert len(logs) == 1
+    return logs[0]
+
+
+def _path3(p) -> float:
+    return float(np.sum(np.sqrt(np.diff(p.x) ** 2 + np.diff(p.y) ** 2 + np.diff(p.z) ** 2)))
+
+
+def _independent(path: Path, topic: str) -> dict[str, np.ndarray]:
+    """Poses of a pose topic read with rosbags' own deserializer (header stamps)."""
+    rows = []
+    with AnyReader([path], default_typestore=get_typestore(Stores.LATEST)) as r:
+        conns = [c for c in r.connections if c.topic == topic]
+        for c, _, raw in r.messages(conns):
+            m = r.deserialize(raw, c.msgtype)
+            pose = m.pose.pose if hasattr(m.pose, "pose") else m.pose
+            p, q = pose.position, pose.orientation
+            rows.append((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, p.x, p.y, p.z,
+                         float(quat_to_yaw(q.x, q.y, q.z, q.w))))
+    a = np.array(rows, dtype=object)
+    return {"t": a[:, 0].astype(np.int64), "x": a[:, 1].astype(float),
+            "y": a[:, 2].astype(float), "z": a[:, 3].astype(float), "yaw": a[:, 4].astype(float)}
+
+
+def _assert_same_poses(raw: RawLog, ref: dict[str, np.ndarray]) -> None:
+    p = raw.poses
+    assert len(p) == len(ref["t"])
+    np.testing.assert_array_equal(p.t_ns, ref["t"])
+    for k in ("x", "y", "z", "yaw"):
+        np.testing.assert_allclose(getattr(p, k), ref[k], rtol=0, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- real bags
+
+
+def test_ros_example_groundtruth_chosen(shared_data: Path) -> None:
+    path = shared_data / "evo" / "ROS_example.bag"
+    raw = _one(read_ros1, path)
+    assert raw.info["pose_source"]["topic"] == "groundtruth"
+    assert {c["topic"] for c in raw.info["candidates"]} == {"ORB-SLAM", "S-PTAM"}
+    assert raw.info["clock"] == "header"
+    assert len(raw.poses) == 12765
+    assert _path3(raw.poses) == pytest.approx(304.2, abs=0.5)
+    _assert_same_poses(raw, _independent(path, "groundtruth"))
+    assert raw.info["decoding"]["vectorised"] == 12765
+    assert raw.log_id == "ROS_example"
+
+
+def test_ros_example_other_topic(shared_data: Path) -> None:
+    path = shared_data / "evo" / "ROS_example.bag"
+    raw = _one(read_ros1, path, topic="S-PTAM")
+    assert len(raw.poses) == 5439
+    _assert_same_poses(raw, _independent(path, "S-PTAM"))
+
+
+def _tf_reference(path: Path) -> dict[str, np.ndarray]:
+    """odom->base_footprint composed with the static base_footprint->base_link, by hand."""
+    dyn, static = [], None
+    with AnyReader([path], default_typestore=get_typestore(Stores.LATEST)) as r:
+        for c, _, raw in r.messages():
+            m = r.deserialize(raw, c.msgtype)
+            for tr in m.transforms:
+                if c.topic == "/tf_static":
+                    static = tr.transform
+                else:
+                    dyn.append((tr.header.stamp.sec * 10**9 + tr.header.stamp.nanosec, tr))
+    t = np.array([d[0] for d in dyn], dtype=np.int64)
+    x, y, yaw = [], [], []
+    s = static.translation
+    for _, tr in dyn:
+        q = tr.transform.rotation
+        a = float(quat_to_yaw(q.x, q.y, q.z, q.w))
+        x.append(tr.transform.translation.x + math.cos(a) * s.x - math.sin(a) * s.y)
+        y.append(tr.transform.translation.y + math.sin(a) * s.x + math.cos(a) * s.y)
+        sq = static.rotation
+        yaw.append(a + float(quat_to_yaw(sq.x, sq.y, sq.z, sq.w)))
+    order = np.argsort(t, kind="stable")
+    return {"t": t[order], "x": np.array(x)[order], "y": np.array(y)[order],
+            "yaw": np.array(yaw)[order]}
+
+
+@pytest.mark.parametrize(
+    ("rel", "fn"),
+    [("evo/tf_example.bag", read_ros1), ("evo/tf_example", read_ros2),
+     ("evo/tf_example/tf_example.db3", read_ros2)],
+)
+def test_tf_chain_ros1_and_ros2_agree(shared_data: Path, rel: str, fn) -> None:
+    raw = _one(fn, shared_data / rel)
+    ps = raw.info["pose_source"]
+    assert ps["chain"] == ["odom", "base_footprint", "base_link"]
+    assert ps["frame"] == "odom" and ps["child_frame"] == "base_link"
+    assert ps["static_links"] == ["base_footprint->base_link"]
+    assert raw.info["world_frame"] == "odom" and raw.info["clock"] == "header"
+    assert len(raw.poses) == 517
+    assert _path3(raw.poses) == pytest.approx(4.0, abs=0.1)
+    ref = _tf_reference(shared_data / "evo" / "tf_example.bag")
+    np.testing.assert_array_equal(raw.poses.t_ns, ref["t"])
+    np.testing.assert_allclose(raw.poses.x, ref["x"], atol=1e-9)
+    np.testing.assert_allclose(raw.poses.y, ref["y"], atol=1e-9)
+    np.testing.assert_allclose(np.cos(raw.poses.yaw - ref["yaw"]), 1.0, atol=1e-9)
+
+
+def test_test1_odometry(shared_data: Path) -> None:
+    path = shared_data / "robot_localization" / "test1.bag"
+    raw = _one(read_ros1, path)
+    ps = raw.info["pose_source"]
+    assert ps == {"topic": "/husky_velocity_controller/odom", "type": "nav_msgs/msg/Odometry",
+                  "frame": "odom", "child_frame": "base_link"}
+    assert len(raw.poses) == 3952
+    assert _path3(raw.poses) == pytest.approx(359, abs=2)
+    _assert_same_poses(raw, _independent(path, "/husky_velocity_controller/odom"))
+    assert np.all(np.isfinite(raw.poses.speed)) and raw.poses.speed.max() > 0.5
+    assert [c["topic"] for c in raw.info["candidates"]] == ["/fix"]
+    assert raw.info["container"]["topics"]["/imu/data"]["count"] == 11865
+
+
+def _haversine(lat: np.ndarray, lon: np.ndarray) -> float:
+    r = 6_371_008.8
+    p1, p2 = np.radians(lat[:-1]), np.radians(lat[1:])
+    dl = np.radians(lon[1:] - lon[:-1])
+    a = np.sin((p2 - p1) / 2) ** 2 + np.cos(p1) * np.cos(p2) * np.sin(dl / 2) ** 2
+    return float(np.sum(2 * r * np.arcsin(np.sqrt(a))))
+
+
+def test_test1_navsatfix_enu(shared_data: Path) -> None:
+    path = shared_data / "robot_localization" / "test1.bag"
+    raw = _one(read_ros1, path, topic="/fix")
+    assert raw.info["world_frame"].startswith("enu@42.37581")
+    assert "-71.14739" in raw.info["world_frame"]
+    lat, lon, st = [], [], []
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if c.topic == "/fix"]
+        for c, _, b in r.messages(conns):
+            m = r.deserialize(b, c.msgtype)
+            lat.append(m.latitude)
+            lon.append(m.longitude)
+            st.append(m.status.status)
+    good = (np.array(st) >= 0) & np.isfinite(lat)
+    lat, lon = np.array(lat)[good], np.array(lon)[good]
+    assert lat[0] == pytest.approx(42.3758, abs=1e-4)
+    assert lon[0] == pytest.approx(-71.1474, abs=1e-4)
+    p = raw.poses
+    assert len(p) == good.sum()
+    assert p.x[0] == pytest.approx(0, abs=1e-6) and p.y[0] == pytest.approx(0, abs=1e-6)
+    horiz = float(np.sum(np.hypot(np.diff(p.x), np.diff(p.y))))
+    assert horiz == pytest.approx(_haversine(lat, lon), rel=2e-3)
+    assert np.all(np.isfinite(p.yaw))
+    assert raw.info["yaw_carried"] > 0 and any("carried forward" in w for w in raw.warnings)
+
+
+def test_test2_jackal_sim_time(shared_data: Path) -> None:
+    path = shared_data / "robot_localization" / "test2.bag"
+    raw = _one(read_ros1, path)
+    assert len(raw.poses) == 3060
+    assert raw.poses.t_ns[0] / 1e9 == pytest.approx(47.58, abs=0.01)
+    assert raw.info["clock"] == "header"
+    _assert_same_poses(raw, _independent(path, "/jackal_velocity_controller/odom"))
+
+
+# ----------------------------------------------------------------------------- conversions
+
+
+@pytest.fixture(scope="module")
+def converted(shared_data: Path, tmp_path_factory) -> dict[str, Path]:
+    from rosbags.convert import convert
+
+    out = {}
+    src = shared_data / "robot_localization" / "test1.bag"
+    for storage in ("sqlite3", "mcap"):
+        dst = tmp_path_factory.mktemp(storage) / f"test1_{storage}"
+        convert([src], dst, storage, 8, None, "none", None, None, [],
+                ["/husky_velocity_controller/odom", "/fix"], [], [])
+        out[storage] = dst
+    return out
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_converted_ros2_gives_the_same_poses(shared_data: Path, converted, storage: str) -> None:
+    src = shared_data / "robot_localization" / "test1.bag"
+    ros1 = _one(read_ros1, src)
+    bag = converted[storage]
+    raw = _one(read_ros2, bag)
+    assert raw.format == "ros2" and raw.info["container"]["storage"] == storage
+    _assert_same_poses(raw, _independent(bag, "/husky_velocity_controller/odom"))
+    np.testing.assert_array_equal(raw.poses.t_ns, ros1.poses.t_ns)
+    np.testing.assert_array_equal(raw.poses.x, ros1.poses.x)
+    np.testing.assert_array_equal(raw.poses.speed, ros1.poses.speed)
+    assert raw.info["decoding"]["vectorised"] == 3952
+    fix1 = _one(read_ros1, src, topic="/fix")
+    fix2 = _one(read_ros2, bag, topic="/fix")
+    np.testing.assert_array_equal(fix1.poses.x, fix2.poses.x)
+    assert fix1.info["world_frame"] == fix2.info["world_frame"]
+    if storage == "sqlite3":
+        lone = _one(read_ros2, next(bag.glob("*.db3")))
+        np.testing.assert_array_equal(lone.poses.y, raw.poses.y)
+
+
+# ----------------------------------------------------------------------------- own types, errors
+
+
+def _write_ros1(path: Path, with_custom: bool, with_odom: bool) -> None:
+    from rosbags.rosbag1 import Writer
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    ts.register(get_types_from_msg("float64 level\nstring note\n", "acme_msgs/msg/Blob"))
+    with Writer(path) as w:
+        if with_custom:
+            conn = w.add_connection("/acme/blob", "acme_msgs/msg/Blob", typestore=ts)
+            blob = ts.types["acme_msgs/msg/Blob"]
+            for i in range(3):
+                w.write(conn, 10**9 * (i + 1), ts.serialize_ros1(blob(float(i), "hi"),
+                                                                  "acme_msgs/msg/Blob"))
+        if with_odom:
+            g = ts.types
+            conn = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+            cov = np.zeros(36)
+            for i in range(5):
+                msg = g["nav_msgs/msg/Odometry"](
+                    g["std_msgs/msg/Header"](
+                        i, g["builtin_interfaces/msg/Time"](100 + i, 0), "odom"
+                    ),
+                    "base_link",
+                    g["geometry_msgs/msg/PoseWithCovariance"](g["geometry_msgs/msg/Pose"](
+                        g["geometry_msgs/msg/Point"](float(i), 0.0, 0.0),
+                        g["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0)), cov),
+                    g["geometry_msgs/msg/TwistWithCovariance"](g["geometry_msgs/msg/Twist"](
+                        g["geometry_msgs/msg/Vector3"](1.0, 0.0, 0.0),
+                        g["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0)), cov),
+                )
+                w.write(conn, 10**9 * (i + 1) + 5, ts.serialize_ros1(msg, "nav_msgs/msg/Odometry"))
+
+
+def test_bag_with_its_own_message_type(tmp_path: Path) -> None:
+    path = tmp_path / "own.bag"
+    _write_ros1(path, with_custom=True, with_odom=True)
+    raw = _one(read_ros1, path)
+    assert raw.info["container"]["topics"]["/acme/blob"]["type"] == "acme_msgs/msg/Blob"
+    np.testing.assert_array_equal(raw.poses.x, np.arange(5.0))
+    np.testing.assert_array_equal(raw.poses.t_ns, (100 + np.arange(5)) * 10**9)
+
+
+def test_no_pose_source_lists_topics(tmp_path: Path) -> None:
+    path = tmp_path / "nopose.bag"
+    _write_ros1(path, with_custom=True, with_odom=False)
+    want = r"no pose source; topics: /acme/blob \[acme_msgs/msg/Blob\]"
+    with pytest.raises(InputError, match=want):
+        _one(read_ros1, path)
+
+
+def test_topic_option_errors(shared_data: Path) -> None:
+    path = shared_data / "robot_localization" / "test1.bag"
+    with pytest.raises(InputError, match="'/imu/data' not a pose type; pose candidates: /husky"):
+        _one(read_ros1, path, topic="/imu/data")
+    with pytest.raises(InputError, match="'/nope' not in the log"):
+        _one(read_ros1, path, topic="/nope")
+
+
+def _bad(tmp_path: Path, name: str, data: bytes) -> Path:
+    p = tmp_path / name
+    p.write_bytes(data)
+    return p
+
+
+def _one_line_error(fn, path: Path) -> str:
+    with pytest.raises(InputError) as ei:
+        _one(fn, path)
+    msg = str(ei.value)
+    assert "\n" not in msg and str(path) in msg
+    assert ei.value.__cause__ is None
+    return msg
+
+
+def test_bad_bags_one_line_errors(shared_data: Path, tmp_path: Path) -> None:
+    src = (shared_data / "robot_localization" / "test2.bag").read_bytes()
+    rng = np.random.default_rng(0)
+    assert "empty" in _one_line_error(read_ros1, _bad(tmp_path, "zero.bag", b""))
+    assert "magic" in _one_line_error(read_ros1, _bad(tmp_path, "rand.bag",
+                                                     rng.bytes(5000)))
+    msg = _one_line_error(read_ros1, _bad(tmp_path, "trunc.bag", src[: len(src) // 2]))
+    assert "truncated" in msg or "damaged" in msg
+    i = src.index(b"index_pos=") + len(b"index_pos=")
+    unindexed = src[:i] + b"\0" * 8 + src[i + 8 :]
+    assert "not indexed" in _one_line_error(read_ros1, _bad(tmp_path, "unidx.bag", unindexed))
+    # ROS2: a folder without metadata.yaml, random bytes as .db3, damaged metadata
+    (tmp_path / "nometa").mkdir()
+    assert "metadata.yaml" in _one_line_error(read_ros2, tmp_path / "nometa")
+    _one_line_error(read_ros2, _bad(tmp_path, "rand.db3", rng.bytes(4096)))
+    folder = tmp_path / "tf"
+    shutil.copytree(shared_data / "evo" / "tf_example", folder)
+    (folder / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 8}\n")
+    _one_line_error(read_ros2, folder)
+
+
+def test_ros1_bag_with_other_suffix(shared_data: Path, tmp_path: Path) -> None:
+    p = tmp_path / "renamed.rosbag"
+    shutil.copy(shared_data / "robot_localization" / "test2.bag", p)
+    raw = _one(read_ros1, p)
+    assert len(raw.poses) == 3060 and raw.log_id == "renamed"
+
+
+# ----------------------------------------------------------------------------- pipeline
+
+
+def test_cli_ingest_end_to_end(shared_data: Path, tmp_path: Path) -> None:
+    pytest.importorskip("anchortools.ingest.pipeline")
+    pytest.importorskip("anchortools.cli.ingest")
+    import json
+
+    import pyarrow.parquet as pq
+    from typer.testing import CliRunner
+
+    from anchortools.cli.main import app
+
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    for rel in ("evo/tf_example.bag", "robot_localization/test2.bag"):
+        shutil.copy(shared_data / rel, inputs / Path(rel).name)
+    shutil.copytree(shared_data / "evo" / "tf_example", inputs / "tf_ros2")
+    out = tmp_path / "logs"
+    res = CliRunner().invoke(app, ["ingest", str(inputs), "-o", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    text = json.dumps(manifest)
+    assert "base_footprint->base_link" in text and "jackal_velocity_controller" in text
+    rows = sum(pq.ParquetFile(f).metadata.num_rows for f in (out / "poses").rglob("*.parquet"))
+    assert rows == 3060 + 517 + 517
