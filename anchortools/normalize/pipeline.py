@@ -1,0 +1,385 @@
+"""``normalize``: a log store in, a sample store out (one unit of parallel work per log).
+
+:func:`normalize_log` turns one log's poses (a pyarrow table with the log store's ``poses``
+columns) into its sample rows and counts; map it with Ray or Dask as you like.
+:func:`normalize` reads a whole log store, runs the logs in a process pool and writes the
+sample store atomically.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing as mp
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm.auto import tqdm
+
+from anchortools.errors import InputError
+from anchortools.normalize.nav import build_route, classify_command, route_ahead, target_points
+from anchortools.normalize.resample import resample_polyline, to_ego
+from anchortools.normalize.smooth import smooth_xy
+from anchortools.normalize.spec import TrajectorySpec
+from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
+from anchortools.schema import samples_schema
+from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest, write_partition
+
+__all__ = ["NAV_COUNTS", "normalize", "normalize_log"]
+
+#: Per-sample notes (the sample is kept): what had to be padded or clamped.
+NAV_COUNTS: tuple[str, ...] = (
+    "path_padded",
+    "target_point_short",
+    "target_point_next_short",
+    "command_route_short",
+)
+_REQUIRED = ("log_id", "segment", "t_ns", "x", "y", "yaw")
+
+
+def _empty_counts() -> dict[str, Any]:
+    return {
+        "segments": 0,
+        "too_short_segments": 0,
+        "unsmoothed_segments": 0,
+        "windows": 0,
+        "samples": 0,
+        "dropped": dict.fromkeys(REASONS, 0),
+        "nav": dict.fromkeys(NAV_COUNTS, 0),
+        "commands": {str(c): 0 for c in (1, 2, 3, 4, 5, 6)},
+        "speed_from_log": 0,
+    }
+
+
+def _columns(table: pa.Table) -> dict[str, np.ndarray]:
+    missing = [c for c in _REQUIRED if c not in table.column_names]
+    if missing:
+        raise ValueError(f"poses table lacks column(s) {missing}")
+    ids = table.column("log_id").unique().to_pylist()
+    if len(ids) > 1:
+        raise ValueError(f"poses table holds {len(ids)} logs; pass one log at a time")
+    out: dict[str, np.ndarray] = {"log_id": np.asarray(ids, dtype=object)}
+    for name, dtype in (
+        ("segment", np.int64),
+        ("t_ns", np.int64),
+        ("x", np.float64),
+        ("y", np.float64),
+        ("yaw", np.float64),
+    ):
+        col = table.column(name)
+        if col.null_count:
+            raise ValueError(f"column {name} has {col.null_count} null value(s)")
+        out[name] = np.asarray(col.to_numpy(), dtype=dtype)
+    if "speed" in table.column_names:
+        out["speed"] = np.asarray(
+            table.column("speed").to_numpy(zero_copy_only=False), dtype=np.float64
+        )
+    else:
+        out["speed"] = np.full(table.num_rows, np.nan)
+    for name in ("x", "y", "yaw"):
+        if not np.isfinite(out[name]).all():
+            raise ValueError(f"column {name} has non-finite values")
+    seg, t = out["segment"], out["t_ns"]
+    order_ok = np.all((np.diff(seg) > 0) | ((np.diff(seg) == 0) & (np.diff(t) > 0)))
+    if len(t) > 1 and not order_ok:
+        raise ValueError("rows are not sorted by (segment, t_ns) without duplicates")
+    return out
+
+
+def _fixed(values: np.ndarray, width: int) -> pa.Array:
+    flat = pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(flat, width)
+
+
+def normalize_log(poses: pa.Table, spec: TrajectorySpec) -> tuple[pa.Table, dict[str, Any]]:
+    """Samples and counts of one log.
+
+    Args:
+        poses: one log's rows of the log store's ``poses`` table (``log_id, segment, t_ns, x,
+            y, yaw`` required, ``speed`` optional), sorted by ``(segment, t_ns)``.
+        spec: the trajectory spec.
+
+    Returns:
+        ``(table, counts)``: rows with :func:`anchortools.schema.samples_schema` of the spec,
+        sorted by ``(segment, t0_ns)``, and this log's counts (windows, samples, dropped per
+        reason, nav notes, commands).
+
+    Raises:
+        ValueError: the table lacks columns, holds several logs, or is unsorted.
+    """
+    schema = samples_schema(spec.history_steps, spec.steps, spec.path_points)
+    counts = _empty_counts()
+    if poses.num_rows == 0:
+        return schema.empty_table(), counts
+    cols = _columns(poses)
+    log_id = str(cols["log_id"][0])
+    seg_all = cols["segment"]
+    bounds = np.flatnonzero(np.diff(seg_all)) + 1
+    starts = np.concatenate([[0], bounds])
+    ends = np.concatenate([bounds, [len(seg_all)]])
+    counts["segments"] = len(starts)
+
+    rows: dict[str, list[Any]] = {
+        k: []
+        for k in (
+            "segment",
+            "t0_ns",
+            "history",
+            "future",
+            "path",
+            "speed",
+            "accel",
+            "yaw_rate",
+            "target_point",
+            "target_point_next",
+            "command",
+        )
+    }
+    dropped: Counter[str] = Counter()
+    nav: Counter[str] = Counter()
+    commands: Counter[int] = Counter()
+    path_len = (spec.path_points - 1) * spec.path_spacing_m
+    need = max(path_len, spec.command_distance_m)
+    for i, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        t = cols["t_ns"][a:b]
+        x, y = cols["x"][a:b], cols["y"][a:b]
+        segment = int(seg_all[a])
+        t0, reason = candidate_grid(t, spec, first=i == 0, last=i == len(starts) - 1)
+        counts["windows"] += len(t0)
+        if reason[0] == REASONS.index("too_short_segment"):
+            counts["too_short_segments"] += 1
+        if spec.smooth == "savgol":
+            x, y, applied = smooth_xy(t, x, y, spec.savgol_window_s, spec.savgol_polyorder)
+            counts["unsmoothed_segments"] += int(not applied)
+        ok = reason == KEPT
+        if ok.any():
+            yaw_u = np.unwrap(cols["yaw"][a:b])
+            st = window_states(t, x, y, yaw_u, cols["speed"][a:b], t0[ok], spec)
+            sub = np.full(ok.sum(), KEPT, np.int8)
+            sub[st.max_step_speed > spec.max_speed] = REASONS.index("implausible_speed")
+            bad_acc = (sub == KEPT) & (st.max_accel > spec.max_accel)
+            sub[bad_acc] = REASONS.index("implausible_accel")
+            if spec.drop_stationary:
+                still = (sub == KEPT) & (st.max_displacement < spec.stationary_m)
+                sub[still] = REASONS.index("stationary")
+            route = build_route(t, x, y, spec)
+            for w in np.flatnonzero(sub == KEPT):
+                t0w, x0, y0, yaw0 = int(t0[ok][w]), st.x0[w], st.y0[w], st.yaw0[w]
+                rx, ry, complete = route_ahead(route, t0w, x0, y0, need)
+                px, py, length = resample_polyline(rx, ry, spec.path_spacing_m, spec.path_points)
+                if length < path_len - 1e-9 and not complete:
+                    if spec.path_short == "drop":
+                        sub[w] = REASONS.index("path_short")
+                        continue
+                    nav["path_padded"] += 1
+                tp, tpn, tp_short, next_short = target_points(route, t0w, x0, y0, spec)
+                nav["target_point_short"] += tp_short
+                nav["target_point_next_short"] += next_short
+                ex, ey = to_ego(rx, ry, x0, y0, yaw0)
+                cmd, cmd_short = classify_command(ex, ey, spec)
+                nav["command_route_short"] += cmd_short
+                commands[cmd] += 1
+                pex, pey = to_ego(px, py, x0, y0, yaw0)
+                tx, ty = to_ego(np.array([tp[0], tpn[0]]), np.array([tp[1], tpn[1]]), x0, y0, yaw0)
+                rows["segment"].append(segment)
+                rows["t0_ns"].append(t0w)
+                rows["history"].append(st.history[w])
+                rows["future"].append(st.future[w])
+                rows["path"].append(np.stack([pex, pey], axis=-1))
+                rows["speed"].append(st.speed[w])
+                rows["accel"].append(st.accel[w])
+                rows["yaw_rate"].append(st.yaw_rate[w])
+                rows["target_point"].append((tx[0], ty[0]))
+                rows["target_point_next"].append((tx[1], ty[1]))
+                rows["command"].append(cmd)
+                counts["speed_from_log"] += int(st.speed_from_log[w])
+            reason[np.flatnonzero(ok)] = sub
+        for r in reason[reason != KEPT]:
+            dropped[REASONS[int(r)]] += 1
+
+    n = len(rows["t0_ns"])
+    counts["samples"] = n
+    counts["dropped"].update(dropped)
+    counts["nav"].update(nav)
+    counts["commands"].update({str(k): v for k, v in commands.items()})
+    if n == 0:
+        return schema.empty_table(), counts
+    h, f, p = spec.history_steps, spec.steps, spec.path_points
+    t0_arr = np.asarray(rows["t0_ns"], np.int64)
+    seg_arr = np.asarray(rows["segment"], np.int32)
+    ids = [f"{log_id}:{s}:{t}" for s, t in zip(seg_arr.tolist(), t0_arr.tolist(), strict=True)]
+    arrays = [
+        pa.array(ids, pa.string()),
+        pa.array([log_id] * n, pa.string()),
+        pa.array(seg_arr, pa.int32()),
+        pa.array(t0_arr, pa.int64()),
+        _fixed(np.asarray(rows["history"]).reshape(n, h * 2), h * 2),
+        _fixed(np.asarray(rows["future"]).reshape(n, f * 2), f * 2),
+        _fixed(np.asarray(rows["path"]).reshape(n, p * 2), p * 2),
+        pa.array(np.asarray(rows["speed"], np.float32)),
+        pa.array(np.asarray(rows["accel"], np.float32)),
+        pa.array(np.asarray(rows["yaw_rate"], np.float32)),
+        _fixed(np.asarray(rows["target_point"]), 2),
+        _fixed(np.asarray(rows["target_point_next"]), 2),
+        pa.array(np.asarray(rows["command"], np.int8)),
+    ]
+    return pa.Table.from_arrays(arrays, schema=schema), counts
+
+
+def _add_counts(total: dict[str, Any], part: dict[str, Any]) -> None:
+    for k, v in part.items():
+        if isinstance(v, dict):
+            for kk, vv in v.items():
+                total[k][kk] = total[k].get(kk, 0) + vv
+        else:
+            total[k] += v
+
+
+def _log_partitions(logs_dir: Path, manifest: dict[str, Any]) -> tuple[dict[str, Path], list[str]]:
+    """``{log_id: poses part file}`` of a log store, and warnings."""
+    warnings: list[str] = []
+    found: dict[str, Path] = {}
+    poses_dir = logs_dir / "poses"
+    if not poses_dir.is_dir():
+        raise InputError(logs_dir, "log store has no poses/ table")
+    for d in sorted(poses_dir.glob("log_id=*")):
+        files = sorted(d.glob("*.parquet"))
+        if not files:
+            continue
+        if len(files) > 1:
+            raise InputError(d, f"expected one part file per log, found {len(files)}")
+        found[d.name.split("=", 1)[1]] = files[0]
+    listed = [rec.get("log_id") for rec in manifest.get("logs", []) if isinstance(rec, dict)]
+    listed_set = {x for x in listed if isinstance(x, str)}
+    if listed_set:
+        for lid in sorted(listed_set - set(found)):
+            warnings.append(f"log {lid} is listed in the manifest but has no poses partition")
+        for lid in sorted(set(found) - listed_set):
+            warnings.append(f"log {lid} has a poses partition but is not listed in the manifest")
+    if not found:
+        raise InputError(poses_dir, "log store has no poses partitions (poses/log_id=ID/*.parquet)")
+    return found, warnings
+
+
+def _run_one(log_id: str, path: str, spec: TrajectorySpec) -> tuple[str, pa.Table, dict[str, Any]]:
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowInvalid) as err:
+        raise InputError(path, f"unreadable poses partition: {err}") from None
+    if "log_id" not in table.column_names:  # Hive partition column dropped by the writer
+        table = table.append_column("log_id", pa.array([log_id] * table.num_rows, pa.string()))
+    ids = set(table.column("log_id").unique().to_pylist())
+    if ids and ids != {log_id}:
+        raise InputError(path, f"holds log_id(s) {sorted(ids)} but sits in log_id={log_id}")
+    try:
+        out, counts = normalize_log(table, spec)
+    except ValueError as err:
+        raise InputError(path, str(err)) from None
+    return log_id, out, counts
+
+
+def normalize(
+    logs_dir: str | Path,
+    out_dir: str | Path,
+    spec: TrajectorySpec | None = None,
+    *,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Make a sample store from a log store.
+
+    Args:
+        logs_dir: a log store (``manifest.json`` of kind ``log_store`` and ``poses/``).
+        out_dir: the sample store to write (``manifest.json`` + ``samples/log_id=ID/``).
+        spec: the trajectory spec (default: the ``simlingo`` preset).
+        workers: processes; each log is one unit of work.
+        overwrite: replace an existing ``out_dir``.
+        progress: show a progress bar on stderr (auto-hidden when not a terminal).
+
+    Returns:
+        The manifest written (spec, inputs, counts in total and per log, warnings).
+
+    Raises:
+        InputError: not a log store, unreadable or malformed partitions, an existing output
+            without ``overwrite``, or no window survived (nothing is written).
+    """
+    spec = spec or TrajectorySpec()
+    logs_dir, out_dir = Path(logs_dir), Path(out_dir)
+    if workers < 1:
+        raise InputError(out_dir, f"workers must be >= 1, got {workers}")
+    manifest_in = read_manifest(logs_dir, kind="log_store")
+    parts, warnings = _log_partitions(logs_dir, manifest_in)
+    inputs = {
+        "logs_dir": str(logs_dir.absolute()),
+        "manifest_sha256": file_sha256(logs_dir / "manifest.json"),
+        "poses": {
+            lid: {"path": str(p.relative_to(logs_dir)), "sha256": file_sha256(p)}
+            for lid, p in parts.items()
+        },
+    }
+    results: dict[str, tuple[pa.Table, dict[str, Any]]] = {}
+    bar = tqdm(total=len(parts), desc="normalize", unit="log", disable=None if progress else True)
+    try:
+        if workers == 1 or len(parts) == 1:
+            for lid, p in parts.items():
+                _, table, counts = _run_one(lid, str(p), spec)
+                results[lid] = (table, counts)
+                bar.update()
+        else:
+            ctx = mp.get_context("spawn")
+            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                futs = [pool.submit(_run_one, lid, str(p), spec) for lid, p in parts.items()]
+                for fut in cf.as_completed(futs):
+                    lid, table, counts = fut.result()
+                    results[lid] = (table, counts)
+                    bar.update()
+    finally:
+        bar.close()
+
+    total = _empty_counts()
+    total["logs"] = len(parts)
+    total["logs_with_samples"] = 0
+    per_log: dict[str, dict[str, Any]] = {}
+    for lid in sorted(results):
+        table, counts = results[lid]
+        per_log[lid] = counts
+        _add_counts(total, counts)
+        total["logs_with_samples"] += int(table.num_rows > 0)
+        if table.num_rows == 0:
+            warnings.append(f"log {lid}: no sample survived ({counts['windows']} windows)")
+    if total["samples"] == 0:
+        raise InputError(
+            logs_dir,
+            f"no sample survived: {total['windows']} windows, dropped "
+            f"{ {k: v for k, v in total['dropped'].items() if v} }",
+        )
+    if total["unsmoothed_segments"]:
+        warnings.append(
+            f"{total['unsmoothed_segments']} segment(s) shorter than the Savitzky-Golay window "
+            "were left unsmoothed"
+        )
+    with OutputDir(out_dir, overwrite=overwrite) as tmp:
+        for lid in sorted(results):
+            table = results[lid][0]
+            if table.num_rows:
+                write_partition(tmp, "samples", lid, table)
+        return write_manifest(
+            tmp,
+            "samples",
+            spec=spec.to_dict(),
+            schema={
+                "history_steps": spec.history_steps,
+                "steps": spec.steps,
+                "path_points": spec.path_points,
+                "frame": "ego REP-103 (x forward, y left)",
+            },
+            inputs=inputs,
+            params={"workers": workers},
+            counts=total,
+            logs=per_log,
+            warnings=warnings,
+        )
