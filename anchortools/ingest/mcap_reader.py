@@ -1,0 +1,514 @@
+"""MCAP logs: ROS 2 (CDR), ROS 1, protobuf (Foxglove schemas) and JSON channels.
+
+``read_mcap(path, options)`` yields one :class:`~anchortools.ingest.base.RawLog` per file.
+Message semantics (which topic is the ego pose, TF chains, GNSS to ENU, the clock) belong to
+:class:`~anchortools.ingest.messages.LogAssembler`; this module is the container side.
+
+Three ways through a file, chosen from what the file offers:
+
+1. **fast** (indexed file, summary + chunk and message indexes): the topics are decided from the
+   summary (channels, schemas, message counts) before anything is read. Pose topics with a
+   fixed CDR / ROS 1 layout and camera topics are fetched by :mod:`anchortools.ingest.mcap_fast`
+   straight out of the chunks that hold them and decoded vectorised
+   (:func:`~anchortools.ingest.cdr_fast.decode_pose_cdr`); camera frames are only peeked at
+   (stamp and format), never decoded. The other wanted topics (TF, agents, protobuf / JSON
+   poses) go through the mcap library's indexed reader and its decoder factories.
+2. **library** (indexed, but the fast path refused: a layout check failed, an index disagrees
+   with the data ...): every wanted topic through the mcap library's indexed reader.
+3. **stream** (no usable summary: an unindexed or truncated file): the records are streamed
+   twice with the mcap library's ``StreamReader``, once to learn the channels and counts (and
+   where the damage is, if any), once to decode. A truncated or damaged file yields what
+   precedes the damage, with a warning; nothing readable before it is an ``InputError``.
+
+Memory stays bounded by one chunk plus the output columns, whatever the file size.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+
+from anchortools.errors import InputError
+from anchortools.ingest import cdr_fast
+from anchortools.ingest.base import IngestOptions, RawLog
+from anchortools.ingest.mcap_fast import FastPathError, iter_channel_batches
+from anchortools.ingest.messages import LogAssembler, canonical_type
+from anchortools.store import safe_id
+
+__all__ = ["read_mcap"]
+
+MAGIC = b"\x89MCAP0\r\n"
+_FOOTER_LEN = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
+_IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
+#: Bytes of an image message enough for its header and format (both strings <= 4096 bytes).
+_IMAGE_PREFIX = 4 + 12 + 4096 + 3 + 8 + 4 + 4096 + 8
+_RECORD_LIMIT = 1 << 32
+
+
+class _Damaged(Exception):
+    """The record stream ended before the footer, or a record could not be read."""
+
+
+# --------------------------------------------------------------------------- file checks
+
+
+def _check_file(path: Path) -> int:
+    if not path.exists():
+        raise InputError(path, "no such file")
+    if not path.is_file():
+        raise InputError(path, "not a file (an MCAP log is one file)")
+    size = path.stat().st_size
+    if size == 0:
+        raise InputError(path, "not an MCAP file: file is empty (0 bytes)")
+    with open(path, "rb") as fh:
+        head = fh.read(len(MAGIC))
+        if head != MAGIC:
+            fh.seek(0)
+            text = fh.read(200)
+            if text.startswith(b"version https://git-lfs.github.com/spec/"):
+                raise InputError(path, "is a Git LFS pointer, not MCAP data (fetch it with "
+                                       "`git lfs pull`)")
+            raise InputError(path, f"not an MCAP file: no MCAP magic at the start ({size} bytes)")
+    return size
+
+
+class _ExactIO:
+    """A file view whose ``read(n)`` returns exactly ``n`` bytes or raises ``_Damaged``.
+
+    It never reads past the end: a record length larger than what is left of the file is
+    damage, found without allocating it.
+    """
+
+    def __init__(self, fh: BinaryIO, size: int) -> None:
+        self._fh = fh
+        self._size = size
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def read(self, n: int = -1) -> bytes:
+        pos = self._fh.tell()
+        if n is None or n < 0:
+            n = self._size - pos
+        if pos + n > self._size:
+            raise _Damaged(f"record runs past the end of the file at byte {pos}")
+        data = self._fh.read(n)
+        if len(data) != n:
+            raise _Damaged(f"short read at byte {pos}")
+        return data
+
+
+def _summary(fh: BinaryIO, size: int) -> tuple[Any, str]:
+    """The file's Summary, or ``(None, why)`` when there is none or it cannot be read."""
+    from mcap.reader import SeekingReader
+
+    if size < 2 * len(MAGIC) + _FOOTER_LEN:
+        return None, "file too short for a footer"
+    fh.seek(size - len(MAGIC))
+    if fh.read(len(MAGIC)) != MAGIC:
+        return None, "no MCAP magic at the end (truncated?)"
+    fh.seek(size - len(MAGIC) - _FOOTER_LEN)
+    foot = fh.read(_FOOTER_LEN)
+    if foot[0] != 0x02:
+        return None, "no footer record at the end"
+    summary_start = int.from_bytes(foot[9:17], "little")
+    if summary_start == 0:
+        return None, "no summary section"
+    if summary_start >= size:
+        return None, "footer points past the end of the file"
+    try:
+        fh.seek(0)
+        summary = SeekingReader(fh, record_size_limit=_RECORD_LIMIT).get_summary()
+    except Exception as err:  # any damage in the summary section
+        return None, f"summary unreadable ({_one_line(err)})"
+    if summary is None:
+        return None, "no summary section"
+    return summary, ""
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
+
+
+# --------------------------------------------------------------------------- decoders
+
+
+class _Decoders:
+    """Per-channel message decoders from the mcap decoder factories (JSON by ``json.loads``)."""
+
+    def __init__(self) -> None:
+        from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
+        from mcap_ros1.decoder import DecoderFactory as Ros1Factory
+        from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+        self._factories = [Ros2Factory(), Ros1Factory(), ProtobufFactory()]
+        self._cache: dict[int, Callable[[bytes], Any]] = {}
+
+    def get(self, path: Path, channel: Any, schema: Any) -> Callable[[bytes], Any]:
+        """The decoder of ``channel``; InputError naming the topic and encoding if none."""
+        dec = self._cache.get(channel.id)
+        if dec is not None:
+            return dec
+        enc = channel.message_encoding
+        if enc == "json":
+            dec = json.loads
+        else:
+            err: BaseException | None = None
+            for factory in self._factories:
+                try:
+                    dec = factory.decoder_for(enc, schema)
+                except Exception as e:  # a schema the factory cannot parse
+                    err = e
+                    dec = None
+                if dec is not None:
+                    break
+            if dec is None:
+                sname = schema.name if schema is not None else "none"
+                senc = schema.encoding if schema is not None else "none"
+                why = f": {_one_line(err)}" if err is not None else ""
+                raise InputError(
+                    path,
+                    f"topic {channel.topic}: cannot decode message encoding {enc!r} "
+                    f"(schema {sname!r}, schema encoding {senc!r}){why}",
+                )
+        self._cache[channel.id] = dec
+        return dec
+
+
+def _decode(path: Path, dec: Callable[[bytes], Any], channel: Any, data: bytes) -> Any:
+    try:
+        return dec(data)
+    except Exception as err:
+        raise InputError(
+            path,
+            f"topic {channel.topic}: message ({channel.message_encoding}) does not decode with "
+            f"its schema: {_one_line(err)}",
+        ) from None
+
+
+def _is_raw_image(ct: str, enc: str) -> bool:
+    return ct in _IMAGE_TYPES and enc in ("cdr", "ros1")
+
+
+# --------------------------------------------------------------------------- the log
+
+
+class _Log:
+    """Channels, schemas and counts of one file, and the assembler built from them."""
+
+    def __init__(self, path: Path, channels: dict[int, Any], schemas: dict[int, Any],
+                 counts: dict[int, int] | None, options: IngestOptions) -> None:
+        self.path = path
+        self.channels = channels
+        self.schemas = schemas
+        self.topic_type: dict[str, str] = {}
+        self.topic_channels: dict[str, list[int]] = defaultdict(list)
+        for cid, ch in sorted(channels.items()):
+            sch = schemas.get(ch.schema_id) if ch.schema_id else None
+            self.topic_type.setdefault(ch.topic, sch.name if sch is not None else "")
+            self.topic_channels[ch.topic].append(cid)
+        self.counts: dict[str, int] | None = None
+        if counts is not None:
+            c: Counter[str] = Counter()
+            for cid, n in counts.items():
+                if cid in channels:
+                    c[channels[cid].topic] += int(n)
+            self.counts = {t: c.get(t, 0) for t in self.topic_type}
+        self.asm = LogAssembler(path, self.topic_type, options, self.counts)
+        self.decoders = _Decoders()
+        self.stats = {"vectorised": 0, "deserialized": 0, "frames_peeked": 0}
+
+    def schema(self, channel: Any) -> Any:
+        return self.schemas.get(channel.schema_id) if channel.schema_id else None
+
+    def check_decodable(self) -> None:
+        """Every wanted topic must have a decoder (camera frames in CDR / ROS 1 are peeked)."""
+        for topic in self.asm.decode_topics:
+            for cid in self.topic_channels.get(topic, []):
+                ch = self.channels[cid]
+                if _is_raw_image(canonical_type(self.topic_type[topic]), ch.message_encoding):
+                    continue
+                self.decoders.get(self.path, ch, self.schema(ch))
+
+    def add_message(self, channel: Any, message: Any) -> None:
+        """Decode (or peek at) one message of a wanted topic and give it to the assembler."""
+        topic = channel.topic
+        ct = canonical_type(self.topic_type.get(topic, ""))
+        if _is_raw_image(ct, channel.message_encoding):
+            peek = cdr_fast.peek_image(message.data, ct, cdr=channel.message_encoding == "cdr")
+            if peek is not None:
+                self.asm.add_frame(topic, message.log_time, peek[0], peek[1])
+                self.stats["frames_peeked"] += 1
+                return
+        dec = self.decoders.get(self.path, channel, self.schema(channel))
+        msg = _decode(self.path, dec, channel, message.data)
+        self.asm.add(topic, msg, message.log_time, message.publish_time)
+        self.stats["deserialized"] += 1
+
+
+def _topics_info(log: _Log) -> dict[str, dict[str, Any]]:
+    out = {}
+    for topic, cids in sorted(log.topic_channels.items()):
+        ch = log.channels[cids[0]]
+        sch = log.schema(ch)
+        out[topic] = {
+            "type": canonical_type(log.topic_type[topic]) if log.topic_type[topic] else "",
+            "encoding": ch.message_encoding,
+            "schema_encoding": sch.encoding if sch is not None else "",
+            "count": log.counts.get(topic, -1) if log.counts is not None else -1,
+        }
+    return out
+
+
+# --------------------------------------------------------------------------- fast path
+
+
+def _fast_plan(log: _Log) -> tuple[dict[int, str], dict[int, str]]:
+    """``{channel: canonical type}`` of the pose channels and of the camera channels to fetch."""
+    pose: dict[int, str] = {}
+    frames: dict[int, str] = {}
+    for topic in log.asm.decode_topics:
+        ct = log.asm.fast_type(topic)
+        for cid in log.topic_channels.get(topic, []):
+            enc = log.channels[cid].message_encoding
+            if ct is not None and enc in ("cdr", "ros1"):
+                pose[cid] = ct
+            elif log.asm.role(topic) == "frames" and _is_raw_image(
+                canonical_type(log.topic_type[topic]), enc
+            ):
+                frames[cid] = canonical_type(log.topic_type[topic])
+    return pose, frames
+
+
+def _read_fast(fh: BinaryIO, summary: Any, log: _Log) -> set[str]:
+    """Fetch and decode the fast channels; return the topics done. All or nothing.
+
+    Raises:
+        FastPathError: anything disagrees (the caller reads these topics the library way).
+    """
+    pose, frames = _fast_plan(log)
+    if not pose and not frames:
+        return set()
+    channels = sorted(pose) + sorted(frames)
+    expected = dict(summary.statistics.channel_message_counts) if summary.statistics else None
+    staged_pose: list[tuple[str, dict[str, Any], np.ndarray]] = []
+    staged_frames: list[tuple[str, int, int, str]] = []
+    prefix = dict.fromkeys(frames, _IMAGE_PREFIX)
+    for batch in iter_channel_batches(fh, summary, channels, prefix=prefix,
+                                      expected_counts=expected):
+        ch = log.channels[batch.channel_id]
+        if batch.channel_id in pose:
+            ct = pose[batch.channel_id]
+            dec = cdr_fast.decode_pose_cdr if ch.message_encoding == "cdr" else \
+                cdr_fast.decode_pose_ros1
+            cols = dec(batch.payloads(), ct, full_lengths=batch.full_lengths)
+            if cols is None:
+                raise FastPathError(f"{ch.topic}: a batch failed the {ct} layout check")
+            staged_pose.append((ch.topic, cols, batch.log_time))
+        else:
+            ct = frames[batch.channel_id]
+            view = memoryview(batch.buf)
+            for off, n, t in zip(batch.offsets.tolist(), batch.lengths.tolist(),
+                                 batch.log_time.tolist(), strict=True):
+                peek = cdr_fast.peek_image(bytes(view[off : off + n]), ct,
+                                           cdr=ch.message_encoding == "cdr")
+                if peek is None:
+                    raise FastPathError(f"{ch.topic}: an image header did not parse")
+                staged_frames.append((ch.topic, t, peek[0], peek[1]))
+    # A topic split over several channels comes channel by channel (read order; the pipeline
+    # sorts by time).
+    for topic, cols, log_t in staged_pose:
+        log.asm.add_decoded(topic, cols, log_t)
+        log.stats["vectorised"] += len(log_t)
+    for topic, t, stamp, fmt in staged_frames:
+        log.asm.add_frame(topic, t, stamp, fmt)
+        log.stats["frames_peeked"] += 1
+    return {log.channels[c].topic for c in channels}
+
+
+# --------------------------------------------------------------------------- library paths
+
+
+def _read_indexed(fh: BinaryIO, size: int, summary: Any, log: _Log, topics: Iterable[str]) -> None:
+    """Decode ``topics`` with the mcap library's record parser, chunk by chunk in file order.
+
+    (``SeekingReader.iter_messages(log_time_order=False)`` decompresses every chunk before it
+    yields the first message, so it is not used: memory must stay at one chunk.)
+    """
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import breakup_chunk
+
+    wanted = {cid for t in topics for cid in log.topic_channels.get(t, [])}
+    if not wanted:
+        return
+    if not summary.chunk_indexes:  # an unchunked file: the messages are in the data section
+        for rec in _stream_records(fh, size):
+            if isinstance(rec, Message) and rec.channel_id in wanted:
+                log.add_message(log.channels[rec.channel_id], rec)
+        return
+    for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+        if ci.message_index_offsets and not wanted & set(ci.message_index_offsets):
+            continue
+        fh.seek(ci.chunk_start_offset + 9)
+        chunk = Chunk.read(ReadDataStream(_ExactIO(fh, size)))
+        for rec in breakup_chunk(chunk):
+            if isinstance(rec, Message) and rec.channel_id in wanted:
+                log.add_message(log.channels[rec.channel_id], rec)
+
+
+def _stream_records(fh: BinaryIO, size: int) -> Iterator[Any]:
+    """Records in file order (chunk contents expanded); raises ``_Damaged`` at damage."""
+    from mcap.stream_reader import StreamReader
+
+    fh.seek(0)
+    reader = StreamReader(_ExactIO(fh, size), record_size_limit=_RECORD_LIMIT)
+    it = reader.records
+    while True:
+        try:
+            rec = next(it)
+        except StopIteration:
+            return
+        except _Damaged:
+            raise
+        except Exception as err:  # bad magic, zstd/lz4 error, struct error, bad record ...
+            raise _Damaged(f"unreadable record near byte {fh.tell()}: {_one_line(err)}") from None
+        yield rec
+
+
+def _scan(fh: BinaryIO, size: int) -> tuple[dict[int, Any], dict[int, Any], dict[int, int],
+                                              str | None, int]:
+    """Pass 1 of the stream path: channels, schemas, message counts, damage (if any)."""
+    from mcap.records import Channel, Footer, Message, Schema
+
+    channels: dict[int, Any] = {}
+    schemas: dict[int, Any] = {}
+    counts: Counter[int] = Counter()
+    damage: str | None = None
+    footer = False
+    try:
+        for rec in _stream_records(fh, size):
+            if isinstance(rec, Message):
+                if rec.channel_id in channels:
+                    counts[rec.channel_id] += 1
+            elif isinstance(rec, Channel):
+                channels.setdefault(rec.id, rec)
+            elif isinstance(rec, Schema):
+                schemas.setdefault(rec.id, rec)
+            elif isinstance(rec, Footer):
+                footer = True
+    except _Damaged as err:
+        damage = str(err)
+    if damage is None and not footer:
+        damage = "the file ends before its footer (truncated)"
+    return channels, schemas, dict(counts), damage, sum(counts.values())
+
+
+def _read_stream(fh: BinaryIO, size: int, path: Path, options: IngestOptions,
+                 why: str) -> tuple[_Log, list[str], str]:
+    from mcap.records import Message
+
+    channels, schemas, counts, damage, n_messages = _scan(fh, size)
+    try:
+        log = _Log(path, channels, schemas, counts, options)
+    except InputError as err:
+        if damage is not None:
+            raise InputError(path, f"damaged MCAP ({damage}); nothing usable before the damage: "
+                                   f"{err.message}") from None
+        raise
+    log.check_decodable()
+    wanted = set(log.asm.decode_topics)
+    try:
+        for rec in _stream_records(fh, size):
+            if isinstance(rec, Message):
+                ch = channels.get(rec.channel_id)
+                if ch is not None and ch.topic in wanted:
+                    log.add_message(ch, rec)
+    except _Damaged:
+        pass  # the same damage pass 1 found
+    warnings = []
+    if damage is not None:
+        warnings.append(f"damaged MCAP: {damage}; read the {n_messages} messages before it")
+    return log, warnings, f"stream ({why})"
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def _finish(log: _Log, path: Path, damage_warnings: list[str], path_used: str,
+            container: dict[str, Any]) -> RawLog:
+    try:
+        raw = log.asm.finish(safe_id(path.stem), path, "mcap")
+    except InputError as err:
+        if damage_warnings:
+            raise InputError(path, f"{damage_warnings[0]}; {err.message}") from None
+        raise
+    raw.info.update(reader_path=path_used, decoding=log.stats,
+                    container={**container, "topics": _topics_info(log)})
+    raw.info.setdefault("clock_note", {
+        "header": "message header stamps", "log": "MCAP log (receive) times",
+    }.get(raw.info.get("clock", ""), ""))
+    raw.warnings.extend(damage_warnings)
+    return raw
+
+
+def read_mcap(path: Path, options: IngestOptions, *, fast: bool = True) -> Iterator[RawLog]:
+    """Read one MCAP file: one :class:`RawLog` (see the module docstring).
+
+    ``fast=False`` skips the fast path (every topic through the mcap library's decoders).
+
+    Raises:
+        InputError: empty or not MCAP, nothing readable before damage, no pose source (the
+            message lists the topics), or a wanted topic whose encoding / schema cannot be
+            decoded (the message names the topic and the encoding).
+    """
+    path = Path(path)
+    size = _check_file(path)
+    options = options or IngestOptions()
+    with open(path, "rb") as fh:
+        summary, why = _summary(fh, size)
+        container: dict[str, Any] = {"size_bytes": size, "indexed": summary is not None}
+        try:
+            fh.seek(0)
+            from mcap.reader import SeekingReader
+
+            header = SeekingReader(fh).get_header()
+            container.update(profile=header.profile, library=header.library)
+        except Exception:
+            container.update(profile="", library="")
+        if summary is not None and summary.channels:
+            counts = dict(summary.statistics.channel_message_counts) if summary.statistics \
+                else None
+            container.update(
+                chunks=len(summary.chunk_indexes),
+                compression=sorted({c.compression or "none" for c in summary.chunk_indexes}),
+                message_count=summary.statistics.message_count if summary.statistics else -1,
+            )
+            log = _Log(path, dict(summary.channels), dict(summary.schemas), counts, options)
+            log.check_decodable()
+            try:
+                done: set[str] = set()
+                path_used = "library"
+                if summary.chunk_indexes and fast:
+                    try:
+                        done = _read_fast(fh, summary, log)
+                        path_used = "fast" if done else "library"
+                    except FastPathError as err:
+                        container["fast_path_refused"] = str(err)
+                        log = _Log(path, dict(summary.channels), dict(summary.schemas), counts,
+                                   options)
+                        done = set()
+                _read_indexed(fh, size, summary, log, set(log.asm.decode_topics) - done)
+                yield _finish(log, path, [], path_used, container)
+                return
+            except InputError:
+                raise
+            except Exception as err:  # damage the summary did not show: stream what precedes
+                why = f"indexed read failed: {_one_line(err)}"
+        log, damage, path_used = _read_stream(fh, size, path, options, why)
+        yield _finish(log, path, damage, path_used, container)
