@@ -27,6 +27,7 @@ from anchortools.schema import FORMAT_VERSION
 
 __all__ = [
     "OutputDir",
+    "file_digest",
     "file_sha256",
     "read_manifest",
     "read_table",
@@ -56,6 +57,26 @@ def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
             while block := fh.read(chunk):
                 h.update(block)
     return h.hexdigest()
+
+
+def file_digest(path: str | Path, chunk: int = 1 << 22) -> str:
+    """Fast content hash of a raw input (file, or every file under a folder): ``xxh3_128:HEX``.
+
+    Raw driving logs run to gigabytes; XXH3 hashes at memory speed (~10x SHA-256 here), which
+    keeps hashing off the ingest's critical path. It identifies content; it is not a signature.
+    """
+    import xxhash
+
+    p = Path(path)
+    h = xxhash.xxh3_128()
+    files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
+    for f in files:
+        if p.is_dir():
+            h.update(str(f.relative_to(p)).encode() + b"\0")
+        with open(f, "rb") as fh:
+            while block := fh.read(chunk):
+                h.update(block)
+    return f"xxh3_128:{h.hexdigest()}"
 
 
 class OutputDir:

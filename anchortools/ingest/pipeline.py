@@ -27,7 +27,7 @@ from anchortools.ingest.clean import CleanOptions, clean_agents, clean_poses
 from anchortools.ingest.detect import FORMATS, find_logs, sniff_format
 from anchortools.ingest.registry import reader_for
 from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA
-from anchortools.store import OutputDir, file_sha256, safe_id, write_manifest, write_partition
+from anchortools.store import OutputDir, file_digest, safe_id, write_manifest, write_partition
 
 __all__ = ["LogTables", "discover", "ingest", "ingest_unit", "write_log_tables"]
 
@@ -97,7 +97,7 @@ def _poses_table(log_id: str, result: Any, speed: np.ndarray) -> pa.Table:
     p = result.poses
     return pa.Table.from_arrays(
         [
-            pa.array(np.full(len(p), log_id, dtype=object), pa.string()),
+            pa.repeat(pa.scalar(log_id, pa.string()), len(p)),
             pa.array(result.segment, pa.int32()),
             pa.array(p.t_ns, pa.int64()),
             pa.array(p.x),
@@ -114,7 +114,7 @@ def _agents_table(log_id: str, raw: RawLog) -> tuple[pa.Table | None, dict[str, 
     if raw.agents is None or len(raw.agents) == 0:
         return None, None
     a, counts = clean_agents(raw.agents)
-    cols: list[pa.Array] = [pa.array(np.full(len(a), log_id, dtype=object), pa.string())]
+    cols: list[pa.Array] = [pa.repeat(pa.scalar(log_id, pa.string()), len(a))]
     for name in AGENTS_SCHEMA.names[1:]:
         v = getattr(a, name)
         if name in ("agent_id", "category"):
@@ -173,7 +173,7 @@ def ingest_unit(
     """Read, check and clean every log in one input (a file or a bag/segment folder).
 
     Returns:
-        The cleaned logs and the input's record (path, format, size, sha256).
+        The cleaned logs and the input's record (path, format, size, content hash).
 
     Raises:
         InputError: the input is bad (the message names the file and the problem).
@@ -182,7 +182,7 @@ def ingest_unit(
     options = options or IngestOptions()
     clean = clean or CleanOptions()
     digest: dict[str, str] = {}
-    hasher = threading.Thread(target=lambda: digest.setdefault("sha256", file_sha256(path)))
+    hasher = threading.Thread(target=lambda: digest.setdefault("hash", file_digest(path)))
     hasher.start()  # hashing overlaps with decoding (hashlib releases the GIL)
     reader = reader_for(fmt, path)
     out: list[LogTables] = []
@@ -216,7 +216,12 @@ def ingest_unit(
         if path.is_dir()
         else path.stat().st_size
     )
-    return out, {"path": str(path), "format": fmt, "bytes": size, "sha256": digest.get("sha256")}
+    return out, {
+        "path": str(path),
+        "format": fmt,
+        "bytes": size,
+        "content_hash": digest.get("hash"),
+    }
 
 
 def write_log_tables(folder: str | Path, log: LogTables) -> None:
