@@ -1,0 +1,89 @@
+"""``anchortools simulate``."""
+
+from __future__ import annotations
+
+from enum import Enum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from anchortools.cli.common import emit, guarded
+
+
+class ScenarioChoice(str, Enum):
+    highway = "highway"
+    merge = "merge"
+    roundabout = "roundabout"
+    intersection = "intersection"
+    all = "all"
+
+
+class DriverChoice(str, Enum):
+    expert = "expert"
+    idm = "idm"
+    reckless = "reckless"
+
+
+def simulate_cmd(
+    output: Annotated[Path, typer.Option("-o", "--output", help="Folder of MCAP logs to write.")],
+    scenario: Annotated[
+        ScenarioChoice, typer.Option(help="Scenario; all = round robin over the four.")
+    ] = ScenarioChoice.all,
+    episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 4,
+    seed: Annotated[int, typer.Option(help="Run seed (same seed, same bytes).")] = 0,
+    duration: Annotated[float, typer.Option(min=0.1, help="Seconds per episode.")] = 40.0,
+    camera: Annotated[
+        bool, typer.Option(help="Also log rendered frames (PNG, 2 Hz) on /camera/front/compressed.")
+    ] = False,
+    driver: Annotated[
+        DriverChoice,
+        typer.Option(help="Ego: expert (IDM+MOBIL+yielding), idm (highway-env's), reckless."),
+    ] = DriverChoice.expert,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes (one episode each).")] = 1,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the run summary as JSON.")] = False,
+) -> None:
+    """Simulate expert driving in highway-env (highway, merge, roundabout, intersection) and
+    write one ROS2 MCAP log per episode: /ego/odom (nav_msgs/Odometry), /perception/objects
+    (vision_msgs/Detection3DArray), /route (nav_msgs/Path) and, with --camera, rendered frames.
+    Episodes where the expert crashes are dropped and listed in manifest.json.
+    Needs the optional simulator: pip install 'anchortools\\[sim]'.
+
+    Example:
+
+        anchortools simulate -o out/sim --scenario all --episodes 8 --workers 2
+
+        anchortools ingest out/sim -o out/logs
+    """
+    from anchortools.sim.pipeline import simulate
+
+    summary = guarded(
+        lambda: simulate(
+            output,
+            scenario=scenario.value,
+            episodes=episodes,
+            seed=seed,
+            workers=workers,
+            camera=camera,
+            duration=duration,
+            driver=driver.value,
+            overwrite=overwrite,
+            progress=not as_json,
+        )
+    )
+    c = summary["counts"]
+    human = (
+        f"wrote {output}: {c['written']} of {c['requested']} episodes "
+        f"({c['logged_s']:.0f} s of driving), {c['dropped']} dropped; "
+        f"{summary['speed']['sim_steps_per_s']} sim steps/s"
+    )
+    for d in summary["dropped"]:
+        typer.echo(f"dropped: {d['file']}: {d['reason']}", err=True)
+    for w in summary["warnings"]:
+        typer.echo(f"warning: {w}", err=True)
+    emit(summary, as_json, human)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("simulate")(simulate_cmd)

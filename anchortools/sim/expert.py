@@ -1,0 +1,227 @@
+"""The expert driver: highway-env's IDM + MOBIL model with a predictive yielding layer.
+
+highway-env's own :class:`~highway_env.vehicle.behavior.IDMVehicle` follows its lane with IDM
+(longitudinal) and changes lanes with MOBIL (lateral), but it only reacts to vehicles *on its
+own lane*: at a roundabout entry or a merge it drives into crossing traffic. The expert adds a
+conflict check on top: every decision step it predicts its own path (along its lanes and route)
+and the paths of nearby road users a few seconds ahead at constant speed; if an inflated box of
+itself would meet one of them, and that user is not behind it, it yields: IDM towards a virtual
+stopped car placed just before the predicted conflict point. Larger time headway and a route
+aware target speed keep it conservative. ``reckless`` switches every safety term off (used to
+test that crashed episodes are dropped).
+
+Importing this module imports highway-env (the ``sim`` extra).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env import utils
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+__all__ = ["EXPERTS", "ExpertParams", "ExpertVehicle", "make_ego", "predict_path"]
+
+#: Ego drivers: ``expert`` (ours), ``idm`` (highway-env's plain IDMVehicle), ``reckless``.
+EXPERTS = ("expert", "idm", "reckless")
+
+
+@dataclass(frozen=True)
+class ExpertParams:
+    """Tuning of the expert for one scenario (SI units).
+
+    Attributes:
+        target_speed: cruise speed; the lane's speed limit still caps it.
+        time_wanted: IDM time headway.
+        distance_wanted: IDM jam distance, centre to centre.
+        comfort_acc_max / comfort_acc_min: IDM comfortable acceleration / braking.
+        politeness: MOBIL politeness factor.
+        lane_change_min_gain: MOBIL acceleration gain that justifies a lane change.
+        lane_change: whether MOBIL lane changes are enabled.
+        yield_horizon: seconds of path prediction for the conflict check (0 disables it).
+        yield_radius: only road users within this distance are checked.
+        creep_speed_ratio: the ego's own path is predicted at no less than this share of its
+            target speed, so that from a stop it only moves off when moving off is safe.
+    """
+
+    target_speed: float = 28.0
+    time_wanted: float = 1.8
+    distance_wanted: float = 10.0
+    comfort_acc_max: float = 2.5
+    comfort_acc_min: float = -4.0
+    politeness: float = 0.3
+    lane_change_min_gain: float = 0.3
+    lane_change: bool = True
+    yield_horizon: float = 3.0
+    yield_radius: float = 60.0
+    creep_speed_ratio: float = 0.5
+
+
+def _lateral_decay(t: float) -> float:
+    """Share of the current lateral offset left after ``t`` seconds of lane keeping."""
+    return max(0.0, 1.0 - t / 1.5)
+
+
+def predict_path(
+    vehicle: Vehicle, road: Road, times: np.ndarray, speed: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (n, 2) and headings (n,) of ``vehicle`` at ``times`` (simulator frame).
+
+    Controlled vehicles are advanced along their target lane and then their route's next lanes
+    at constant ``speed`` (default: their own); anything else moves straight at constant
+    velocity.
+    """
+    v = float(vehicle.speed if speed is None else speed)
+    n = len(times)
+    pos = np.empty((n, 2))
+    head = np.empty(n)
+    if not isinstance(vehicle, ControlledVehicle) or vehicle.target_lane_index is None:
+        d = np.array([np.cos(vehicle.heading), np.sin(vehicle.heading)])
+        pos[:] = vehicle.position[None, :] + v * times[:, None] * d[None, :]
+        head[:] = vehicle.heading
+        return pos, head
+    net = road.network
+    index = vehicle.target_lane_index
+    lane = net.get_lane(index)
+    s0, lat0 = lane.local_coordinates(vehicle.position)
+    route = list(vehicle.route) if vehicle.route else None
+    offset = 0.0  # path length of the lanes already left behind
+    for k, t in enumerate(times):
+        s = s0 + v * float(t) - offset
+        while s > lane.length:
+            nxt = net.next_lane(index, route=route, position=lane.position(lane.length, 0.0))
+            if nxt == index:
+                break  # end of the network: extrapolate along the last lane
+            s -= lane.length
+            offset += lane.length
+            index, lane = nxt, net.get_lane(nxt)
+        pos[k] = lane.position(s, lat0 * _lateral_decay(float(t)))
+        head[k] = lane.heading_at(s)
+    return pos, head
+
+
+class ExpertVehicle(IDMVehicle):
+    """IDM + MOBIL with predictive yielding (see the module docstring)."""
+
+    def __init__(self, *args, params: ExpertParams | None = None, reckless: bool = False,
+                 **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.params = params or ExpertParams()
+        self.reckless = reckless
+        self.yielding_to: int | None = None  # id() of the road user yielded to, for logs
+        p = self.params
+        # IDMVehicle reads these through ``self.``: instance attributes tune this vehicle only.
+        self.TIME_WANTED = p.time_wanted
+        self.DISTANCE_WANTED = p.distance_wanted
+        self.COMFORT_ACC_MAX = p.comfort_acc_max
+        self.COMFORT_ACC_MIN = p.comfort_acc_min
+        self.POLITENESS = p.politeness
+        self.LANE_CHANGE_MIN_ACC_GAIN = p.lane_change_min_gain
+        self.enable_lane_change = p.lane_change
+        self.target_speed = p.target_speed
+        self.DELTA = 4.0
+        if reckless:
+            self.target_speed = self.MAX_SPEED
+            self.COMFORT_ACC_MAX = self.ACC_MAX
+            self.LANE_CHANGE_MAX_BRAKING_IMPOSED = 1e9
+
+    def acceleration(self, ego_vehicle, front_vehicle=None, rear_vehicle=None) -> float:
+        if self.reckless and ego_vehicle is self:
+            front_vehicle = None  # ignores whoever is ahead
+        return super().acceleration(ego_vehicle, front_vehicle, rear_vehicle)
+
+    def act(self, action: dict | str | None = None) -> None:
+        if self.crashed:
+            return
+        super().act()  # IDM + MOBIL: sets self.action
+        if self.reckless or self.params.yield_horizon <= 0:
+            return
+        a_yield = self._yield_acceleration()
+        if a_yield is not None and a_yield < self.action["acceleration"]:
+            self.action["acceleration"] = float(max(a_yield, -self.ACC_MAX))
+
+    # -- yielding ---------------------------------------------------------------------------
+
+    def _cruise_speed(self) -> float:
+        v0 = self.target_speed
+        if self.lane is not None and self.lane.speed_limit is not None:
+            v0 = min(v0, self.lane.speed_limit)
+        return max(v0, 0.1)
+
+    def _is_car_following(self, other: Vehicle) -> bool:
+        """Ahead in the same lane and heading the same way: IDM already handles it."""
+        if getattr(other, "lane_index", None) != self.lane_index:
+            return False
+        dh = abs(utils.wrap_to_pi(other.heading - self.heading))
+        return dh < np.radians(20) and self.front_distance_to(other) > 0
+
+    def _yield_acceleration(self) -> float | None:
+        p = self.params
+        dt = 0.25
+        times = np.arange(dt, p.yield_horizon + 1e-9, dt)
+        v_pred = max(self.speed, p.creep_speed_ratio * self._cruise_speed())
+        ego_pos, ego_head = predict_path(self, self.road, times, speed=v_pred)
+        first: tuple[float, Vehicle] | None = None
+        for other in self.road.vehicles + self.road.objects:
+            if other is self or not getattr(other, "collidable", True):
+                continue
+            if np.linalg.norm(other.position - self.position) > p.yield_radius:
+                continue
+            if self.front_distance_to(other) < -0.5 * self.LENGTH:
+                continue  # behind us: theirs to avoid
+            if getattr(other, "is_yielding", False) or self._is_car_following(other):
+                continue
+            o_pos, o_head = predict_path(other, self.road, times)
+            near = np.linalg.norm(o_pos - ego_pos, axis=1) < (self.diagonal + other.diagonal)
+            for k in np.flatnonzero(near):
+                a = (ego_pos[k], 1.3 * self.LENGTH, 1.15 * self.WIDTH, ego_head[k])
+                b = (o_pos[k], 1.3 * other.LENGTH, 1.15 * other.WIDTH, o_head[k])
+                if utils.rotated_rectangles_intersect(a, b):
+                    if first is None or times[k] < first[0]:
+                        first = (float(times[k]), other)
+                    break
+        if first is None:
+            self.yielding_to = None
+            return None
+        t_c, other = first
+        self.yielding_to = id(other)
+        # A stopped virtual car just before where we would be at the conflict time.
+        gap = v_pred * t_c - 0.5 * self.LENGTH - 2.0
+        v = max(self.speed, 0.0)
+        if gap <= 0.5:
+            return -self.ACC_MAX if v > 0.5 else -self.COMFORT_ACC_MAX
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        s_star = 2.0 + v * self.TIME_WANTED + v * v / (2.0 * np.sqrt(ab))
+        free = 1.0 - (v / self._cruise_speed()) ** self.DELTA
+        return float(self.COMFORT_ACC_MAX * (free - (s_star / gap) ** 2))
+
+
+def make_ego(kind: str, template: Vehicle, params: ExpertParams) -> Vehicle:
+    """The ego that replaces the environment's ``template`` vehicle (same state and route).
+
+    Args:
+        kind: one of :data:`EXPERTS`.
+        template: the vehicle the environment created for the agent.
+        params: the scenario's expert tuning.
+    """
+    common = dict(
+        heading=template.heading,
+        speed=template.speed,
+        target_lane_index=getattr(template, "target_lane_index", None),
+        route=getattr(template, "route", None),
+    )
+    if kind == "idm":
+        ego = IDMVehicle(template.road, template.position, target_speed=params.target_speed,
+                         enable_lane_change=params.lane_change, **common)
+    elif kind in ("expert", "reckless"):
+        ego = ExpertVehicle(template.road, template.position, params=params,
+                            reckless=kind == "reckless", **common)
+    else:
+        raise ValueError(f"unknown ego driver {kind!r} (choose from {', '.join(EXPERTS)})")
+    ego.timer = 0.0
+    ego.check_collisions = True
+    return ego
