@@ -28,6 +28,9 @@ class InputError(AnchortoolsError):
         self.message = " ".join(str(message).split())  # always one line
         super().__init__(f"{self.path}: {self.message}")
 
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:  # survives process pools
+        return (type(self), (self.path, self.message))
+
 
 class CompatibilityError(InputError):
     """A store or manifest written with a format version this reader does not know."""

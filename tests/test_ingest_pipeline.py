@@ -13,6 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from anchortools.cli.main import app
+from anchortools.errors import InputError
 from anchortools.ingest.pipeline import ingest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -146,3 +147,19 @@ def test_existing_output_needs_overwrite(tmp_path: Path, shared_data: Path) -> N
     res = runner.invoke(app, ["ingest", str(src), "-o", str(out)])
     assert res.exit_code == 2 and "--overwrite" in res.stderr
     assert runner.invoke(app, ["ingest", str(src), "-o", str(out), "--overwrite"]).exit_code == 0
+
+
+def test_bad_input_in_a_worker_process_is_skipped_and_named(
+    tmp_path: Path, shared_data: Path
+) -> None:
+    """An error raised inside a worker crosses the process boundary intact."""
+    bad = tmp_path / "in" / "broken.mcap"
+    bad.parent.mkdir()
+    bad.write_bytes(b"\x89MCAP0\r\n" + bytes(range(256)) * 20)
+    inputs = [shared_data / "evo" / "tf_example.bag", bad]
+    m = ingest(inputs, tmp_path / "s", workers=2, on_error="skip", progress=False)
+    assert m["counts"]["logs"] == 1
+    assert [s["path"] for s in m["skipped"]] == [str(bad)]
+    with pytest.raises(InputError) as ei:
+        ingest(inputs, tmp_path / "s2", workers=2, progress=False)
+    assert ei.value.path == str(bad) and not (tmp_path / "s2").exists()

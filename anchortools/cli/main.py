@@ -12,7 +12,7 @@ import typer
 from anchortools import __version__
 
 #: Command modules under ``anchortools.cli``, in the order of the pipeline.
-COMMANDS: tuple[str, ...] = ("ingest",)
+COMMANDS: tuple[str, ...] = ("ingest", "normalize", "simulate")
 
 app = typer.Typer(
     name="anchortools",

@@ -270,6 +270,7 @@ def ingest(
     on_error: OnError = "fail",
     overwrite: bool = False,
     progress: bool = True,
+    executor: cf.Executor | None = None,
 ) -> dict[str, Any]:
     """Ingest driving logs into a log store at ``out``.
 
@@ -284,6 +285,9 @@ def ingest(
             readable logs and lists each skipped input with its reason in the manifest.
         overwrite: replace an existing ``out``.
         progress: show a progress bar on stderr.
+        executor: run the inputs on this ``concurrent.futures.Executor`` instead of a local
+            process pool, e.g. a Dask cluster's ``Client.get_executor()``; one input is one
+            task, and the store is assembled here, identical to a local run.
 
     Returns:
         The manifest written.
@@ -312,7 +316,7 @@ def ingest(
                 raise err
             skipped.append({"path": str(units[i][0]), "reason": err.message})
 
-        if workers <= 1 or len(units) == 1:
+        if executor is None and (workers <= 1 or len(units) == 1):
             for i, (path, f) in enumerate(units):
                 bar.set_postfix_str(path.name, refresh=False)
                 try:
@@ -321,24 +325,25 @@ def ingest(
                     record_error(i, err)
                 bar.update()
         else:
-            ctx = mp.get_context("spawn")
-            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                futs = {
-                    pool.submit(ingest_unit, path, f, options, clean): i
-                    for i, (path, f) in enumerate(units)
-                }
-                try:
-                    for fut in cf.as_completed(futs):
-                        i = futs[fut]
-                        try:
-                            handle(i, fut.result())
-                        except InputError as err:
-                            record_error(i, err)
-                        bar.update()
-                except BaseException:
-                    for f_ in futs:
-                        f_.cancel()
-                    raise
+            own = executor is None
+            pool = executor or cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+            futs = {
+                pool.submit(ingest_unit, path, f, options, clean): i
+                for i, (path, f) in enumerate(units)
+            }
+            try:
+                for fut in cf.as_completed(futs):
+                    i = futs[fut]
+                    try:
+                        handle(i, fut.result())
+                    except InputError as err:
+                        record_error(i, err)
+                    bar.update()
+            finally:
+                for f_ in futs:
+                    f_.cancel()
+                if own:
+                    pool.shutdown(wait=True, cancel_futures=True)
         bar.close()
 
         if not results:

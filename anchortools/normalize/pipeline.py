@@ -289,6 +289,7 @@ def normalize(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = True,
+    executor: cf.Executor | None = None,
 ) -> dict[str, Any]:
     """Make a sample store from a log store.
 
@@ -299,6 +300,8 @@ def normalize(
         workers: processes; each log is one unit of work.
         overwrite: replace an existing ``out_dir``.
         progress: show a progress bar on stderr (auto-hidden when not a terminal).
+        executor: run the logs on this ``concurrent.futures.Executor`` instead of a local
+            process pool (e.g. a Dask cluster's ``Client.get_executor()``); one log per task.
 
     Returns:
         The manifest written (spec, inputs, counts in total and per log, warnings).
@@ -324,19 +327,23 @@ def normalize(
     results: dict[str, tuple[pa.Table, dict[str, Any]]] = {}
     bar = tqdm(total=len(parts), desc="normalize", unit="log", disable=None if progress else True)
     try:
-        if workers == 1 or len(parts) == 1:
+        if executor is None and (workers == 1 or len(parts) == 1):
             for lid, p in parts.items():
                 _, table, counts = _run_one(lid, str(p), spec)
                 results[lid] = (table, counts)
                 bar.update()
         else:
-            ctx = mp.get_context("spawn")
-            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            own = executor is None
+            pool = executor or cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+            try:
                 futs = [pool.submit(_run_one, lid, str(p), spec) for lid, p in parts.items()]
                 for fut in cf.as_completed(futs):
                     lid, table, counts = fut.result()
                     results[lid] = (table, counts)
                     bar.update()
+            finally:
+                if own:
+                    pool.shutdown(wait=True, cancel_futures=True)
     finally:
         bar.close()
 

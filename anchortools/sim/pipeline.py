@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -254,15 +254,22 @@ def simulate_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict[str, Any]:
     return entry
 
 
-def _execute(specs: list[EpisodeSpec], folder: Path, workers: int) -> Iterator[dict[str, Any]]:
-    if workers <= 1 or len(specs) <= 1:
+def _execute(
+    specs: list[EpisodeSpec], folder: Path, workers: int, executor: Executor | None = None
+) -> Iterator[dict[str, Any]]:
+    if executor is None and (workers <= 1 or len(specs) <= 1):
         for spec in specs:
             yield simulate_episode(spec, folder)
         return
-    with ProcessPoolExecutor(max_workers=min(workers, len(specs))) as pool:
+    own = executor is None
+    pool = executor or ProcessPoolExecutor(max_workers=min(workers, len(specs)))
+    try:
         futures = [pool.submit(simulate_episode, spec, folder) for spec in specs]
         for fut in as_completed(futures):
             yield fut.result()
+    finally:
+        if own:
+            pool.shutdown(wait=True, cancel_futures=True)
 
 
 def simulate(
@@ -277,6 +284,7 @@ def simulate(
     driver: str = "expert",
     overwrite: bool = False,
     progress: bool = True,
+    executor: Executor | None = None,
     **spec_options: Any,
 ) -> dict[str, Any]:
     """Simulate ``episodes`` expert episodes into folder ``out`` (one MCAP per episode).
@@ -292,6 +300,9 @@ def simulate(
         driver: ``expert`` (default), ``idm`` (highway-env's plain IDM ego) or ``reckless``.
         overwrite: replace an existing ``out``.
         progress: tqdm bar on stderr.
+        executor: run the episodes on this ``concurrent.futures.Executor`` instead of a local
+            process pool (e.g. a Dask cluster's ``Client.get_executor()``; the workers must
+            see ``out``'s parent folder, as on a shared file system).
         **spec_options: other :class:`EpisodeSpec` fields (``log_hz``, ``sim_hz``, ...).
 
     Returns:
@@ -323,7 +334,7 @@ def simulate(
     with OutputDir(out, overwrite=overwrite) as tmp:
         bar = tqdm(total=len(specs), desc="simulate", unit="episode",
                    disable=None if progress else True)
-        for entry in _execute(specs, tmp, workers):
+        for entry in _execute(specs, tmp, workers, executor):
             results.append(entry)
             bar.update(1)
             bar.set_postfix(dropped=sum(r["status"] == "dropped" for r in results))
