@@ -297,7 +297,9 @@ def test_bad_bags_one_line_errors(shared_data: Path, tmp_path: Path) -> None:
     assert "empty" in _one_line_error(read_ros1, _bad(tmp_path, "zero.bag", b""))
     assert "magic" in _one_line_error(read_ros1, _bad(tmp_path, "rand.bag",
                                                      rng.bytes(5000)))
-    msg = _one_line_error(read_ros1, _bad(tmp_path, "trunc.bag", src[: len(src) // 2]))
+    # cut inside the first chunk: nothing whole precedes the damage (a later cut is read up
+    # to the damage, see test_truncated_ros1_reads_whole_chunks)
+    msg = _one_line_error(read_ros1, _bad(tmp_path, "trunc.bag", src[: len(src) // 20]))
     assert "truncated" in msg or "damaged" in msg
     i = src.index(b"index_pos=") + len(b"index_pos=")
     unindexed = src[:i] + b"\0" * 8 + src[i + 8 :]
@@ -345,3 +347,198 @@ def test_cli_ingest_end_to_end(shared_data: Path, tmp_path: Path) -> None:
     assert "base_footprint->base_link" in text and "jackal_velocity_controller" in text
     rows = sum(pq.ParquetFile(f).metadata.num_rows for f in (out / "poses").rglob("*.parquet"))
     assert rows == 3060 + 517 + 517
+
+
+# ----------------------------------------------------------------------------- truncated ROS1
+
+
+def _chunk_table(path: Path) -> list[tuple[int, dict[str, int]]]:
+    """(end byte of each chunk record, {topic: messages in it}) from rosbags' index."""
+    from rosbags.rosbag1 import Reader
+
+    with Reader(path) as r:
+        topic = {c.id: c.topic for c in r.connections}
+        out = []
+        for ci in r.chunk_infos:
+            ch = r.chunks[ci.pos]
+            counts: dict[str, int] = {}
+            for cid, n in ci.connection_counts.items():
+                counts[topic[cid]] = counts.get(topic[cid], 0) + n
+            out.append((ch.datapos + ch.datasize, counts))
+    return out
+
+
+@pytest.mark.parametrize(
+    ("rel", "topic", "cuts"),
+    [("robot_localization/test1.bag", "/husky_velocity_controller/odom", (0.3, 0.55, 0.8, 0.999)),
+     ("evo/ROS_example.bag", "groundtruth", (0.3, 0.5, 0.999))],
+)
+def test_truncated_ros1_reads_whole_chunks(shared_data: Path, tmp_path: Path, rel: str,
+                                           topic: str, cuts: tuple[float, ...]) -> None:
+    src = shared_data / rel
+    data = src.read_bytes()
+    full = _one(read_ros1, src)
+    table = _chunk_table(src)
+    counts = []
+    for frac in cuts:
+        cut = int(len(data) * frac)
+        p = _bad(tmp_path, f"cut{cut}.bag", data[:cut])
+        raw = _one(read_ros1, p)
+        whole = [c for end, c in table if end <= cut]
+        n_pose = sum(c.get(topic, 0) for c in whole)
+        n_all = sum(sum(c.values()) for c in whole)
+        assert len(raw.poses) == n_pose > 0
+        for k in ("t_ns", "x", "y", "z", "yaw", "speed"):
+            np.testing.assert_array_equal(getattr(raw.poses, k), getattr(full.poses, k)[:n_pose])
+        assert raw.info["pose_source"] == full.info["pose_source"]
+        assert raw.info["container"]["message_count"] == n_all
+        want = f"truncated at byte {cut}: read {n_all} messages before the damage"
+        assert [w for w in raw.warnings if w.startswith(want)], raw.warnings
+        counts.append(len(raw.poses))
+    assert counts == sorted(counts) and len(set(counts)) == len(counts)
+    assert counts[-1] == len(full.poses)  # a cut inside the index loses nothing
+
+
+@pytest.mark.parametrize("rel", ["robot_localization/test1.bag", "evo/ROS_example.bag"])
+def test_truncated_ros1_inside_first_chunk_errors(shared_data: Path, tmp_path: Path,
+                                                  rel: str) -> None:
+    data = (shared_data / rel).read_bytes()
+    first_end = _chunk_table(shared_data / rel)[0][0]
+    for cut in (100, 4000, 4200, first_end - 1):
+        msg = _one_line_error(read_ros1, _bad(tmp_path, f"c{cut}.bag", data[:cut]))
+        assert "no whole chunk" in msg and "truncated" in msg
+
+
+def test_truncated_ros1_half_of_test2(shared_data: Path, tmp_path: Path) -> None:
+    """The bag the old one-line error was tested on, cut in half: two whole bz2 chunks."""
+    src = shared_data / "robot_localization" / "test2.bag"
+    data = src.read_bytes()
+    raw = _one(read_ros1, _bad(tmp_path, "half.bag", data[: len(data) // 2]))
+    full = _one(read_ros1, src)
+    n = len(raw.poses)
+    assert 0 < n < len(full.poses)
+    np.testing.assert_array_equal(raw.poses.t_ns, full.poses.t_ns[:n])
+    np.testing.assert_array_equal(raw.poses.y, full.poses.y[:n])
+    assert raw.info["container"]["recovered"]["chunks"] == 2
+
+
+def test_truncated_ros1_tf_lz4_uses_bag_definitions(shared_data: Path, tmp_path: Path) -> None:
+    """tf_example.bag: one lz4 chunk, TFMessage decoded with the types from its own msgdefs."""
+    src = shared_data / "evo" / "tf_example.bag"
+    data = src.read_bytes()
+    full = _one(read_ros1, src)
+    raw = _one(read_ros1, _bad(tmp_path, "tf.bag", data[: int(len(data) * 0.95)]))
+    assert raw.info["pose_source"]["chain"] == ["odom", "base_footprint", "base_link"]
+    np.testing.assert_array_equal(raw.poses.x, full.poses.x)
+    assert raw.info["decoding"]["deserialized"] == 518
+
+
+def test_damaged_chunk_stops_the_scan(shared_data: Path, tmp_path: Path) -> None:
+    """Garbage inside chunk 5 and the index cut off: chunks 1-4 are read, 'damaged at'."""
+    src = shared_data / "robot_localization" / "test1.bag"
+    data = bytearray(src.read_bytes())
+    table = _chunk_table(src)
+    end5 = table[4][0]
+    data[end5 - 20000 : end5 - 19900] = b"\x55" * 100  # inside chunk 5's bz2 data
+    cut = table[6][0] + 10
+    raw = _one(read_ros1, _bad(tmp_path, "dmg.bag", bytes(data[:cut])))
+    n_pose = sum(c.get("/husky_velocity_controller/odom", 0) for _, c in table[:4])
+    assert len(raw.poses) == n_pose
+    assert any(w.startswith("damaged at byte") for w in raw.warnings)
+    assert raw.info["container"]["recovered"]["chunks"] == 4
+
+
+def test_ros1_scan_agrees_with_the_index(shared_data: Path) -> None:
+    from rosbags.rosbag1 import Reader
+
+    from anchortools.ingest.ros1_scan import scan_ros1
+
+    for rel in ("robot_localization/test1.bag", "evo/ROS_example.bag", "evo/tf_example.bag"):
+        scan = scan_ros1(shared_data / rel)
+        assert scan.damage_at is None and scan.end_whole == scan.file_size
+        with Reader(shared_data / rel) as r:
+            last = scan.chunks[-1]
+            assert scan.index_pos >= last.data_offset + last.data_len
+            want = {c.id: (c.topic, r.indexes[c.id].__len__()) for c in r.connections}
+            assert len(scan.chunks) == len(r.chunk_infos)
+            assert [c.offset for c in scan.chunks] == [ci.pos for ci in r.chunk_infos]
+            got = {i: (c.topic, scan.counts[i]) for i, c in scan.connections.items()}
+            assert got == want
+            assert all(c.msgdef for c in scan.connections.values())
+            first = {c.id: next(iter(scan.messages({c.id})))[2] for c in r.connections}
+            for c in r.connections:
+                _, _t, raw = next(iter(r.messages([c])))
+                assert first[c.id] == raw
+
+
+# ----------------------------------------------------------------------------- sqlite fast path
+
+
+def _write_ros2_mixed(path: Path, order: list[int], tie: bool = False) -> None:
+    """Odometry i at t = 10 ms * order[i] (written in list order) between String messages."""
+    from rosbags.rosbag2 import Writer
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    g = ts.types
+    cov = np.zeros(36)
+    with Writer(path, version=8) as w:
+        odom = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+        text = w.add_connection("/chatter", "std_msgs/msg/String", typestore=ts)
+        for i, k in enumerate(order):
+            t = 10**18 + 10_000_000 * (k // 2 if tie else k)
+            w.write(text, t, ts.serialize_cdr(g["std_msgs/msg/String"]("x" * (i % 5)),
+                                              "std_msgs/msg/String"))
+            frame = "odom" if i % 3 else "odom_"  # strings of different lengths
+            msg = g["nav_msgs/msg/Odometry"](
+                g["std_msgs/msg/Header"](g["builtin_interfaces/msg/Time"](t // 10**9, t % 10**9),
+                                         frame),
+                "base_link",
+                g["geometry_msgs/msg/PoseWithCovariance"](g["geometry_msgs/msg/Pose"](
+                    g["geometry_msgs/msg/Point"](float(i), float(k), 0.1 * i),
+                    g["geometry_msgs/msg/Quaternion"](0.0, 0.0, np.sin(i / 7), np.cos(i / 7))),
+                    cov),
+                g["geometry_msgs/msg/TwistWithCovariance"](g["geometry_msgs/msg/Twist"](
+                    g["geometry_msgs/msg/Vector3"](float(i), 0.0, 0.0),
+                    g["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0)), cov),
+            )
+            w.write(odom, t, ts.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
+
+
+def _log_order(path: Path, topic: str) -> np.ndarray:
+    """pose.position.x in rosbags' message order (log time)."""
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if c.topic == topic]
+        return np.array([r.deserialize(b, c.msgtype).pose.pose.position.x
+                         for c, _, b in r.messages(conns)])
+
+
+@pytest.mark.parametrize(
+    ("case", "path_used"),
+    [("in_order", "aggregated"), ("ties", "aggregated"), ("shuffled", "rows")],
+)
+def test_sqlite_aggregated_path_matches_rosbags(tmp_path: Path, monkeypatch, case: str,
+                                                path_used: str) -> None:
+    import anchortools.ingest.bag_reader as br
+
+    monkeypatch.setattr(br, "BATCH", 7)  # many id ranges, each cutting across both topics
+    n = 60
+    order = list(range(n))
+    if case == "shuffled":
+        order = [int(k) for k in np.random.default_rng(1).permutation(n)]
+    bag = tmp_path / case
+    _write_ros2_mixed(bag, order, tie=case == "ties")
+    raw = _one(read_ros2, bag, clock="log")
+    assert raw.info["decoding"]["sqlite_path"].startswith(path_used)
+    assert raw.info["decoding"]["vectorised"] == n
+    np.testing.assert_array_equal(raw.poses.x, _log_order(bag, "/odom"))
+    ref = _independent(bag, "/odom")
+    np.testing.assert_array_equal(np.sort(raw.poses.t_ns), np.sort(ref["t"]))
+    if case != "shuffled":
+        _assert_same_poses(raw, ref)
+        np.testing.assert_array_equal(raw.poses.speed, np.arange(n, dtype=np.float64))
+
+
+def test_sqlite_converted_real_bag_takes_aggregated_path(converted) -> None:
+    raw = _one(read_ros2, converted["sqlite3"])
+    assert raw.info["decoding"]["sqlite_path"] == "aggregated"
+    _assert_same_poses(raw, _independent(converted["sqlite3"], "/husky_velocity_controller/odom"))

@@ -8,7 +8,12 @@ from its connections' definitions (``rosbags.highlevel.AnyReader``).
 Messages are streamed, never loaded whole. The pose topic takes a fast path: raw bytes in
 batches (for uncompressed sqlite3 storage straight from the ``messages`` table) decoded with
 the vectorised :mod:`anchortools.ingest.cdr_fast`; a batch that fails its layout check is
-decoded message by message with rosbags instead. Only the topics the
+decoded message by message with rosbags instead. Uncompressed sqlite3 storage is read one
+id range per query, SQLite concatenating the topic's timestamps, lengths and data into one row
+(order and sizes checked; otherwise the row-by-row ``ORDER BY timestamp`` path). A ROS1 bag
+whose index is cut or missing (truncated file) is read from its whole chunks with
+:mod:`anchortools.ingest.ros1_scan`, with a warning ``truncated at byte N: read M messages
+before the damage``; nothing whole before the damage is an InputError. Only the topics the
 :class:`~anchortools.ingest.messages.LogAssembler` wants are read; camera frames are read as
 references (header stamp and format), never decoded.
 """
@@ -19,13 +24,14 @@ import sqlite3
 import tempfile
 from collections.abc import Iterator
 from contextlib import ExitStack
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from anchortools.errors import InputError
-from anchortools.ingest import cdr_fast
+from anchortools.ingest import cdr_fast, ros1_scan
 from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.messages import LogAssembler, canonical_type
 from anchortools.store import safe_id
@@ -37,13 +43,15 @@ ROS1_MAGIC = b"#ROSBAG V2.0\n"
 _IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 
 
-def _open_reader(path: Path, stack: ExitStack, what: str) -> Any:
-    """An open AnyReader; rosbags' own errors become one-line InputErrors."""
+def _open_reader(src: Path, path: Path, stack: ExitStack, what: str, warnings: list[str]) -> Any:
+    """An open AnyReader on ``src``, or for a ROS1 bag with a cut index a :class:`_ScannedBag`
+    (with a warning appended to ``warnings``); rosbags' own errors become one-line InputErrors
+    naming ``path``."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
     try:
-        reader = AnyReader([path], default_typestore=get_typestore(Stores.LATEST))
+        reader = AnyReader([src], default_typestore=get_typestore(Stores.LATEST))
         stack.enter_context(reader)
     except InputError:
         raise
@@ -53,9 +61,92 @@ def _open_reader(path: Path, stack: ExitStack, what: str) -> Any:
         if "not indexed" in msg:
             hint = " (reindex it with `rosbag reindex`)"
         elif "damaged" in msg or "could not be read" in msg.lower():
+            if what == "ROS1 bag":
+                return _scan_fallback(path, msg, warnings)
             hint = " (truncated or damaged; the index at the end of the file is unreadable)"
         raise InputError(path, f"not a readable {what}: {msg}{hint}") from None
     return reader
+
+
+def _scan_fallback(path: Path, why: str, warnings: list[str]) -> _ScannedBag:
+    """Read the whole chunks of a ROS1 bag whose index rosbags could not read."""
+    try:
+        scan = ros1_scan.scan_ros1(path)
+    except ros1_scan.BagDamage as err:
+        raise InputError(path, f"truncated or damaged ROS1 bag: {err.why} at byte "
+                               f"{err.offset}, no whole chunk before it") from None
+    except OSError as err:
+        raise InputError(path, f"not a readable ROS1 bag: {err}") from None
+    if scan.damage_at is None and scan.end_whole >= scan.index_pos > 0:
+        # every record is whole, yet rosbags refused the index: not a truncation
+        raise InputError(path, f"not a readable ROS1 bag: {why}")
+    where = (f"truncated at byte {scan.file_size}" if scan.truncated or scan.damage_at is None
+             else f"damaged at byte {scan.damage_at} ({scan.damage})")
+    if not scan.chunks or not scan.message_count:
+        raise InputError(path, f"{where}: no whole chunk before the damage, nothing to read")
+    warnings.append(f"{where}: read {scan.message_count} messages before the damage "
+                    f"({len(scan.chunks)} whole chunk(s) up to byte {scan.end_whole}; the index "
+                    "at the end of the file is missing or cut)")
+    return _ScannedBag(scan)
+
+
+@dataclass
+class _TopicInfo:
+    msgtype: str
+    msgcount: int
+
+
+@dataclass
+class _Conn:
+    id: int
+    topic: str
+    msgtype: str
+
+
+class _ScannedBag:
+    """The slice of AnyReader's interface :func:`_read` uses, over a :class:`Ros1Scan`."""
+
+    is2 = False
+
+    def __init__(self, scan: ros1_scan.Ros1Scan) -> None:
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+        from rosbags.typesys.msg import normalize_msgtype
+
+        self.scan = scan
+        self.connections = [
+            _Conn(c.id, _norm_topic(c.topic), normalize_msgtype(c.msgtype))
+            for c in scan.connections.values()
+        ]
+        self._by_id = {c.id: c for c in self.connections}
+        typs: dict[str, Any] = {}
+        for raw, c in zip(scan.connections.values(), self.connections, strict=True):
+            if raw.msgdef:
+                typs.update(get_types_from_msg(raw.msgdef, c.msgtype))
+        self.typestore = get_typestore(Stores.LATEST if not typs else Stores.EMPTY)
+        self.typestore.register(typs)
+        counts = scan.counts
+        self.topics: dict[str, _TopicInfo] = {}
+        for c in self.connections:
+            ti = self.topics.setdefault(c.topic, _TopicInfo(c.msgtype, 0))
+            ti.msgcount += counts[c.id]
+        self.message_count = scan.message_count
+        starts = [ch.start_ns for ch in scan.chunks if ch.start_ns is not None]
+        ends = [ch.end_ns for ch in scan.chunks if ch.end_ns is not None]
+        self.start_time = min(starts) if starts else 0
+        self.end_time = max(ends) if ends else 0
+
+    def messages(self, connections: list[_Conn]) -> Iterator[tuple[_Conn, int, bytes]]:
+        """``(connection, log time ns, raw)`` of ``connections``, in file order."""
+        for c, t, raw in self.scan.messages({c.id for c in connections}):
+            yield self._by_id[c.id], t, raw
+
+    def deserialize(self, raw: bytes, msgtype: str) -> Any:
+        """One ROS 1 message decoded with the types the bag defines."""
+        return self.typestore.deserialize_ros1(raw, msgtype)
+
+
+def _norm_topic(name: str) -> str:
+    return "/" * name.startswith("/") + "/".join(x for x in name.split("/") if x)
 
 
 def _sqlite_files(path: Path, reader: Any) -> list[Path] | None:
@@ -82,7 +173,20 @@ def _sqlite_files(path: Path, reader: Any) -> list[Path] | None:
         return None
 
 
+_Payloads = tuple[bytes, np.ndarray, np.ndarray]  # (buffer, offsets, lengths), cdr_fast's form
+_AGG_SQL = (
+    "SELECT count(*), group_concat(timestamp), group_concat(length(data)), "
+    "CAST(group_concat(data, x'') AS BLOB) FROM messages "
+    "WHERE id >= ? AND id < ? AND topic_id = ?"
+)
+
+
+class _NotInOrder(Exception):
+    """The aggregated sqlite path cannot vouch for this topic's order or bytes."""
+
+
 def _sqlite_batches(db: Path, topic: str) -> Iterator[tuple[np.ndarray, list[bytes]]]:
+    """Row by row, ``ORDER BY timestamp`` (the general path; ~3 us a row in Python)."""
     con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)
     try:
         row = con.execute("SELECT id FROM topics WHERE name = ?", (topic,)).fetchone()
@@ -99,6 +203,59 @@ def _sqlite_batches(db: Path, topic: str) -> Iterator[tuple[np.ndarray, list[byt
         con.close()
 
 
+def _sqlite_agg_batches(db: Path, topic: str) -> Iterator[tuple[np.ndarray, _Payloads]]:
+    """Each range of BATCH message ids as ONE row: the topic's timestamps, lengths and data
+    concatenated by SQLite, so Python pays per batch instead of per message.
+
+    All three aggregates run over the same rows in the same step, so they agree with each
+    other whatever order SQLite visits the rows in. The order itself is checked: the
+    timestamps must not decrease (within and across batches), which makes id order equal to
+    ``ORDER BY timestamp`` (ties in id order, as rosbags' index walk gives them). Raises
+    :class:`_NotInOrder` when that or any size check fails; the caller then discards what it
+    read from this generator and uses :func:`_sqlite_batches`.
+    """
+    con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)
+    try:
+        row = con.execute("SELECT id FROM topics WHERE name = ?", (topic,)).fetchone()
+        if row is None:
+            return
+        tid = row[0]
+        lo, hi = con.execute("SELECT min(id), max(id) FROM messages").fetchone()
+        if lo is None:
+            return
+        last = None
+        for start in range(int(lo), int(hi) + 1, BATCH):
+            n, ts_s, len_s, blob = con.execute(_AGG_SQL, (start, start + BATCH, tid)).fetchone()
+            if not n:
+                continue
+            if not isinstance(blob, bytes):
+                raise _NotInOrder("data not concatenated as a blob")
+            try:
+                ts = np.fromstring(ts_s, dtype=np.int64, sep=",")
+                lengths = np.fromstring(len_s, dtype=np.int64, sep=",")
+            except (TypeError, ValueError):
+                raise _NotInOrder("unparsable timestamps") from None
+            if len(ts) != n or len(lengths) != n or int(lengths.sum()) != len(blob):
+                raise _NotInOrder("sizes disagree")
+            if np.any(np.diff(ts) < 0) or (last is not None and ts[0] < last):
+                raise _NotInOrder("id order is not timestamp order")
+            last = ts[-1]
+            offsets = np.zeros(n, dtype=np.int64)
+            np.cumsum(lengths[:-1], out=offsets[1:])
+            yield ts, (blob, offsets, lengths)
+    except sqlite3.Error as err:  # no id column, odd schema ...: the row path decides
+        raise _NotInOrder(str(err)) from None
+    finally:
+        con.close()
+
+
+def _split(data: list[bytes] | _Payloads) -> list[bytes]:
+    if isinstance(data, list):
+        return data
+    buf, off, ln = data
+    return [buf[o : o + n] for o, n in zip(off.tolist(), ln.tolist(), strict=True)]
+
+
 def _reader_batches(reader: Any, conns: list[Any]) -> Iterator[tuple[np.ndarray, list[bytes]]]:
     ts: list[int] = []
     data: list[bytes] = []
@@ -112,6 +269,21 @@ def _reader_batches(reader: Any, conns: list[Any]) -> Iterator[tuple[np.ndarray,
         yield np.asarray(ts, dtype=np.int64), data
 
 
+def _decode_fast(reader: Any, ct: str, msgtype: str, batches: Any
+                 ) -> Iterator[tuple[str, Any, Any]]:
+    """Decode every batch of a fast-layout topic: ``("cols", columns, log_t)`` for a batch
+    the vectorised decoder took, ``("msgs", [message, ...], log_t)`` for one decoded message
+    by message. (The aggregated sqlite path takes the whole topic with ``list`` before handing
+    anything to the assembler, so a :class:`_NotInOrder` from its batches leaves no trace.)"""
+    dec = cdr_fast.decode_pose_cdr if reader.is2 else cdr_fast.decode_pose_ros1
+    for log_t, data in batches:
+        cols = dec(data, ct)
+        if cols is not None:
+            yield "cols", cols, log_t
+        else:
+            yield "msgs", [reader.deserialize(r, msgtype) for r in _split(data)], log_t
+
+
 def _read(path: Path, options: IngestOptions, fmt: str) -> RawLog:
     with ExitStack() as stack:
         src = path
@@ -120,7 +292,8 @@ def _read(path: Path, options: IngestOptions, fmt: str) -> RawLog:
             src = tmp / (safe_id(path.stem) + ".bag")
             src.symlink_to(path.resolve())
         what = "ROS1 bag" if fmt == "ros1" else "ROS2 bag"
-        reader = _open_reader(src, stack, what)
+        warnings: list[str] = []
+        reader = _open_reader(src, path, stack, what, warnings)
         if fmt == "ros2" and not reader.is2:
             raise InputError(path, "is a ROS1 bag, not a ROS2 bag")
         try:
@@ -132,7 +305,6 @@ def _read(path: Path, options: IngestOptions, fmt: str) -> RawLog:
         asm = LogAssembler(path, topics, options, counts)
         conns = {t: [c for c in reader.connections if c.topic == t] for t in asm.decode_topics}
         stats = {"vectorised": 0, "deserialized": 0, "frames_peeked": 0}
-        warnings: list[str] = []
         try:
             # 1. the pose topic(s) with a fast layout: raw batches, vectorised decode
             fast_topics = [t for t in asm.decode_topics if asm.fast_type(t)]
@@ -140,21 +312,28 @@ def _read(path: Path, options: IngestOptions, fmt: str) -> RawLog:
             for topic in fast_topics:
                 ct = asm.fast_type(topic)
                 assert ct is not None
-                msgtype = conns[topic][0].msgtype
                 if dbs is not None:
-                    batches: Any = (b for db in dbs for b in _sqlite_batches(db, topic))
+                    try:
+                        todo: Any = list(_decode_fast(
+                            reader, ct, conns[topic][0].msgtype,
+                            (b for db in dbs for b in _sqlite_agg_batches(db, topic))))
+                        stats["sqlite_path"] = "aggregated"
+                    except _NotInOrder as why:
+                        todo = _decode_fast(
+                            reader, ct, conns[topic][0].msgtype,
+                            (b for db in dbs for b in _sqlite_batches(db, topic)))
+                        stats["sqlite_path"] = f"rows ({why})"
                 else:
-                    batches = _reader_batches(reader, conns[topic])
-                for log_t, data in batches:
-                    dec = cdr_fast.decode_pose_cdr if reader.is2 else cdr_fast.decode_pose_ros1
-                    cols = dec(data, ct)
-                    if cols is not None:
-                        asm.add_decoded(topic, cols, log_t)
-                        stats["vectorised"] += len(data)
-                        continue
-                    for t, raw in zip(log_t.tolist(), data, strict=True):
-                        asm.add(topic, reader.deserialize(raw, msgtype), t)
-                    stats["deserialized"] += len(data)
+                    todo = _decode_fast(reader, ct, conns[topic][0].msgtype,
+                                        _reader_batches(reader, conns[topic]))
+                for kind, item, log_t in todo:
+                    if kind == "cols":
+                        asm.add_decoded(topic, item, log_t)
+                        stats["vectorised"] += len(log_t)
+                    else:
+                        for msg, t in zip(item, log_t.tolist(), strict=True):
+                            asm.add(topic, msg, t)
+                        stats["deserialized"] += len(log_t)
             # 2. everything else the assembler wants, in one pass in log-time order
             rest = [c for t in asm.decode_topics if t not in fast_topics for c in conns[t]]
             if rest:
@@ -174,7 +353,12 @@ def _read(path: Path, options: IngestOptions, fmt: str) -> RawLog:
             msg = " ".join(str(err).split()) or type(err).__name__
             raise InputError(path, f"damaged {what}: {msg}") from None
         log_id = safe_id(path.stem if path.is_file() else path.name)
-        raw_log = asm.finish(log_id, path, fmt)
+        try:
+            raw_log = asm.finish(log_id, path, fmt)
+        except InputError as err:
+            if not warnings:
+                raise
+            raise InputError(path, f"{warnings[0]}; {err.message}") from None
         storage = "ros1" if fmt == "ros1" else ("sqlite3" if dbs is not None or
                                                   path.suffix == ".db3" else _storage(path))
         raw_log.info.update(
@@ -188,6 +372,13 @@ def _read(path: Path, options: IngestOptions, fmt: str) -> RawLog:
             },
             decoding=stats,
         )
+        if isinstance(reader, _ScannedBag):
+            sc = reader.scan
+            raw_log.info["container"]["recovered"] = {
+                "file_size": sc.file_size, "damage_at": sc.damage_at, "damage": sc.damage,
+                "whole_until": sc.end_whole, "chunks": len(sc.chunks),
+                "index_pos": sc.index_pos,
+            }
         raw_log.warnings.extend(warnings)
         return raw_log
 
