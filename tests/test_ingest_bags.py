@@ -303,7 +303,12 @@ def test_bad_bags_one_line_errors(shared_data: Path, tmp_path: Path) -> None:
     assert "truncated" in msg or "damaged" in msg
     i = src.index(b"index_pos=") + len(b"index_pos=")
     unindexed = src[:i] + b"\0" * 8 + src[i + 8 :]
-    assert "not indexed" in _one_line_error(read_ros1, _bad(tmp_path, "unidx.bag", unindexed))
+    # a recording that never closed (index_pos=0) is read by scanning its chunks, with a warning
+    (log,) = read_ros1(_bad(tmp_path, "unidx.bag", unindexed), IngestOptions())
+    (whole,) = read_ros1(shared_data / "robot_localization" / "test2.bag", IngestOptions())
+    assert any("not indexed" in w for w in log.warnings)
+    np.testing.assert_array_equal(log.poses.t_ns, whole.poses.t_ns)
+    np.testing.assert_array_equal(log.poses.x, whole.poses.x)
     # ROS2: a folder without metadata.yaml, random bytes as .db3, damaged metadata
     (tmp_path / "nometa").mkdir()
     assert "metadata.yaml" in _one_line_error(read_ros2, tmp_path / "nometa")

@@ -59,6 +59,8 @@ def _open_reader(src: Path, path: Path, stack: ExitStack, what: str, warnings: l
         msg = " ".join(str(err).split()) or type(err).__name__
         hint = ""
         if "not indexed" in msg:
+            if what == "ROS1 bag":  # a recording that never closed: its chunks are all there
+                return _scan_fallback(path, msg, warnings, unindexed=True)
             hint = " (reindex it with `rosbag reindex`)"
         elif "damaged" in msg or "could not be read" in msg.lower():
             if what == "ROS1 bag":
@@ -68,8 +70,11 @@ def _open_reader(src: Path, path: Path, stack: ExitStack, what: str, warnings: l
     return reader
 
 
-def _scan_fallback(path: Path, why: str, warnings: list[str]) -> _ScannedBag:
-    """Read the whole chunks of a ROS1 bag whose index rosbags could not read."""
+def _scan_fallback(
+    path: Path, why: str, warnings: list[str], unindexed: bool = False
+) -> _ScannedBag:
+    """Read the whole chunks of a ROS1 bag whose index rosbags could not read (cut, damaged,
+    or never written: ``unindexed``, as a recording that did not close leaves it)."""
     try:
         scan = ros1_scan.scan_ros1(path)
     except ros1_scan.BagDamage as err:
@@ -82,6 +87,8 @@ def _scan_fallback(path: Path, why: str, warnings: list[str]) -> _ScannedBag:
         raise InputError(path, f"not a readable ROS1 bag: {why}")
     where = (f"truncated at byte {scan.file_size}" if scan.truncated or scan.damage_at is None
              else f"damaged at byte {scan.damage_at} ({scan.damage})")
+    if unindexed and scan.damage_at is None:
+        where = "not indexed (the recording never closed)"
     if not scan.chunks or not scan.message_count:
         raise InputError(path, f"{where}: no whole chunk before the damage, nothing to read")
     warnings.append(f"{where}: read {scan.message_count} messages before the damage "
