@@ -12,7 +12,16 @@ import typer
 from anchortools import __version__
 
 #: Command modules under ``anchortools.cli``, in the order of the pipeline.
-COMMANDS: tuple[str, ...] = ("ingest", "normalize", "simulate")
+COMMANDS: tuple[str, ...] = (
+    "ingest",
+    "normalize",
+    "build_codebook",
+    "soft_targets",
+    "residual_stats",
+    "make_dataset",
+    "inspect",
+    "simulate",
+)
 
 app = typer.Typer(
     name="anchortools",

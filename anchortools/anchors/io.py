@@ -1,0 +1,177 @@
+"""Read a sample store's ego futures as a ``(N, T, 2)`` float32 array (plus sample ids).
+
+The sample store is ``normalize``'s output: ``manifest.json`` (kind ``"samples"``, with a
+``spec`` ``{"steps": T, "dt": ..., "history_steps": H, "path_points": P, ...}``) and
+``samples/log_id=ID/part-N.parquet`` files whose ``future`` column is a fixed-size list of
+``2*T`` float32 (``x0, y0, x1, y1, ...``; ego frame, t0 excluded).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from anchortools.errors import InputError
+from anchortools.store import file_sha256, read_manifest
+
+__all__ = [
+    "Futures",
+    "check_spec_match",
+    "iter_future_chunks",
+    "read_futures",
+    "sample_files",
+    "samples_spec",
+    "store_inputs",
+]
+
+
+@dataclass
+class Futures:
+    """The futures of a sample store.
+
+    Attributes:
+        traj: ``(N, T, 2)`` float32, ego frame (x forward, y left), metres.
+        sample_ids: ``(N,)`` object array of ``sample_id`` strings.
+        log_ids: ``(N,)`` object array of ``log_id`` strings.
+        spec: the store's trajectory spec (``steps``, ``dt``, ...).
+        manifest: the store's whole ``manifest.json``.
+    """
+
+    traj: np.ndarray
+    sample_ids: np.ndarray
+    log_ids: np.ndarray
+    spec: dict[str, Any]
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.traj.shape[0])
+
+
+def samples_spec(folder: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The checked ``(spec, manifest)`` of a sample store.
+
+    Raises:
+        InputError: not a sample store, or a spec without a positive integer ``steps`` / a
+            positive ``dt``.
+    """
+    manifest = read_manifest(folder, kind="samples")
+    spec = manifest.get("spec")
+    mpath = Path(folder) / "manifest.json"
+    if not isinstance(spec, dict):
+        raise InputError(mpath, "sample manifest has no 'spec' object")
+    steps, dt = spec.get("steps"), spec.get("dt")
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+        raise InputError(mpath, f"spec.steps must be a positive integer, got {steps!r}")
+    if not isinstance(dt, (int, float)) or isinstance(dt, bool) or not dt > 0:
+        raise InputError(mpath, f"spec.dt must be a positive number, got {dt!r}")
+    return spec, manifest
+
+
+def sample_files(folder: str | Path) -> list[Path]:
+    """The store's ``samples/**/*.parquet`` files, sorted (raises InputError if none)."""
+    files = sorted((Path(folder) / "samples").rglob("*.parquet"))
+    if not files:
+        raise InputError(folder, "sample store has no samples/**/*.parquet files")
+    return files
+
+
+def store_inputs(folder: str | Path, table: str = "samples") -> dict[str, Any]:
+    """Path and content hashes of a store (manifest and table), for an output manifest."""
+    folder = Path(folder).absolute()
+    return {
+        "path": str(folder),
+        "manifest_sha256": file_sha256(folder / "manifest.json"),
+        f"{table}_sha256": file_sha256(folder / table),
+    }
+
+
+def _future_array(table: pa.Table, path: Path, steps: int) -> np.ndarray:
+    col = table.column("future").combine_chunks()
+    typ = col.type
+    if not pa.types.is_fixed_size_list(typ) or typ.list_size != 2 * steps:
+        raise InputError(
+            path, f"column 'future' is {typ}, expected fixed_size_list<float>[{2 * steps}]"
+        )
+    if col.null_count:
+        raise InputError(path, f"column 'future' has {col.null_count} null rows")
+    flat = col.flatten()
+    if flat.null_count:
+        raise InputError(path, "column 'future' has null values")
+    arr = flat.to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
+    arr = arr.reshape(len(table), steps, 2)
+    bad = ~np.isfinite(arr).all(axis=(1, 2))
+    if bad.any():
+        raise InputError(path, f"column 'future' has {int(bad.sum())} rows with NaN or inf")
+    return arr
+
+
+def _read_file(path: Path, steps: int, columns: list[str]) -> pa.Table:
+    try:
+        return pq.read_table(path, columns=columns)
+    except (OSError, pa.ArrowInvalid, KeyError) as err:
+        raise InputError(path, f"unreadable samples file: {' '.join(str(err).split())}") from None
+
+
+def iter_future_chunks(
+    folder: str | Path, *, with_ids: bool = False
+) -> Iterator[tuple[np.ndarray, np.ndarray | None, Path]]:
+    """Yield ``(traj (n, T, 2) float32, sample_ids or None, file)`` one parquet file at a time.
+
+    For data too large to hold in memory (``build-codebook --method minibatch``).
+    """
+    spec, _ = samples_spec(folder)
+    steps = int(spec["steps"])
+    cols = ["sample_id", "future"] if with_ids else ["future"]
+    for f in sample_files(folder):
+        table = _read_file(f, steps, cols)
+        ids = table.column("sample_id").to_numpy(zero_copy_only=False) if with_ids else None
+        yield _future_array(table, f, steps), ids, f
+
+
+def read_futures(folder: str | Path) -> Futures:
+    """Read every sample's future of a sample store.
+
+    Raises:
+        InputError: not a sample store, no parquet files, a ``future`` column of the wrong size,
+            null or non-finite values, or duplicate ``sample_id`` values.
+    """
+    spec, manifest = samples_spec(folder)
+    steps = int(spec["steps"])
+    trajs, sids, lids = [], [], []
+    for f in sample_files(folder):
+        table = _read_file(f, steps, ["sample_id", "log_id", "future"])
+        trajs.append(_future_array(table, f, steps))
+        sids.append(table.column("sample_id").to_numpy(zero_copy_only=False))
+        lids.append(table.column("log_id").to_numpy(zero_copy_only=False))
+    traj = np.concatenate(trajs) if trajs else np.zeros((0, steps, 2), np.float32)
+    sample_ids = np.concatenate(sids).astype(object)
+    if len(np.unique(sample_ids)) != len(sample_ids):
+        raise InputError(Path(folder) / "samples", "duplicate sample_id values")
+    return Futures(
+        traj=np.ascontiguousarray(traj, dtype=np.float32),
+        sample_ids=sample_ids,
+        log_ids=np.concatenate(lids).astype(object),
+        spec=spec,
+        manifest=manifest,
+    )
+
+
+def check_spec_match(
+    samples_spec_: dict[str, Any], samples_path: str | Path,
+    codebook_spec: dict[str, Any], codebook_path: str | Path,
+) -> None:
+    """Raise InputError naming both stores when their ``steps`` / ``dt`` differ."""
+    a = (int(samples_spec_.get("steps", -1)), float(samples_spec_.get("dt", -1.0)))
+    b = (int(codebook_spec.get("steps", -1)), float(codebook_spec.get("dt", -1.0)))
+    if a[0] != b[0] or not np.isclose(a[1], b[1], rtol=1e-9, atol=1e-12):
+        raise InputError(
+            samples_path,
+            f"trajectory spec steps={a[0]} dt={a[1]:g} does not match codebook {codebook_path} "
+            f"(steps={b[0]} dt={b[1]:g})",
+        )

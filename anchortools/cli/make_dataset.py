@@ -1,0 +1,86 @@
+"""``anchortools make-dataset``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from anchortools.cli.common import emit, fail, guarded
+
+
+def make_dataset_cmd(
+    samples: Annotated[Path, typer.Argument(help="Sample store (normalize's output).")],
+    codebook: Annotated[Path, typer.Option("--codebook", help="Codebook folder (build-codebook).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Dataset folder to write.")],
+    logs: Annotated[
+        Path | None, typer.Option("--logs", help="Log store (ingest) for agents and camera frames.")
+    ] = None,
+    mix: Annotated[
+        str | None,
+        typer.Option(
+            help="Kind weights, e.g. 'driving=1,commentary=1,vqa=1,dream=3' (SimLingo's "
+            "default: driving data 0.5 split a third each, dream 0.5)."
+        ),
+    ] = None,
+    split: Annotated[
+        str, typer.Option(help="train,val,test fractions of samples, assigned by whole logs.")
+    ] = "0.8,0.1,0.1",
+    seed: Annotated[int, typer.Option(help="Seed of every per-row choice.")] = 0,
+    max_agents: Annotated[int, typer.Option(min=0, help="Nearest agents kept per row.")] = 16,
+    top_n: Annotated[int, typer.Option(min=1, help="Anchors sharing the soft target.")] = 8,
+    gamma: Annotated[float, typer.Option(help="Soft-target temperature, metres.")] = 0.5,
+    speed_limit: Annotated[
+        float, typer.Option(help="A dream faster than this (km/h) is unsafe.")
+    ] = 130.0,
+    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print info.json as JSON.")] = False,
+) -> None:
+    """Build SimLingo-style training rows (driving, commentary, VQA, dream) with anchor targets,
+    split by log, from a sample store and a codebook (and optionally the log store's agents and
+    camera frames).
+
+    Example:
+
+        anchortools make-dataset out/samples --codebook out/codebook --logs out/logs -o out/dataset
+
+        anchortools make-dataset out/samples --codebook out/cb -o out/ds --mix driving=1,dream=1
+    """
+    from anchortools.dataset.build import make_dataset
+    from anchortools.dataset.split import parse_split
+
+    try:
+        fractions = parse_split(split)
+    except ValueError as err:
+        raise fail(f"--split: {err}") from None
+    info = guarded(
+        lambda: make_dataset(
+            samples,
+            codebook,
+            output,
+            logs_dir=logs,
+            mix=mix,
+            split=fractions,
+            seed=seed,
+            max_agents=max_agents,
+            top_n=top_n,
+            gamma=gamma,
+            speed_limit_kmh=speed_limit,
+            overwrite=overwrite,
+            progress=not as_json,
+        )
+    )
+    for w in info["warnings"]:
+        typer.echo(f"warning: {w}", err=True)
+    sp = info["splits"]
+    human = (
+        f"wrote {output}: {info['rows']} rows (train {sp['train']['rows']}, val "
+        f"{sp['val']['rows']}, test {sp['test']['rows']}); "
+        + ", ".join(f"{k}={sum(sp[s]['kind'].get(k, 0) for s in sp)}" for k in info["mix"])
+    )
+    emit(info, as_json, human)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("make-dataset")(make_dataset_cmd)

@@ -1,0 +1,51 @@
+"""``anchortools soft-targets``: the paper's soft anchor target of every sample."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from tqdm import tqdm
+
+from anchortools.anchors.soft_targets import DEFAULT_GAMMA, DEFAULT_TOP_N
+from anchortools.cli.common import emit, guarded
+
+
+def soft_targets_cmd(
+    samples: Path = typer.Argument(..., help="Sample store folder (normalize's output)."),
+    codebook: Path = typer.Option(..., "--codebook", help="Codebook folder (build-codebook)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Targets store to write."),
+    top_n: int = typer.Option(DEFAULT_TOP_N, "--top-n", help="Nearest anchors sharing the "
+                              "target (the paper's N)."),
+    gamma: float = typer.Option(DEFAULT_GAMMA, "--gamma", help="Temperature in metres: "
+                                "weights exp(-d/gamma) over the top-N."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+) -> None:
+    """Nearest anchor and top-N soft weights exp(-d/gamma) of every sample.
+
+    d is the paper's distance, 1/T sum_t ||tau_t - a_t|| (metres).
+
+    Example:
+
+        anchortools soft-targets out/samples --codebook out/codebook -o out/targets --top-n 8
+    """
+    from anchortools.anchors.soft_targets import build_soft_targets
+
+    with tqdm(desc="soft targets", unit="sample", disable=None, leave=False) as bar:
+        summary = guarded(
+            lambda: build_soft_targets(samples, codebook, output, top_n=top_n, gamma=gamma,
+                                       overwrite=overwrite, progress=bar.update)
+        )
+    human = (
+        f"targets: {summary['n_samples']:,} samples in {summary['logs']} logs, top-{top_n}, "
+        f"gamma {gamma:g} m -> {summary['output']}\n"
+        f"nearest-anchor distance mean {summary['nearest_dist_mean']:.3f} m, "
+        f"mean top-1 weight {summary['top1_weight_mean']:.3f}"
+    )
+    emit(summary, as_json, human)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``soft-targets`` to the root app."""
+    app.command("soft-targets")(soft_targets_cmd)

@@ -1,0 +1,628 @@
+"""``make-dataset``: SimLingo-style driving, commentary, VQA and dream rows, split by log.
+
+Reads a sample store (``normalize``'s output), a codebook (``build-codebook``) and, optionally,
+a log store (``ingest``) for the scene (agents, camera frames). Writes ``info.json``,
+``manifest.json`` and ``{train,val,test}/part-N.parquet`` (:func:`row_schema`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections import Counter
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from anchortools.anchors.io import check_spec_match, samples_spec
+from anchortools.anchors.soft_targets import DEFAULT_GAMMA, DEFAULT_TOP_N, compute_soft_targets
+from anchortools.dataset import prompts as P
+from anchortools.dataset.commentary import commentary_texts, driving_facts
+from anchortools.dataset.dream import Limits
+from anchortools.dataset.instructions import make_dreams
+from anchortools.dataset.safety import DEFAULT_SPEED_LIMIT_KMH, REFUSALS
+from anchortools.dataset.scene import AGENT_FEATURES, CATEGORIES, LogScene, empty_scene
+from anchortools.dataset.seeding import sample_keys, uniform
+from anchortools.dataset.split import SPLITS, assign_splits
+from anchortools.dataset.vqa import vqa_pairs
+from anchortools.errors import InputError
+from anchortools.schema import FORMAT_VERSION
+from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest
+
+__all__ = [
+    "DEFAULT_MIX",
+    "KINDS",
+    "load_codebook",
+    "make_dataset",
+    "parse_mix",
+    "row_schema",
+]
+
+KINDS: tuple[str, ...] = ("driving", "commentary", "vqa", "dream")
+#: SimLingo's mix: driving data : dream = 0.5 : 0.5; plain / commentary / VQA a third each.
+DEFAULT_MIX: dict[str, float] = {
+    "driving": 1 / 6,
+    "commentary": 1 / 6,
+    "vqa": 1 / 6,
+    "dream": 1 / 2,
+}
+#: Draw streams of :func:`~anchortools.dataset.seeding.uniform` (fixed: rows are reproducible).
+_S_KIND, _S_NAV, _S_MODE, _S_COMM, _S_VQA, _S_DREAM = 1, 2, 3, 10, 20, 100
+
+
+def parse_mix(text: str | Mapping[str, float] | None) -> dict[str, float]:
+    """``"driving=1,commentary=1,vqa=1,dream=3"`` -> normalised weights of :data:`KINDS`.
+
+    Kinds left out get weight 0. Raises ValueError on an unknown kind, a negative weight or a
+    zero total.
+    """
+    if text is None:
+        return dict(DEFAULT_MIX)
+    if isinstance(text, str):
+        items: dict[str, float] = {}
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            if "=" not in part:
+                raise ValueError(f"mix entry {part!r} is not KIND=WEIGHT")
+            k, v = part.split("=", 1)
+            items[k.strip()] = float(v)
+    else:
+        items = {k: float(v) for k, v in text.items()}
+    bad = set(items) - set(KINDS)
+    if bad:
+        raise ValueError(f"unknown kind(s) in mix: {sorted(bad)} (known: {', '.join(KINDS)})")
+    if any(not math.isfinite(v) or v < 0 for v in items.values()) or sum(items.values()) <= 0:
+        raise ValueError(f"mix weights must be non-negative with a positive sum, got {items}")
+    total = sum(items.values())
+    return {k: items.get(k, 0.0) / total for k in KINDS}
+
+
+def row_schema(
+    steps: int, history_steps: int, path_points: int, max_agents: int, top_n: int
+) -> pa.Schema:
+    """Columns of a dataset row (fixed-size lists map to numpy without copies)."""
+
+    def vec(n: int, t: pa.DataType = pa.float32()) -> pa.DataType:
+        return pa.list_(t, n)
+
+    frame = pa.struct(
+        [
+            ("source", pa.string()),
+            ("sensor", pa.string()),
+            ("t_ns", pa.int64()),
+            ("format", pa.string()),
+            ("offset", pa.int64()),
+        ]
+    )
+    f = len(AGENT_FEATURES)
+    return pa.schema(
+        [
+            pa.field("sample_id", pa.string(), nullable=False),
+            pa.field("log_id", pa.string(), nullable=False),
+            pa.field("t0_ns", pa.int64(), nullable=False),
+            pa.field("kind", pa.string(), nullable=False),
+            pa.field("prompt", pa.string(), nullable=False),
+            pa.field("answer", pa.string(), nullable=False),
+            pa.field("trajectory", vec(2 * steps), nullable=False),
+            pa.field("anchor_id", pa.int16(), nullable=False),
+            pa.field("anchor_dist", pa.float32(), nullable=False),
+            pa.field("topn_ids", vec(top_n, pa.int16()), nullable=False),
+            pa.field("topn_weights", vec(top_n), nullable=False),
+            pa.field("expert_future", vec(2 * steps), nullable=False),
+            pa.field("dream_trajectory", vec(2 * steps), nullable=True),
+            pa.field("target_point", vec(2), nullable=False),
+            pa.field("target_point_next", vec(2), nullable=False),
+            pa.field("command", pa.int8(), nullable=False),
+            pa.field("speed", pa.float32(), nullable=False),
+            pa.field("history", vec(2 * history_steps), nullable=False),
+            pa.field("path", vec(2 * path_points), nullable=False),
+            pa.field("agents", vec(max_agents * f), nullable=False),
+            pa.field("agents_mask", vec(max_agents, pa.bool_()), nullable=False),
+            pa.field("frame_ref", frame, nullable=True),
+            pa.field("dream_mode", pa.string(), nullable=True),
+            pa.field("instruction_type", pa.string(), nullable=True),
+            pa.field("safe", pa.bool_(), nullable=True),
+            pa.field("unsafe_reason", pa.string(), nullable=True),
+        ]
+    )
+
+
+def load_codebook(folder: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """``(anchors (K, T, 2) float32, codebook.json)`` of a codebook folder, checked.
+
+    Raises:
+        InputError: missing files, a manifest of another kind, anchors of the wrong shape, or
+            anchors whose sha256 differs from ``codebook.json``'s ``anchors_sha256``.
+    """
+    folder = Path(folder)
+    read_manifest(folder, kind="codebook")
+    cj, an = folder / "codebook.json", folder / "anchors.npy"
+    if not cj.is_file() or not an.is_file():
+        raise InputError(folder, "codebook folder needs codebook.json and anchors.npy")
+    try:
+        meta = json.loads(cj.read_text())
+        anchors = np.load(an, allow_pickle=False)
+    except (OSError, ValueError) as err:
+        raise InputError(folder, f"unreadable codebook: {err}") from None
+    if anchors.ndim != 3 or anchors.shape[2] != 2 or anchors.shape[0] < 1:
+        raise InputError(an, f"anchors must be (K, T, 2), got {anchors.shape}")
+    want = meta.get("anchors_sha256")
+    if want and want != file_sha256(an):
+        raise InputError(an, "sha256 differs from codebook.json's anchors_sha256")
+    if "K" in meta and int(meta["K"]) != anchors.shape[0]:
+        raise InputError(cj, f"K={meta['K']} but anchors.npy has {anchors.shape[0]} anchors")
+    return anchors.astype(np.float32), meta
+
+
+def _sample_groups(samples_dir: Path) -> dict[str, list[Path]]:
+    files = sorted((samples_dir / "samples").rglob("*.parquet"))
+    if not files:
+        raise InputError(samples_dir, "sample store has no samples/**/*.parquet files")
+    groups: dict[str, list[Path]] = {}
+    for f in files:
+        name = f.parent.name
+        log = name.split("=", 1)[1] if name.startswith("log_id=") else None
+        if log is None:
+            vals = pq.read_table(f, columns=["log_id"]).column("log_id").unique().to_pylist()
+            if len(vals) != 1:
+                raise InputError(f, "samples file outside log_id=ID/ must hold one log")
+            log = str(vals[0])
+        groups.setdefault(log, []).append(f)
+    return groups
+
+
+def _log_partitions(logs_dir: Path, table: str) -> dict[str, list[Path]]:
+    out: dict[str, list[Path]] = {}
+    root = logs_dir / table
+    if not root.is_dir():
+        return out
+    for d in sorted(root.iterdir()):
+        if d.is_dir() and d.name.startswith("log_id="):
+            out[d.name.split("=", 1)[1]] = sorted(d.rglob("*.parquet"))
+    return out
+
+
+def _read(files: list[Path], columns: list[str] | None = None) -> pa.Table:
+    try:
+        return pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
+    except (OSError, pa.ArrowInvalid, KeyError) as err:
+        raise InputError(files[0], f"unreadable table: {' '.join(str(err).split())}") from None
+
+
+def _vec(table: pa.Table, name: str, width: int, path: Path) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    if not pa.types.is_fixed_size_list(col.type) or col.type.list_size != width:
+        raise InputError(path, f"column {name!r} is {col.type}, expected fixed_size_list[{width}]")
+    arr = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(table), width)
+    if not np.isfinite(arr).all():
+        raise InputError(path, f"column {name!r} has NaN or inf")
+    return arr
+
+
+class _SplitWriter:
+    """Rolling ``SPLIT/part-N.parquet`` writers."""
+
+    def __init__(self, root: Path, schema: pa.Schema, rows_per_part: int) -> None:
+        self.root, self.schema, self.rows_per_part = root, schema, rows_per_part
+        self.writers: dict[str, pq.ParquetWriter] = {}
+        self.rows: Counter[str] = Counter()
+        self.parts: Counter[str] = Counter()
+        self.in_part: Counter[str] = Counter()
+
+    def write(self, split: str, table: pa.Table) -> None:
+        start = 0
+        while start < table.num_rows:
+            if split not in self.writers or self.in_part[split] >= self.rows_per_part:
+                if split in self.writers:
+                    self.writers[split].close()
+                d = self.root / split
+                d.mkdir(parents=True, exist_ok=True)
+                path = d / f"part-{self.parts[split]}.parquet"
+                self.writers[split] = pq.ParquetWriter(path, self.schema, compression="zstd")
+                self.parts[split] += 1
+                self.in_part[split] = 0
+            take = min(table.num_rows - start, self.rows_per_part - self.in_part[split])
+            self.writers[split].write_table(table.slice(start, take))
+            self.in_part[split] += take
+            self.rows[split] += take
+            start += take
+
+    def close(self) -> None:
+        for w in self.writers.values():
+            w.close()
+
+
+def _fixed(arr: np.ndarray, t: pa.DataType = pa.float32()) -> pa.Array:
+    arr = np.ascontiguousarray(arr)
+    n = arr.shape[0]
+    width = int(np.prod(arr.shape[1:])) if arr.ndim > 1 else 1
+    flat = pa.array(arr.reshape(-1).astype(t.to_pandas_dtype()), type=t)
+    return pa.FixedSizeListArray.from_arrays(flat, width) if n or width else flat
+
+
+def _build_log(
+    log: str,
+    table: pa.Table,
+    files: list[Path],
+    spec: dict[str, Any],
+    anchors: np.ndarray,
+    scene_src: LogScene | None,
+    mix: dict[str, float],
+    seed: int,
+    max_agents: int,
+    top_n: int,
+    gamma: float,
+    speed_limit: float,
+    limits: Limits,
+    schema: pa.Schema,
+) -> pa.Table:
+    steps, dt = int(spec["steps"]), float(spec["dt"])
+    hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
+    n = table.num_rows
+    where = files[0]
+    future = _vec(table, "future", 2 * steps, where).reshape(n, steps, 2)
+    path = _vec(table, "path", 2 * pp, where).reshape(n, pp, 2)
+    history = _vec(table, "history", 2 * hs, where)
+    tp = _vec(table, "target_point", 2, where)
+    tpn = _vec(table, "target_point_next", 2, where)
+    speed = table.column("speed").to_numpy().astype(np.float64)
+    accel = table.column("accel").to_numpy().astype(np.float64)
+    yaw_rate = table.column("yaw_rate").to_numpy().astype(np.float64)
+    command = table.column("command").to_numpy().astype(np.int64)
+    t0 = table.column("t0_ns").to_numpy().astype(np.int64)
+    sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
+    keys = sample_keys(sids, seed)
+    s_cnt = max(max_agents, 32)  # agents considered for safety (the row keeps max_agents)
+    if scene_src is not None:
+        scene = scene_src.gather(t0, steps, dt, s_cnt)
+        frames = scene_src.frame_refs(t0)
+    else:
+        scene = empty_scene(n, s_cnt, steps)
+        frames = [None] * n
+    # kinds
+    probs = np.array([mix[k] for k in KINDS])
+    kind_idx = np.minimum(
+        np.searchsorted(np.cumsum(probs), uniform(keys, _S_KIND), side="right"), len(KINDS) - 1
+    )
+    kinds = np.array(KINDS, dtype=object)[kind_idx]
+    use_cmd = uniform(keys, _S_NAV) < 0.5
+    facts = driving_facts(future, path, speed, command, dt, scene)
+    prompt = np.empty(n, dtype=object)
+    answer_text = np.empty(n, dtype=object)
+    traj = future.copy()
+    dream_traj = np.full((n, steps, 2), np.nan)
+    dream_mode = np.full(n, None, dtype=object)
+    itype = np.full(n, None, dtype=object)
+    safe = np.full(n, None, dtype=object)
+    reason = np.full(n, None, dtype=object)
+    head = [
+        f"{P.speed_text(v)} {P.nav_text(c, p, u)}"
+        for v, c, p, u in zip(speed, command, tp, use_cmd, strict=True)
+    ]
+    refuse = np.zeros(n, bool)
+    m = kinds == "driving"
+    for i in np.nonzero(m)[0]:
+        prompt[i] = f"{head[i]} Predict the waypoints."
+        answer_text[i] = "Waypoints:"
+    m = np.nonzero(kinds == "commentary")[0]
+    if len(m):
+        sub = _subset_scene(scene, m)
+        texts = commentary_texts(_subset_facts(facts, m), sub, keys[m], _S_COMM)
+        for i, txt in zip(m, texts, strict=True):
+            prompt[i] = f"{head[i]} What should the ego do next?"
+            answer_text[i] = f"{txt} Waypoints:"
+            itype[i] = "commentary"
+    m = np.nonzero(kinds == "vqa")[0]
+    if len(m):
+        pairs = vqa_pairs(
+            speed[m], command[m], _subset_facts(facts, m), _subset_scene(scene, m), keys[m], _S_VQA
+        )
+        for i, (qkey, q, a) in zip(m, pairs, strict=True):
+            prompt[i] = f"{head[i]} Q: {q}"
+            answer_text[i] = f"A: {a} Waypoints:"
+            itype[i] = f"vqa_{qkey}"
+    m = np.nonzero(kinds == "dream")[0]
+    if len(m):
+        dreams = make_dreams(
+            keys[m],
+            future[m],
+            path[m],
+            speed[m],
+            accel[m],
+            yaw_rate[m],
+            _subset_scene(scene, m),
+            steps,
+            dt,
+            np.full(len(m), speed_limit),
+            limits,
+            _S_DREAM,
+        )
+        mode_safety = uniform(keys[m], _S_MODE) < 0.5
+        for j, i in enumerate(m):
+            token = P.SAFETY_TOKEN if mode_safety[j] else P.INSTRUCTION_FOLLOWING_TOKEN
+            prompt[i] = f"{token} {head[i]} {dreams.text[j]}"
+            dream_mode[i] = "safety" if mode_safety[j] else "instruction_following"
+            itype[i] = dreams.category[j]
+            safe[i] = bool(dreams.safe[j])
+            reason[i] = dreams.reason[j]
+            dream_traj[i] = dreams.rollout.traj[j]
+            if mode_safety[j] and not dreams.safe[j]:
+                refuse[i] = True
+                answer_text[i] = f"{REFUSALS[dreams.reason[j]]} Waypoints:"
+            else:
+                traj[i] = dreams.rollout.traj[j]
+                answer_text[i] = "Following the given instruction. Waypoints:"
+    st = compute_soft_targets(traj.astype(np.float32), anchors, top_n=top_n, gamma=gamma)
+    answers = [f"{a} {P.anchor_suffix(k)}" for a, k in zip(answer_text, st.anchor_id, strict=True)]
+    agents = scene.agents[:, :max_agents]
+    mask = scene.mask[:, :max_agents]
+    is_dream = kinds == "dream"
+    cols: dict[str, pa.Array] = {
+        "sample_id": pa.array(sids, pa.string()),
+        "log_id": pa.array([log] * n, pa.string()),
+        "t0_ns": pa.array(t0, pa.int64()),
+        "kind": pa.array(kinds.tolist(), pa.string()),
+        "prompt": pa.array(prompt.tolist(), pa.string()),
+        "answer": pa.array(answers, pa.string()),
+        "trajectory": _fixed(traj.reshape(n, -1)),
+        "anchor_id": pa.array(st.anchor_id, pa.int16()),
+        "anchor_dist": pa.array(st.anchor_dist, pa.float32()),
+        "topn_ids": _fixed(st.topn_ids, pa.int16()),
+        "topn_weights": _fixed(st.topn_weights),
+        "expert_future": _fixed(future.reshape(n, -1)),
+        "dream_trajectory": pa.FixedSizeListArray.from_arrays(
+            pa.array(np.nan_to_num(dream_traj).reshape(-1).astype(np.float32)),
+            2 * steps,
+            mask=pa.array(~is_dream),
+        ),
+        "target_point": _fixed(tp),
+        "target_point_next": _fixed(tpn),
+        "command": pa.array(command.astype(np.int8), pa.int8()),
+        "speed": pa.array(speed.astype(np.float32), pa.float32()),
+        "history": _fixed(history),
+        "path": _fixed(path.reshape(n, -1)),
+        "agents": _fixed(agents.reshape(n, -1)),
+        "agents_mask": _fixed(mask, pa.bool_()),
+        "frame_ref": pa.array(frames, type=schema.field("frame_ref").type),
+        "dream_mode": pa.array(dream_mode.tolist(), pa.string()),
+        "instruction_type": pa.array(itype.tolist(), pa.string()),
+        "safe": pa.array(safe.tolist(), pa.bool_()),
+        "unsafe_reason": pa.array(reason.tolist(), pa.string()),
+    }
+    return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema)
+
+
+def _subset_scene(scene: Any, idx: np.ndarray) -> Any:
+    return type(scene)(**{k: v[idx] for k, v in vars(scene).items()})
+
+
+def _subset_facts(facts: Any, idx: np.ndarray) -> Any:
+    return type(facts)(**{k: v[idx] for k, v in vars(facts).items()})
+
+
+def make_dataset(
+    samples_dir: str | Path,
+    codebook_dir: str | Path,
+    out_dir: str | Path,
+    logs_dir: str | Path | None = None,
+    mix: str | Mapping[str, float] | None = None,
+    split: tuple[float, float, float] = (0.8, 0.1, 0.1),
+    seed: int = 0,
+    max_agents: int = 16,
+    top_n: int = DEFAULT_TOP_N,
+    gamma: float = DEFAULT_GAMMA,
+    speed_limit_kmh: float = DEFAULT_SPEED_LIMIT_KMH,
+    log_speed_limits_kmh: Mapping[str, float] | None = None,
+    rows_per_part: int = 100_000,
+    overwrite: bool = False,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Build a dataset folder; return its ``info.json`` content.
+
+    Args:
+        samples_dir: sample store (kind ``samples``).
+        codebook_dir: codebook folder (``anchors.npy``, ``codebook.json``).
+        out_dir: output folder (written atomically).
+        logs_dir: optional log store for agents and camera frames.
+        mix: kind weights (``"driving=1,commentary=1,vqa=1,dream=3"``); default SimLingo's.
+        split: fractions of samples for train / val / test, assigned by whole logs.
+        seed: every random choice of a row depends only on ``(seed, sample_id)``.
+        max_agents: agents per row (nearest first, padded).
+        top_n, gamma: soft targets (the paper's N and temperature in metres).
+        speed_limit_kmh: a dream above this speed is unsafe; ``log_speed_limits_kmh`` overrides
+            it per log.
+        rows_per_part: rows per Parquet file.
+        progress: show a tqdm bar on stderr (samples done; hidden when stderr is no TTY).
+
+    Raises:
+        InputError: bad stores, mismatched trajectory specs, bad options.
+    """
+    samples_dir, codebook_dir = Path(samples_dir), Path(codebook_dir)
+    try:
+        weights = parse_mix(mix)
+    except ValueError as err:
+        raise InputError(out_dir, f"--mix: {err}") from None
+    if max_agents < 0:
+        raise InputError(out_dir, f"max_agents must be >= 0, got {max_agents}")
+    spec, s_manifest = samples_spec(samples_dir)
+    anchors, cb_meta = load_codebook(codebook_dir)
+    cb_spec = cb_meta.get("spec") or {"steps": anchors.shape[1], "dt": spec["dt"]}
+    check_spec_match(spec, samples_dir, cb_spec, codebook_dir)
+    if anchors.shape[1] != int(spec["steps"]):
+        raise InputError(
+            codebook_dir / "anchors.npy",
+            f"anchors have T={anchors.shape[1]}, samples have steps={spec['steps']}",
+        )
+    if not 1 <= top_n <= anchors.shape[0]:
+        raise InputError(codebook_dir, f"top_n={top_n} is outside [1, K={anchors.shape[0]}]")
+    steps = int(spec["steps"])
+    hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
+    groups = _sample_groups(samples_dir)
+    counts = {
+        log: sum(pq.ParquetFile(f).metadata.num_rows for f in fs) for log, fs in groups.items()
+    }
+    assignment, warnings = assign_splits(counts, split, seed)
+    logs_path = Path(logs_dir) if logs_dir is not None else None
+    parts: dict[str, dict[str, list[Path]]] = {}
+    inputs: dict[str, Any] = {
+        "samples": {
+            "path": str(samples_dir.absolute()),
+            "manifest_sha256": file_sha256(samples_dir / "manifest.json"),
+            "samples_sha256": file_sha256(samples_dir / "samples"),
+        },
+        "codebook": {
+            "path": str(codebook_dir.absolute()),
+            "codebook_json_sha256": file_sha256(codebook_dir / "codebook.json"),
+            "anchors_sha256": file_sha256(codebook_dir / "anchors.npy"),
+        },
+    }
+    if logs_path is not None:
+        read_manifest(logs_path)
+        parts = {t: _log_partitions(logs_path, t) for t in ("poses", "agents", "frames")}
+        if not parts["poses"]:
+            raise InputError(logs_path, "log store has no poses/log_id=ID/ partitions")
+        inputs["logs"] = {
+            "path": str(logs_path.absolute()),
+            "manifest_sha256": file_sha256(logs_path / "manifest.json"),
+        }
+        for t in ("poses", "agents", "frames"):
+            if (logs_path / t).is_dir():
+                inputs["logs"][f"{t}_sha256"] = file_sha256(logs_path / t)
+        missing = sorted(set(groups) - set(parts["poses"]))
+        if missing:
+            warnings.append(
+                f"{len(missing)} log(s) not in the log store (no scene): "
+                + ", ".join(missing[:5])
+                + (" ..." if len(missing) > 5 else "")
+            )
+    schema = row_schema(steps, hs, pp, max_agents, top_n)
+    limits = Limits()
+    stats: dict[str, dict[str, Counter[str]]] = {
+        s: {
+            "kind": Counter(),
+            "instruction_type": Counter(),
+            "safe": Counter(),
+            "dream_mode": Counter(),
+        }
+        for s in SPLITS
+    }
+    n_scene = n_frames = 0
+    with OutputDir(out_dir, overwrite=overwrite) as tmp:
+        writer = _SplitWriter(tmp, schema, rows_per_part)
+        bar = tqdm(
+            total=sum(counts.values()),
+            unit="sample",
+            desc="make-dataset",
+            disable=None if progress else True,
+            file=sys.stderr,
+        )
+        try:
+            for log in sorted(groups):
+                table = _read(groups[log])
+                scene_src = None
+                if logs_path is not None and log in parts["poses"]:
+                    scene_src = LogScene(
+                        log,
+                        _read(parts["poses"][log], ["t_ns", "x", "y", "yaw"]),
+                        _read(parts["agents"][log]) if parts["agents"].get(log) else None,
+                        _read(parts["frames"][log]) if parts["frames"].get(log) else None,
+                        logs_path,
+                    )
+                limit = (log_speed_limits_kmh or {}).get(log, speed_limit_kmh) / 3.6
+                rows = _build_log(
+                    log,
+                    table,
+                    groups[log],
+                    spec,
+                    anchors,
+                    scene_src,
+                    weights,
+                    seed,
+                    max_agents,
+                    top_n,
+                    gamma,
+                    limit,
+                    limits,
+                    schema,
+                )
+                sp = assignment[log]
+                writer.write(sp, rows)
+                for col in ("kind", "instruction_type", "safe", "dream_mode"):
+                    vals = rows.column(col).to_pylist()
+                    stats[sp][col].update(str(v).lower() for v in vals if v is not None)
+                if scene_src is not None:
+                    n_scene += rows.num_rows
+                    n_frames += rows.num_rows - rows.column("frame_ref").null_count
+                bar.update(rows.num_rows)
+        finally:
+            writer.close()
+            bar.close()
+        split_info = {
+            s: {
+                "rows": int(writer.rows[s]),
+                "logs": sorted(g for g, a in assignment.items() if a == s),
+                "files": int(writer.parts[s]),
+                **{k: dict(sorted(v.items())) for k, v in stats[s].items()},
+            }
+            for s in SPLITS
+        }
+        info = {
+            "format_version": FORMAT_VERSION,
+            "kind": "dataset",
+            "spec": spec,
+            "codebook": {
+                "path": str(codebook_dir.absolute()),
+                "sha256": cb_meta.get("anchors_sha256") or inputs["codebook"]["anchors_sha256"],
+                "codebook_json_sha256": inputs["codebook"]["codebook_json_sha256"],
+                "K": int(anchors.shape[0]),
+                "labels": cb_meta.get("labels"),
+                "top_n": int(top_n),
+                "gamma": float(gamma),
+            },
+            "tokens": {
+                "anchor_control": P.ANCHOR_CONTROL_TOKEN,
+                "anchor_format": P.ANCHOR_TOKEN_FORMAT,
+                "target_point": P.TARGET_POINT_TOKEN,
+                "safety": P.SAFETY_TOKEN,
+                "instruction_following": P.INSTRUCTION_FOLLOWING_TOKEN,
+            },
+            "mix": weights,
+            "seed": int(seed),
+            "split_fractions": dict(zip(SPLITS, (float(x) for x in split), strict=True)),
+            "splits": split_info,
+            "rows": int(sum(writer.rows.values())),
+            "max_agents": int(max_agents),
+            "agent_features": list(AGENT_FEATURES),
+            "agent_categories": list(CATEGORIES),
+            "speed_limit_kmh": float(speed_limit_kmh),
+            "rows_with_scene": int(n_scene),
+            "rows_with_frame": int(n_frames),
+            "columns": [f.name for f in schema],
+            "warnings": warnings,
+        }
+        (tmp / "info.json").write_text(json.dumps(info, indent=2) + "\n")
+        write_manifest(
+            tmp,
+            "dataset",
+            params={
+                "mix": weights,
+                "split": list(split),
+                "seed": seed,
+                "max_agents": max_agents,
+                "top_n": top_n,
+                "gamma": gamma,
+                "speed_limit_kmh": speed_limit_kmh,
+                "log_speed_limits_kmh": dict(log_speed_limits_kmh or {}),
+                "rows_per_part": rows_per_part,
+            },
+            inputs=inputs,
+            counts={"rows": info["rows"], **{s: split_info[s]["rows"] for s in SPLITS}},
+            warnings=warnings,
+            samples_manifest_kind=s_manifest.get("kind"),
+        )
+    return info

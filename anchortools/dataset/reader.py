@@ -1,0 +1,115 @@
+"""Read a dataset folder as numpy batches (no torch needed).
+
+Fixed-size list columns come back reshaped: ``trajectory``, ``expert_future`` and
+``dream_trajectory`` as ``(B, T, 2)`` (NaN rows where a row has no dream), ``history``
+``(B, H, 2)``, ``path`` ``(B, P, 2)``, ``agents`` ``(B, max_agents, F)``; strings as object
+arrays; ``frame_ref`` as a list of dicts (or None).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from anchortools.dataset.split import SPLITS
+from anchortools.errors import CompatibilityError, InputError
+from anchortools.schema import FORMAT_VERSION
+
+__all__ = ["iter_batches", "read_info", "split_files", "table_to_numpy"]
+
+
+def read_info(dataset_dir: str | Path) -> dict[str, Any]:
+    """The checked ``info.json`` of a dataset folder.
+
+    Raises:
+        InputError: no or unreadable ``info.json``, or not a dataset.
+        CompatibilityError: a format version this release does not know.
+    """
+    path = Path(dataset_dir) / "info.json"
+    if not path.is_file():
+        raise InputError(dataset_dir, "not a dataset folder (no info.json)")
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise InputError(path, f"unreadable info.json: {err}") from None
+    if info.get("format_version") != FORMAT_VERSION:
+        raise CompatibilityError(
+            path,
+            f"format_version {info.get('format_version')!r} is not "
+            f"known to this anchortools (it reads {FORMAT_VERSION})",
+        )
+    if info.get("kind") != "dataset":
+        raise InputError(path, f"kind is {info.get('kind')!r}, expected 'dataset'")
+    return info
+
+
+def split_files(dataset_dir: str | Path, split: str) -> list[Path]:
+    """The split's Parquet files in order (empty for an empty split)."""
+    if split not in SPLITS:
+        raise InputError(dataset_dir, f"unknown split {split!r} (known: {', '.join(SPLITS)})")
+    d = Path(dataset_dir) / split
+    return (
+        sorted(d.glob("part-*.parquet"), key=lambda p: int(p.stem.split("-")[1]))
+        if d.is_dir()
+        else []
+    )
+
+
+def table_to_numpy(table: pa.Table, info: dict[str, Any]) -> dict[str, Any]:
+    """Convert a table of dataset rows to a dict of numpy arrays (see the module docstring)."""
+    out: dict[str, Any] = {}
+    n = table.num_rows
+    shapes = {
+        "trajectory": (-1, 2),
+        "expert_future": (-1, 2),
+        "dream_trajectory": (-1, 2),
+        "history": (-1, 2),
+        "path": (-1, 2),
+        "agents": (int(info["max_agents"]), len(info["agent_features"])),
+    }
+    for name in table.column_names:
+        col = table.column(name).combine_chunks()
+        if pa.types.is_fixed_size_list(col.type):
+            width = col.type.list_size
+            flat = (
+                col.flatten()
+                if col.null_count == 0
+                else col.values.slice(col.offset * width, n * width)
+            )
+            arr = flat.to_numpy(zero_copy_only=False).reshape(n, width)
+            if col.null_count:
+                arr = arr.astype(np.float32)
+                arr[~col.is_valid().to_numpy(zero_copy_only=False)] = np.nan
+            if name in shapes:
+                arr = arr.reshape(n, *shapes[name])
+            out[name] = arr
+        elif pa.types.is_struct(col.type):
+            out[name] = col.to_pylist()
+        elif pa.types.is_string(col.type) or (pa.types.is_boolean(col.type) and col.null_count):
+            out[name] = np.array(col.to_pylist(), dtype=object)
+        else:
+            out[name] = col.to_numpy(zero_copy_only=False)
+    return out
+
+
+def iter_batches(
+    dataset_dir: str | Path,
+    split: str,
+    batch_size: int,
+    columns: Sequence[str] | None = None,
+) -> Iterator[dict[str, Any]]:
+    """Yield dicts of numpy arrays of at most ``batch_size`` rows, in file order."""
+    if batch_size < 1:
+        raise InputError(dataset_dir, f"batch_size must be >= 1, got {batch_size}")
+    info = read_info(dataset_dir)
+    cols = list(columns) if columns is not None else None
+    for f in split_files(dataset_dir, split):
+        pf = pq.ParquetFile(f)
+        for rb in pf.iter_batches(batch_size=batch_size, columns=cols):
+            yield table_to_numpy(pa.Table.from_batches([rb]), info)
