@@ -1,0 +1,93 @@
+"""The four anchor commands on every real driving log in ../shared/data together (KITTI 00,
+comma2k19, Argoverse 2, the Husky bag), through the CLI, with a small K."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from anchortools.cli.main import app
+
+runner = CliRunner()
+K = 32
+
+
+def _run(*args: str) -> dict:
+    res = runner.invoke(app, [*args, "--json"])
+    assert res.exit_code == 0, res.output
+    return json.loads(res.stdout)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> Path:
+    out = tmp_path_factory.mktemp("real")
+    inputs = [
+        shared_data / "evo" / "KITTI_00_gt.txt",
+        shared_data / "comma2k19",
+        shared_data / "av2-api",
+        shared_data / "robot_localization" / "test1.bag",
+    ]
+    _run("ingest", *map(str, inputs), "-o", str(out / "logs"))
+    _run("normalize", str(out / "logs"), "-o", str(out / "samples"))
+    _run("build-codebook", str(out / "samples"), "-o", str(out / "codebook"), "-k", str(K))
+    cb = str(out / "codebook")
+    _run("soft-targets", str(out / "samples"), "--codebook", cb, "-o", str(out / "targets"))
+    _run("residual-stats", str(out / "samples"), "--codebook", cb, "-o", str(out / "residuals"))
+    return out
+
+
+def test_every_real_log_contributes_samples(run: Path) -> None:
+    logs = json.loads((run / "logs" / "manifest.json").read_text())
+    assert logs["counts"]["logs"] == 4 + 1  # KITTI, comma, AV2 scenario + AV2 city_SE3, Husky
+    samples = pl.read_parquet(run / "samples" / "samples" / "**" / "*.parquet")
+    per_log = dict(samples.group_by("log_id").len().iter_rows())
+    assert set(per_log) == {r["log_id"] for r in logs["logs"]}
+    assert per_log["KITTI_00_gt"] > 800 and per_log["test1"] > 500
+    # plausible speeds: a car on a highway, a car in town, a small robot
+    speed = dict(samples.group_by("log_id").agg(pl.col("speed").median()).iter_rows())
+    assert 12 < speed["b0c9d2329ad1606b_2018-08-02--08-34-47_40"] < 25  # CAN: 8-20 m/s
+    assert 5 < speed["KITTI_00_gt"] < 15
+    assert 0.2 < speed["test1"] < 2.5
+
+
+def test_codebook_covers_the_real_futures(run: Path) -> None:
+    anchors = np.load(run / "codebook" / "anchors.npy")
+    info = json.loads((run / "codebook" / "codebook.json").read_text())
+    assert anchors.shape == (K, 10, 2) and len(info["labels"]) == K
+    samples = pl.read_parquet(run / "samples" / "samples" / "**" / "*.parquet")
+    fut = np.asarray(samples["future"].to_list(), dtype=np.float64).reshape(-1, 10, 2)
+    d = np.linalg.norm(fut[:, None] - anchors[None].astype(np.float64), axis=-1).mean(-1)
+    nearest = d.min(1)
+    cov = info["coverage"]
+    assert cov["mean"] == pytest.approx(nearest.mean(), abs=1e-4)
+    assert cov["p90"] == pytest.approx(np.quantile(nearest, 0.9), abs=1e-3)
+    assert nearest.mean() < 1.0  # 32 anchors cover 2.5 s of real driving to well under a metre
+    assert (run / "codebook" / "fan.png").stat().st_size > 10_000
+    # soft targets: nearest anchor = an independent argmin, weights exp(-d/gamma) renormalised
+    tg = pl.read_parquet(run / "targets" / "targets" / "**" / "*.parquet")
+    tg = samples.select("sample_id").join(tg, on="sample_id", how="left", maintain_order="left")
+    np.testing.assert_array_equal(tg["anchor_id"].to_numpy(), d.argmin(1))
+    gamma = json.loads((run / "targets" / "manifest.json").read_text())["gamma"]
+    ids = np.asarray(tg["topn_ids"].to_list())
+    w = np.exp(-np.take_along_axis(d, ids, 1) / gamma)
+    np.testing.assert_allclose(
+        np.asarray(tg["topn_weights"].to_list()), w / w.sum(1, keepdims=True), atol=1e-5
+    )
+
+
+def test_residuals_are_more_compact_than_trajectories(run: Path) -> None:
+    scales = json.loads((run / "residuals" / "residuals.json").read_text())["scales"]
+    anchors = np.load(run / "codebook" / "anchors.npy").astype(np.float64)
+    samples = pl.read_parquet(run / "samples" / "samples" / "**" / "*.parquet")
+    fut = np.asarray(samples["future"].to_list(), dtype=np.float64).reshape(-1, 10, 2)
+    k = np.linalg.norm(fut[:, None] - anchors[None], axis=-1).mean(-1).argmin(1)
+    r = fut - anchors[k]
+    assert scales["residual_std_x"] == pytest.approx(r[..., 0].std(), rel=1e-4)
+    assert scales["residual_std_y"] == pytest.approx(r[..., 1].std(), rel=1e-4)
+    assert scales["full_std_x"] == pytest.approx(fut[..., 0].std(), rel=1e-4)
+    assert 0 < scales["ratio"] < 0.3  # the paper's argument, on real logs
