@@ -1,0 +1,104 @@
+"""The quickstart pipeline end to end (a smaller run), its resumption, and the notebook on it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import nbformat
+import polars as pl
+import pytest
+from nbclient import NotebookClient
+
+REPO = Path(__file__).resolve().parents[1]
+STAGES = ["sim", "logs", "samples", "codebook", "targets", "residuals", "dataset"]
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env.update(SDL_VIDEODRIVER="dummy", MPLBACKEND="Agg", **extra)
+    return env
+
+
+@pytest.fixture(scope="module")
+def quickstart(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("qs") / "run"
+    env = _env(EPISODES="4", DURATION="12", K="8", WORKERS="2", SEED="1")
+    res = subprocess.run(
+        ["bash", str(REPO / "pipelines" / "quickstart.sh"), str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return out, res.stdout
+
+
+def test_every_stage_is_complete_and_chained(quickstart: tuple[Path, str]) -> None:
+    out, stdout = quickstart
+    for stage in STAGES:
+        assert (out / stage / "manifest.json").is_file(), stage
+    assert f"codebook plot:  {out}/codebook/fan.png" in stdout
+    assert (out / "codebook" / "fan.png").is_file()
+    sim = json.loads((out / "sim" / "manifest.json").read_text())
+    logs = json.loads((out / "logs" / "manifest.json").read_text())
+    # every simulated episode written is one ingested log, with its agents and camera frames
+    assert (
+        logs["counts"]["logs"]
+        == sim["counts"]["written"]
+        == len(list((out / "sim").glob("*.mcap")))
+    )
+    assert logs["counts"]["agent_rows"] > 0 and logs["counts"]["frames"] > 0
+    info = json.loads((out / "dataset" / "info.json").read_text())
+    cb = json.loads((out / "codebook" / "codebook.json").read_text())
+    assert info["codebook"]["sha256"] == cb["anchors_sha256"]
+    rows = pl.read_parquet(out / "dataset" / "*" / "*.parquet")
+    samples = pl.read_parquet(out / "samples" / "samples" / "**" / "*.parquet")
+    assert rows.height == samples.height
+    assert set(rows["kind"]) <= {"driving", "commentary", "vqa", "dream"} and "dream" in set(
+        rows["kind"]
+    )
+    assert rows["frame_ref"].is_not_null().any()  # the simulator's camera frames are referenced
+
+
+def test_rerun_skips_complete_stages(quickstart: tuple[Path, str]) -> None:
+    out, _ = quickstart
+    before = {s: (out / s / "manifest.json").stat().st_mtime_ns for s in STAGES}
+    res = subprocess.run(
+        ["bash", str(REPO / "pipelines" / "quickstart.sh"), str(out)],
+        env=_env(EPISODES="4", DURATION="12", K="8"),
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.count("complete, skipped") == len(STAGES)
+    assert before == {s: (out / s / "manifest.json").stat().st_mtime_ns for s in STAGES}
+
+
+def test_notebook_runs_on_the_quickstart(quickstart: tuple[Path, str]) -> None:
+    out, _ = quickstart
+    nb = nbformat.read(REPO / "notebooks" / "quickstart_tour.ipynb", as_version=4)
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "outputs committed"
+    old = os.environ.get("ANCHORTOOLS_RUN")
+    os.environ["ANCHORTOOLS_RUN"] = str(out)
+    try:
+        NotebookClient(
+            nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(REPO)}}
+        ).execute()
+    finally:
+        if old is None:
+            os.environ.pop("ANCHORTOOLS_RUN")
+        else:
+            os.environ["ANCHORTOOLS_RUN"] = old
+    text = "".join(
+        o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+    )
+    assert "samples; commands:" in text and "[dream]" in text
