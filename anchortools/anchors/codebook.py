@@ -26,6 +26,7 @@ from anchortools.anchors import labels as _labels
 from anchortools.anchors.io import iter_future_chunks, read_futures, samples_spec, store_inputs
 from anchortools.anchors.soft_targets import nearest_anchor
 from anchortools.errors import InputError
+from anchortools.schema import FORMAT_VERSION
 from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest
 
 __all__ = [
@@ -378,6 +379,8 @@ def build_codebook(
                         "(paper's distance)")
     cov = coverage_stats(dist)
     info: dict[str, Any] = {
+        "format_version": FORMAT_VERSION,
+        "kind": "codebook",
         "spec": spec,
         "K": k,
         "algorithm": "k-means (squared flattened distance); " + (

@@ -29,6 +29,7 @@ from anchortools.anchors.codebook import load_codebook
 from anchortools.anchors.io import check_spec_match, read_futures, samples_spec, store_inputs
 from anchortools.anchors.soft_targets import nearest_anchor
 from anchortools.errors import InputError
+from anchortools.schema import FORMAT_VERSION
 from anchortools.store import OutputDir, write_manifest
 
 __all__ = ["RESIDUALS_SCHEMA", "ResidualStats", "build_residual_stats", "residual_stats"]
@@ -108,9 +109,9 @@ def residual_stats(
         "residual_rms": float(np.sqrt((resid**2).mean())) if len(resid) else 0.0,
         "full_std": fs, "full_std_x": fx, "full_std_y": fy,
         "full_rms": float(np.sqrt((traj.astype(np.float64) ** 2).mean())) if len(traj) else 0.0,
-        "ratio": rs / fs if fs > 0 else float("nan"),
-        "ratio_x": rx / fx if fx > 0 else float("nan"),
-        "ratio_y": ry / fy if fy > 0 else float("nan"),
+        "ratio": rs / fs if fs > 0 else None,  # None (JSON null): no spread to compare with
+        "ratio_x": rx / fx if fx > 0 else None,
+        "ratio_y": ry / fy if fy > 0 else None,
         "residual_norm_mean": float(rn.mean()) if rn.size else 0.0,
         "full_norm_mean": float(fn.mean()) if fn.size else 0.0,
     }
@@ -168,6 +169,8 @@ def build_residual_stats(
     if thin:
         warnings.append(f"{len(thin)} anchors have fewer than {min_count} samples")
     info = {
+        "format_version": FORMAT_VERSION,
+        "kind": "residuals",
         "codebook_sha256": cb.sha256,
         "n_samples": len(fut),
         "K": k,
@@ -189,7 +192,7 @@ def build_residual_stats(
     with OutputDir(out, overwrite=overwrite) as tmp:
         (tmp / "residuals").mkdir()
         pq.write_table(table, tmp / "residuals" / "part-0.parquet", compression="zstd")
-        (tmp / "residuals.json").write_text(json.dumps(info, indent=2) + "\n")
+        (tmp / "residuals.json").write_text(json.dumps(info, indent=2, allow_nan=False) + "\n")
         plot_residual_hist(rn, fn, tmp / "residual_hist.png")
         write_manifest(
             tmp, "residuals",

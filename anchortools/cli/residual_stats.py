@@ -33,10 +33,11 @@ def residual_stats_cmd(
             lambda: build_residual_stats(samples, codebook, output, min_count=min_count,
                                          overwrite=overwrite, progress=bar.update)
         )
+    ratio = "n/a" if summary["ratio"] is None else f"{summary['ratio']:.3f}"
     human = (
         f"residuals: {summary['n_samples']:,} samples -> {summary['output']}\n"
         f"residual std {summary['residual_std']:.3f} m vs full-trajectory std "
-        f"{summary['full_std']:.3f} m (ratio {summary['ratio']:.3f}); "
+        f"{summary['full_std']:.3f} m (ratio {ratio}); "
         f"{summary['thin_anchors']} thin anchors"
     )
     for w in summary["warnings"]:

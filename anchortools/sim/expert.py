@@ -144,6 +144,19 @@ class ExpertVehicle(IDMVehicle):
         if a_yield is not None and a_yield < self.action["acceleration"]:
             self.action["acceleration"] = float(max(a_yield, -self.ACC_MAX))
 
+    def step(self, dt: float) -> None:
+        # highway-env pushes two vehicles apart when their boxes would meet in the next step
+        # (``impact``): for the ego that is a teleport of up to ~0.5 m, no motion a car makes.
+        # The ego ignores the push; boxes that really meet still crash it (and the episode is
+        # dropped).
+        self.impact = None
+        # highway-env's vehicles may brake through zero (Vehicle.MIN_SPEED = -40) and then
+        # reverse: an expert stops, it never backs up.
+        if not self.crashed and self.speed + self.action["acceleration"] * dt < 0.0:
+            self.action["acceleration"] = -self.speed / dt
+        super().step(dt)
+        self.speed = max(self.speed, 0.0)
+
     # -- yielding ---------------------------------------------------------------------------
 
     def _cruise_speed(self) -> float:

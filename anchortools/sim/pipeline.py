@@ -201,10 +201,12 @@ def _run(spec: EpisodeSpec) -> tuple[list[Any], dict[str, Any]]:
         dist += float(np.hypot(*(ego.position - before)))
         if ego.crashed:
             facts["dropped"] = _crash_reason(ego, road, rec, step * dt)
+            facts["end"] = "crash"
             break
         offroad = 0 if ego.on_road else offroad + 1
         if offroad > spec.sim_hz:
             facts["dropped"] = f"ego left the road at t={step * dt:.1f} s"
+            facts["end"] = "offroad"
             break
         if getattr(ego, "yielding_to", None) is not None:
             yield_steps += 1
