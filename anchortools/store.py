@@ -45,21 +45,27 @@ def safe_id(text: str) -> str:
     return out or "log"
 
 
-def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
-    """SHA-256 of a file, or of every file under a folder (sorted by relative path)."""
+def _feed(path: str | Path, update: Any, chunk: int = 1 << 22) -> None:
+    """Feed a file's bytes, or every file under a folder (sorted, each prefixed by its
+    relative path), to a hash's ``update``."""
     p = Path(path)
-    h = hashlib.sha256()
     files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
     for f in files:
         if p.is_dir():
-            h.update(str(f.relative_to(p)).encode() + b"\0")
+            update(str(f.relative_to(p)).encode() + b"\0")
         with open(f, "rb") as fh:
             while block := fh.read(chunk):
-                h.update(block)
+                update(block)
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file, or of every file under a folder (sorted by relative path)."""
+    h = hashlib.sha256()
+    _feed(path, h.update)
     return h.hexdigest()
 
 
-def file_digest(path: str | Path, chunk: int = 1 << 22) -> str:
+def file_digest(path: str | Path) -> str:
     """Fast content hash of a raw input (file, or every file under a folder): ``xxh3_128:HEX``.
 
     Raw driving logs run to gigabytes; XXH3 hashes at memory speed (~10x SHA-256 here), which
@@ -67,15 +73,8 @@ def file_digest(path: str | Path, chunk: int = 1 << 22) -> str:
     """
     import xxhash
 
-    p = Path(path)
     h = xxhash.xxh3_128()
-    files = sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else [p]
-    for f in files:
-        if p.is_dir():
-            h.update(str(f.relative_to(p)).encode() + b"\0")
-        with open(f, "rb") as fh:
-            while block := fh.read(chunk):
-                h.update(block)
+    _feed(path, h.update)
     return f"xxh3_128:{h.hexdigest()}"
 
 

@@ -252,8 +252,10 @@ def lloyd(
     """Lloyd iterations from ``init`` on all of ``x`` (Hamerly's bounds skip settled points).
 
     Stops when at most ``tol * N`` points changed cluster in an iteration (``tol=0``: when
-    none did) or after ``max_iter`` centre updates. The returned labels and inertia belong to
-    the returned centres (an assignment pass follows the last update).
+    none did), or when the centres' total squared shift is at most ``tol`` times the data's
+    mean per-feature variance (scikit-learn's rule, so both stop alike), or after ``max_iter``
+    centre updates. The returned labels and inertia belong to the returned centres (an
+    assignment pass follows the last update).
     """
     x = np.ascontiguousarray(x, dtype=np.float32)
     n = len(x)
@@ -264,6 +266,7 @@ def lloyd(
     reseeded = 0
     it = 0
     limit = int(np.floor(tol * n))
+    shift_limit = tol * float(np.mean(np.var(x, axis=0, dtype=np.float64))) if tol > 0 else -1.0
     changed, sums, counts = state.step(centers)
     while it < max_iter:
         new = centers.copy()
@@ -274,12 +277,13 @@ def lloyd(
         # centres are float32 in the output: iterate on float32-representable values
         new = new.astype(np.float32).astype(np.float64)
         state.moved(centers, new)
+        shift = float(((new - centers) ** 2).sum())
         centers = new
         it += 1
         changed, sums, counts = state.step(centers)
         if progress is not None:
             progress(1)
-        if changed <= limit and (counts > 0).all():
+        if (changed <= limit or shift <= shift_limit) and (counts > 0).all():
             converged = True
             break
     mind2 = state.sqdist(centers)

@@ -20,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm import tqdm
 
+from anchortools.anchors.codebook import load_codebook
 from anchortools.anchors.io import check_spec_match, samples_spec
 from anchortools.anchors.soft_targets import DEFAULT_GAMMA, DEFAULT_TOP_N, compute_soft_targets
 from anchortools.dataset import prompts as P
@@ -38,7 +39,6 @@ from anchortools.store import OutputDir, file_sha256, read_manifest, write_manif
 __all__ = [
     "DEFAULT_MIX",
     "KINDS",
-    "load_codebook",
     "make_dataset",
     "parse_mix",
     "row_schema",
@@ -130,33 +130,6 @@ def row_schema(
             pa.field("unsafe_reason", pa.string(), nullable=True),
         ]
     )
-
-
-def load_codebook(folder: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
-    """``(anchors (K, T, 2) float32, codebook.json)`` of a codebook folder, checked.
-
-    Raises:
-        InputError: missing files, a manifest of another kind, anchors of the wrong shape, or
-            anchors whose sha256 differs from ``codebook.json``'s ``anchors_sha256``.
-    """
-    folder = Path(folder)
-    read_manifest(folder, kind="codebook")
-    cj, an = folder / "codebook.json", folder / "anchors.npy"
-    if not cj.is_file() or not an.is_file():
-        raise InputError(folder, "codebook folder needs codebook.json and anchors.npy")
-    try:
-        meta = json.loads(cj.read_text())
-        anchors = np.load(an, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise InputError(folder, f"unreadable codebook: {err}") from None
-    if anchors.ndim != 3 or anchors.shape[2] != 2 or anchors.shape[0] < 1:
-        raise InputError(an, f"anchors must be (K, T, 2), got {anchors.shape}")
-    want = meta.get("anchors_sha256")
-    if want and want != file_sha256(an):
-        raise InputError(an, "sha256 differs from codebook.json's anchors_sha256")
-    if "K" in meta and int(meta["K"]) != anchors.shape[0]:
-        raise InputError(cj, f"K={meta['K']} but anchors.npy has {anchors.shape[0]} anchors")
-    return anchors.astype(np.float32), meta
 
 
 def _sample_groups(samples_dir: Path) -> dict[str, list[Path]]:
@@ -450,7 +423,8 @@ def make_dataset(
     if max_agents < 0:
         raise InputError(out_dir, f"max_agents must be >= 0, got {max_agents}")
     spec, s_manifest = samples_spec(samples_dir)
-    anchors, cb_meta = load_codebook(codebook_dir)
+    codebook = load_codebook(codebook_dir)
+    anchors, cb_meta = codebook.anchors, codebook.info
     cb_spec = cb_meta.get("spec") or {"steps": anchors.shape[1], "dt": spec["dt"]}
     check_spec_match(spec, samples_dir, cb_spec, codebook_dir)
     if anchors.shape[1] != int(spec["steps"]):

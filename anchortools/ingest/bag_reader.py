@@ -256,6 +256,33 @@ def _sqlite_agg_batches(db: Path, topic: str) -> Iterator[tuple[np.ndarray, _Pay
         con.close()
 
 
+def _sqlite_frame_heads(db: Path, topic: str, head: int = 256) -> Iterator[tuple[int, int, bytes]]:
+    """``(message id, log time, first bytes)`` of every message of an image topic, in
+    timestamp order, reading only each blob's first ``head`` bytes (the header and format),
+    never the pixels: a camera topic is most of a bag's bytes."""
+    con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)
+    try:
+        row = con.execute("SELECT id FROM topics WHERE name = ?", (topic,)).fetchone()
+        if row is None:
+            return
+        ids = con.execute(
+            "SELECT id, timestamp FROM messages WHERE topic_id = ? ORDER BY timestamp", (row[0],)
+        ).fetchall()
+        for mid, t in ids:
+            with con.blobopen("messages", "data", mid, readonly=True) as blob:
+                yield mid, t, blob.read(head)
+    finally:
+        con.close()
+
+
+def _sqlite_blob(db: Path, mid: int) -> bytes:
+    con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)
+    try:
+        return con.execute("SELECT data FROM messages WHERE id = ?", (mid,)).fetchone()[0]
+    finally:
+        con.close()
+
+
 def _split(data: list[bytes] | _Payloads) -> list[bytes]:
     if isinstance(data, list):
         return data
@@ -341,11 +368,28 @@ def _read(path: Path, options: IngestOptions, fmt: str) -> RawLog:
                         for msg, t in zip(item, log_t.tolist(), strict=True):
                             asm.add(topic, msg, t)
                         stats["deserialized"] += len(log_t)
-            # 2. everything else the assembler wants, in one pass in log-time order
-            rest = [c for t in asm.decode_topics if t not in fast_topics for c in conns[t]]
+            # 2. camera topics of sqlite bags: header and format from each blob's first bytes
+            done = set(fast_topics)
+            if dbs is not None and hasattr(sqlite3.Connection, "blobopen"):  # Python >= 3.11
+                for topic in asm.decode_topics:
+                    ct = canonical_type(topics[topic])
+                    if topic in done or ct not in _IMAGE_TYPES:
+                        continue
+                    for db in dbs:
+                        for mid, t, head in _sqlite_frame_heads(db, topic):
+                            peek = cdr_fast.peek_image(head, ct, cdr=True)
+                            if peek is None:  # a format string longer than the head read
+                                peek = cdr_fast.peek_image(_sqlite_blob(db, mid), ct, cdr=True)
+                            if peek is not None:
+                                asm.add_frame(topic, t, peek[0], peek[1])
+                                stats["frames_peeked"] += 1
+                    done.add(topic)
+            # 3. everything else the assembler wants, in one pass in log-time order
+            rest = [c for t in asm.decode_topics if t not in done for c in conns[t]]
+            ctypes = {c.id: canonical_type(c.msgtype) for c in rest}
             if rest:
                 for conn, t, raw in reader.messages(connections=rest):
-                    ct = canonical_type(conn.msgtype)
+                    ct = ctypes[conn.id]
                     if ct in _IMAGE_TYPES:
                         peek = cdr_fast.peek_image(raw, ct, cdr=reader.is2)
                         if peek is not None:
