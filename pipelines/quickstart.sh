@@ -6,7 +6,7 @@
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
 OUT=${1:-out/quickstart}
-EPISODES=${EPISODES:-24}
+EPISODES=${EPISODES:-48}
 DURATION=${DURATION:-40}
 K=${K:-100}
 WORKERS=${WORKERS:-2}

@@ -24,6 +24,7 @@ import numba
 import numpy as np
 import pyarrow as pa
 
+from anchortools.defaults import DEFAULT_GAMMA, DEFAULT_TOP_N
 from anchortools.errors import InputError
 from anchortools.schema import targets_schema
 from anchortools.store import OutputDir, safe_id, write_manifest, write_partition
@@ -38,13 +39,6 @@ __all__ = [
     "nearest_anchor",
     "paper_distance",
 ]
-
-#: Number of nearest anchors that share the soft target (the paper's |N|).
-DEFAULT_TOP_N = 8
-#: Temperature in metres: an anchor ``gamma`` metres farther than the nearest one gets
-#: ``1/e`` of its weight (see docs/anchors.md for how this was chosen).
-DEFAULT_GAMMA = 0.5
-
 
 class SoftTargets(NamedTuple):
     """Soft anchor targets of N trajectories.

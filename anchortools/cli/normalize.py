@@ -9,7 +9,6 @@ from typing import Annotated, Any
 import typer
 
 from anchortools.cli.common import emit, fail, guarded
-from anchortools.normalize import from_preset, normalize
 
 
 class Preset(str, Enum):
@@ -93,6 +92,8 @@ def register(app: typer.Typer) -> None:
 
             anchortools normalize logs/ -o samples/ --preset navsim --stride 1.0 --json
         """
+        from anchortools.normalize import from_preset, normalize
+
         try:
             spec = from_preset(
                 preset.value,

@@ -7,8 +7,8 @@ from pathlib import Path
 import typer
 from tqdm import tqdm
 
-from anchortools.anchors.soft_targets import DEFAULT_GAMMA, DEFAULT_TOP_N
 from anchortools.cli.common import emit, guarded
+from anchortools.defaults import DEFAULT_GAMMA, DEFAULT_TOP_N
 
 
 def soft_targets_cmd(

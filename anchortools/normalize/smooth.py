@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_filter
 
 __all__ = ["savgol_window_poses", "smooth_xy"]
 
@@ -39,6 +38,8 @@ def smooth_xy(
     n = savgol_window_poses(t_ns, window_s, polyorder)
     if n == 0:
         return x, y, False
+    from scipy.signal import savgol_filter  # heavy (~0.6 s): only when smoothing
+
     xs = savgol_filter(np.asarray(x, np.float64), n, polyorder, mode="interp")
     ys = savgol_filter(np.asarray(y, np.float64), n, polyorder, mode="interp")
     return xs, ys, True
