@@ -163,3 +163,89 @@ def test_bad_input_in_a_worker_process_is_skipped_and_named(
     with pytest.raises(InputError) as ei:
         ingest(inputs, tmp_path / "s2", workers=2, progress=False)
     assert ei.value.path == str(bad) and not (tmp_path / "s2").exists()
+
+
+def _bad_inputs(tmp: Path, shared: Path) -> dict[str, tuple[Path, str]]:
+    """The issue's bad-input list, each as a file and a word its one-line error must hold."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    out: dict[str, tuple[Path, str]] = {}
+    src = (shared / "evo" / "nav2_turtlebot.mcap").read_bytes()
+    cut = tmp / "truncated.mcap"
+    cut.write_bytes(src[:600])  # inside the first chunk: nothing whole precedes the damage
+    out["truncated mcap"] = (cut, "")
+    bag = (shared / "robot_localization" / "test2.bag").read_bytes()
+    (tmp / "truncated.bag").write_bytes(bag[: len(bag) // 20])
+    out["truncated bag"] = (tmp / "truncated.bag", "truncated")
+    t = pa.table({"stamp": [1, 2, 3], "px": [0.0, 1.0, 2.0]})
+    pq.write_table(t, tmp / "unmapped.parquet")
+    out["table without the mapped columns"] = (tmp / "unmapped.parquet", "t_ns")
+    n = 200
+    cols = {
+        "log_id": ["a"] * n,
+        "t_ns": np.arange(n, dtype=np.int64) * 100_000_000,
+        "x": np.arange(n, dtype=float),
+        "y": np.zeros(n),
+        "z": np.zeros(n),
+        "yaw": np.zeros(n),
+    }
+    nan = dict(cols, x=np.where(np.arange(n) % 2 == 0, np.nan, np.arange(n, dtype=float)))
+    pq.write_table(pa.table(nan), tmp / "nan.parquet")
+    out["NaN poses"] = (tmp / "nan.parquet", "NaN")
+    back = dict(cols, t_ns=np.concatenate([cols["t_ns"][:100], cols["t_ns"][:100]]))
+    pq.write_table(pa.table(back), tmp / "backwards.parquet")
+    out["time going backwards"] = (tmp / "backwards.parquet", "backwards")
+    # a ROS2 MCAP with only a message type nobody reads, and one with an unknown encoding
+    with open(tmp / "no_pose.mcap", "wb") as fh:
+        w = Ros2Writer(fh)
+        schema = w.register_msgdef("std_msgs/msg/String", "string data\n")
+        for i in range(3):
+            w.write_message("/chatter", schema, {"data": "hi"}, log_time=i, publish_time=i)
+        w.finish()
+    out["no pose source"] = (tmp / "no_pose.mcap", "pose")
+    from mcap.writer import Writer
+
+    with open(tmp / "unknown_type.mcap", "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="test")
+        sid = w.register_schema("acme.Pose", "flatbuffer", b"\x00")
+        cid = w.register_channel("/pose", "flatbuffer", sid)
+        for i in range(3):
+            w.add_message(cid, log_time=i, data=b"\x01\x02", publish_time=i)
+        w.finish()
+    out["unknown message type"] = (tmp / "unknown_type.mcap", "")
+    return out
+
+
+def test_every_bad_input_is_one_line_exit_2_and_nothing_written(
+    tmp_path: Path, shared_data: Path
+) -> None:
+    bad = _bad_inputs(tmp_path, shared_data)
+    for what, (path, word) in bad.items():
+        out = tmp_path / f"out_{path.stem}"
+        res = runner.invoke(app, ["ingest", str(path), "-o", str(out)])
+        assert res.exit_code == 2, (what, res.output)
+        line = _only_line(res.stderr)
+        assert line.startswith("error: ") and str(path) in line, (what, line)
+        assert word in line, (what, line)
+        assert not out.exists(), what
+    # --on-error skip: each of them is listed with its reason, the good log is written
+    res = runner.invoke(
+        app,
+        [
+            "ingest",
+            str(shared_data / "evo" / "tf_example.bag"),
+            *(str(p) for p, _ in bad.values()),
+            "-o",
+            str(tmp_path / "all"),
+            "--on-error",
+            "skip",
+            "--json",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    m = json.loads(res.stdout)
+    assert m["counts"]["logs"] == 1
+    assert sorted(s["path"] for s in m["skipped"]) == sorted(str(p) for p, _ in bad.values())

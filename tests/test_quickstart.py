@@ -102,3 +102,31 @@ def test_notebook_runs_on_the_quickstart(quickstart: tuple[Path, str]) -> None:
         o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
     )
     assert "samples; commands:" in text and "[dream]" in text
+
+
+def test_own_logs_pipeline_on_real_logs(tmp_path: Path, shared_data: Path) -> None:
+    """pipelines/own_logs.sh from a folder of a user's logs (real ones, in three formats)."""
+    logs = tmp_path / "my_logs"
+    logs.mkdir()
+    for rel in (
+        "evo/KITTI_00_gt.txt",
+        "evo/KITTI_00_gt_times.txt",
+        "robot_localization/test1.bag",
+        "evo/nav2_turtlebot.mcap",
+    ):
+        (logs / Path(rel).name).symlink_to(shared_data / rel)
+    out = tmp_path / "run"
+    res = subprocess.run(
+        ["bash", str(REPO / "pipelines" / "own_logs.sh"), str(logs), str(out)],
+        env=_env(K="16", WORKERS="2"),
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    m = json.loads((out / "logs" / "manifest.json").read_text())
+    assert sorted(r["format"] for r in m["logs"]) == ["kitti", "mcap", "ros1"]
+    for stage in STAGES[2:]:
+        assert (out / stage / "manifest.json").is_file(), stage
+    assert json.loads((out / "codebook" / "codebook.json").read_text())["K"] == 16
