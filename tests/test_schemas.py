@@ -158,7 +158,7 @@ def test_schema_enums_are_the_codes_constants() -> None:
     assert counts["dropped"]["required"] == list(REASONS)
     assert counts["nav"]["required"] == list(NAV_COUNTS)
     ds = _schema("dataset.manifest")["properties"]
-    assert ds["params"]["properties"]["mix"]["required"] == list(KINDS)
+    assert ds["parameters"]["properties"]["mix"]["required"] == list(KINDS)
     assert ds["counts"]["required"] == ["rows", *SPLITS]
     pytest.importorskip("highway_env", reason="the sim extra (highway-env) is not installed")
     from anchortools.sim.mcap_writer import TOPICS
@@ -253,8 +253,8 @@ MISTYPED = [
     ("residuals.manifest", ("counts", "rows"), 160.5),
     ("residuals", ("thin_anchors",), [1, 1]),
     ("residuals", ("scales", "residual_std"), -0.1),
-    ("dataset.manifest", ("params", "split"), [0.8, 0.2]),
-    ("dataset.manifest", ("params", "mix", "sing"), 0.1),
+    ("dataset.manifest", ("parameters", "split"), [0.8, 0.2]),
+    ("dataset.manifest", ("parameters", "mix", "sing"), 0.1),
     ("dataset.manifest", ("counts", "val"), -1),
     ("dataset.manifest", ("samples_manifest_kind",), "log_store"),
     ("sim_logs.manifest", ("parameters", "driver"), "robot"),

@@ -583,7 +583,7 @@ def make_dataset(
         write_manifest(
             tmp,
             "dataset",
-            params={
+            parameters={
                 "mix": weights,
                 "split": list(split),
                 "seed": seed,

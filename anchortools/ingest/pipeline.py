@@ -377,7 +377,7 @@ def ingest(
         manifest = write_manifest(
             tmp,
             "log_store",
-            params={
+            parameters={
                 "format": fmt,
                 "options": asdict(options),
                 "clean": asdict(clean),

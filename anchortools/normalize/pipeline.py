@@ -385,7 +385,7 @@ def normalize(
                 "frame": "ego REP-103 (x forward, y left)",
             },
             inputs=inputs,
-            params={"workers": workers},
+            parameters={"workers": workers},
             counts=total,
             logs=per_log,
             warnings=warnings,
