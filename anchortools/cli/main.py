@@ -27,8 +27,9 @@ app = typer.Typer(
     name="anchortools",
     help=(
         "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
-        "Pipeline: ingest -> normalize -> build-codebook -> soft-targets -> residual-stats "
-        "-> make-dataset -> train -> eval. Every command: `anchortools CMD INPUT -o OUTPUT`."
+        "Pipeline: [simulate ->] ingest -> normalize -> build-codebook -> soft-targets -> "
+        "residual-stats -> make-dataset; inspect shows any store. Every command: "
+        "`anchortools CMD INPUT -o OUTPUT`, with an example in its --help."
     ),
     no_args_is_help=True,
     add_completion=False,
