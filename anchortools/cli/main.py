@@ -27,7 +27,7 @@ app = typer.Typer(
     name="anchortools",
     help=(
         "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
-        "Pipeline: [simulate ->] ingest -> normalize -> build-codebook -> soft-targets -> "
+        "Pipeline: (simulate ->) ingest -> normalize -> build-codebook -> soft-targets -> "
         "residual-stats -> make-dataset; inspect shows any store. Every command: "
         "`anchortools CMD INPUT -o OUTPUT`, with an example in its --help."
     ),
