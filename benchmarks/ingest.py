@@ -224,6 +224,16 @@ def peak_rss_child(path: Path) -> tuple[float, float]:
     return out[0], out[1]
 
 
+def _reused_counts(bag: Path) -> dict[str, int]:
+    """Message counts of a bag written by :func:`write_logs` (from its metadata.yaml)."""
+    import ruamel.yaml as ry
+
+    info = ry.YAML(typ="safe").load((bag / "metadata.yaml").read_text())
+    by_topic = {x["topic_metadata"]["name"]: int(x["message_count"])
+                for x in info["rosbag2_bagfile_information"]["topics_with_message_count"]}
+    return {"odom": by_topic[ODOM], "images": by_topic[IMAGE]}
+
+
 def _maxdiff(a: np.ndarray, b: np.ndarray) -> float:
     if len(a) != len(b):
         return float("inf")
@@ -237,18 +247,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size-gb", type=float, default=1.0, help="MCAP size to write (default 1.0)")
     ap.add_argument("--workdir", type=Path, default=None, help="where to write (default: tmp)")
     ap.add_argument("--keep", action="store_true", help="keep the written files")
+    ap.add_argument("--reuse", type=Path, default=None, metavar="DIR",
+                    help="time DIR/bench.mcap and DIR/bench_bag from an earlier --keep run "
+                         "instead of writing new ones (DIR is left as it is)")
     args = ap.parse_args(argv)
 
-    work = Path(tempfile.mkdtemp(prefix="anchortools-bench-", dir=args.workdir))
+    if args.reuse is not None:
+        work = args.reuse
+    else:
+        work = Path(tempfile.mkdtemp(prefix="anchortools-bench-", dir=args.workdir))
     mcap_path, bag_path = work / "bench.mcap", work / "bench_bag"
     results: dict[str, object] = {}
     try:
         t = time.perf_counter()
-        counts = write_logs(mcap_path, bag_path, args.size_gb)
+        if args.reuse is not None:
+            counts = _reused_counts(bag_path)
+            verb = "reusing"
+        else:
+            counts = write_logs(mcap_path, bag_path, args.size_gb)
+            verb = "wrote"
         size = mcap_path.stat().st_size
         n = counts["odom"]
-        print(f"wrote {size / 1e9:.2f} GB MCAP ({n} odometry, {counts['images']} images) and the "
-              f"rosbag2 bag in {time.perf_counter() - t:.0f} s")
+        print(f"{verb} {size / 1e9:.2f} GB MCAP ({n} odometry, {counts['images']} images) and "
+              f"the rosbag2 bag in {time.perf_counter() - t:.0f} s")
         results.update(mcap_bytes=size, odom_messages=n, image_messages=counts["images"])
 
         # import every reader first, so no timing below pays for imports
@@ -323,7 +344,7 @@ def main(argv: list[str] | None = None) -> int:
         results["rates_msgs_per_s"] = {k: round(v) for k, v in rates.items()}
         print(json.dumps(results, default=str))
     finally:
-        if args.keep:
+        if args.keep or args.reuse is not None:
             print(f"kept {work}")
         else:
             shutil.rmtree(work, ignore_errors=True)

@@ -547,3 +547,275 @@ def test_sqlite_converted_real_bag_takes_aggregated_path(converted) -> None:
     raw = _one(read_ros2, converted["sqlite3"])
     assert raw.info["decoding"]["sqlite_path"] == "aggregated"
     _assert_same_poses(raw, _independent(converted["sqlite3"], "/husky_velocity_controller/odom"))
+
+
+# ----------------------------------------------------------------------------- metadata-only open
+
+_LONG_FMT = "jpeg; " + "compressed bgr8 " * 20  # 326 bytes: ends past the 256-byte head
+
+
+def _camera_formats(i: int) -> tuple[str, str]:
+    """(frame_id, format) of CompressedImage i: odd and even frame-id lengths, the long one."""
+    frames = ("cam", "camera_front_left", "", "cam_r", "c")
+    fmts = ("jpeg", "png", "rgb8; jpeg compressed bgr8", _LONG_FMT if i == 7 else "jpeg", "")
+    return frames[i % 5], fmts[(i // 2) % 5] if i != 7 else _LONG_FMT
+
+
+def _write_ros2_camera(path: Path, n: int = 60) -> None:
+    """Odometry at 100 Hz between CompressedImage (10 Hz: odd frame ids, a long format, one
+    big-endian message, one without pixels), Image, TFMessage and NavSatFix messages."""
+    from rosbags.rosbag2 import Writer
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    g = ts.types
+    cov = np.zeros(36)
+    rng = np.random.default_rng(3)
+
+    def header(t: int, frame: str):
+        return g["std_msgs/msg/Header"](g["builtin_interfaces/msg/Time"](t // 10**9, t % 10**9),
+                                        frame)
+
+    with Writer(path, version=8) as w:
+        odom = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+        cam = w.add_connection("/cam/compressed", "sensor_msgs/msg/CompressedImage", typestore=ts)
+        raw = w.add_connection("/cam/raw", "sensor_msgs/msg/Image", typestore=ts)
+        tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts)
+        fix = w.add_connection("/fix", "sensor_msgs/msg/NavSatFix", typestore=ts)
+        for i in range(n):
+            t = 10**18 + 10_000_000 * i
+            yaw = i / 20
+            pose = g["geometry_msgs/msg/Pose"](
+                g["geometry_msgs/msg/Point"](0.5 * i, 0.01 * i * i, 0.0),
+                g["geometry_msgs/msg/Quaternion"](0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)))
+            msg = g["nav_msgs/msg/Odometry"](
+                header(t - 1_000_000, "odom"), "base_link",
+                g["geometry_msgs/msg/PoseWithCovariance"](pose, cov),
+                g["geometry_msgs/msg/TwistWithCovariance"](g["geometry_msgs/msg/Twist"](
+                    g["geometry_msgs/msg/Vector3"](5.0, 0.0, 0.0),
+                    g["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0)), cov))
+            w.write(odom, t, ts.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
+            tr = g["geometry_msgs/msg/TransformStamped"](
+                header(t - 2_000_000, "odom"), "base_link",
+                g["geometry_msgs/msg/Transform"](
+                    g["geometry_msgs/msg/Vector3"](0.5 * i, -0.25 * i, 0.0), pose.orientation))
+            w.write(tf, t + 1, ts.serialize_cdr(g["tf2_msgs/msg/TFMessage"]([tr]),
+                                                "tf2_msgs/msg/TFMessage"))
+            if i % 2 == 0:
+                st = g["sensor_msgs/msg/NavSatStatus"](0, 1)
+                nav = g["sensor_msgs/msg/NavSatFix"](
+                    header(t, "gps"), st, 48.1 + 1e-5 * i, 11.5 + 2e-5 * i, 500.0 + 0.1 * i,
+                    np.zeros(9), 0)
+                w.write(fix, t + 2, ts.serialize_cdr(nav, "sensor_msgs/msg/NavSatFix"))
+            if i % 10 == 0 or i % 10 == 7:
+                k = i // 5
+                frame, fmt = _camera_formats(k)
+                pixels = (np.zeros(0, np.uint8) if k == 4
+                          else rng.integers(0, 256, 300 + 37 * k, dtype=np.uint8))
+                img = g["sensor_msgs/msg/CompressedImage"](header(t - 5_000_000 - k, frame), fmt,
+                                                           pixels)
+                data = ts.serialize_cdr(img, "sensor_msgs/msg/CompressedImage",
+                                        little_endian=k != 9)
+                w.write(cam, t + 3, data)
+            if i % 15 == 0:
+                j = i // 15
+                enc = ("rgb8", "mono16", "bayer_rggb8", "")[j % 4]
+                im = g["sensor_msgs/msg/Image"](header(t - 7_000_000, "cam_raw"[: 3 + j]), 2, 3,
+                                                enc, 0, 9, rng.integers(0, 256, 18, np.uint8))
+                w.write(raw, t + 4, ts.serialize_cdr(im, "sensor_msgs/msg/Image"))
+
+
+@pytest.fixture(scope="module")
+def camera_bag(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("cam") / "cam_bag"
+    _write_ros2_camera(path)
+    return path
+
+
+def _image_reference(path: Path, topic: str) -> tuple[list[int], list[str]]:
+    """Header stamps and formats (encodings) of an image topic, decoded by rosbags."""
+    stamps, fmts = [], []
+    with AnyReader([path]) as r:
+        conns = [c for c in r.connections if c.topic == topic]
+        for c, _, b in r.messages(conns):
+            m = r.deserialize(b, c.msgtype)
+            stamps.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)
+            fmts.append(m.format if hasattr(m, "format") else m.encoding)
+    return stamps, fmts
+
+
+def _frames_of(raw: RawLog, topic: str) -> tuple[list[int], list[str], list[int]]:
+    f = raw.frames
+    sel = [k for k, s in enumerate(f.sensor) if s == topic]
+    return ([int(f.t_ns[k]) for k in sel], [f.format[k] for k in sel],
+            [int(f.offset[k]) for k in sel])
+
+
+def _assert_same_log(a: RawLog, b: RawLog, drop: tuple[str, ...] = ("decoding",)) -> None:
+    for k in ("t_ns", "x", "y", "z", "yaw", "speed"):
+        np.testing.assert_array_equal(getattr(a.poses, k), getattr(b.poses, k))
+    assert (a.frames is None) == (b.frames is None)
+    if a.frames is not None:
+        np.testing.assert_array_equal(a.frames.t_ns, b.frames.t_ns)
+        np.testing.assert_array_equal(a.frames.offset, b.frames.offset)
+        assert a.frames.sensor == b.frames.sensor and a.frames.format == b.frames.format
+    assert {k: v for k, v in a.info.items() if k not in drop} == \
+        {k: v for k, v in b.info.items() if k not in drop}
+
+
+def _through_rosbags(path: Path, **opts) -> RawLog:
+    """The rosbags-first path (what read_ros2 did before the metadata-only open)."""
+    import anchortools.ingest.bag_reader as br
+
+    return br._read(path, IngestOptions(**opts), "ros2")
+
+
+def test_metadata_only_open_never_opens_rosbags(camera_bag: Path, monkeypatch) -> None:
+    import anchortools.ingest.bag_reader as br
+
+    eager = _through_rosbags(camera_bag)
+    assert "metadata" not in eager.info["decoding"]
+
+    def refuse(*_a, **_k):
+        raise AssertionError("rosbags' reader opened")
+
+    monkeypatch.setattr(br, "_open_reader", refuse)
+    raw = _one(read_ros2, camera_bag)
+    dec = raw.info["decoding"]
+    assert dec["rosbags_opened"] is False and dec["metadata"].startswith("metadata.yaml")
+    assert dec["sqlite_path"] == "aggregated" and dec["vectorised"] == 60
+    _assert_same_poses(raw, _independent(camera_bag, "/odom"))
+    _assert_same_log(raw, eager)
+    c = raw.info["container"]
+    assert c["storage"] == "sqlite3" and c["message_count"] == 60 + 60 + 30 + 12 + 4
+    assert c["topics"]["/cam/compressed"] == {"type": "sensor_msgs/msg/CompressedImage",
+                                              "count": 12}
+    # the frame references equal rosbags' decode of every image (header clock)
+    assert raw.info["clock"] == "header"
+    for topic in ("/cam/compressed", "/cam/raw"):
+        stamps, fmts = _image_reference(camera_bag, topic)
+        t, f, off = _frames_of(raw, topic)
+        assert t == stamps and f == fmts and off == list(range(len(stamps)))
+    assert _LONG_FMT in raw.frames.format and "" in raw.frames.format
+    assert dec["frames_peeked"] == 16
+
+
+def test_vectorised_frame_heads_match_peek(camera_bag: Path) -> None:
+    from anchortools.ingest import cdr_fast
+    from anchortools.ingest.bag_reader import _HEAD, frame_heads
+
+    for topic, ct in (("/cam/compressed", "sensor_msgs/msg/CompressedImage"),
+                      ("/cam/raw", "sensor_msgs/msg/Image")):
+        with AnyReader([camera_bag]) as r:
+            raws = [bytes(b) for c, _, b in r.messages([c for c in r.connections
+                                                         if c.topic == topic])]
+        heads = np.zeros((len(raws), _HEAD), dtype=np.uint8)
+        for k, b in enumerate(raws):
+            heads[k, : min(len(b), _HEAD)] = np.frombuffer(b[:_HEAD], np.uint8)
+        lengths = np.array([len(b) for b in raws])
+        ok, stamps, fmts = frame_heads(heads, lengths, ct)
+        want = [cdr_fast.peek_image(b, ct, cdr=True) for b in raws]
+        for k in np.flatnonzero(ok):
+            assert (int(stamps[k]), fmts[k]) == want[k]
+        if topic == "/cam/compressed":
+            # not vouched for: the long format (ends past the head), the big-endian message
+            assert sorted(np.flatnonzero(~ok).tolist()) == [7, 9]
+            assert want[7][1] == _LONG_FMT and raws[9][1] == 0
+            assert min(lengths) < _HEAD  # the message without pixels: a zero-padded head
+        else:
+            assert ok.all()
+        # a head shorter than its header is not vouched for either
+        short, _, _ = frame_heads(heads, np.minimum(lengths, 12), ct)
+        assert not short.any()
+
+
+@pytest.mark.parametrize("topic", ["/tf", "/fix"])
+def test_metadata_open_other_pose_sources(camera_bag: Path, topic: str) -> None:
+    """TF needs rosbags' deserializer: opened lazily, in the same read; NavSatFix does not."""
+    raw = _one(read_ros2, camera_bag, topic=topic)
+    eager = _through_rosbags(camera_bag, topic=topic)
+    _assert_same_log(raw, eager)
+    dec = raw.info["decoding"]
+    assert dec["metadata"].startswith("metadata.yaml")
+    assert dec["rosbags_opened"] is (topic == "/tf")
+    if topic == "/tf":
+        assert dec["deserialized"] == 60 and raw.info["world_frame"] == "odom"
+        t = 10**18 + 10_000_000 * np.arange(60) - 2_000_000
+        np.testing.assert_array_equal(raw.poses.t_ns, t)
+        np.testing.assert_allclose(raw.poses.x, 0.5 * np.arange(60), atol=1e-12)
+        np.testing.assert_allclose(raw.poses.y, -0.25 * np.arange(60), atol=1e-12)
+        np.testing.assert_allclose(raw.poses.yaw, np.arange(60) / 20, atol=1e-12)
+    else:
+        assert dec["vectorised"] == 30 and raw.info["world_frame"].startswith("enu@48.1")
+    stamps, fmts = _image_reference(camera_bag, "/cam/compressed")
+    assert _frames_of(raw, "/cam/compressed")[:2] == (stamps, fmts)
+
+
+def _edit_metadata(src: Path, dst: Path, edit) -> Path:
+    import ruamel.yaml as ry
+
+    shutil.copytree(src, dst)
+    y = ry.YAML(typ="safe")
+    meta = y.load((dst / "metadata.yaml").read_text())
+    edit(meta["rosbag2_bagfile_information"])
+    with open(dst / "metadata.yaml", "w") as fh:
+        y.dump(meta, fh)
+    return dst
+
+
+def _topic_entry(info: dict, name: str) -> dict:
+    return next(x for x in info["topics_with_message_count"]
+                if x["topic_metadata"]["name"] == name)
+
+
+def test_metadata_disagreeing_with_the_db_falls_back(camera_bag: Path, tmp_path: Path) -> None:
+    eager = _through_rosbags(camera_bag)
+
+    def more_odom(info: dict) -> None:  # consistent in itself, wrong about the database
+        _topic_entry(info, "/odom")["message_count"] += 1
+        info["message_count"] += 1
+
+    def image_as_raw(info: dict) -> None:
+        _topic_entry(info, "/cam/compressed")["topic_metadata"]["type"] = \
+            "sensor_msgs/msg/Image"
+
+    for k, (edit, why) in enumerate([(more_odom, "/odom: 61 listed, 60 stored"),
+                                     (image_as_raw, "is not in metadata.yaml as such")]):
+        bag = _edit_metadata(camera_bag, tmp_path / f"bag{k}", edit)
+        raw = _one(read_ros2, bag)
+        assert "metadata" not in raw.info["decoding"]  # read the rosbags way
+        assert any(why in w and "read through rosbags" in w for w in raw.warnings), raw.warnings
+        np.testing.assert_array_equal(raw.poses.t_ns, eager.poses.t_ns)
+        np.testing.assert_array_equal(raw.poses.x, eager.poses.x)
+        if edit is more_odom:  # the rosbags way (its container counts are the metadata's)
+            _assert_same_log(raw, eager, drop=("decoding", "container"))
+            assert raw.info["container"]["topics"]["/odom"]["count"] == 61
+
+
+def test_lone_db3_and_odd_metadata_keep_the_rosbags_path(camera_bag: Path,
+                                                         tmp_path: Path) -> None:
+    eager = _through_rosbags(camera_bag)
+    lone = _one(read_ros2, next(camera_bag.glob("*.db3")))
+    assert "metadata" not in lone.info["decoding"]
+    np.testing.assert_array_equal(lone.poses.x, eager.poses.x)
+    assert lone.frames.format == eager.frames.format
+
+    def newer(info: dict) -> None:
+        info["version"] = 99
+
+    bag = _edit_metadata(camera_bag, tmp_path / "v99", newer)
+    assert "version 99" in _one_line_error(read_ros2, bag)
+
+
+def test_metadata_open_batch_failing_layout_uses_rosbags(camera_bag: Path, monkeypatch) -> None:
+    """A pose batch the vectorised decoder refuses is decoded by rosbags, opened for it."""
+    from anchortools.ingest import cdr_fast
+
+    fast = _one(read_ros2, camera_bag)
+    monkeypatch.setattr(cdr_fast, "decode_pose_cdr", lambda *a, **k: None)
+    raw = _one(read_ros2, camera_bag)
+    dec = raw.info["decoding"]
+    assert dec["rosbags_opened"] is True and dec["deserialized"] == 60 and dec["vectorised"] == 0
+    for k in ("t_ns", "x", "y", "z", "yaw"):
+        np.testing.assert_allclose(getattr(raw.poses, k), getattr(fast.poses, k), rtol=0,
+                                   atol=1e-12)
+    assert raw.frames.format == fast.frames.format

@@ -16,6 +16,16 @@ whose index is cut or missing (truncated file) is read from its whole chunks wit
 before the damage``; nothing whole before the damage is an InputError. Only the topics the
 :class:`~anchortools.ingest.messages.LogAssembler` wants are read; camera frames are read as
 references (header stamp and format), never decoded.
+
+A rosbag2 folder with uncompressed sqlite3 storage whose ``metadata.yaml`` rosbags would accept
+is read without opening rosbags' reader (whose open counts every topic's messages and the
+time range: O(messages) queries the metadata answers): topics, types and counts come from the
+metadata, one aggregated pass over each database returns the pose topic's data and every
+row's id, topic, timestamp and length (the counts are checked against the metadata; if they
+disagree the bag is read the rosbags way with a warning), and camera messages are read
+blob by blob, only their first bytes, parsed for all of them at once (:func:`frame_heads`).
+rosbags' reader is opened only when a topic needs its deserializer (a TF topic, agents, a
+batch that fails its layout check).
 """
 
 from __future__ import annotations
@@ -36,7 +46,7 @@ from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.messages import LogAssembler, canonical_type
 from anchortools.store import safe_id
 
-__all__ = ["read_ros1", "read_ros2"]
+__all__ = ["frame_heads", "read_ros1", "read_ros2"]
 
 BATCH = 16384  # message ids per aggregated query (larger ones run slower)
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
@@ -256,33 +266,6 @@ def _sqlite_agg_batches(db: Path, topic: str) -> Iterator[tuple[np.ndarray, _Pay
         con.close()
 
 
-def _sqlite_frame_heads(db: Path, topic: str, head: int = 256) -> Iterator[tuple[int, int, bytes]]:
-    """``(message id, log time, first bytes)`` of every message of an image topic, in
-    timestamp order, reading only each blob's first ``head`` bytes (the header and format),
-    never the pixels: a camera topic is most of a bag's bytes."""
-    con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)
-    try:
-        row = con.execute("SELECT id FROM topics WHERE name = ?", (topic,)).fetchone()
-        if row is None:
-            return
-        ids = con.execute(
-            "SELECT id, timestamp FROM messages WHERE topic_id = ? ORDER BY timestamp", (row[0],)
-        ).fetchall()
-        for mid, t in ids:
-            with con.blobopen("messages", "data", mid, readonly=True) as blob:
-                yield mid, t, blob.read(head)
-    finally:
-        con.close()
-
-
-def _sqlite_blob(db: Path, mid: int) -> bytes:
-    con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)
-    try:
-        return con.execute("SELECT data FROM messages WHERE id = ?", (mid,)).fetchone()[0]
-    finally:
-        con.close()
-
-
 def _split(data: list[bytes] | _Payloads) -> list[bytes]:
     if isinstance(data, list):
         return data
@@ -356,6 +339,7 @@ def _folder_meta(path: Path) -> _Meta | None:
     if not path.is_dir() or any(path.glob("*.mcap")):
         return None
     try:
+        import apsw  # noqa: F401  (comes with rosbags)
         import ruamel.yaml as ry
 
         info = ry.YAML(typ="safe").load((path / "metadata.yaml").read_text())
@@ -461,16 +445,17 @@ class _Pass:
 
     counts: dict[str, int]
     total: int
-    poses: dict[str, list[tuple[np.ndarray, _Payloads]]]  # topic -> batches (id order)
+    poses: dict[str, list[tuple[str, Any, np.ndarray]]]  # topic -> decoded batches
     unordered: dict[str, str]  # pose topic -> why the id order cannot be used
     cameras: dict[str, _Camera]
 
 
 def _sqlite_pass(con: Any, ids_of: dict[str, int], pose_topics: list[str],
-                 camera_topics: list[str]) -> _Pass:
+                 camera_topics: list[str], decode: Any) -> _Pass:
     """One scan of ``messages`` in id ranges of BATCH: every row's id, topic id, timestamp and
     length (per-topic counts for the metadata check; the camera rows), and the data of the
-    pose topics concatenated by SQLite. Camera data is not read here: SQLite would load each
+    pose topics concatenated by SQLite, handed to ``decode(topic, log_t, payloads)`` range by
+    range (the raw bytes are not kept). Camera data is not read here: SQLite would load each
     whole blob (its overflow chain) for any expression on it."""
     pose_ids = [ids_of[t] for t in pose_topics if t in ids_of]
     data = (f"CAST(group_concat(CASE WHEN topic_id IN ({','.join(map(str, pose_ids))}) "
@@ -516,7 +501,7 @@ def _sqlite_pass(con: Any, ids_of: dict[str, int], pose_topics: list[str],
                 out.poses[topic] = []
                 continue
             last[topic] = int(t[-1])
-            out.poses[topic].append((t, (blob, offsets[sel], lengths[sel])))
+            out.poses[topic].extend(decode(topic, t, (blob, offsets[sel], lengths[sel])))
         for topic, cam in out.cameras.items():
             sel = np.flatnonzero(tids == ids_of.get(topic, -1))
             if len(sel):
@@ -600,16 +585,14 @@ def frame_heads(heads: np.ndarray, lengths: np.ndarray, canonical_type: str
     return ok, sec * 1_000_000_000 + nsec, fmts
 
 
-def _camera_frames(con: Any, cam: _Camera, ct: str) -> list[tuple[int, int, str]]:
-    """``(log time, header stamp, format)`` of a camera topic's messages in one database, in
-    timestamp order (ties in id order), parsed for all messages at once; a message the
-    vectorised parse cannot vouch for is peeked from its whole blob (and left out, as
-    before, if even that fails)."""
-    if not cam.ids:
+def _camera_frames(con: Any, ids: np.ndarray, ts: np.ndarray, lengths: np.ndarray, ct: str
+                   ) -> list[tuple[int, int, str]]:
+    """``(log time, header stamp, format)`` of camera messages (rows ``ids``, in the order
+    given), parsed for all of them at once from their heads; a message the vectorised parse
+    cannot vouch for is peeked from its whole blob (and left out, as before, if even that
+    fails)."""
+    if not len(ids):
         return []
-    ids, ts, lengths = (np.concatenate(a) for a in (cam.ids, cam.ts, cam.lengths))
-    order = np.argsort(ts, kind="stable")
-    ids, ts, lengths = ids[order], ts[order], lengths[order]
     ok, stamps, fmts = frame_heads(_read_heads(con, ids, lengths, _HEAD), lengths, ct)
     if ok.all():
         return list(zip(ts.tolist(), stamps.tolist(), fmts, strict=True))
@@ -624,6 +607,21 @@ def _camera_frames(con: Any, cam: _Camera, ct: str) -> list[tuple[int, int, str]
             st, f = peek
         out.append((t, st, f))
     return out
+
+
+def _db_camera_frames(db: Path, topic: str, ct: str) -> list[tuple[int, int, str]]:
+    """:func:`_camera_frames` of one topic of a database, ``ORDER BY timestamp``."""
+    con = _connect(db)
+    try:
+        row = con.execute("SELECT id FROM topics WHERE name = ?", (topic,)).fetchone()
+        if row is None:
+            return []
+        rows = con.execute("SELECT id, timestamp, length(data) FROM messages "
+                           "WHERE topic_id = ? ORDER BY timestamp", (row[0],)).fetchall()
+        a = np.array(rows, dtype=np.int64).reshape(-1, 3)
+        return _camera_frames(con, a[:, 0], a[:, 1], a[:, 2], ct)
+    finally:
+        con.close()
 
 
 def _read(path: Path, options: IngestOptions, fmt: str, meta: _Meta | None = None,
@@ -766,17 +764,14 @@ def _read_fast_and_cameras(reader: Any, asm: LogAssembler, dbs: list[Path] | Non
         _feed(asm, topic, todo, stats)
     # 2. camera topics of sqlite bags: header and format from each blob's first bytes
     done = set(fast_topics)
-    if dbs is not None and hasattr(sqlite3.Connection, "blobopen"):  # Python >= 3.11
+    if dbs is not None:
         for topic in camera_topics:
             ct = canonical_type(asm.topics[topic])
             for db in dbs:
-                for mid, t, head in _sqlite_frame_heads(db, topic):
-                    peek = cdr_fast.peek_image(head, ct, cdr=True)
-                    if peek is None:  # a format string longer than the head read
-                        peek = cdr_fast.peek_image(_sqlite_blob(db, mid), ct, cdr=True)
-                    if peek is not None:
-                        asm.add_frame(topic, t, peek[0], peek[1])
-                        stats["frames_peeked"] += 1
+                frames = _db_camera_frames(db, topic, ct)
+                for t, stamp, fmt in frames:
+                    asm.add_frame(topic, t, stamp, fmt)
+                stats["frames_peeked"] += len(frames)
             done.add(topic)
     return done
 
@@ -789,6 +784,11 @@ def _read_sqlite_folder(path: Path, meta: _Meta, reader: _LazyRosbag2, asm: LogA
     camera heads read blob by blob. Raises :class:`_UseRosbags` where the database and the
     metadata disagree or the tables are odd."""
     import apsw
+
+    def decode(topic: str, log_t: np.ndarray, payloads: _Payloads) -> list[Any]:
+        ct = asm.fast_type(topic)
+        assert ct is not None
+        return list(_decode_fast(reader, ct, msgtype_of(topic), [(log_t, payloads)]))
 
     passes: list[_Pass] = []
     frames: dict[tuple[int, str], list[tuple[int, int, str]]] = {}
@@ -803,11 +803,18 @@ def _read_sqlite_folder(path: Path, meta: _Meta, reader: _LazyRosbag2, asm: LogA
                         raise _UseRosbags(f"{db.name}: topic {name} [{typ}] is not in "
                                           "metadata.yaml as such", warn=True)
                     ids_of[name] = int(tid)
-                p = _sqlite_pass(con, ids_of, fast_topics, camera_topics)
+                p = _sqlite_pass(con, ids_of, fast_topics, camera_topics, decode)
                 passes.append(p)
                 for topic in camera_topics:
-                    frames[k, topic] = _camera_frames(con, p.cameras[topic],
-                                                      canonical_type(asm.topics[topic]))
+                    cam = p.cameras[topic]
+                    if cam.ids:  # timestamp order, ties in id order
+                        ids, ts, lengths = (np.concatenate(a)
+                                            for a in (cam.ids, cam.ts, cam.lengths))
+                        o = np.argsort(ts, kind="stable")
+                        frames[k, topic] = _camera_frames(con, ids[o], ts[o], lengths[o],
+                                                          canonical_type(asm.topics[topic]))
+                    else:
+                        frames[k, topic] = []
             finally:
                 con.close()
     except apsw.Error as err:  # no id column, odd schema ...: rosbags decides
@@ -829,8 +836,7 @@ def _read_sqlite_folder(path: Path, meta: _Meta, reader: _LazyRosbag2, asm: LogA
         assert ct is not None
         why = next((p.unordered[topic] for p in passes if topic in p.unordered), None)
         if why is None:
-            todo: Any = _decode_fast(reader, ct, msgtype_of(topic),
-                                     (b for p in passes for b in p.poses[topic]))
+            todo: Any = (b for p in passes for b in p.poses[topic])
             stats["sqlite_path"] = "aggregated"
         else:
             todo = _decode_fast(reader, ct, msgtype_of(topic),
@@ -839,7 +845,6 @@ def _read_sqlite_folder(path: Path, meta: _Meta, reader: _LazyRosbag2, asm: LogA
         _feed(asm, topic, todo, stats)
     # 2. the camera topics: each blob's head, parsed for all messages at once
     for topic in camera_topics:
-        ct = canonical_type(asm.topics[topic])
         for k in range(len(meta.dbs)):
             for t, stamp, fmt in frames[k, topic]:
                 asm.add_frame(topic, t, stamp, fmt)
