@@ -374,3 +374,53 @@ def test_torch_dataset(built: dict) -> None:
     np.testing.assert_allclose(
         batch["trajectory"][0].numpy().ravel(), built["rows"]["val"][0]["trajectory"], atol=0
     )
+
+
+def test_carla_frame_export_mirrors_y_and_nothing_else(built: dict, tmp_path: Path) -> None:
+    """DESIGN: internal data is REP-103; an export flag gives SimLingo's/CARLA's y-right rows."""
+    root = built["root"]
+    info = make_dataset(
+        root / "samples",
+        root / "cb",
+        tmp_path / "carla",
+        logs_dir=root / "logs",
+        seed=3,
+        frame="carla",
+    )
+    assert info["frame"] == "carla" and built["info"]["frame"] == "rep103"
+    rep = {r["sample_id"]: r for r in _all(built)}
+    carla = [
+        r
+        for s in ("train", "val", "test")
+        for r in pq.read_table(tmp_path / "carla" / s).to_pylist()
+    ]
+    assert len(carla) == len(rep)
+    feats = list(built["info"]["agent_features"])
+    flip_agent = np.array([-1.0 if f in ("y", "heading", "vy") else 1.0 for f in feats])
+    for r in carla:
+        a = rep[r["sample_id"]]
+        for col in (
+            "trajectory",
+            "expert_future",
+            "history",
+            "path",
+            "target_point",
+            "target_point_next",
+        ):
+            v, w = np.asarray(r[col]).reshape(-1, 2), np.asarray(a[col]).reshape(-1, 2)
+            np.testing.assert_allclose(v, w * [1.0, -1.0], atol=1e-6)
+        if a["dream_trajectory"] is None:
+            assert r["dream_trajectory"] is None
+        ag_c = np.asarray(r["agents"]).reshape(-1, len(feats))
+        ag_r = np.asarray(a["agents"]).reshape(-1, len(feats))
+        np.testing.assert_allclose(ag_c, ag_r * flip_agent, atol=1e-6)
+        for col in (
+            "anchor_id",
+            "topn_ids",
+            "topn_weights",
+            "prompt",
+            "answer",
+            "kind",
+            "agents_mask",
+        ):
+            assert r[col] == a[col], col

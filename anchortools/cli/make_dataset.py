@@ -34,6 +34,9 @@ def make_dataset_cmd(
     speed_limit: Annotated[
         float, typer.Option(help="A dream faster than this (km/h) is unsafe.")
     ] = 130.0,
+    frame: Annotated[
+        str, typer.Option(help="Export frame: rep103 (x forward, y left) or carla (y right).")
+    ] = "rep103",
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print info.json as JSON.")] = False,
 ) -> None:
@@ -67,6 +70,7 @@ def make_dataset_cmd(
             top_n=top_n,
             gamma=gamma,
             speed_limit_kmh=speed_limit,
+            frame=frame,
             overwrite=overwrite,
             progress=not as_json,
         )

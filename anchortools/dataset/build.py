@@ -26,6 +26,7 @@ from anchortools.anchors.soft_targets import DEFAULT_GAMMA, DEFAULT_TOP_N, compu
 from anchortools.dataset import prompts as P
 from anchortools.dataset.commentary import commentary_texts, driving_facts
 from anchortools.dataset.dream import Limits
+from anchortools.dataset.frames import FRAMES, to_frame
 from anchortools.dataset.instructions import make_dreams
 from anchortools.dataset.safety import DEFAULT_SPEED_LIMIT_KMH, REFUSALS
 from anchortools.dataset.scene import AGENT_FEATURES, CATEGORIES, LogScene, empty_scene
@@ -392,6 +393,7 @@ def make_dataset(
     speed_limit_kmh: float = DEFAULT_SPEED_LIMIT_KMH,
     log_speed_limits_kmh: Mapping[str, float] | None = None,
     rows_per_part: int = 100_000,
+    frame: str = "rep103",
     overwrite: bool = False,
     progress: bool = False,
 ) -> dict[str, Any]:
@@ -410,12 +412,17 @@ def make_dataset(
         speed_limit_kmh: a dream above this speed is unsafe; ``log_speed_limits_kmh`` overrides
             it per log.
         rows_per_part: rows per Parquet file.
+        frame: export frame of the rows' ego-frame geometry: ``rep103`` (x forward, y left,
+            the toolkit's own) or ``carla`` (y to the right, as SimLingo and CARLA); see
+            :mod:`anchortools.dataset.frames`.
         progress: show a tqdm bar on stderr (samples done; hidden when stderr is no TTY).
 
     Raises:
         InputError: bad stores, mismatched trajectory specs, bad options.
     """
     samples_dir, codebook_dir = Path(samples_dir), Path(codebook_dir)
+    if frame not in FRAMES:
+        raise InputError(out_dir, f"unknown --frame {frame!r} (one of {', '.join(FRAMES)})")
     try:
         weights = parse_mix(mix)
     except ValueError as err:
@@ -525,7 +532,7 @@ def make_dataset(
                     schema,
                 )
                 sp = assignment[log]
-                writer.write(sp, rows)
+                writer.write(sp, to_frame(rows, frame))
                 for col in ("kind", "instruction_type", "safe", "dream_mode"):
                     vals = rows.column(col).to_pylist()
                     stats[sp][col].update(str(v).lower() for v in vals if v is not None)
@@ -571,6 +578,7 @@ def make_dataset(
             "splits": split_info,
             "rows": int(sum(writer.rows.values())),
             "max_agents": int(max_agents),
+            "frame": frame,
             "agent_features": list(AGENT_FEATURES),
             "agent_categories": list(CATEGORIES),
             "speed_limit_kmh": float(speed_limit_kmh),

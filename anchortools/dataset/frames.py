@@ -1,0 +1,62 @@
+"""Export frames of dataset rows.
+
+Internal data is REP-103 (x forward, y left, angles counter-clockwise). SimLingo and CARLA use
+y to the right (``carla``): the export mirrors every ego-frame y, heading and lateral velocity of
+a row. The anchor ids and soft targets do not change (they are computed in REP-103 against the
+codebook; mirror the codebook's anchors the same way to use them in the CARLA frame).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+
+from anchortools.dataset.scene import AGENT_FEATURES
+
+__all__ = ["FRAMES", "XY_COLUMNS", "to_frame"]
+
+#: Export frames ``make-dataset --frame`` accepts.
+FRAMES = ("rep103", "carla")
+#: Row columns holding interleaved ``x0, y0, x1, y1, ...`` ego-frame points.
+XY_COLUMNS = (
+    "trajectory",
+    "expert_future",
+    "dream_trajectory",
+    "target_point",
+    "target_point_next",
+    "history",
+    "path",
+)
+#: Agent features that change sign under the y mirror.
+_AGENT_MIRRORED = ("y", "heading", "vy")
+
+
+def _mirror(col: pa.FixedSizeListArray | pa.ChunkedArray, sign: np.ndarray) -> pa.Array:
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    width = arr.type.list_size
+    # .values keeps the slots of null rows (flatten() would drop them)
+    child = arr.values.slice(arr.offset * width, len(arr) * width)
+    values = child.to_numpy(zero_copy_only=False).reshape(-1, width)
+    mask = arr.is_null().to_numpy(zero_copy_only=False) if arr.null_count else None
+    out = (values * sign[None, :]).astype(np.float32).reshape(-1)
+    if mask is None:
+        return pa.FixedSizeListArray.from_arrays(pa.array(out), width)
+    return pa.FixedSizeListArray.from_arrays(pa.array(out), width, mask=pa.array(mask))
+
+
+def to_frame(table: pa.Table, frame: str) -> pa.Table:
+    """Rows in the export ``frame`` (``rep103``: unchanged; ``carla``: y to the right)."""
+    if frame == "rep103":
+        return table
+    if frame != "carla":
+        raise ValueError(f"unknown frame {frame!r} (one of {', '.join(FRAMES)})")
+    for name in XY_COLUMNS:
+        i = table.schema.get_field_index(name)
+        width = table.schema.field(name).type.list_size
+        sign = np.tile([1.0, -1.0], width // 2)
+        table = table.set_column(i, table.schema.field(name), _mirror(table.column(i), sign))
+    i = table.schema.get_field_index("agents")
+    f = len(AGENT_FEATURES)
+    per = np.array([-1.0 if a in _AGENT_MIRRORED else 1.0 for a in AGENT_FEATURES])
+    sign = np.tile(per, table.schema.field("agents").type.list_size // f)
+    return table.set_column(i, table.schema.field("agents"), _mirror(table.column(i), sign))
