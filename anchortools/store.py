@@ -139,20 +139,23 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
-def read_manifest(folder: str | Path, kind: str | None = None) -> dict[str, Any]:
-    """Read and check a store's ``manifest.json``.
+def read_manifest(
+    folder: str | Path, kind: str | None = None, name: str = "manifest.json"
+) -> dict[str, Any]:
+    """Read and check a store's ``manifest.json`` (or another metadata file, e.g. a dataset's
+    ``info.json``).
 
     Raises:
-        InputError: no manifest, unreadable JSON, or a store of another kind.
+        InputError: no such file, unreadable JSON, or a store of another kind.
         CompatibilityError: a ``format_version`` this release does not know.
     """
-    path = Path(folder) / "manifest.json"
+    path = Path(folder) / name
     if not path.is_file():
-        raise InputError(folder, "not an anchortools store (no manifest.json)")
+        raise InputError(folder, f"not an anchortools store (no {name})")
     try:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError) as err:
-        raise InputError(path, f"unreadable manifest: {err}") from None
+        raise InputError(path, f"unreadable {name}: {err}") from None
     version = manifest.get("format_version")
     if version != FORMAT_VERSION:
         raise CompatibilityError(

@@ -8,7 +8,6 @@ arrays; ``frame_ref`` as a list of dicts (or None).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -18,8 +17,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from anchortools.dataset.split import SPLITS
-from anchortools.errors import CompatibilityError, InputError
-from anchortools.schema import FORMAT_VERSION
+from anchortools.errors import InputError
+from anchortools.store import read_manifest
 
 __all__ = ["iter_batches", "read_info", "split_files", "table_to_numpy"]
 
@@ -31,22 +30,7 @@ def read_info(dataset_dir: str | Path) -> dict[str, Any]:
         InputError: no or unreadable ``info.json``, or not a dataset.
         CompatibilityError: a format version this release does not know.
     """
-    path = Path(dataset_dir) / "info.json"
-    if not path.is_file():
-        raise InputError(dataset_dir, "not a dataset folder (no info.json)")
-    try:
-        info = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise InputError(path, f"unreadable info.json: {err}") from None
-    if info.get("format_version") != FORMAT_VERSION:
-        raise CompatibilityError(
-            path,
-            f"format_version {info.get('format_version')!r} is not "
-            f"known to this anchortools (it reads {FORMAT_VERSION})",
-        )
-    if info.get("kind") != "dataset":
-        raise InputError(path, f"kind is {info.get('kind')!r}, expected 'dataset'")
-    return info
+    return read_manifest(dataset_dir, kind="dataset", name="info.json")
 
 
 def split_files(dataset_dir: str | Path, split: str) -> list[Path]:
