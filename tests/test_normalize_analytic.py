@@ -366,3 +366,181 @@ def test_presets_and_spec_validation() -> None:
     with pytest.raises(ValueError):
         from_preset("carla")
     assert set(REASONS) == set(normalize_log(poses(t, t, t, t), SPEC)[1]["dropped"])
+
+
+# --- The vectorised nav step against its per-window definition ------------------------------
+
+NAV_FLOAT = ("path", "path_length", "target_point", "target_point_next")
+NAV_EXACT = ("path_padded", "target_point_short", "target_point_next_short", "command")
+NAV_EXACT += ("command_short",)
+
+
+def check_fast_nav_against_reference(tab: pa.Table, spec: TrajectorySpec) -> tuple[int, dict]:
+    """Run ``normalize_log`` with a nav step that computes both the vectorised and the
+    per-window result on every segment's windows and asserts them identical (float64, 1e-6 m);
+    then compare the whole output with a run of the reference alone. Returns (windows, counts).
+    """
+    from anchortools.normalize.nav import segment_nav, segment_nav_reference
+    from anchortools.normalize.pipeline import normalize_log_with
+
+    seen = [0]
+
+    def both(route, t0, x0, y0, yaw0, sp):
+        fast = segment_nav(route, t0, x0, y0, yaw0, sp)
+        ref = segment_nav_reference(route, t0, x0, y0, yaw0, sp)
+        for k in NAV_FLOAT:
+            np.testing.assert_allclose(getattr(fast, k), getattr(ref, k), rtol=0, atol=1e-6)
+        for k in NAV_EXACT:
+            np.testing.assert_array_equal(getattr(fast, k), getattr(ref, k), err_msg=k)
+        seen[0] += len(t0)
+        return fast
+
+    out, counts = normalize_log(tab, spec)
+    checked, c_checked = normalize_log_with(tab, spec, both)
+    ref, c_ref = normalize_log_with(tab, spec, segment_nav_reference)
+    assert counts == c_checked == c_ref
+    assert out.num_rows == ref.num_rows == counts["samples"]
+    for col in ("sample_id", "log_id", "segment", "t0_ns", "command"):
+        assert out.column(col).to_pylist() == ref.column(col).to_pylist(), col
+    assert out.equals(checked)
+    for col in ("history", "future", "path", "target_point", "target_point_next", "speed"):
+        a = np.asarray(out.column(col).to_pylist(), np.float64)
+        b = np.asarray(ref.column(col).to_pylist(), np.float64)
+        # float32 columns: a 1e-11 m difference may flip the last bit (one ulp = 2^-23 |v|).
+        np.testing.assert_allclose(a, b, rtol=2.4e-7, atol=1e-6, err_msg=col)
+    return seen[0], counts
+
+
+def test_fast_nav_is_identical_on_the_analytic_motions() -> None:
+    t = np.arange(0, 30.0001, 0.1)
+    line = poses(t, 100 + 10 * t * math.cos(0.7), -50 + 10 * t * math.sin(0.7), 0 * t + 0.7)
+    r, w = 40.0, 8.0 / 40.0
+    tc = jittered_times(60.0, seed=3)
+    circle = poses(tc, r * np.cos(w * tc), r * np.sin(w * tc), w * tc + math.pi / 2)
+    s_acc = 2 * t + 0.75 * t**2
+    accel = poses(t, s_acc * math.cos(-2), s_acc * math.sin(-2), 0 * t - 2)
+    tb = np.arange(0, 25.0001, 0.1)
+    s_brake = np.where(tb < 14, 10 * tb, 140 + 10 * (tb - 14) - (tb - 14) ** 2)
+    s_brake = np.where(tb >= 19, 165.0, s_brake)
+    brake = poses(tb, s_brake, 0 * tb, 0 * tb)
+    segs = poses(t, 5 * t, 0 * t, 0 * t, segment=(t > 12).astype(int) + (t > 25).astype(int))
+    cases = [
+        (line, SPEC),
+        (circle, SPEC),
+        (accel, SPEC),
+        (brake, SPEC),
+        (brake, from_preset(path_short="drop")),
+        (segs, SPEC),
+        (line, from_preset("navsim")),
+    ]
+    # A hairpin (R = 3 m): nodes beyond the bend come back within 7.5 m of the ego, so the
+    # passed nodes are not a prefix of the scan.
+    u = np.linspace(0, math.pi, 60)[1:]
+    hx = np.concatenate([np.linspace(0, 60, 601), 60 + 3 * np.sin(u), np.linspace(60, 0, 601)[1:]])
+    hy = np.concatenate([np.zeros(601), 3 - 3 * np.cos(u), np.full(600, 6.0)])
+    cases.append((route_log(hx, hy, v=5.0)[0], SPEC))
+    for sign in (1.0, -1.0):
+        cases.append((route_log(*junction_turn(sign)[:2])[0], SPEC))
+        cases.append((route_log(*lane_change(sign)[:2], v=4.0)[0], SPEC))
+    total, seen = 0, set()
+    for tab, spec in cases:
+        n, counts = check_fast_nav_against_reference(tab, spec)
+        total += n
+        seen |= {int(k) for k, v in counts["commands"].items() if v}
+    assert total > 600 and seen == {1, 2, 4, 5, 6}
+
+
+def synthetic_drive(duration_s: float, seed: int, hz: float = 10.0) -> tuple[np.ndarray, ...]:
+    """A seeded drive: speed ramps with stops, 90-degree turns (R 10-60 m), lane changes and
+    gentle curves along arc length, 1 cm position noise, ending at a standstill.
+    Returns ``(t, x, y, yaw)``."""
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * hz) + 1
+    t = np.arange(n) / hz
+    v, cur, i = np.empty(n), 10.0, 0
+    while i < n:
+        k = int(rng.uniform(5, 40) * hz)
+        tgt = 0.0 if rng.random() < 0.15 else rng.uniform(2, 18)
+        v[i : i + k] = np.linspace(cur, tgt, k)[: n - i]
+        cur, i = tgt, i + k
+    stop = int(6 * hz)  # brake to a stop 6 s before the end: the route-end clamps
+    v[-stop:] = 0.0
+    v[-3 * stop : -stop] = np.linspace(v[-3 * stop], 0.0, 2 * stop)
+    s = np.concatenate([[0.0], np.cumsum(v[:-1] / hz)])
+    grid = np.arange(0, s[-1] + 100, 0.1)
+    kappa, lat, pos = np.zeros(len(grid)), np.zeros(len(grid)), 30.0
+    while pos < grid[-1]:
+        kind = rng.integers(3)
+        if kind == 0:  # a junction turn
+            rad, ang = rng.uniform(10, 60), math.pi / 2 * rng.choice([-1, 1])
+            ln = rad * abs(ang)
+            kappa[(grid >= pos) & (grid < pos + ln)] = ang / ln
+        elif kind == 1:  # a lane change
+            ln, width = rng.uniform(20, 50), rng.uniform(2.8, 4.0) * rng.choice([-1, 1])
+            lat += width * (1 - np.cos(math.pi * np.clip((grid - pos) / ln, 0, 1))) / 2
+        else:  # a gentle curve
+            ln = rng.uniform(30, 120)
+            kappa[(grid >= pos) & (grid < pos + ln)] = rng.choice([-1, 1]) / rng.uniform(150, 600)
+        pos += ln + rng.uniform(10, 120)
+    th = np.concatenate([[0.0], np.cumsum(kappa[:-1] * 0.1)])
+    cx = np.concatenate([[0.0], np.cumsum(np.cos(th[:-1]) * 0.1)])
+    cy = np.concatenate([[0.0], np.cumsum(np.sin(th[:-1]) * 0.1)])
+    x = np.interp(s, grid, cx - np.sin(th) * lat) + rng.normal(0, 0.01, n)
+    y = np.interp(s, grid, cy + np.cos(th) * lat) + rng.normal(0, 0.01, n)
+    return t, x, y, np.interp(s, grid, th)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fast_nav_is_identical_on_random_synthetic_logs(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    t, x, y, yaw = synthetic_drive(rng.uniform(120, 400), seed)
+    theta = rng.uniform(-math.pi, math.pi)  # a far-away world frame: large coordinates
+    c, s = math.cos(theta), math.sin(theta)
+    xw, yw = c * x - s * y + rng.uniform(-5e4, 5e4), s * x + c * y + rng.uniform(-5e4, 5e4)
+    seg = np.zeros(len(t), int)
+    if seed % 2:
+        seg[len(t) // 3 :] += 1  # a gap: two segments
+        keep = np.ones(len(t), bool)
+        keep[len(t) // 3 : len(t) // 3 + 20] = False
+        t, xw, yw, yaw, seg = t[keep], xw[keep], yw[keep], yaw[keep] + theta, seg[keep]
+    else:
+        yaw = yaw + theta
+    spec = from_preset(
+        ["simlingo", "navsim"][seed % 2],
+        smooth=["none", "savgol"][seed // 2 % 2],
+        path_short=["pad", "drop"][seed // 3 % 2],
+        route_spacing_m=float(rng.choice([5.0, 10.0, 12.5])),
+        command_distance_m=float(rng.choice([25.0, 40.0])),
+        stride_s=float(rng.choice([0.2, 0.5])),
+    )
+    n, counts = check_fast_nav_against_reference(poses(t, xw, yw, yaw, segment=seg), spec)
+    assert n > 100 and counts["samples"] > 100
+    # The logs exercise every command the rules can give and the route-end clamps.
+    cmds = counts["commands"]
+    assert cmds["4"] > 0 and cmds["1"] + cmds["2"] > 0 and cmds["5"] + cmds["6"] > 0
+    nav = counts["nav"]
+    assert nav["target_point_short"] + counts["dropped"]["path_short"] > 0
+
+
+def test_fast_nav_blocks_and_decimation_match_their_definitions(monkeypatch) -> None:
+    from anchortools.normalize import nav
+    from anchortools.normalize.resample import decimate
+
+    t, x, y, yaw = synthetic_drive(200.0, seed=11)
+    monkeypatch.setattr(nav, "_BLOCK", 37)  # many blocks, a ragged last one
+    check_fast_nav_against_reference(poses(t, x, y, yaw), SPEC)
+    rng = np.random.default_rng(5)
+    for trial in range(300):
+        n = int(rng.integers(1, 300))
+        steps = [
+            rng.uniform(0, 0.3, n),
+            np.where(rng.random(n) < 0.3, 0.0, rng.uniform(0.05, 2, n)),
+            rng.choice([0.0, 0.1, 0.05, 1.0], n),
+            rng.uniform(0.1, 2, n),
+        ][trial % 4]
+        th = np.cumsum(rng.normal(0, 0.3, n))
+        px, py = np.cumsum(steps * np.cos(th)), np.cumsum(steps * np.sin(th))
+        if trial % 7 == 0 and n > 5:
+            px[-3:], py[-3:] = px[-4], py[-4]  # ends standing still
+        for m in (0.1, 0.0, 0.5):
+            np.testing.assert_array_equal(nav.decimate_fast(px, py, m), decimate(px, py, m))

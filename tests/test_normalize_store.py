@@ -310,3 +310,36 @@ def test_through_ingest_on_real_logs(tmp_path: Path, shared_data: Path) -> None:
             assert 5 <= np.median(speed) <= 15
         else:  # comma2k19 segment 40: highway, CAN speed 8-20 m/s
             assert 7 <= np.median(speed) <= 21
+
+
+@pytest.mark.parametrize("smooth", ["none", "savgol"])
+def test_kitti_00_fast_nav_identical_to_the_per_window_reference(kitti, smooth: str) -> None:
+    """The vectorised nav step against its per-window definition on the whole of KITTI 00
+    (float64 nav outputs to 1e-6 m, commands and counts equal), and the tables they make."""
+    from anchortools.normalize.nav import segment_nav, segment_nav_reference
+    from anchortools.normalize.pipeline import normalize_log_with
+
+    spec = from_preset(smooth=smooth)
+    checked = [0]
+
+    def both(route, t0, x0, y0, yaw0, sp):
+        fast = segment_nav(route, t0, x0, y0, yaw0, sp)
+        ref = segment_nav_reference(route, t0, x0, y0, yaw0, sp)
+        for k in ("path", "path_length", "target_point", "target_point_next"):
+            np.testing.assert_allclose(getattr(fast, k), getattr(ref, k), rtol=0, atol=1e-6)
+        for k in ("path_padded", "target_point_short", "target_point_next_short", "command"):
+            np.testing.assert_array_equal(getattr(fast, k), getattr(ref, k), err_msg=k)
+        np.testing.assert_array_equal(fast.command_short, ref.command_short)
+        checked[0] += len(t0)
+        return fast
+
+    out, c = normalize_log(table(kitti), spec)
+    mixed, c_mixed = normalize_log_with(table(kitti), spec, both)
+    ref, c_ref = normalize_log_with(table(kitti), spec, segment_nav_reference)
+    assert c == c_mixed == c_ref and checked[0] == c["samples"] == out.num_rows > 800
+    assert out.equals(mixed)
+    assert c["commands"]["1"] > 50 and c["commands"]["2"] > 50  # turns were compared, not only 4
+    for col in ("sample_id", "t0_ns", "command"):
+        assert out.column(col).to_pylist() == ref.column(col).to_pylist(), col
+    for col in VECTORS + SCALARS:
+        np.testing.assert_allclose(vec(out, col), vec(ref, col), rtol=2.4e-7, atol=1e-6)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing as mp
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,15 +21,14 @@ import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from anchortools.errors import InputError
-from anchortools.normalize.nav import build_route, classify_command, route_ahead, target_points
-from anchortools.normalize.resample import resample_polyline, to_ego
+from anchortools.normalize.nav import Route, SegmentNav, build_route, segment_nav
 from anchortools.normalize.smooth import smooth_xy
 from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
 from anchortools.schema import samples_schema
 from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest, write_partition
 
-__all__ = ["NAV_COUNTS", "normalize", "normalize_log"]
+__all__ = ["NAV_COUNTS", "NavFn", "normalize", "normalize_log", "normalize_log_with"]
 
 #: Per-sample notes (the sample is kept): what had to be padded or clamped.
 NAV_COUNTS: tuple[str, ...] = (
@@ -38,6 +38,23 @@ NAV_COUNTS: tuple[str, ...] = (
     "command_route_short",
 )
 _REQUIRED = ("log_id", "segment", "t_ns", "x", "y", "yaw")
+_ROW_KEYS = (
+    "segment",
+    "t0_ns",
+    "history",
+    "future",
+    "path",
+    "speed",
+    "accel",
+    "yaw_rate",
+    "target_point",
+    "target_point_next",
+    "command",
+)
+#: The nav step: ``(route, t0_ns, x0, y0, yaw0, spec) -> SegmentNav`` for one segment's windows.
+NavFn = Callable[
+    [Route, np.ndarray, np.ndarray, np.ndarray, np.ndarray, TrajectorySpec], SegmentNav
+]
 
 
 def _empty_counts() -> dict[str, Any]:
@@ -110,6 +127,14 @@ def normalize_log(poses: pa.Table, spec: TrajectorySpec) -> tuple[pa.Table, dict
     Raises:
         ValueError: the table lacks columns, holds several logs, or is unsorted.
     """
+    return normalize_log_with(poses, spec, segment_nav)
+
+
+def normalize_log_with(
+    poses: pa.Table, spec: TrajectorySpec, nav: NavFn
+) -> tuple[pa.Table, dict[str, Any]]:
+    """:func:`normalize_log` with the nav step ``nav`` (e.g.
+    :func:`anchortools.normalize.nav.segment_nav_reference`, the per-window definition)."""
     schema = samples_schema(spec.history_steps, spec.steps, spec.path_points)
     counts = _empty_counts()
     if poses.num_rows == 0:
@@ -122,27 +147,10 @@ def normalize_log(poses: pa.Table, spec: TrajectorySpec) -> tuple[pa.Table, dict
     ends = np.concatenate([bounds, [len(seg_all)]])
     counts["segments"] = len(starts)
 
-    rows: dict[str, list[Any]] = {
-        k: []
-        for k in (
-            "segment",
-            "t0_ns",
-            "history",
-            "future",
-            "path",
-            "speed",
-            "accel",
-            "yaw_rate",
-            "target_point",
-            "target_point_next",
-            "command",
-        )
-    }
-    dropped: Counter[str] = Counter()
-    nav: Counter[str] = Counter()
-    commands: Counter[int] = Counter()
-    path_len = (spec.path_points - 1) * spec.path_spacing_m
-    need = max(path_len, spec.command_distance_m)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in _ROW_KEYS}
+    dropped = np.zeros(len(REASONS), np.int64)
+    nav_counts: Counter[str] = Counter()
+    commands = np.zeros(7, np.int64)
     for i, (a, b) in enumerate(zip(starts, ends, strict=True)):
         t = cols["t_ns"][a:b]
         x, y = cols["x"][a:b], cols["y"][a:b]
@@ -165,66 +173,62 @@ def normalize_log(poses: pa.Table, spec: TrajectorySpec) -> tuple[pa.Table, dict
             if spec.drop_stationary:
                 still = (sub == KEPT) & (st.max_displacement < spec.stationary_m)
                 sub[still] = REASONS.index("stationary")
-            route = build_route(t, x, y, spec)
-            for w in np.flatnonzero(sub == KEPT):
-                t0w, x0, y0, yaw0 = int(t0[ok][w]), st.x0[w], st.y0[w], st.yaw0[w]
-                rx, ry, complete = route_ahead(route, t0w, x0, y0, need)
-                px, py, length = resample_polyline(rx, ry, spec.path_spacing_m, spec.path_points)
-                if length < path_len - 1e-9 and not complete:
-                    if spec.path_short == "drop":
-                        sub[w] = REASONS.index("path_short")
-                        continue
-                    nav["path_padded"] += 1
-                tp, tpn, tp_short, next_short = target_points(route, t0w, x0, y0, spec)
-                nav["target_point_short"] += tp_short
-                nav["target_point_next_short"] += next_short
-                ex, ey = to_ego(rx, ry, x0, y0, yaw0)
-                cmd, cmd_short = classify_command(ex, ey, spec)
-                nav["command_route_short"] += cmd_short
-                commands[cmd] += 1
-                pex, pey = to_ego(px, py, x0, y0, yaw0)
-                tx, ty = to_ego(np.array([tp[0], tpn[0]]), np.array([tp[1], tpn[1]]), x0, y0, yaw0)
-                rows["segment"].append(segment)
-                rows["t0_ns"].append(t0w)
-                rows["history"].append(st.history[w])
-                rows["future"].append(st.future[w])
-                rows["path"].append(np.stack([pex, pey], axis=-1))
-                rows["speed"].append(st.speed[w])
-                rows["accel"].append(st.accel[w])
-                rows["yaw_rate"].append(st.yaw_rate[w])
-                rows["target_point"].append((tx[0], ty[0]))
-                rows["target_point_next"].append((tx[1], ty[1]))
-                rows["command"].append(cmd)
-                counts["speed_from_log"] += int(st.speed_from_log[w])
+            w = np.flatnonzero(sub == KEPT)
+            if len(w):
+                route = build_route(t, x, y, spec)
+                nv = nav(route, t0[ok][w], st.x0[w], st.y0[w], st.yaw0[w], spec)
+                padded = nv.path_padded
+                keep = np.ones(len(w), bool)
+                if spec.path_short == "drop":
+                    sub[w[padded]] = REASONS.index("path_short")
+                    keep = ~padded
+                else:
+                    nav_counts["path_padded"] += int(padded.sum())
+                wk = w[keep]
+                nav_counts["target_point_short"] += int(nv.target_point_short[keep].sum())
+                nav_counts["target_point_next_short"] += int(nv.target_point_next_short[keep].sum())
+                nav_counts["command_route_short"] += int(nv.command_short[keep].sum())
+                commands += np.bincount(nv.command[keep], minlength=7)[:7]
+                parts["segment"].append(np.full(len(wk), segment, np.int32))
+                parts["t0_ns"].append(t0[ok][wk])
+                parts["history"].append(st.history[wk])
+                parts["future"].append(st.future[wk])
+                parts["path"].append(nv.path[keep])
+                parts["speed"].append(st.speed[wk])
+                parts["accel"].append(st.accel[wk])
+                parts["yaw_rate"].append(st.yaw_rate[wk])
+                parts["target_point"].append(nv.target_point[keep])
+                parts["target_point_next"].append(nv.target_point_next[keep])
+                parts["command"].append(nv.command[keep])
+                counts["speed_from_log"] += int(st.speed_from_log[wk].sum())
             reason[np.flatnonzero(ok)] = sub
-        for r in reason[reason != KEPT]:
-            dropped[REASONS[int(r)]] += 1
+        dropped += np.bincount(reason[reason != KEPT], minlength=len(REASONS))
 
-    n = len(rows["t0_ns"])
+    counts["dropped"].update({r: int(c) for r, c in zip(REASONS, dropped, strict=True) if c})
+    counts["nav"].update(nav_counts)
+    counts["commands"].update({str(c): int(commands[c]) for c in range(1, 7) if commands[c]})
+    n = sum(len(v) for v in parts["t0_ns"])
     counts["samples"] = n
-    counts["dropped"].update(dropped)
-    counts["nav"].update(nav)
-    counts["commands"].update({str(k): v for k, v in commands.items()})
     if n == 0:
         return schema.empty_table(), counts
+    rows = {k: np.concatenate(v) for k, v in parts.items()}
     h, f, p = spec.history_steps, spec.steps, spec.path_points
-    t0_arr = np.asarray(rows["t0_ns"], np.int64)
-    seg_arr = np.asarray(rows["segment"], np.int32)
+    t0_arr, seg_arr = rows["t0_ns"], rows["segment"]
     ids = [f"{log_id}:{s}:{t}" for s, t in zip(seg_arr.tolist(), t0_arr.tolist(), strict=True)]
     arrays = [
         pa.array(ids, pa.string()),
         pa.array([log_id] * n, pa.string()),
         pa.array(seg_arr, pa.int32()),
         pa.array(t0_arr, pa.int64()),
-        _fixed(np.asarray(rows["history"]).reshape(n, h * 2), h * 2),
-        _fixed(np.asarray(rows["future"]).reshape(n, f * 2), f * 2),
-        _fixed(np.asarray(rows["path"]).reshape(n, p * 2), p * 2),
-        pa.array(np.asarray(rows["speed"], np.float32)),
-        pa.array(np.asarray(rows["accel"], np.float32)),
-        pa.array(np.asarray(rows["yaw_rate"], np.float32)),
-        _fixed(np.asarray(rows["target_point"]), 2),
-        _fixed(np.asarray(rows["target_point_next"]), 2),
-        pa.array(np.asarray(rows["command"], np.int8)),
+        _fixed(rows["history"].reshape(n, h * 2), h * 2),
+        _fixed(rows["future"].reshape(n, f * 2), f * 2),
+        _fixed(rows["path"].reshape(n, p * 2), p * 2),
+        pa.array(rows["speed"].astype(np.float32)),
+        pa.array(rows["accel"].astype(np.float32)),
+        pa.array(rows["yaw_rate"].astype(np.float32)),
+        _fixed(rows["target_point"], 2),
+        _fixed(rows["target_point_next"], 2),
+        pa.array(rows["command"].astype(np.int8)),
     ]
     return pa.Table.from_arrays(arrays, schema=schema), counts
 
