@@ -1,0 +1,53 @@
+"""The command line as a whole: every command has --help with an example, and starting the CLI
+imports no stage's heavy dependencies (each command imports its stage when it runs)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+from typer.main import get_command
+from typer.testing import CliRunner
+
+from anchortools import __version__
+from anchortools.cli.main import app
+
+runner = CliRunner()
+COMMANDS = sorted(get_command(app).commands)
+
+
+def test_the_pipeline_commands_are_there() -> None:
+    expected = {
+        "ingest",
+        "normalize",
+        "build-codebook",
+        "soft-targets",
+        "residual-stats",
+        "make-dataset",
+        "inspect",
+        "simulate",
+    }
+    assert expected <= set(COMMANDS)
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_has_an_example(command: str) -> None:
+    res = runner.invoke(app, [command, "--help"])
+    assert res.exit_code == 0, res.output
+    assert "Example" in res.output and f"anchortools {command}" in res.output
+
+
+def test_version() -> None:
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"anchortools {__version__}"
+
+
+def test_starting_the_cli_imports_nothing_heavy() -> None:
+    code = (
+        "import sys, anchortools.cli.main; "
+        "print(','.join(m for m in ('torch', 'numba', 'sklearn', 'scipy', 'matplotlib', "
+        "'highway_env', 'polars', 'rosbags', 'mcap') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
