@@ -1,0 +1,113 @@
+"""The model's configuration: one validated dataclass, saved beside every checkpoint."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+__all__ = ["BACKBONES", "DECISIONS", "FLOWS", "ModelConfig"]
+
+#: DAAR decision heads: autoregressive anchor tokens, a learnable query, or none (all K anchors).
+DECISIONS = ("ar", "query", "none")
+#: DARF formulations: residual flow (the paper), full-trajectory flow, deterministic regression.
+FLOWS = ("residual", "full", "deterministic")
+#: Backbones behind one interface.
+BACKBONES = ("small", "hf")
+
+
+@dataclass
+class ModelConfig:
+    """Every knob of :class:`anchortools.model.planner.AnchorVLA`.
+
+    Args:
+        num_anchors: K, codebook size.
+        steps: T, waypoints per trajectory.
+        history_steps: H, past ego positions in the batch's ``history``.
+        max_agents: A, agent slots in the batch's ``agents``.
+        agent_features: F, features per agent.
+        top_m: M, candidate anchors handed to DARF (ignored by ``decision="none"``: all K).
+        hidden: width of the small backbone and of DARF.
+        layers: small backbone transformer layers.
+        heads: attention heads (small backbone and DARF).
+        darf_layers: layers of each DARF branch.
+        decision: ``"ar"``, ``"query"`` or ``"none"``.
+        flow: ``"residual"``, ``"full"`` or ``"deterministic"``.
+        flow_steps: Euler steps at inference.
+        backbone: ``"small"`` or ``"hf"``.
+        hf_path: local folder of a Hugging Face causal LM (required for ``backbone="hf"``).
+        max_prompt_tokens: prompt (and answer) tokens kept per row; longer text is cut at the end.
+        residual_scale: residuals are divided by this for the network (``residuals.json``
+            ``scales.residual_std``).
+        full_scale: full trajectories are divided by this in ``flow="full"``
+            (``scales.full_std``).
+        lm_loss_weight: weight of the next-token loss on language answers in stage 1.
+    """
+
+    num_anchors: int
+    steps: int
+    history_steps: int
+    max_agents: int
+    agent_features: int
+    top_m: int = 6
+    hidden: int = 128
+    layers: int = 2
+    heads: int = 4
+    darf_layers: int = 2
+    decision: str = "ar"
+    flow: str = "residual"
+    flow_steps: int = 2
+    backbone: str = "small"
+    hf_path: str | None = None
+    max_prompt_tokens: int = 96
+    residual_scale: float = 1.0
+    full_scale: float = 1.0
+    lm_loss_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, name: str, what: str) -> None:
+            if not ok:
+                raise ValueError(f"ModelConfig.{name}: {what} (got {getattr(self, name)!r})")
+
+        for name in ("num_anchors", "steps", "history_steps", "agent_features", "top_m",
+                     "hidden", "layers", "heads", "darf_layers", "flow_steps"):
+            v = getattr(self, name)
+            need(isinstance(v, int) and not isinstance(v, bool) and v >= 1, name,
+                 "must be an integer >= 1")
+        need(isinstance(self.max_agents, int) and self.max_agents >= 0, "max_agents",
+             "must be an integer >= 0")
+        need(self.top_m <= self.num_anchors, "top_m",
+             f"must be <= num_anchors ({self.num_anchors})")
+        need(self.hidden % self.heads == 0, "hidden", f"must be divisible by heads ({self.heads})")
+        need(self.decision in DECISIONS, "decision", f"must be one of {DECISIONS}")
+        need(self.flow in FLOWS, "flow", f"must be one of {FLOWS}")
+        need(self.backbone in BACKBONES, "backbone", f"must be one of {BACKBONES}")
+        need(self.backbone != "hf" or bool(self.hf_path), "hf_path",
+             'is required with backbone="hf"')
+        need(isinstance(self.max_prompt_tokens, int) and self.max_prompt_tokens >= 4,
+             "max_prompt_tokens", "must be an integer >= 4")
+        for name in ("residual_scale", "full_scale"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and v > 0 and v == v, name, "must be > 0")
+        need(isinstance(self.lm_loss_weight, (int, float)) and self.lm_loss_weight >= 0,
+             "lm_loss_weight", "must be >= 0")
+
+    @property
+    def num_candidates(self) -> int:
+        """Candidates DARF scores per row: M, or K without a decision head."""
+        return self.num_anchors if self.decision == "none" else self.top_m
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-serialisable dict."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        """Inverse of :meth:`to_dict`; unknown or missing keys raise ``ValueError``."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown field(s) {unknown}")
+        try:
+            return cls(**d)
+        except TypeError as err:
+            raise ValueError(f"ModelConfig: {err}") from None

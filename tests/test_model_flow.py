@@ -1,0 +1,130 @@
+"""Flow-matching math on analytic fields; DARF's two branches and what each may see."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from anchortools.model import flow as fm
+from anchortools.model.darf import DARF, sincos_embed
+
+T = 5
+
+
+def test_path_endpoints_and_velocity():
+    g = torch.Generator().manual_seed(0)
+    eps, r = torch.randn(3, 4, T, 2, generator=g), torch.randn(3, 4, T, 2, generator=g)
+    zeros, ones = torch.zeros(3, 4), torch.ones(3, 4)
+    torch.testing.assert_close(fm.interpolate(eps, r, zeros), eps)
+    torch.testing.assert_close(fm.interpolate(eps, r, ones), r)
+    t = torch.rand(3, 4, generator=g)
+    z = fm.interpolate(eps, r, t).double()
+    manual = (1 - t.double())[..., None, None] * eps.double() + t.double()[..., None, None] * r
+    torch.testing.assert_close(z, manual, rtol=1e-6, atol=1e-6)
+    h = 1e-3
+    e64, r64, t64 = eps.double(), r.double(), t.double()
+    dz = (fm.interpolate(e64, r64, t64 + h) - fm.interpolate(e64, r64, t64)) / h
+    torch.testing.assert_close(dz, fm.target_velocity(eps, r).double(), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("steps", [1, 2, 3, 7])
+def test_euler_on_analytic_fields(steps):
+    g = torch.Generator().manual_seed(1)
+    eps, r = torch.randn(2, 3, T, 2, generator=g).double(), torch.randn(2, 3, T, 2, generator=g)
+    r = r.double()
+    const = fm.euler_integrate(lambda z, t: r - eps, eps, steps, (2, 3))
+    torch.testing.assert_close(const, r, rtol=0, atol=1e-12)
+    # the conditional optimal field (r - z) / (1 - t) is constant along the path: exact too
+    seen = []
+
+    def cond(z, t):
+        seen.append(t.clone())
+        return (r - z) / (1 - t)[..., None, None]
+
+    torch.testing.assert_close(fm.euler_integrate(cond, eps, steps, (2, 3)), r, atol=1e-12,
+                               rtol=0)
+    assert [float(t[0, 0]) for t in seen] == pytest.approx([i / steps for i in range(steps)])
+    assert all(t.shape == (2, 3) for t in seen)
+    # v = z: Euler gives (1 + 1/n)^n z0
+    lin = fm.euler_integrate(lambda z, t: z, eps, steps, (2, 3))
+    torch.testing.assert_close(lin, eps * (1 + 1 / steps) ** steps, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError):
+        fm.euler_integrate(lambda z, t: z, eps, 0, (2, 3))
+
+
+def test_noise_and_time_are_seedable():
+    a = fm.sample_noise((4, T, 2), generator=torch.Generator().manual_seed(5))
+    b = fm.sample_noise((4, T, 2), generator=torch.Generator().manual_seed(5))
+    assert torch.equal(a, b)
+    t = fm.sample_time((1000,), generator=torch.Generator().manual_seed(5))
+    assert float(t.min()) >= 0 and float(t.max()) < 1 and abs(float(t.mean()) - 0.5) < 0.05
+
+
+def test_sincos_embed_values():
+    x = torch.tensor([[0.7, -2.0]])
+    e = sincos_embed(x, num_feats=4, temperature=100.0)
+    assert e.shape == (1, 16)
+    for c, v in enumerate((0.7, -2.0)):
+        for i in range(4):
+            ang = 2 * math.pi * v / 100.0 ** (i / 4)
+            assert float(e[0, c * 8 + i]) == pytest.approx(math.sin(ang), abs=1e-5)
+            assert float(e[0, c * 8 + 4 + i]) == pytest.approx(math.cos(ang), abs=1e-5)
+
+
+def _darf_inputs():
+    torch.manual_seed(0)
+    darf = DARF(ctx_dim=24, steps=T, hidden=32, heads=4, layers=2)
+    g = torch.Generator().manual_seed(2)
+    b, m, length = 3, 4, 7
+    anchors = torch.randn(b, m, T, 2, generator=g) * 5
+    ctx = darf.context(torch.randn(b, length, 24, generator=g)).detach()
+    mask = torch.ones(b, length, dtype=torch.bool)
+    mask[0, 5:] = False
+    return darf, anchors, ctx, mask, g
+
+
+def test_confidence_branch_never_sees_z_or_t():
+    darf, anchors, ctx, mask, g = _darf_inputs()
+    conf = darf.confidence(anchors, ctx, mask)
+    assert conf.shape == (3, 4)
+    conf.sum().backward()
+    for mod in (darf.z_mlp, darf.t_mlp, darf.mods, darf.vel_layers, darf.vel_head,
+                darf.a_pos_mlp):
+        assert all(p.grad is None for p in mod.parameters())
+    assert all(p.grad is not None for p in darf.conf_layers.parameters())
+    darf.zero_grad(set_to_none=True)
+    z = torch.randn(3, 4, T, 2, generator=g)
+    t = torch.rand(3, 4, generator=g)
+    v1 = darf.velocity(z, t, anchors, ctx, mask)
+    assert v1.shape == (3, 4, T, 2)
+    v1.sum().backward()
+    assert all(p.grad is None for p in darf.conf_layers.parameters())
+    assert all(p.grad is None for p in darf.a_conf_mlp.parameters())
+    with torch.no_grad():
+        v_z = darf.velocity(z + 0.5, t, anchors, ctx, mask)
+        v_t = darf.velocity(z, 1 - t, anchors, ctx, mask)
+        v_a = darf.velocity(z, t, anchors + 1.0, ctx, mask)
+        c_a = darf.confidence(anchors + 1.0, ctx, mask)
+    for other in (v_z, v_t, v_a):
+        assert (other - v1).abs().max() > 1e-4
+    assert (c_a - conf).abs().max() > 1e-4
+
+
+def test_candidates_are_independent_and_padding_is_ignored():
+    darf, anchors, ctx, mask, g = _darf_inputs()
+    z = torch.randn(3, 4, T, 2, generator=g)
+    t = torch.rand(3, 4, generator=g)
+    with torch.no_grad():
+        v = darf.velocity(z, t, anchors, ctx, mask)
+        c = darf.confidence(anchors, ctx, mask)
+        # one candidate alone gives the same as in the group (M folded into the batch)
+        v2 = darf.velocity(z[:, 2:3], t[:, 2:3], anchors[:, 2:3], ctx, mask)
+        c2 = darf.confidence(anchors[:, 2:3], ctx, mask)
+        ctx_pad = ctx.clone()
+        ctx_pad[0, 5:] = 99.0  # padded positions of row 0
+        v3 = darf.velocity(z, t, anchors, ctx_pad, mask)
+    torch.testing.assert_close(v2[:, 0], v[:, 2], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(c2[:, 0], c[:, 2], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(v3, v, rtol=1e-5, atol=1e-6)

@@ -1,0 +1,168 @@
+"""AnchorVLA end to end on the small backbone: stages, parameter groups, predictions, overfit."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from anchortools.model.config import ModelConfig
+from anchortools.model.planner import AnchorVLA, paper_distance
+from anchortools.model.synthetic import synthetic_anchors, synthetic_batch
+from anchortools.model.tokenizer import build_tokenizer
+
+K, T, H, A = 8, 6, 3, 2
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny tensors: one thread avoids oversubscription on a loaded 2-core machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _setup(decision="ar", flow="residual", b=8, seed=4, **kw):
+    torch.manual_seed(0)
+    anchors = synthetic_anchors(K, T)
+    batch = synthetic_batch(anchors, b, H, A, noise=0.5, seed=seed)
+    tok = build_tokenizer(batch["prompt"] + batch["answer"], K)
+    cfg = ModelConfig(num_anchors=K, steps=T, history_steps=H, max_agents=A, agent_features=8,
+                      hidden=32, heads=4, top_m=3, decision=decision, flow=flow, **kw)
+    return AnchorVLA(cfg, anchors, tok), batch, anchors
+
+
+@pytest.mark.parametrize("decision", ["ar", "query", "none"])
+def test_parameter_groups_partition_the_model(decision):
+    model, _, _ = _setup(decision)
+    groups = [model.backbone_parameters(), model.decision_parameters(), model.darf_parameters()]
+    ids = [id(p) for g in groups for p in g]
+    assert len(ids) == len(set(ids))
+    assert set(ids) == {id(p) for p in model.parameters()}
+    assert bool(groups[1]) == (decision == "query")
+
+
+@pytest.mark.parametrize("decision", ["ar", "query", "none"])
+def test_stage_gradients_stay_in_their_groups(decision):
+    model, batch, _ = _setup(decision)
+    loss, logs = model.stage1_loss(batch)
+    loss.backward()
+    assert all(p.grad is None for p in model.darf_parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.backbone_parameters())
+    model.zero_grad(set_to_none=True)
+    loss, logs = model.stage2_loss(batch)
+    loss.backward()
+    assert all(p.grad is None for p in model.backbone_parameters())
+    assert all(p.grad is None for p in model.decision_parameters())
+    assert all(p.grad is not None for p in model.darf.conf_layers.parameters())
+    assert all(p.grad is not None for p in model.darf.z_mlp.parameters())
+    assert set(logs) >= {"loss", "flow_l1", "conf_ce"}
+    assert logs["loss"] == pytest.approx(logs["flow_l1"] + logs["conf_ce"], rel=1e-5)
+
+
+@pytest.mark.parametrize("flow", ["residual", "full", "deterministic"])
+@pytest.mark.parametrize("decision", ["ar", "query", "none"])
+def test_prediction_shapes_and_selection(decision, flow):
+    model, batch, _anchors = _setup(decision, flow, residual_scale=0.5, full_scale=10.0)
+    pred = model.predict(batch, generator=torch.Generator().manual_seed(0))
+    m = K if decision == "none" else 3
+    assert pred.anchor_logits.shape == (8, K)
+    assert pred.topm_ids.shape == (8, m) and pred.confidence.shape == (8, m)
+    assert pred.candidates.shape == (8, m, T, 2) and pred.trajectory.shape == (8, T, 2)
+    assert torch.equal(pred.chosen, pred.confidence.argmax(1))
+    assert torch.equal(pred.trajectory, pred.candidates[torch.arange(8), pred.chosen])
+    if decision == "none":
+        assert torch.equal(pred.topm_ids, torch.arange(K).expand(8, K))
+    else:
+        assert torch.equal(pred.topm_ids, pred.anchor_logits.topk(3, dim=1).indices)
+    assert set(model.timings) == {"backbone", "decision", "darf"}
+    assert all(v >= 0 for v in model.timings.values())
+    again = model.predict(batch, generator=torch.Generator().manual_seed(0))
+    other = model.predict(batch, flow_steps=3, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(again.candidates, pred.candidates)
+    # the confidence branch never sees the noise or the number of steps
+    torch.testing.assert_close(other.confidence, pred.confidence, rtol=0, atol=0)
+    if flow == "deterministic":
+        torch.testing.assert_close(other.candidates, pred.candidates, rtol=0, atol=1e-6)
+    else:
+        assert (other.candidates - pred.candidates).abs().max() > 1e-4
+
+
+def test_stage2_matches_the_nearest_anchor_among_the_top_m():
+    model, batch, anchors = _setup("ar", "deterministic")
+    with torch.no_grad():
+        pred = model.predict(batch)
+    gt = batch["trajectory"]
+    d = paper_distance(gt, anchors[pred.topm_ids])
+    d_manual = torch.stack([torch.stack([
+        (gt[i] - anchors[k]).double().norm(dim=-1).mean() for k in pred.topm_ids[i]])
+        for i in range(8)]).float()
+    torch.testing.assert_close(d, d_manual, rtol=1e-5, atol=1e-6)
+    # deterministic flow: the L1 target is (tau - a_match) / residual_scale, exactly
+    match = d.argmin(1)
+    a = anchors[pred.topm_ids[torch.arange(8), match]]
+    ctx_hidden, mask, _ = model._context(model._batch(batch))
+    ctx = model.darf.context(ctx_hidden)
+    v = model.darf.velocity(torch.zeros(8, 1, T, 2), torch.zeros(8, 1), a[:, None], ctx, mask)
+    ref = (v[:, 0] - (gt - a)).abs().mean().detach()
+    _, logs = model.stage2_loss(batch)
+    assert logs["flow_l1"] == pytest.approx(float(ref), rel=1e-5)
+
+
+def test_residual_flow_overfits_a_fixed_batch():
+    model, batch, anchors = _setup("ar", "residual", residual_scale=0.5)
+    opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
+    gen = torch.Generator().manual_seed(0)
+    first = None
+    for _ in range(300):
+        loss, logs = model.stage2_loss(batch, generator=gen)
+        first = first if first is not None else logs["flow_l1"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pred = model.predict(batch, generator=torch.Generator().manual_seed(1))
+    gt = batch["trajectory"]
+    rows = torch.arange(8)
+    d = paper_distance(gt, anchors[pred.topm_ids])
+    match = d.argmin(1)
+    anchor_err = float(d[rows, match].mean())
+    pred_err = float((pred.candidates[rows, match] - gt).norm(dim=-1).mean())
+    final_err = float((pred.trajectory - gt).norm(dim=-1).mean())
+    assert logs["flow_l1"] < 0.5 * first
+    assert torch.equal(pred.chosen, match)  # confidence learned the matched anchor
+    assert pred_err < 0.45 * anchor_err, (pred_err, anchor_err)
+    assert final_err == pytest.approx(pred_err)
+
+
+def test_deterministic_flow_overfits_tightly():
+    model, batch, anchors = _setup("query", "deterministic", residual_scale=0.5)
+    opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
+    for _ in range(200):
+        loss, _ = model.stage2_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    pred = model.predict(batch)
+    gt = batch["trajectory"]
+    d = paper_distance(gt, anchors[pred.topm_ids]).min(1).values
+    err = (pred.trajectory - gt).norm(dim=-1).mean(-1)
+    assert float(err.mean()) < 0.1 * float(d.mean())
+
+
+def test_stage1_trains_the_decision():
+    model, batch, _ = _setup("ar", lm_loss_weight=0.0)
+    opt = torch.optim.Adam(model.backbone_parameters() + model.decision_parameters(), lr=3e-3)
+    first = model.stage1_loss(batch)[1]["decision_ce"]
+    for _ in range(60):
+        loss, logs = model.stage1_loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert logs["decision_ce"] < 0.5 * first
+    assert logs["decision_top1"] == 1.0
+
+
+def test_wrong_anchor_shape_is_rejected():
+    model, _batch, anchors = _setup()
+    with pytest.raises(ValueError, match="anchors"):
+        AnchorVLA(model.config, anchors[:, :-1], model.tokenizer)
