@@ -21,6 +21,8 @@ COMMANDS: tuple[str, ...] = (
     "make_dataset",
     "inspect",
     "simulate",
+    "train",
+    "eval",
 )
 
 app = typer.Typer(

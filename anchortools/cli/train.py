@@ -1,0 +1,76 @@
+"""``anchortools train``: two-stage AnchorVLA training (stage 1 DAAR, stage 2 DARF)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from anchortools.cli.common import emit, fail, guarded
+
+
+def train_cmd(
+    dataset: Path = typer.Argument(..., help="Dataset folder (make-dataset's output)."),
+    codebook: Path = typer.Option(..., "--codebook", help="Codebook folder the dataset used."),
+    output: Path = typer.Option(..., "-o", "--output", help="Run folder to write."),
+    residuals: Path | None = typer.Option(
+        None, "--residuals", help="residual-stats folder (flow scales); default scales 1."),
+    decision: str = typer.Option("ar", "--decision", help="DAAR head: ar | query | none."),
+    flow: str = typer.Option("residual", "--flow", help="DARF: residual | full | deterministic."),
+    backbone: str = typer.Option("small", "--backbone", help="small | hf."),
+    hf_path: Path | None = typer.Option(None, "--hf-path", help="Local Hugging Face model."),
+    hidden: int = typer.Option(128, "--hidden", help="Width of the small backbone and DARF."),
+    stage1_epochs: int = typer.Option(2, "--stage1-epochs", help="Epochs of stage 1 (DAAR)."),
+    stage2_epochs: int = typer.Option(2, "--stage2-epochs", help="Epochs of stage 2 (DARF)."),
+    batch_size: int = typer.Option(32, "--batch-size", help="Rows per batch (per process)."),
+    lr: float = typer.Option(3e-4, "--lr", help="AdamW learning rate."),
+    seed: int = typer.Option(0, "--seed", help="Seed of initialisation, data order and noise."),
+    device: str = typer.Option("cpu", "--device", help="cpu | cuda."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing run."),
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+) -> None:
+    """Train AnchorVLA in two stages: stage 1 the backbone and the decision head (soft-target
+    CE + LM loss), stage 2 the DARF decoder on the frozen backbone. Writes
+    RUN/checkpoints/last (weights, optimizer, state), RUN/tokenizer.json and RUN/manifest.json;
+    --resume continues an interrupted run. Multi-GPU: launch with torchrun.
+
+    Example:
+
+        anchortools train out/dataset --codebook out/codebook --residuals out/residuals \\
+            -o out/run --stage1-epochs 2 --stage2-epochs 2
+
+        torchrun --nproc_per_node 4 "$(which anchortools)" train out/dataset \\
+            --codebook out/codebook -o out/run --device cuda
+    """
+    from anchortools.train.config import TrainConfig
+    from anchortools.train.loop import train
+
+    model = {"decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
+             "hf_path": str(hf_path) if hf_path else None}
+    try:
+        cfg = TrainConfig(stage1_epochs=stage1_epochs, stage2_epochs=stage2_epochs,
+                          batch_size=batch_size, lr=lr, seed=seed, device=device, model=model)
+    except ValueError as err:
+        raise fail(str(err)) from None
+    try:
+        summary = guarded(lambda: train(dataset, codebook, output, cfg, residuals=residuals,
+                                        resume=resume, overwrite=overwrite))
+    except typer.Exit:
+        raise
+    except RuntimeError as err:  # e.g. --device cuda without CUDA, a non-finite loss
+        raise fail(str(err), code=1) from None
+    last = summary["history"][-1] if summary["history"] else {}
+    human = (
+        f"run: {summary['epochs']} epochs, {summary['step']} steps -> {summary['run']}\n"
+        f"last epoch: stage {last.get('stage')} "
+        f"train loss {last.get('train_loss', float('nan')):.4f} val loss {last.get('val_loss')}"
+    )
+    for w in summary["warnings"]:
+        human += f"\nwarning: {w}"
+    emit(summary, as_json, human)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``train`` to the root app."""
+    app.command("train")(train_cmd)

@@ -1,0 +1,123 @@
+"""The report's Markdown summary and plots (matplotlib, Agg backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["plot_ade_hist", "plot_trajectories", "summary_markdown"]
+
+
+def _f(v: Any, nd: int = 3) -> str:
+    if v is None:
+        return "–"
+    return f"{v:.{nd}f}"
+
+
+def _row(name: str, m: dict[str, Any], hz: list[str]) -> str:
+    col = m.get("collision") or {}
+    cells = [
+        name, str(m["n"]), _f(m["ade"]), _f(m["fde"]),
+        *[_f(m["l2_per_step"].get(h)) for h in hz],
+        *[_f(m["l2_cumulative"].get(h)) for h in hz],
+        _f(m.get("min_ade")), _f(m.get("min_fde")), _f(m["miss_rate"]),
+        _f(m.get("anchor_top1")), _f(m.get("anchor_topm")),
+        f"{_f(col.get('rate'))} ({col.get('samples_with_agents', 0)})",
+        _f(m["comfort"]["pass_rate"]),
+    ]
+    return "| " + " | ".join(cells) + " |"
+
+
+def summary_markdown(metrics: dict[str, Any], run_dir: Path, dataset_dir: Path) -> str:
+    """Markdown summary: overall row, per-maneuver table, per-kind table, latency."""
+    hz = list(metrics["horizons"])
+    head = (
+        ["", "n", "ADE", "FDE"]
+        + [f"L2@{h} step" for h in hz]
+        + [f"L2@{h} cum" for h in hz]
+        + ["minADE", "minFDE", "miss", "top-1", "top-M", "collision (n agents)", "comfort"]
+    )
+    sep = "|" + "|".join("---" for _ in head) + "|"
+    lines = [
+        "# Open-loop evaluation",
+        "",
+        f"Run `{run_dir}` on `{dataset_dir}` split `{metrics.get('split')}`, "
+        f"{metrics['steps']} x {metrics['dt']:g} s ({metrics['horizon_s']:g} s horizon), "
+        f"{metrics.get('flow_steps')} flow steps.",
+        "",
+        "L2 \"step\": UniAD per-step protocol (L2 at that waypoint); \"cum\": VAD/DiffusionDrive "
+        "cumulative protocol (mean L2 of all waypoints up to then). Distances in metres.",
+    ]
+    missing = metrics["overall"]["l2_unavailable"]
+    if missing:
+        lines.append(f"Not available at this horizon: L2@{', '.join(missing)}.")
+    table = ["| " + " | ".join(head) + " |", sep]
+    lines += ["", "## Overall", "", *table, _row("all", metrics["overall"], hz)]
+    lines += ["", "## By maneuver of the ground truth's anchor", "", *table]
+    lines += [_row(k, v, hz) for k, v in metrics["by_maneuver"].items()]
+    lines += ["", "## By row kind", "", *table]
+    lines += [_row(k, v, hz) for k, v in metrics["by_kind"].items()]
+    lines += ["", "## Comfort (share within each Bench2Drive bound)", "",
+              "| bound | range | share |", "|---|---|---|"]
+    comf = metrics["overall"]["comfort"]
+    for name, share in comf["per_bound"].items():
+        lo, hi = comf["bounds"][name]
+        lines.append(f"| {name} | ({lo:g}, {hi:g}) | {_f(share)} |")
+    lines += ["", "## Latency (ms per sample)", "", "| part | median | p95 |", "|---|---|---|"]
+    for part, v in metrics["latency"].items():
+        lines.append(f"| {part} | {v['median_s'] * 1e3:.3f} | {v['p95_s'] * 1e3:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_trajectories(
+    path: Path, preds: dict[str, np.ndarray], anchors: np.ndarray, n: int = 6
+) -> None:
+    """Grid of the first ``n`` samples: ground truth, plan, the M candidates, chosen anchor."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = max(1, min(n, len(preds["gt"])))
+    cols = min(3, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows), squeeze=False)
+    for i, ax in enumerate(axes.ravel()):
+        if i >= n:
+            ax.axis("off")
+            continue
+        for c in preds["candidates"][i]:
+            ax.plot(c[:, 1], c[:, 0], color="0.7", lw=0.8)
+        aid = int(preds["topm_ids"][i][int(preds["chosen"][i])])
+        a = anchors[aid]
+        ax.plot(a[:, 1], a[:, 0], "--", color="tab:orange", label=f"anchor {aid}")
+        ax.plot(preds["gt"][i][:, 1], preds["gt"][i][:, 0], "-o", ms=3, color="k", label="gt")
+        ax.plot(preds["trajectory"][i][:, 1], preds["trajectory"][i][:, 0], "-o", ms=3,
+                color="tab:blue", label="plan")
+        ax.set_title(str(preds["sample_id"][i])[:32], fontsize=8)
+        ax.set_xlabel("y (m, left +)")
+        ax.set_ylabel("x (m, forward)")
+        ax.invert_xaxis()
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_ade_hist(path: Path, ade: np.ndarray) -> None:
+    """Histogram of per-sample ADE."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.hist(np.asarray(ade), bins=30, color="tab:blue")
+    ax.set_xlabel("ADE (m)")
+    ax.set_ylabel("samples")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

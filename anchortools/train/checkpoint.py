@@ -1,0 +1,90 @@
+"""Checkpoints: ``RUN/checkpoints/last/{model.safetensors, optimizer.pt, state.json}``.
+
+A checkpoint folder is written next to its final place and renamed over it, so an interrupted
+save leaves the previous checkpoint intact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load_model, save_model
+
+from anchortools.errors import InputError
+
+__all__ = ["CHECKPOINT_DIR", "load_checkpoint", "read_state", "save_checkpoint"]
+
+CHECKPOINT_DIR = Path("checkpoints") / "last"
+
+
+def save_checkpoint(
+    run_dir: str | Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None,
+    state: dict[str, Any],
+) -> Path:
+    """Write weights (safetensors), optimizer state and ``state.json``; returns the folder."""
+    final = Path(run_dir) / CHECKPOINT_DIR
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f".last.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        save_model(model, str(tmp / "model.safetensors"))
+        torch.save(optimizer.state_dict() if optimizer is not None else {}, tmp / "optimizer.pt")
+        (tmp / "state.json").write_text(json.dumps(state, indent=2, default=str) + "\n")
+        if final.exists():
+            old = final.parent / f".last.old-{uuid.uuid4().hex[:8]}"
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def read_state(run_dir: str | Path) -> dict[str, Any]:
+    """The last checkpoint's ``state.json``.
+
+    Raises:
+        InputError: the run has no (readable) checkpoint.
+    """
+    path = Path(run_dir) / CHECKPOINT_DIR / "state.json"
+    if not path.is_file():
+        raise InputError(run_dir, f"run has no checkpoint ({CHECKPOINT_DIR / 'state.json'})")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as err:
+        raise InputError(path, f"unreadable checkpoint state: {err}") from None
+
+
+def load_checkpoint(
+    run_dir: str | Path,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer | None = None,
+    map_location: str | torch.device = "cpu",
+) -> dict[str, Any]:
+    """Load the last checkpoint's weights (strict) and, if given, optimizer state; returns the
+    state dict."""
+    state = read_state(run_dir)
+    folder = Path(run_dir) / CHECKPOINT_DIR
+    try:
+        missing, unexpected = load_model(model, str(folder / "model.safetensors"), strict=True)
+    except (RuntimeError, OSError) as err:
+        raise InputError(
+            folder / "model.safetensors", f"weights do not fit the model: {err}"
+        ) from None
+    del missing, unexpected
+    if optimizer is not None:
+        opt_state = torch.load(folder / "optimizer.pt", map_location=map_location)
+        if opt_state:
+            optimizer.load_state_dict(opt_state)
+    return state

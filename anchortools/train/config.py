@@ -1,0 +1,65 @@
+"""``TrainConfig``: the optimisation side of a run (the model side is ``ModelConfig``)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+__all__ = ["TrainConfig"]
+
+DEVICES = ("cpu", "cuda")
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation parameters of a two-stage run.
+
+    ``model`` holds overrides of ``ModelConfig`` fields (``hidden``, ``decision``, ``flow``,
+    ``backbone``, ...); the shape fields (K, T, H, A, F) and the flow scales always come from the
+    dataset and the residual statistics.
+    """
+
+    stage1_epochs: int = 2
+    stage2_epochs: int = 2
+    batch_size: int = 32
+    lr: float = 3e-4
+    stage2_lr: float | None = None
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    seed: int = 0
+    device: str = "cpu"
+    model: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("stage1_epochs", "stage2_epochs"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.stage2_lr is not None and not self.stage2_lr > 0:
+            raise ValueError(f"stage2_lr must be > 0, got {self.stage2_lr}")
+        if self.grad_clip < 0:
+            raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip}")
+        if self.device not in DEVICES:
+            raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
+
+    @property
+    def total_epochs(self) -> int:
+        """Stage 1 plus stage 2 epochs."""
+        return self.stage1_epochs + self.stage2_epochs
+
+    def stage_of(self, epoch: int) -> int:
+        """The stage (1 or 2) of a 0-based global epoch index."""
+        return 1 if epoch < self.stage1_epochs else 2
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able dict."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict` (unknown keys are ignored)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})

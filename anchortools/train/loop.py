@@ -1,0 +1,370 @@
+"""The two-stage training loop behind ``anchortools train``.
+
+Stage 1 trains the backbone and the decision head (DAAR soft-target CE + LM loss) with AdamW;
+stage 2 freezes them and trains the DARF decoder. Every epoch ends with a validation loss on the
+``val`` split and a checkpoint (``RUN/checkpoints/last``) plus an updated ``RUN/manifest.json``,
+so an interrupted run resumes from its last finished epoch with ``resume=True``.
+
+Determinism: the data order of epoch ``e`` and every random draw inside it (flow noise, flow
+time, dropout) are seeded by ``(seed, e)``, so a resumed run gives the same weights as an
+uninterrupted one on a deterministic device.
+
+Under ``torchrun`` (``WORLD_SIZE > 1``) the losses run inside DistributedDataParallel with a
+DistributedSampler; only rank 0 writes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from anchortools.dataset.torch_dataset import AnchorDataset
+from anchortools.errors import InputError
+from anchortools.store import OutputDir, write_manifest
+from anchortools.train import distributed as D
+from anchortools.train.checkpoint import load_checkpoint, read_state, save_checkpoint
+from anchortools.train.config import TrainConfig
+from anchortools.train.inputs import RunInputs, read_inputs
+
+__all__ = ["build_model", "epoch_seed", "move_batch", "train"]
+
+
+def epoch_seed(seed: int, epoch: int) -> int:
+    """The seed of every random draw in global epoch ``epoch``."""
+    return int(seed) * 100_003 + int(epoch) * 7_919 + 17
+
+
+def move_batch(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """Tensors of a collated batch to ``device`` (lists of strings stay as they are)."""
+    return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def build_model(model_cfg: Any, anchors: Any, tokenizer: Any, lm: Any = None) -> torch.nn.Module:
+    """``AnchorVLA(config, anchors, tokenizer)`` (imported here: the model package is heavy)."""
+    from anchortools.model.planner import AnchorVLA
+
+    a = torch.as_tensor(anchors, dtype=torch.float32)
+    return AnchorVLA(model_cfg, a, tokenizer, lm=lm) if lm is not None else AnchorVLA(
+        model_cfg, a, tokenizer
+    )
+
+
+def make_tokenizer(inputs: RunInputs, model_cfg: Any, train_prompts: list[str]) -> Any:
+    """The small backbone's word-level tokenizer from the train split's prompts and answers."""
+    from anchortools.model.tokenizer import build_tokenizer
+
+    return build_tokenizer(train_prompts, int(model_cfg.num_anchors))
+
+
+def load_tokenizer_and_lm(run_dir: Path, model_cfg: Any) -> tuple[Any, Any]:
+    """The run's tokenizer (``RUN/tokenizer.json``), or for ``backbone="hf"`` the LM and its
+    tokenizer from ``hf_path`` (returned as ``(tokenizer, lm)``; ``lm`` None otherwise)."""
+    if model_cfg.backbone == "hf":
+        from anchortools.model.hf import load_hf
+
+        lm, tok = load_hf(model_cfg.hf_path, int(model_cfg.num_anchors))
+        return tok, lm
+    from anchortools.model.tokenizer import load_tokenizer
+
+    return load_tokenizer(run_dir / "tokenizer.json"), None
+
+
+class _StageLoss(torch.nn.Module):
+    """Wraps the planner so DDP sees the stage loss as ``forward`` (gradient sync hooks)."""
+
+    def __init__(self, model: torch.nn.Module, stage: int) -> None:
+        super().__init__()
+        self.model = model
+        self.stage = stage
+
+    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        if self.stage == 1:
+            return self.model.stage1_loss(batch)
+        return self.model.stage2_loss(batch)
+
+
+def _stage_params(model: Any, stage: int) -> list[torch.nn.Parameter]:
+    """Trainable parameters of a stage; the others are frozen (requires_grad False)."""
+    if stage == 1:
+        train = list(model.backbone_parameters()) + list(model.decision_parameters())
+    else:
+        train = list(model.darf_parameters())
+    ids = {id(p) for p in train}
+    for p in model.parameters():
+        p.requires_grad_(id(p) in ids)
+    seen: set[int] = set()
+    out = []
+    for p in train:
+        if id(p) not in seen:
+            seen.add(id(p))
+            out.append(p)
+    return out
+
+
+def _optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig, stage: int):
+    lr = cfg.lr if stage == 1 or cfg.stage2_lr is None else cfg.stage2_lr
+    return torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay)
+
+
+@torch.no_grad()
+def _validate(model: Any, loader: DataLoader, stage: int, device: torch.device) -> float | None:
+    """Mean validation loss of a stage (rows weighted), None for an empty split."""
+    was = model.training
+    model.eval()
+    total, n = 0.0, 0
+    for batch in loader:
+        b = move_batch(batch, device)
+        loss, _ = model.stage1_loss(b) if stage == 1 else model.stage2_loss(b)
+        bs = len(batch["anchor_id"])
+        total += float(loss) * bs
+        n += bs
+    model.train(was)
+    return total / n if n else None
+
+
+def _check_resume(state: dict[str, Any], inputs: RunInputs, run_dir: Path) -> list[str]:
+    if state.get("codebook_sha256") != inputs.codebook_sha256:
+        raise InputError(
+            inputs.codebook_dir,
+            f"codebook sha256 {inputs.codebook_sha256[:12]} differs from the run's "
+            f"({str(state.get('codebook_sha256'))[:12]}, {run_dir}); cannot resume",
+        )
+    warnings = []
+    if state.get("dataset_info_sha256") != inputs.info_sha256:
+        warnings.append("resumed on a dataset whose info.json differs from the run's")
+    return warnings
+
+
+def train(
+    dataset_dir: str | Path,
+    codebook_dir: str | Path,
+    run_dir: str | Path,
+    cfg: TrainConfig,
+    residuals: str | Path | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool | None = None,
+    on_epoch: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, Any]:
+    """Train a run; returns the summary (also written to ``RUN/manifest.json``).
+
+    Args:
+        dataset_dir: a ``make-dataset`` folder (train and val splits).
+        codebook_dir: the codebook the dataset was built with.
+        run_dir: the run folder (``checkpoints/last``, ``tokenizer.json``, ``manifest.json``).
+        cfg: optimisation parameters and ModelConfig overrides.
+        residuals: a ``residual-stats`` folder (or its ``residuals.json``) for the flow scales.
+        resume: continue from ``run_dir``'s last checkpoint (epochs already done are skipped).
+        overwrite: replace an existing run folder.
+        progress: tqdm bar (None: only on a terminal).
+        on_epoch: called with each epoch's record (tests).
+
+    Raises:
+        InputError: bad inputs, an existing run without ``overwrite``/``resume``, or a resume
+            with another codebook.
+    """
+    from anchortools.model.config import ModelConfig
+
+    run_dir = Path(run_dir).absolute()
+    inputs = read_inputs(dataset_dir, codebook_dir, residuals)
+    dinfo, device = D.setup(cfg.device)
+    warnings: list[str] = []
+    history: list[dict[str, Any]] = []
+    try:
+        train_ds = AnchorDataset(inputs.dataset_dir, "train")
+        val_ds = AnchorDataset(inputs.dataset_dir, "val")
+        if len(train_ds) == 0:
+            raise InputError(inputs.dataset_dir, "train split is empty")
+        if resume:
+            state = read_state(run_dir)
+            warnings += _check_resume(state, inputs, run_dir)
+            model_cfg = ModelConfig.from_dict(state["model_config"])
+            history = list(state.get("history", []))
+            tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
+        else:
+            state = None
+            lm = None
+            try:
+                model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
+            except (TypeError, ValueError) as err:
+                raise InputError(inputs.dataset_dir, f"bad model configuration: {err}") from None
+            if dinfo.is_main:
+                OutputDir(run_dir, overwrite=overwrite)  # refuse an existing run early
+            if model_cfg.backbone == "hf":
+                tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
+            else:
+                texts = [str(t) for t in train_ds.data["prompt"]] + [
+                    str(t) for t in train_ds.data["answer"]
+                ]
+                tokenizer = make_tokenizer(inputs, model_cfg, texts)
+        torch.manual_seed(cfg.seed)
+        model = build_model(model_cfg, inputs.anchors, tokenizer, lm).to(device)
+        start_epoch, step = 0, 0
+        opt_state_stage = None
+        if state is not None:
+            load_checkpoint(run_dir, model)
+            start_epoch, step = int(state["epochs_done"]), int(state["step"])
+            opt_state_stage = int(state["stage"])
+        elif dinfo.is_main:
+            with OutputDir(run_dir, overwrite=overwrite) as tmp:
+                np.save(tmp / "anchors.npy", inputs.anchors)
+                (tmp / "codebook.json").write_text(json.dumps({
+                    "anchors_sha256": inputs.codebook_sha256,
+                    "frame": inputs.info.get("frame", "rep103"),
+                    "dt": inputs.dt,
+                    "labels": inputs.labels,
+                }, indent=2) + "\n")
+                if model_cfg.backbone != "hf":
+                    tokenizer.save(tmp / "tokenizer.json")
+                else:
+                    (tmp / "tokenizer.json").write_text(
+                        json.dumps({"hf_path": str(model_cfg.hf_path)}) + "\n"
+                    )
+        D.barrier(dinfo)
+
+        t_start = time.perf_counter()
+        opt = None
+        opt_stage = None
+        for epoch in range(start_epoch, cfg.total_epochs):
+            stage = cfg.stage_of(epoch)
+            if opt_stage != stage:
+                params = _stage_params(model, stage)
+                if not params:
+                    raise InputError(run_dir, f"the model has no stage-{stage} parameters")
+                opt = _optimizer(params, cfg, stage)
+                opt_stage = stage
+                if opt_state_stage == stage:  # resumed inside this stage
+                    load_checkpoint(run_dir, model, opt, map_location=device)
+                    opt_state_stage = None
+                wrapped: torch.nn.Module = _StageLoss(model, stage)
+                if dinfo.enabled:
+                    wrapped = torch.nn.parallel.DistributedDataParallel(
+                        wrapped,
+                        device_ids=[device.index] if device.type == "cuda" else None,
+                        find_unused_parameters=True,
+                    )
+            seed = epoch_seed(cfg.seed, epoch)
+            gen = torch.Generator().manual_seed(seed)
+            if dinfo.enabled:
+                sampler = torch.utils.data.distributed.DistributedSampler(
+                    train_ds, num_replicas=dinfo.world_size, rank=dinfo.rank, shuffle=True,
+                    seed=seed,
+                )
+                loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler)
+            else:
+                loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True,
+                                    generator=gen)
+            torch.manual_seed(seed + dinfo.rank)
+            model.train()
+            t0 = time.perf_counter()
+            tot, n = 0.0, 0
+            logs_sum: dict[str, float] = {}
+            bar = tqdm(
+                loader,
+                desc=f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}",
+                disable=(None if progress is None else not progress) if dinfo.is_main else True,
+                leave=False,
+            )
+            for batch in bar:
+                b = move_batch(batch, device)
+                loss, logs = wrapped(b)
+                if not torch.isfinite(loss):
+                    raise RuntimeError(f"non-finite stage-{stage} loss at step {step}")
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(
+                        [p for g in opt.param_groups for p in g["params"]], cfg.grad_clip
+                    )
+                opt.step()
+                step += 1
+                bs = len(batch["anchor_id"])
+                tot += float(loss.detach()) * bs
+                n += bs
+                for k, v in logs.items():
+                    logs_sum[k] = logs_sum.get(k, 0.0) + float(v) * bs
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+            bar.close()
+            rec: dict[str, Any] = {
+                "epoch": epoch + 1,
+                "stage": stage,
+                "step": step,
+                "train_loss": tot / n if n else math.nan,
+                "train_logs": {k: v / n for k, v in logs_sum.items()} if n else {},
+                "wall_s": time.perf_counter() - t0,
+            }
+            if dinfo.is_main:
+                rec["val_loss"] = _validate(
+                    model, DataLoader(val_ds, batch_size=cfg.batch_size), stage, device
+                )
+                rec["wall_s"] = time.perf_counter() - t0
+                history.append(rec)
+                new_state = {
+                    "model_config": model_cfg.to_dict(),
+                    "train_config": cfg.to_dict(),
+                    "stage": stage,
+                    "epochs_done": epoch + 1,
+                    "step": step,
+                    "codebook_sha256": inputs.codebook_sha256,
+                    "dataset_info_sha256": inputs.info_sha256,
+                    "seeds": {"seed": cfg.seed, "epoch_seed": seed,
+                              "rule": "seed*100003 + epoch*7919 + 17 (+ rank for draws)"},
+                    "history": history,
+                }
+                save_checkpoint(run_dir, model, opt, new_state)
+                _write_run_manifest(run_dir, inputs, model_cfg, cfg, history, warnings,
+                                    complete=epoch + 1 == cfg.total_epochs,
+                                    wall=time.perf_counter() - t_start,
+                                    world_size=dinfo.world_size)
+                if on_epoch is not None:
+                    on_epoch(rec)
+            D.barrier(dinfo)
+        if dinfo.is_main and start_epoch >= cfg.total_epochs:
+            warnings.append(f"nothing to do: the run already has {start_epoch} epochs")
+            _write_run_manifest(run_dir, inputs, model_cfg, cfg, history, warnings,
+                                complete=True, wall=0.0)
+        return {
+            "run": str(run_dir),
+            "epochs": len(history),
+            "step": step,
+            "history": history,
+            "model_config": model_cfg.to_dict(),
+            "warnings": warnings,
+            "world_size": dinfo.world_size,
+        }
+    finally:
+        D.cleanup(dinfo)
+
+
+def _write_run_manifest(
+    run_dir: Path,
+    inputs: RunInputs,
+    model_cfg: Any,
+    cfg: TrainConfig,
+    history: list[dict[str, Any]],
+    warnings: list[str],
+    complete: bool,
+    wall: float,
+    world_size: int = 1,
+) -> None:
+    write_manifest(
+        run_dir,
+        "run",
+        parameters={"train": cfg.to_dict(), "model": model_cfg.to_dict(),
+                    "world_size": world_size},
+        inputs=inputs.hashes(),
+        complete=complete,
+        counts={"epochs": len(history), "steps": history[-1]["step"] if history else 0},
+        epochs=history,
+        wall_s={"this_invocation": wall, "epochs_total": sum(h["wall_s"] for h in history)},
+        warnings=warnings,
+    )

@@ -1,0 +1,147 @@
+"""Two-stage training end to end on a tiny synthetic dataset (tiny model, CPU)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+from anchortools.anchors.residuals import build_residual_stats
+from anchortools.cli.main import app
+from anchortools.dataset.build import make_dataset
+from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+from anchortools.errors import InputError
+from anchortools.store import file_sha256
+from anchortools.train.config import TrainConfig
+from anchortools.train.loop import train
+
+TINY = {"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1, "top_m": 4,
+        "max_prompt_tokens": 48}
+
+
+def tiny_cfg(e1: int, e2: int, **kw) -> TrainConfig:
+    return TrainConfig(stage1_epochs=e1, stage2_epochs=e2, batch_size=16, lr=3e-3,
+                       model=dict(TINY), **kw)
+
+
+def make_data(root: Path) -> dict[str, Path]:
+    """Synthetic stores -> 48-anchor codebook -> dataset (with agents) -> residual stats."""
+    write_synthetic_stores(root, n_logs=5, duration_s=14.0, sample_every=4, seed=1)
+    write_synthetic_codebook(root / "cb", k=48)
+    make_dataset(root / "samples", root / "cb", root / "ds", logs_dir=root / "logs", seed=0)
+    build_residual_stats(root / "samples", root / "cb", root / "res")
+    return {"ds": root / "ds", "cb": root / "cb", "res": root / "res"}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    torch.set_num_threads(2)
+    return make_data(tmp_path_factory.mktemp("train"))
+
+
+@pytest.fixture(scope="module")
+def run(data: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> dict:
+    out = tmp_path_factory.mktemp("run") / "run"
+    summary = train(data["ds"], data["cb"], out, tiny_cfg(2, 2), residuals=data["res"],
+                    progress=False)
+    return {"dir": out, "summary": summary}
+
+
+def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
+    return load_file(str(run_dir / "checkpoints" / "last" / "model.safetensors"))
+
+
+def test_losses_decrease_and_files_exist(run: dict, data: dict[str, Path]) -> None:
+    hist = run["summary"]["history"]
+    assert [h["stage"] for h in hist] == [1, 1, 2, 2]
+    for stage in (1, 2):
+        tr = [h["train_loss"] for h in hist if h["stage"] == stage]
+        va = [h["val_loss"] for h in hist if h["stage"] == stage]
+        assert tr[-1] < tr[0] and va[-1] < va[0], (stage, tr, va)
+    d = run["dir"]
+    for f in ("checkpoints/last/model.safetensors", "checkpoints/last/optimizer.pt",
+              "checkpoints/last/state.json", "tokenizer.json", "manifest.json", "anchors.npy"):
+        assert (d / f).is_file(), f
+    state = json.loads((d / "checkpoints/last/state.json").read_text())
+    cb_meta = json.loads((data["cb"] / "codebook.json").read_text())
+    assert state["codebook_sha256"] == cb_meta["anchors_sha256"]
+    assert state["dataset_info_sha256"] == file_sha256(data["ds"] / "info.json")
+    assert state["stage"] == 2 and state["epochs_done"] == 4 and state["step"] == hist[-1]["step"]
+    assert state["model_config"]["hidden"] == 32 and state["model_config"]["num_anchors"] == 48
+    res = json.loads((data["res"] / "residuals.json").read_text())
+    assert state["model_config"]["residual_scale"] == pytest.approx(res["scales"]["residual_std"])
+    man = json.loads((d / "manifest.json").read_text())
+    assert man["kind"] == "run" and man["complete"] and len(man["epochs"]) == 4
+    assert man["inputs"]["codebook"]["anchors_sha256"] == state["codebook_sha256"]
+    np.testing.assert_array_equal(np.load(d / "anchors.npy"), np.load(data["cb"] / "anchors.npy"))
+
+
+def test_resume_gives_the_uninterrupted_weights(data: dict[str, Path], tmp_path: Path) -> None:
+    full, part = tmp_path / "full", tmp_path / "part"
+    s_full = train(data["ds"], data["cb"], full, tiny_cfg(1, 2), residuals=data["res"],
+                   progress=False)
+    # stage 1 only, then resume into stage 2 (new optimizer), then resume inside stage 2
+    s1 = train(data["ds"], data["cb"], part, tiny_cfg(1, 0), residuals=data["res"],
+               progress=False)
+    w1 = _weights(part)
+    train(data["ds"], data["cb"], part, tiny_cfg(1, 1), resume=True, progress=False)
+    w2 = _weights(part)
+    changed = {k for k in w1 if not torch.equal(w1[k], w2[k])}
+    assert changed and all(k.startswith("darf.") for k in changed), sorted(changed)[:5]
+    s3 = train(data["ds"], data["cb"], part, tiny_cfg(1, 2), resume=True, progress=False)
+    assert s3["step"] == s_full["step"] == 3 * s1["step"]
+    assert len(s3["history"]) == 3 and s3["history"][:1] == s1["history"]
+    wf, wp = _weights(full), _weights(part)
+    assert wf.keys() == wp.keys()
+    for k in wf:
+        assert torch.equal(wf[k], wp[k]), k
+    assert s3["history"][-1]["train_loss"] == s_full["history"][-1]["train_loss"]
+
+
+def test_resume_refuses_another_codebook(run: dict, data: dict[str, Path],
+                                         tmp_path: Path) -> None:
+    # the run's state says it was trained with another codebook than the dataset's
+    copy = tmp_path / "run"
+    shutil.copytree(run["dir"], copy)
+    sp = copy / "checkpoints/last/state.json"
+    state = json.loads(sp.read_text())
+    state["codebook_sha256"] = "0" * 64
+    sp.write_text(json.dumps(state))
+    before = file_sha256(copy)
+    with pytest.raises(InputError, match="cannot resume"):
+        train(data["ds"], data["cb"], copy, tiny_cfg(2, 3), resume=True, progress=False)
+    res = CliRunner().invoke(app, ["train", str(data["ds"]), "--codebook", str(data["cb"]),
+                                   "-o", str(copy), "--resume", "--stage2-epochs", "4"])
+    assert res.exit_code == 2 and "cannot resume" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert file_sha256(copy) == before
+    # a codebook other than the dataset's is refused up front as well
+    other = tmp_path / "cb2"
+    write_synthetic_codebook(other, k=30)
+    res = CliRunner().invoke(app, ["train", str(data["ds"]), "--codebook", str(other),
+                                   "-o", str(copy), "--resume"])
+    assert res.exit_code == 2 and "codebook" in res.stderr
+
+
+def test_cli_train_json_and_existing_run(data: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "cli_run"
+    args = ["train", str(data["ds"]), "--codebook", str(data["cb"]), "--residuals",
+            str(data["res"]), "-o", str(out), "--hidden", "32", "--stage1-epochs", "1",
+            "--stage2-epochs", "1", "--batch-size", "32", "--decision", "query", "--json"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["epochs"] == 2 and summary["model_config"]["decision"] == "query"
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2 and "exists" in res.stderr
+    res = CliRunner().invoke(app, [*args[:-1], "--lr", "-1"])
+    assert res.exit_code == 2 and "lr" in res.stderr
+    res = CliRunner().invoke(app, [*args, "--overwrite", "--flow", "sideways"])
+    assert res.exit_code == 2 and "flow" in res.stderr
+    assert (out / "checkpoints/last/state.json").is_file()  # the old run is still there
