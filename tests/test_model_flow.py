@@ -76,6 +76,10 @@ def test_sincos_embed_values():
 def _darf_inputs():
     torch.manual_seed(0)
     darf = DARF(ctx_dim=24, steps=T, hidden=32, heads=4, layers=2)
+    with torch.no_grad():  # the FiLM and head start at zero: randomise them to test the wiring
+        for p in darf.parameters():
+            if not p.any():
+                p.normal_(0.0, 0.2)
     g = torch.Generator().manual_seed(2)
     b, m, length = 3, 4, 7
     anchors = torch.randn(b, m, T, 2, generator=g) * 5
@@ -128,3 +132,33 @@ def test_candidates_are_independent_and_padding_is_ignored():
     torch.testing.assert_close(v2[:, 0], v[:, 2], rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(c2[:, 0], c[:, 2], rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(v3, v, rtol=1e-5, atol=1e-6)
+
+
+def test_untrained_velocity_is_minus_z():
+    """FiLM and head start at zero and the skip at -I: v(z, t) = -z, the exact flow towards a
+    zero-mean residual at t = 0, whatever t, the anchor or the context."""
+    torch.manual_seed(0)
+    darf = DARF(ctx_dim=24, steps=T, hidden=32, heads=4, layers=2)
+    g = torch.Generator().manual_seed(3)
+    z = torch.randn(3, 4, T, 2, generator=g)
+    ctx = darf.context(torch.randn(3, 7, 24, generator=g))
+    mask = torch.ones(3, 7, dtype=torch.bool)
+    with torch.no_grad():
+        v = darf.velocity(z, torch.rand(3, 4, generator=g), torch.randn(3, 4, T, 2) * 5, ctx, mask)
+    torch.testing.assert_close(v, -z, rtol=0, atol=1e-6)
+
+
+def test_noisy_state_features_suit_unit_scale():
+    """z_t gets its raw coordinates plus sine-cosine features with periods 0.5 .. 32 units."""
+    e = sincos_embed(torch.tensor([[0.3, -1.0]]), num_feats=4, temperature=64.0, min_period=0.5)
+    for c, v in enumerate((0.3, -1.0)):
+        for i in range(4):
+            ang = 2 * math.pi * v / (0.5 * 64.0 ** (i / 4))
+            assert float(e[0, c * 8 + i]) == pytest.approx(math.sin(ang), abs=1e-5)
+            assert float(e[0, c * 8 + 4 + i]) == pytest.approx(math.cos(ang), abs=1e-5)
+    darf = DARF(ctx_dim=8, steps=T, hidden=16, heads=2, layers=1, num_feats=4)
+    z = torch.randn(2, 3, T, 2)
+    feats = darf._noisy(z)
+    assert feats.shape == (2, 3, T * 2 + T * 16)
+    torch.testing.assert_close(feats[..., : T * 2], z.flatten(-2))
+    torch.testing.assert_close(feats[..., T * 2:], sincos_embed(z, 4, 64.0, 0.5).flatten(-2))

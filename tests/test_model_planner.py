@@ -109,8 +109,9 @@ def test_stage2_matches_the_nearest_anchor_among_the_top_m():
     assert logs["flow_l1"] == pytest.approx(float(ref), rel=1e-5)
 
 
-def test_residual_flow_overfits_a_fixed_batch():
-    model, batch, anchors = _setup("ar", "residual", residual_scale=0.5)
+@pytest.mark.parametrize("seed", [4, 5, 6])
+def test_residual_flow_overfits_a_fixed_batch(seed):
+    model, batch, anchors = _setup("ar", "residual", residual_scale=0.5, seed=seed)
     opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
     gen = torch.Generator().manual_seed(0)
     first = None
@@ -128,10 +129,68 @@ def test_residual_flow_overfits_a_fixed_batch():
     anchor_err = float(d[rows, match].mean())
     pred_err = float((pred.candidates[rows, match] - gt).norm(dim=-1).mean())
     final_err = float((pred.trajectory - gt).norm(dim=-1).mean())
+    # a velocity that ignores z_t moves eps by the mean residual: error = scale * |eps| of the
+    # very noise predict drew (same generator, same shape)
+    eps = torch.randn(pred.candidates.shape, generator=torch.Generator().manual_seed(1))
+    ignore_noise_err = float(0.5 * eps[rows, match].norm(dim=-1).mean())
     assert logs["flow_l1"] < 0.5 * first
     assert torch.equal(pred.chosen, match)  # confidence learned the matched anchor
     assert pred_err < 0.45 * anchor_err, (pred_err, anchor_err)
+    assert pred_err < 0.5 * ignore_noise_err, (pred_err, ignore_noise_err)
+    assert pred_err < 0.35 * anchor_err, (pred_err, anchor_err)
     assert final_err == pytest.approx(pred_err)
+
+
+def _bimodal_model(flow, d=1.5, b=32, k0=1):
+    """One context and one anchor, ``tau = a_k0 +/- d`` laterally with probability 1/2 each."""
+    torch.manual_seed(0)
+    k = 4
+    i = torch.arange(1, T + 1).float()
+    anchors = torch.stack([torch.stack([i * (2.0 + j), torch.full((T,), 8.0 * (j - 1.5))], -1)
+                           for j in range(k)])  # straight anchors 8 m apart laterally
+    one = synthetic_batch(anchors, 1, H, A, seed=0)
+    batch = {key: v.expand(b, *v.shape[1:]).clone() if torch.is_tensor(v) else v * b
+             for key, v in one.items()}
+    traj = anchors[k0].expand(b, T, 2).clone()
+    traj[..., 1] += d * torch.tensor([1.0, -1.0]).repeat(b // 2)[:, None]
+    batch["trajectory"] = traj
+    tok = build_tokenizer(batch["prompt"] + batch["answer"], k)
+    cfg = ModelConfig(num_anchors=k, steps=T, history_steps=H, max_agents=A, agent_features=8,
+                      hidden=32, heads=4, top_m=2, decision="none", flow=flow, residual_scale=d)
+    model = AnchorVLA(cfg, anchors, tok)
+    opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        loss, _ = model.stage2_loss(batch, generator=gen)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    offsets = []  # mean lateral offset of the anchor-k0 candidate from its anchor, per sample
+    for s in range(4):
+        pred = model.predict(batch, generator=torch.Generator().manual_seed(50 + s))
+        assert torch.equal(pred.topm_ids, torch.arange(k).expand(b, k))
+        assert bool((pred.chosen == k0).all())
+        offsets.append((pred.candidates[:, k0] - anchors[k0]).mean(1))
+    return torch.cat(offsets)  # (4 b, 2)
+
+
+def test_residual_flow_samples_both_modes():
+    d = 1.5
+    off = _bimodal_model("residual", d)
+    y = off[:, 1]
+    up = float(((y - d).abs() < 0.5 * d).float().mean())
+    down = float(((y + d).abs() < 0.5 * d).float().mean())
+    middle = float((y.abs() < 0.5 * d).float().mean())
+    assert 0.25 <= up <= 0.75 and 0.25 <= down <= 0.75, (up, down)
+    assert middle < 0.1, middle
+    assert float(off[:, 0].abs().mean()) < 0.3 * d  # no longitudinal residual
+
+
+def test_deterministic_flow_predicts_between_the_modes():
+    d = 1.5
+    off = _bimodal_model("deterministic", d)
+    assert float(off[:, 1].abs().max()) < 0.5 * d  # the L1 regression lands between the modes
+    assert float(off.std(0).max()) < 1e-5  # and is the same for every sample
 
 
 def test_deterministic_flow_overfits_tightly():
