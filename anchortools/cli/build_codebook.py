@@ -47,7 +47,8 @@ def build_codebook_cmd(
     cov = summary["coverage"]
     human = (
         f"codebook: {summary['K']} anchors from {summary['n_samples']:,} samples in "
-        f"{summary['iterations']} iterations -> {summary['output']}\n"
+        f"{summary['iterations']} full-data Lloyd iteration(s) after the seeding runs -> "
+        f"{summary['output']}\n"
         f"coverage (paper's distance): mean {cov['mean']:.3f} m, p90 {cov['p90']:.3f} m, "
         f"within 1 m {cov['within_1m']:.1%}\n"
         f"labels: {summary['label_counts']}\nanchors_sha256 {summary['anchors_sha256']}"
