@@ -53,8 +53,6 @@ def build_codebook_cmd(
         f"within 1 m {cov['within_1m']:.1%}\n"
         f"labels: {summary['label_counts']}\nanchors_sha256 {summary['anchors_sha256']}"
     )
-    for w in summary["warnings"]:
-        human += f"\nwarning: {w}"
     emit(summary, as_json, human)
 
 

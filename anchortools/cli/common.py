@@ -37,7 +37,10 @@ def guarded(fn: Callable[[], T]) -> T:
 
 
 def emit(summary: dict[str, Any], as_json: bool, human: str) -> None:
-    """Print the machine-readable summary (``--json``) or the human line(s) on stdout."""
+    """Print the summary's warnings on stderr (``warning: ...``, one a line), then the
+    machine-readable summary (``--json``) or the human line(s) on stdout."""
+    for w in summary.get("warnings") or []:
+        typer.echo(f"warning: {w}", err=True)
     if as_json:
         sys.stdout.write(json.dumps(summary, indent=2, default=str) + "\n")
     else:

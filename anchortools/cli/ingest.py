@@ -107,8 +107,6 @@ def ingest_cmd(
         f"wrote {output}: {c['logs']} logs, {c['poses']} poses in {c['segments']} segments, "
         f"{c['agent_rows']} agent rows; {c['inputs_skipped']} inputs skipped"
     )
-    for w in manifest["warnings"]:
-        typer.echo(f"warning: {w}", err=True)
     for s in manifest["skipped"]:
         typer.echo(f"skipped: {s['path']}: {s['reason']}", err=True)
     emit(manifest, as_json, human)

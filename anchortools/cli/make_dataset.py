@@ -75,8 +75,6 @@ def make_dataset_cmd(
             progress=not as_json,
         )
     )
-    for w in info["warnings"]:
-        typer.echo(f"warning: {w}", err=True)
     sp = info["splits"]
     human = (
         f"wrote {output}: {info['rows']} rows (train {sp['train']['rows']}, val "

@@ -40,8 +40,6 @@ def residual_stats_cmd(
         f"{summary['full_std']:.3f} m (ratio {ratio}); "
         f"{summary['thin_anchors']} thin anchors"
     )
-    for w in summary["warnings"]:
-        human += f"\nwarning: {w}"
     emit(summary, as_json, human)
 
 

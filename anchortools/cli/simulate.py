@@ -80,8 +80,6 @@ def simulate_cmd(
     )
     for d in summary["dropped"]:
         typer.echo(f"dropped: {d['file']}: {d['reason']}", err=True)
-    for w in summary["warnings"]:
-        typer.echo(f"warning: {w}", err=True)
     emit(summary, as_json, human)
 
 

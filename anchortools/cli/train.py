@@ -66,8 +66,6 @@ def train_cmd(
         f"last epoch: stage {last.get('stage')} "
         f"train loss {last.get('train_loss', float('nan')):.4f} val loss {last.get('val_loss')}"
     )
-    for w in summary["warnings"]:
-        human += f"\nwarning: {w}"
     emit(summary, as_json, human)
 
 
