@@ -13,7 +13,7 @@ import pyarrow as pa
 
 from anchortools.dataset.scene import AGENT_FEATURES
 
-__all__ = ["FRAMES", "XY_COLUMNS", "to_frame"]
+__all__ = ["FRAMES", "XY_COLUMNS", "points_to_frame", "to_frame"]
 
 #: Export frames ``make-dataset --frame`` accepts.
 FRAMES = ("rep103", "carla")
@@ -44,12 +44,26 @@ def _mirror(col: pa.FixedSizeListArray | pa.ChunkedArray, sign: np.ndarray) -> p
     return pa.FixedSizeListArray.from_arrays(pa.array(out), width, mask=pa.array(mask))
 
 
+def _check(frame: str) -> None:
+    if frame not in FRAMES:
+        raise ValueError(f"unknown frame {frame!r} (one of {', '.join(FRAMES)})")
+
+
+def points_to_frame(xy: np.ndarray, frame: str) -> np.ndarray:
+    """Ego-frame points ``(..., 2)`` in the export ``frame`` (a copy; e.g. a codebook's anchors
+    for a ``carla`` dataset)."""
+    _check(frame)
+    out = np.array(xy, copy=True)
+    if frame == "carla":
+        out[..., 1] *= -1.0
+    return out
+
+
 def to_frame(table: pa.Table, frame: str) -> pa.Table:
     """Rows in the export ``frame`` (``rep103``: unchanged; ``carla``: y to the right)."""
+    _check(frame)
     if frame == "rep103":
         return table
-    if frame != "carla":
-        raise ValueError(f"unknown frame {frame!r} (one of {', '.join(FRAMES)})")
     for name in XY_COLUMNS:
         i = table.schema.get_field_index(name)
         width = table.schema.field(name).type.list_size

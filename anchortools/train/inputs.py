@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from anchortools.anchors.codebook import load_codebook
+from anchortools.dataset.frames import points_to_frame
 from anchortools.dataset.reader import read_info
 from anchortools.errors import InputError
 from anchortools.store import file_sha256
@@ -91,12 +92,10 @@ def read_inputs(
             f"({info['codebook']['sha256'][:12]}, {dataset_dir / 'info.json'})",
         )
     spec = info["spec"]
-    anchors = np.asarray(cb.anchors, np.float32).copy()
+    anchors = points_to_frame(np.asarray(cb.anchors, np.float32), info.get("frame", "rep103"))
     if anchors.shape[1] != int(spec["steps"]):
         raise InputError(codebook_dir, f"anchors have {anchors.shape[1]} steps, the dataset "
                          f"{spec['steps']}")
-    if info.get("frame") == "carla":
-        anchors[..., 1] *= -1.0
     res, res_path = None, None
     if residuals is not None:
         res_path = _residuals_file(Path(residuals))
