@@ -83,9 +83,10 @@ def _darf_inputs():
     g = torch.Generator().manual_seed(2)
     b, m, length = 3, 4, 7
     anchors = torch.randn(b, m, T, 2, generator=g) * 5
-    ctx = darf.context(torch.randn(b, length, 24, generator=g)).detach()
     mask = torch.ones(b, length, dtype=torch.bool)
     mask[0, 5:] = False
+    ctx, mask = darf.context(torch.randn(b, length, 24, generator=g), mask)
+    ctx = ctx.detach()
     return darf, anchors, ctx, mask, g
 
 
@@ -141,8 +142,8 @@ def test_untrained_velocity_is_minus_z():
     darf = DARF(ctx_dim=24, steps=T, hidden=32, heads=4, layers=2)
     g = torch.Generator().manual_seed(3)
     z = torch.randn(3, 4, T, 2, generator=g)
-    ctx = darf.context(torch.randn(3, 7, 24, generator=g))
-    mask = torch.ones(3, 7, dtype=torch.bool)
+    ctx, mask = darf.context(torch.randn(3, 7, 24, generator=g),
+                             torch.ones(3, 7, dtype=torch.bool))
     with torch.no_grad():
         v = darf.velocity(z, torch.rand(3, 4, generator=g), torch.randn(3, 4, T, 2) * 5, ctx, mask)
     torch.testing.assert_close(v, -z, rtol=0, atol=1e-6)

@@ -59,9 +59,10 @@ def test_soft_target_ce_is_minimised_by_q():
 
 @pytest.mark.parametrize("decision", ["ar", "query"])
 def test_decision_logits_are_what_the_loss_uses(decision):
-    model, batch, tok = _model(decision)
+    # the no-reasoning layout: the decision reads the prompt only, in training and inference
+    model, batch, tok = _model(decision, reason_first=False)
     b = model._batch(batch)
-    seq = model._encode(b, with_answers=False)
+    seq = model._encode(b, None)
     with torch.no_grad():
         hidden = model.backbone(seq.embeds, seq.mask)
     rows = torch.arange(8)
@@ -72,6 +73,7 @@ def test_decision_logits_are_what_the_loss_uses(decision):
         with torch.no_grad():
             expected = model.query_head.head(hidden[rows, seq.query_pos])
     pred = model.predict(batch)
+    assert pred.answers == []  # nothing generated without reason_first
     torch.testing.assert_close(pred.anchor_logits, expected, rtol=0, atol=1e-6)
     assert torch.equal(pred.topm_ids, expected.topk(4, dim=1).indices)
     q = soft_targets(batch["topn_ids"], batch["topn_weights"], K)
@@ -80,11 +82,33 @@ def test_decision_logits_are_what_the_loss_uses(decision):
     assert logs["decision_ce"] == pytest.approx(float(soft_target_ce(expected, q)), rel=1e-5)
 
 
-def test_control_position_holds_the_control_token_and_ignores_the_answer():
-    model, batch, tok = _model("ar")
+@pytest.mark.parametrize("decision", ["ar", "query"])
+def test_generated_answer_precedes_the_decision(decision):
+    """reason_first: predict generates the answer, then reads the decision after it; the pass
+    that ends a row's generation is the same computation as encoding its final answer."""
+    model, batch, tok = _model(decision, max_answer_tokens=5)
     b = model._batch(batch)
-    with_ans = model._encode(b, with_answers=True)
-    without = model._encode(b, with_answers=False)
+    with torch.no_grad():
+        hidden, _mask, seq, answers = model._generate(b)
+        ref_seq = model._encode(b, answers)
+        ref = model.backbone(ref_seq.embeds, ref_seq.mask)
+    assert all(len(a) <= 5 for a in answers)
+    assert not any(t in tok.anchor_ids or t == tok.pad_id for a in answers for t in a)
+    assert torch.equal(seq.ctrl_pos, ref_seq.ctrl_pos)
+    rows = torch.arange(8)
+    torch.testing.assert_close(hidden[rows, seq.ctrl_pos], ref[rows, ref_seq.ctrl_pos],
+                               rtol=1e-5, atol=1e-5)
+    pred = model.predict(batch)
+    assert len(pred.answers) == 8
+    expected = model._decision_logits(ref, ref_seq)
+    torch.testing.assert_close(pred.anchor_logits, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_control_position_holds_the_control_token_and_ignores_the_answer():
+    model, batch, tok = _model("ar", reason_first=False)
+    b = model._batch(batch)
+    with_ans = model._encode(b, model.answer_ids(b))
+    without = model._encode(b, None)
     emb_ctrl = model.backbone.embed_tokens(torch.tensor(tok.control_id))
     rows = torch.arange(8)
     torch.testing.assert_close(without.embeds[rows, without.ctrl_pos], emb_ctrl.expand(8, -1))
@@ -95,23 +119,54 @@ def test_control_position_holds_the_control_token_and_ignores_the_answer():
     torch.testing.assert_close(h1, h0, rtol=1e-5, atol=1e-5)  # causal: answer comes later
 
 
-def test_lm_loss_is_next_token_ce_on_answer_text():
+def test_reason_first_decision_sees_the_answer():
     model, batch, tok = _model("ar")
+    b = model._batch(batch)
+    ans = model.answer_ids(b)
+    seq = model._encode(b, ans)
+    emb_ctrl = model.backbone.embed_tokens(torch.tensor(tok.control_id))
+    rows = torch.arange(8)
+    torch.testing.assert_close(seq.embeds[rows, seq.ctrl_pos], emb_ctrl.expand(8, -1))
+    lens = torch.tensor([len(a) for a in ans])
+    n_prompt = seq.ctrl_pos - model.scene_len - lens  # the control token right after the answer
+    assert torch.equal(n_prompt, torch.tensor([len(tok.encode(p)[:96]) for p in batch["prompt"]]))
+    other = [[*a[:-1], tok.token_id("<unk>")] if a else a for a in ans]
+    seq2 = model._encode(b, other)
+    with torch.no_grad():
+        h1 = model.backbone(seq.embeds, seq.mask)[rows, seq.ctrl_pos]
+        h2 = model.backbone(seq2.embeds, seq2.mask)[rows, seq2.ctrl_pos]
+    changed = (h1 - h2).abs().amax(1) > 1e-5
+    assert torch.equal(changed, lens > 0)  # another answer, another decision
+
+
+@pytest.mark.parametrize("reason_first", [False, True])
+def test_lm_loss_is_next_token_ce_on_answer_text(reason_first):
+    model, batch, tok = _model("ar", reason_first=reason_first)
     i = batch["kind"].index("vqa")
     one = {k: v[i : i + 1] for k, v in batch.items()}
     _, logs = model.stage1_loss(one)
     answer_text = one["answer"][0].rsplit("<ANCHOR>", 1)[0].strip()
     ans = tok.encode(answer_text)
-    seq = model._encode(model._batch(one), with_answers=True)
+    b = model._batch(one)
+    seq = model._encode(b, model.answer_ids(b))
     hidden = model.backbone(seq.embeds, seq.mask)[0]
-    start = int(seq.ctrl_pos[0]) + 1  # first answer token
     logp = torch.log_softmax(model.backbone.logits(hidden).detach().double(), -1)
-    ref = -np.mean([float(logp[start + j - 1, ans[j]]) for j in range(1, len(ans))])
-    assert logs["lm_tokens"] == len(ans) - 1
+    if reason_first:  # every answer token and the closing <ANCHOR>, from the token before it
+        labels = [*ans, tok.control_id]
+        start = int(seq.ctrl_pos[0]) - len(ans)  # first answer position
+        ref = -np.mean([float(logp[start + j - 1, labels[j]]) for j in range(len(labels))])
+        assert logs["lm_tokens"] == len(ans) + 1
+    else:  # answer tokens after the first, after the control token
+        start = int(seq.ctrl_pos[0]) + 1
+        ref = -np.mean([float(logp[start + j - 1, ans[j]]) for j in range(1, len(ans))])
+        assert logs["lm_tokens"] == len(ans) - 1
     assert logs["lm_ce"] == pytest.approx(ref, rel=1e-5)
     drive = batch["kind"].index("driving")
     _, logs_d = model.stage1_loss({k: v[drive : drive + 1] for k, v in batch.items()})
-    assert logs_d["lm_tokens"] == 0 and "lm_ce" not in logs_d
+    if reason_first:  # a driving row learns its short answer and where the decision starts
+        assert logs_d["lm_tokens"] >= 1 and "lm_ce" in logs_d
+    else:
+        assert logs_d["lm_tokens"] == 0 and "lm_ce" not in logs_d
 
 
 def test_target_points_enter_only_through_their_placeholders():

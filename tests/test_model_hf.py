@@ -75,8 +75,12 @@ def test_hf_backbone_losses_and_predict(hf_setup):
     assert pred.candidates.shape == (6, 3, T, 2)
     rows = torch.arange(6)
     assert torch.equal(pred.trajectory, pred.candidates[rows, pred.chosen])
-    # the AR head reads the LM's own logits at the control position
-    seq = model._encode(model._batch(batch), with_answers=False)
+    # the AR head reads the LM's own logits at the control position, after the generated answer
+    assert len(pred.answers) == 6
+    b = model._batch(batch)
+    with torch.no_grad():
+        answers = model._generate(b)[3]
+    seq = model._encode(b, answers)
     hidden = model.backbone(seq.embeds, seq.mask)
     full = lm(inputs_embeds=seq.embeds, attention_mask=seq.mask.long()).logits
     ar = full[rows, seq.ctrl_pos][:, tok.anchor_ids]

@@ -39,7 +39,7 @@ def test_parameter_groups_partition_the_model(decision):
     ids = [id(p) for g in groups for p in g]
     assert len(ids) == len(set(ids))
     assert set(ids) == {id(p) for p in model.parameters()}
-    assert bool(groups[1]) == (decision == "query")
+    assert bool(groups[1]) == (decision in ("query", "none"))  # none: the auxiliary head
 
 
 @pytest.mark.parametrize("decision", ["ar", "query", "none"])
@@ -90,19 +90,21 @@ def test_prediction_shapes_and_selection(decision, flow):
 
 def test_stage2_matches_the_nearest_anchor_among_the_top_m():
     model, batch, anchors = _setup("ar", "deterministic")
-    with torch.no_grad():
-        pred = model.predict(batch)
+    model.eval()  # the plain top-M (training draws candidates with candidate_temperature)
     gt = batch["trajectory"]
-    d = paper_distance(gt, anchors[pred.topm_ids])
+    # stage 2 reads the teacher-forced sequence (the logged answer before the control token)
+    with torch.no_grad():
+        ctx_hidden, mask, logits = model._context(model._batch(batch))
+    topm = logits.topk(model.config.top_m, dim=1).indices
+    d = paper_distance(gt, anchors[topm])
     d_manual = torch.stack([torch.stack([
-        (gt[i] - anchors[k]).double().norm(dim=-1).mean() for k in pred.topm_ids[i]])
+        (gt[i] - anchors[k]).double().norm(dim=-1).mean() for k in topm[i]])
         for i in range(8)]).float()
     torch.testing.assert_close(d, d_manual, rtol=1e-5, atol=1e-6)
     # deterministic flow: the L1 target is (tau - a_match) / residual_scale, exactly
     match = d.argmin(1)
-    a = anchors[pred.topm_ids[torch.arange(8), match]]
-    ctx_hidden, mask, _ = model._context(model._batch(batch))
-    ctx = model.darf.context(ctx_hidden)
+    a = anchors[topm[torch.arange(8), match]]
+    ctx, mask = model.darf.context(ctx_hidden, mask, model.ego_state(model._batch(batch)))
     v = model.darf.velocity(torch.zeros(8, 1, T, 2), torch.zeros(8, 1), a[:, None], ctx, mask)
     ref = (v[:, 0] - (gt - a)).abs().mean().detach()
     _, logs = model.stage2_loss(batch)
@@ -111,7 +113,8 @@ def test_stage2_matches_the_nearest_anchor_among_the_top_m():
 
 @pytest.mark.parametrize("seed", [4, 5, 6])
 def test_residual_flow_overfits_a_fixed_batch(seed):
-    model, batch, anchors = _setup("ar", "residual", residual_scale=0.5, seed=seed)
+    model, batch, anchors = _setup("ar", "residual", residual_scale=0.5, seed=seed,
+                                   reason_first=False)  # DARF alone: no generated text
     opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
     gen = torch.Generator().manual_seed(0)
     first = None
@@ -194,7 +197,7 @@ def test_deterministic_flow_predicts_between_the_modes():
 
 
 def test_deterministic_flow_overfits_tightly():
-    model, batch, anchors = _setup("query", "deterministic", residual_scale=0.5)
+    model, batch, anchors = _setup("query", "deterministic", residual_scale=0.5, reason_first=False)
     opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
     for _ in range(200):
         loss, _ = model.stage2_loss(batch)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 from pathlib import Path
@@ -83,18 +84,21 @@ def test_losses_decrease_and_files_exist(run: dict, data: dict[str, Path]) -> No
 
 
 def test_resume_gives_the_uninterrupted_weights(data: dict[str, Path], tmp_path: Path) -> None:
+    # growing the epoch counts on resume: a constant rate (a cosine schedule spans the counts)
     full, part = tmp_path / "full", tmp_path / "part"
-    s_full = train(data["ds"], data["cb"], full, tiny_cfg(1, 2), residuals=data["res"],
+    const = {"schedule": "constant"}
+    s_full = train(data["ds"], data["cb"], full, tiny_cfg(1, 2, **const), residuals=data["res"],
                    progress=False)
     # stage 1 only, then resume into stage 2 (new optimizer), then resume inside stage 2
-    s1 = train(data["ds"], data["cb"], part, tiny_cfg(1, 0), residuals=data["res"],
+    s1 = train(data["ds"], data["cb"], part, tiny_cfg(1, 0, **const), residuals=data["res"],
                progress=False)
     w1 = _weights(part)
-    train(data["ds"], data["cb"], part, tiny_cfg(1, 1), resume=True, progress=False)
+    train(data["ds"], data["cb"], part, tiny_cfg(1, 1, **const), resume=True, progress=False)
     w2 = _weights(part)
     changed = {k for k in w1 if not torch.equal(w1[k], w2[k])}
     assert changed and all(k.startswith("darf.") for k in changed), sorted(changed)[:5]
-    s3 = train(data["ds"], data["cb"], part, tiny_cfg(1, 2), resume=True, progress=False)
+    s3 = train(data["ds"], data["cb"], part, tiny_cfg(1, 2, **const), resume=True,
+               progress=False)
     assert s3["step"] == s_full["step"] == 3 * s1["step"]
     assert len(s3["history"]) == 3 and s3["history"][:1] == s1["history"]
     wf, wp = _weights(full), _weights(part)
@@ -102,6 +106,39 @@ def test_resume_gives_the_uninterrupted_weights(data: dict[str, Path], tmp_path:
     for k in wf:
         assert torch.equal(wf[k], wp[k]), k
     assert s3["history"][-1]["train_loss"] == s_full["history"][-1]["train_loss"]
+
+
+def test_interrupted_run_resumes_to_the_same_weights(data: dict[str, Path],
+                                                     tmp_path: Path) -> None:
+    """The default schedule (warm-up + cosine), best-epoch selection and the calibrated stage-2
+    candidates: a run stopped after each epoch and resumed equals the uninterrupted one."""
+    full, part = tmp_path / "full", tmp_path / "part"
+    cfg = tiny_cfg(2, 2)
+    s_full = train(data["ds"], data["cb"], full, cfg, progress=False)
+
+    def stop(_rec: dict) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(data["ds"], data["cb"], part, cfg, progress=False, on_epoch=stop)
+    for _ in range(3):
+        with contextlib.suppress(KeyboardInterrupt):
+            train(data["ds"], data["cb"], part, cfg, resume=True, progress=False, on_epoch=stop)
+    wf, wp = _weights(full), _weights(part)
+    for k in wf:
+        assert torch.equal(wf[k], wp[k]), k
+    mf = json.loads((full / "manifest.json").read_text())
+    mp = json.loads((part / "manifest.json").read_text())
+    assert mf["selected"] == mp["selected"] and mf["selected"]["stage"] == 2
+    assert mf["calibration"] == mp["calibration"]
+    lrs = [h["lr_last"] for h in s_full["history"]]
+    assert lrs[1] < lrs[0] and lrs[3] < lrs[2]  # each stage decays from its own peak
+    best = load_file(str(full / "checkpoints/best/model.safetensors"))
+    sel = mf["selected"]["epoch"]
+    vals = [h["val_loss"] for h in mf["epochs"] if h["stage"] == 2]
+    assert mf["epochs"][sel - 1]["val_loss"] == min(vals)
+    if sel == 4:
+        assert all(torch.equal(best[k], wf[k]) for k in wf)
 
 
 def test_resume_refuses_another_codebook(run: dict, data: dict[str, Path],

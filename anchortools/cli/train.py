@@ -25,6 +25,17 @@ def train_cmd(
     batch_size: int = typer.Option(32, "--batch-size", help="Rows per batch (per process)."),
     lr: float = typer.Option(3e-4, "--lr", help="AdamW learning rate."),
     seed: int = typer.Option(0, "--seed", help="Seed of initialisation, data order and noise."),
+    reason_first: bool = typer.Option(
+        True, "--reason-first/--no-reason-first",
+        help="The answer text (commentary, reasoning) before the decision, generated at "
+             "inference (the paper); --no-reason-first: the no-reasoning variant."),
+    schedule: str = typer.Option("cosine", "--schedule",
+                                 help="Learning rate per stage: cosine (warm-up + decay) | "
+                                      "constant."),
+    select: str = typer.Option("best", "--select",
+                               help="Epoch eval reads: best (lowest val loss per stage) | last."),
+    noise_scale: float = typer.Option(
+        1.0, "--noise-scale", help="Flow start z0 = noise_scale * eps at inference (1: paper)."),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing run."),
@@ -47,10 +58,12 @@ def train_cmd(
     from anchortools.train.loop import train
 
     model = {"decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
-             "hf_path": str(hf_path) if hf_path else None}
+             "hf_path": str(hf_path) if hf_path else None, "reason_first": reason_first,
+             "noise_scale": noise_scale}
     try:
         cfg = TrainConfig(stage1_epochs=stage1_epochs, stage2_epochs=stage2_epochs,
-                          batch_size=batch_size, lr=lr, seed=seed, device=device, model=model)
+                          batch_size=batch_size, lr=lr, seed=seed, device=device,
+                          schedule=schedule, select=select, model=model)
     except ValueError as err:
         raise fail(str(err)) from None
     try:

@@ -37,10 +37,27 @@ class ModelConfig:
         hf_path: local folder of a Hugging Face causal LM (required for ``backbone="hf"``).
         max_prompt_tokens: prompt (and answer) tokens kept per row; longer text is cut at the end.
         residual_scale: residuals are divided by this for the network (``residuals.json``
-            ``scales.residual_std``).
+            ``scales.residual_std``) when ``flow_scale`` is not set.
         full_scale: full trajectories are divided by this in ``flow="full"``
-            (``scales.full_std``).
+            (``scales.full_std``) when ``flow_scale`` is not set.
+        flow_center, flow_scale: per-waypoint-coordinate normalisation of the flow's target
+            (the residual, or the trajectory for ``flow="full"``), ``T * 2`` values each, fitted
+            by the trainer on the rows DARF trains on (:func:`anchortools.model.flow.
+            fit_flow_norm`); they replace the scalar scales when set.
         lm_loss_weight: weight of the next-token loss on language answers in stage 1.
+        reason_first: the language answer (commentary, reasoning) comes before the decision
+            position, as in the paper: the model generates it at inference, then the anchor is
+            read at the control token. ``False``: the no-reasoning variant (the answer after the
+            control token, which the decision never sees).
+        max_answer_tokens: bound of the generated answer at inference (``reason_first``).
+        candidate_temperature: stage 2 trains DARF on top-M candidates drawn without
+            replacement from ``softmax(logits / candidate_temperature)`` (Gumbel top-M) so that
+            train candidates are as hard as the deterministic top-M at test; 0 takes the plain
+            top-M. The trainer calibrates it on the validation split at the start of stage 2.
+        darf_ego_token: DARF's context gets one more token, an MLP of the ego state (speed,
+            history, target points), beside the backbone's hidden states.
+        noise_scale: the flow starts from ``z_0 = noise_scale * eps`` at inference (1 = the
+            paper; smaller values move each candidate toward its conditional mean).
     """
 
     num_anchors: int
@@ -62,6 +79,13 @@ class ModelConfig:
     residual_scale: float = 1.0
     full_scale: float = 1.0
     lm_loss_weight: float = 1.0
+    flow_center: list[float] | None = None
+    flow_scale: list[float] | None = None
+    reason_first: bool = True
+    max_answer_tokens: int = 48
+    candidate_temperature: float = 0.0
+    darf_ego_token: bool = True
+    noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, what: str) -> None:
@@ -90,6 +114,23 @@ class ModelConfig:
             need(isinstance(v, (int, float)) and v > 0 and v == v, name, "must be > 0")
         need(isinstance(self.lm_loss_weight, (int, float)) and self.lm_loss_weight >= 0,
              "lm_loss_weight", "must be >= 0")
+        need((self.flow_center is None) == (self.flow_scale is None), "flow_scale",
+             "flow_center and flow_scale are set together")
+        for name in ("flow_center", "flow_scale"):
+            v = getattr(self, name)
+            need(v is None or (len(v) == 2 * self.steps
+                               and all(isinstance(x, (int, float)) and x == x for x in v)),
+                 name, f"must be {2 * self.steps} finite numbers")
+        need(self.flow_scale is None or all(x > 0 for x in self.flow_scale), "flow_scale",
+             "every scale must be > 0")
+        need(isinstance(self.reason_first, bool), "reason_first", "must be true or false")
+        need(isinstance(self.max_answer_tokens, int) and self.max_answer_tokens >= 0,
+             "max_answer_tokens", "must be an integer >= 0")
+        need(isinstance(self.darf_ego_token, bool), "darf_ego_token", "must be true or false")
+        need(isinstance(self.noise_scale, (int, float)) and 0 <= self.noise_scale <= 10,
+             "noise_scale", "must be in [0, 10]")
+        need(isinstance(self.candidate_temperature, (int, float))
+             and self.candidate_temperature >= 0, "candidate_temperature", "must be >= 0")
 
     @property
     def num_candidates(self) -> int:

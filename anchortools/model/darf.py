@@ -119,12 +119,15 @@ class DARF(nn.Module):
     """
 
     def __init__(self, ctx_dim: int, steps: int, hidden: int, heads: int, layers: int,
-                 num_feats: int = 16) -> None:
+                 num_feats: int = 16, ego_features: int = 0) -> None:
         super().__init__()
         self.steps = steps
         self.num_feats = num_feats
         d_in = steps * 4 * num_feats
         self.ctx_proj = nn.Sequential(nn.Linear(ctx_dim, hidden), nn.LayerNorm(hidden))
+        # the ego-state context token (speed, history, target points), DARF's own
+        self.ego = (nn.Sequential(mlp(ego_features, hidden, hidden), nn.LayerNorm(hidden))
+                    if ego_features else None)
         self.z_mlp = mlp(steps * 2 + d_in, hidden, hidden)
         self.a_pos_mlp = mlp(d_in, hidden, hidden)
         self.a_conf_mlp = mlp(d_in, hidden, hidden)
@@ -153,9 +156,17 @@ class DARF(nn.Module):
         emb = sincos_embed(z, self.num_feats, Z_PERIOD_RANGE, Z_MIN_PERIOD).flatten(-2)
         return torch.cat([z.float().flatten(-2), emb], dim=-1)
 
-    def context(self, hidden_states: torch.Tensor) -> torch.Tensor:
-        """Project the backbone's hidden states ``(B, L, ctx_dim)`` to ``(B, L, hidden)``."""
-        return self.ctx_proj(hidden_states.float())
+    def context(self, hidden_states: torch.Tensor, mask: torch.Tensor,
+                ego: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The context the decoder attends to: the backbone's hidden states ``(B, L, ctx_dim)``
+        projected to ``(B, L, hidden)``, and with ``ego (B, E)`` (the unit-scale ego state) one
+        more token in front; returns ``(ctx, ctx_mask)``."""
+        ctx = self.ctx_proj(hidden_states.float())
+        if self.ego is None or ego is None:
+            return ctx, mask
+        tok = self.ego(ego.float())[:, None]
+        ones = torch.ones(mask.shape[0], 1, dtype=torch.bool, device=mask.device)
+        return torch.cat([tok, ctx], dim=1), torch.cat([ones, mask.bool()], dim=1)
 
     def velocity(self, z: torch.Tensor, t: torch.Tensor, anchors: torch.Tensor,
                  ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:

@@ -8,9 +8,19 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
 import torch
+from torch import nn
 
-__all__ = ["euler_integrate", "interpolate", "sample_noise", "sample_time", "target_velocity"]
+__all__ = [
+    "FlowNorm",
+    "euler_integrate",
+    "fit_flow_norm",
+    "interpolate",
+    "sample_noise",
+    "sample_time",
+    "target_velocity",
+]
 
 
 def _gen_device(generator: torch.Generator | None) -> torch.device:
@@ -58,3 +68,52 @@ def euler_integrate(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tenso
         t = torch.full(t_shape, i * dt, device=z0.device, dtype=z0.dtype)
         z = z + dt * velocity(z, t)
     return z
+
+
+def fit_flow_norm(targets: np.ndarray, floor: float = 0.02, clip_pct: float = 1.0
+                  ) -> tuple[list[float], list[float]]:
+    """Robust per-coordinate centre and scale of the flow's targets ``(N, T, 2)`` (metres).
+
+    Centre: the median of each waypoint coordinate; scale: the standard deviation after
+    winsorising each coordinate at its ``clip_pct`` / ``100 - clip_pct`` percentiles (a few
+    extreme rows do not set the scale, while the tails that matter — lane changes, hard stops —
+    still do: a median absolute deviation would make the rare lateral manoeuvres tens of units
+    large), floored at ``floor`` metres and at 5 % of the largest scale so that a coordinate
+    that hardly varies is not blown up. Returns flattened ``T * 2`` lists.
+    """
+    x = np.asarray(targets, np.float64)
+    if x.ndim != 3 or x.shape[-1] != 2 or len(x) == 0:
+        raise ValueError(f"targets must be (N, T, 2) with N >= 1, got {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError("targets hold non-finite values")
+    center = np.median(x, axis=0)
+    lo, hi = np.percentile(x, [clip_pct, 100.0 - clip_pct], axis=0)
+    scale = np.clip(x, lo, hi).std(axis=0)
+    scale = np.maximum(scale, max(float(floor), 0.05 * float(scale.max())))
+    return center.reshape(-1).tolist(), scale.reshape(-1).tolist()
+
+
+class FlowNorm(nn.Module):
+    """The one pair of maps between metres and the flow's unit space:
+    ``encode(x) = (x - center) / scale`` and ``decode(z) = z * scale + center``, per waypoint
+    coordinate (``center``, ``scale``: ``(T, 2)``), broadcast over leading dimensions."""
+
+    def __init__(self, center: torch.Tensor, scale: torch.Tensor) -> None:
+        super().__init__()
+        center = torch.as_tensor(center, dtype=torch.float32)
+        scale = torch.as_tensor(scale, dtype=torch.float32)
+        if center.shape != scale.shape or center.dim() != 2 or center.shape[-1] != 2:
+            raise ValueError(f"center and scale must both be (T, 2), got {tuple(center.shape)}"
+                             f" and {tuple(scale.shape)}")
+        if not bool((scale > 0).all()):
+            raise ValueError("every scale must be > 0")
+        self.register_buffer("center", center, persistent=False)
+        self.register_buffer("scale", scale, persistent=False)
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """Metres ``(..., T, 2)`` -> unit space."""
+        return (x.float() - self.center) / self.scale
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        """Unit space ``(..., T, 2)`` -> metres."""
+        return z.float() * self.scale + self.center

@@ -1,24 +1,32 @@
 """AnchorVLA: backbone + DAAR decision head + DARF decoder, with the two training stages' losses.
 
-Sequence of every row (right-padded to the batch's longest)::
+Sequence of every row (right-padded to the batch's longest), with ``reason_first`` (the
+paper's layout, the default)::
+
+    [speed+command][history][agent_1 .. agent_A][prompt tokens][answer]?[query token]?[<ANCHOR>]
+
+and without it (the no-reasoning variant)::
 
     [speed+command][history][agent_1 .. agent_A][prompt tokens][query token]?[<ANCHOR>][answer]?
 
 - the two ``<TARGET_POINT>`` placeholders of the prompt get the MLP embeddings of
   ``target_point`` and ``target_point_next`` (in that order) instead of their token embeddings;
-- the query token only with ``decision="query"``; agent tokens of empty slots are masked out;
-- the answer text (the answer without its ``<ANCHOR> <anchor_k>`` suffix) only in stage 1, only
-  for language rows (``kind != "driving"``) and only with ``lm_loss_weight > 0``. It comes after
-  the control token, so the decision (causal attention) never sees it: stage 1, stage 2 and
-  ``predict`` give the decision the same inputs. The LM loss is next-token cross-entropy on the
-  answer tokens after the first (each predicted from the previous answer token), leaving the
-  control position's logits to the anchor tokens.
+- the query token with ``decision="query"`` and, as an auxiliary head that gives the backbone
+  the same trajectory supervision as the other modes, with ``decision="none"`` (whose inference
+  hands all K anchors to DARF); agent tokens of empty slots are masked out;
+- the answer is the row's answer text without its ``<ANCHOR> <anchor_k>`` suffix (commentary,
+  VQA answer, "Waypoints:"). With ``reason_first`` the decision (causal attention) sees it: in
+  training the logged answer (teacher forcing), at inference the answer the model generates
+  greedily (at most ``max_answer_tokens``, until it emits ``<ANCHOR>``). The LM loss is next-token
+  cross-entropy on the answer and on the ``<ANCHOR>`` that ends it. Without ``reason_first`` the
+  answer comes after the control token (stage 1 only), the decision never sees it, and the LM
+  loss leaves the control position's logits to the anchor tokens.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import torch
@@ -27,12 +35,12 @@ from torch import nn
 
 from anchortools.dataset.prompts import ANCHOR_TOKEN_RE, TARGET_POINT_TOKEN
 from anchortools.model import flow as fm
-from anchortools.model.backbone import Backbone, SceneEncoder, SmallBackbone
+from anchortools.model.backbone import COORD_SCALE, Backbone, SceneEncoder, SmallBackbone
 from anchortools.model.config import ModelConfig
 from anchortools.model.darf import DARF
 from anchortools.model.heads import ARHead, QueryHead, soft_target_ce, soft_targets
 
-__all__ = ["AnchorVLA", "Prediction", "paper_distance"]
+__all__ = ["AnchorVLA", "Prediction", "gumbel_topm", "paper_distance"]
 
 _TENSOR_KEYS = ("trajectory", "history", "target_point", "target_point_next", "speed",
                 "agents", "agents_mask", "topn_ids", "topn_weights", "anchor_id", "command")
@@ -48,10 +56,13 @@ class Prediction:
     confidence: torch.Tensor  # (B, M) logits
     trajectory: torch.Tensor  # (B, T, 2) = candidates[b, chosen[b]]
     chosen: torch.Tensor  # (B,) index into topm_ids
+    answers: list[str] = field(default_factory=list)  # generated text (reason_first), per row
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per part, whole batch
 
     def cpu(self) -> Prediction:
         """The same prediction on the CPU."""
-        return Prediction(**{f.name: getattr(self, f.name).cpu() for f in fields(self)})
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        return Prediction(**{k: v.cpu() if torch.is_tensor(v) else v for k, v in out.items()})
 
 
 def paper_distance(traj: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
@@ -60,14 +71,34 @@ def paper_distance(traj: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
     return (traj[:, None] - anchors).norm(dim=-1).mean(-1)
 
 
+def gumbel_topm(logits: torch.Tensor, m: int, temperature: float,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """``m`` ids per row drawn without replacement from ``softmax(logits / temperature)``
+    (Gumbel top-k), ordered by perturbed score; ``temperature == 0`` is the plain top-m."""
+    if temperature <= 0:
+        return logits.topk(m, dim=-1).indices
+    u = torch.rand(logits.shape, generator=generator,
+                   device=generator.device if generator is not None else "cpu")
+    g = -torch.log(-torch.log(u.clamp(1e-10, 1 - 1e-7))).to(logits.device)
+    return (logits.float() / temperature + g).topk(m, dim=-1).indices
+
+
 @dataclass
 class _Seq:
     embeds: torch.Tensor  # (B, L, D)
     mask: torch.Tensor  # (B, L) True = real token
     ctrl_pos: torch.Tensor  # (B,)
     query_pos: torch.Tensor  # (B,)
+    last_pos: torch.Tensor  # (B,) last prompt/answer token (predicts the next answer token)
     lm_pos: torch.Tensor  # (N,) flat positions b * L + l whose next token is a label
     lm_labels: torch.Tensor  # (N,)
+
+
+def _subset(batch: dict, idx: list[int]) -> dict:
+    sel = torch.tensor(idx, dtype=torch.long)
+    return {k: (v[sel.to(v.device)] if torch.is_tensor(v) else [v[i] for i in idx])
+            if (torch.is_tensor(v) or isinstance(v, (list, tuple))) else v
+            for k, v in batch.items()}
 
 
 class AnchorVLA(nn.Module):
@@ -98,7 +129,7 @@ class AnchorVLA(nn.Module):
         self.scene_len = 2 + c.max_agents
         self.backbone: Backbone
         if c.backbone == "small":
-            max_pos = self.scene_len + 2 * c.max_prompt_tokens + 2
+            max_pos = self.scene_len + 2 * c.max_prompt_tokens + c.max_answer_tokens + 3
             self.backbone = SmallBackbone(tokenizer.vocab_size, c.hidden, c.layers, c.heads,
                                           max_pos)
         else:
@@ -112,11 +143,25 @@ class AnchorVLA(nn.Module):
                                  f"{self.backbone.vocab_size}")
         dim = self.backbone.hidden_size
         self.scene = SceneEncoder(dim, c.history_steps, c.agent_features)
-        self.query_head = QueryHead(dim, c.num_anchors) if c.decision == "query" else None
+        self.query_head = (QueryHead(dim, c.num_anchors) if c.decision in ("query", "none")
+                           else None)
         self.ar_head = ARHead(tokenizer.anchor_ids)
-        self.darf = DARF(dim, c.steps, c.hidden, c.heads, c.darf_layers)
+        self.darf = DARF(dim, c.steps, c.hidden, c.heads, c.darf_layers,
+                         ego_features=1 + 2 * c.history_steps + 4 if c.darf_ego_token else 0)
+        self.flow_norm = self._flow_norm(c)
         self._tp_id = tokenizer.token_id(TARGET_POINT_TOKEN)
         self.timings: dict[str, float] = {}
+
+    @staticmethod
+    def _flow_norm(c: ModelConfig) -> fm.FlowNorm:
+        if c.flow_scale is not None and c.flow_center is not None:
+            center = torch.tensor(c.flow_center, dtype=torch.float32).reshape(c.steps, 2)
+            scale = torch.tensor(c.flow_scale, dtype=torch.float32).reshape(c.steps, 2)
+        else:
+            s = c.full_scale if c.flow == "full" else c.residual_scale
+            center = torch.zeros(c.steps, 2)
+            scale = torch.full((c.steps, 2), float(s))
+        return fm.FlowNorm(center, scale)
 
     # -- parameter groups --------------------------------------------------------------------
     def backbone_parameters(self) -> list[nn.Parameter]:
@@ -124,8 +169,8 @@ class AnchorVLA(nn.Module):
         return [*self.backbone.parameters(), *self.scene.parameters()]
 
     def decision_parameters(self) -> list[nn.Parameter]:
-        """Query token + its MLP (``query``); empty for ``ar`` (the LM head is the backbone's)
-        and ``none``."""
+        """Query token + its MLP (``query``, and the auxiliary head of ``none``); empty for
+        ``ar`` (the LM head is the backbone's)."""
         return [] if self.query_head is None else list(self.query_head.parameters())
 
     def darf_parameters(self) -> list[nn.Parameter]:
@@ -142,69 +187,98 @@ class AnchorVLA(nn.Module):
         return {k: (v.to(dev) if k in _TENSOR_KEYS and torch.is_tensor(v) else v)
                 for k, v in batch.items()}
 
-    def _encode(self, batch: dict, with_answers: bool) -> _Seq:
+    def answer_ids(self, batch: dict) -> list[list[int]]:
+        """Token ids of each row's logged answer text (without the anchor suffix); empty for
+        driving rows in the no-reasoning layout (they carry no language)."""
+        c, tok = self.config, self.tokenizer
+        n = len(batch["prompt"])
+        kinds = list(batch.get("kind", ["driving"] * n))
+        answers = list(batch.get("answer", [""] * n))
+        out = []
+        for i in range(n):
+            if not c.reason_first and kinds[i] == "driving":
+                out.append([])
+                continue
+            text = ANCHOR_TOKEN_RE.sub("", str(answers[i])).strip()
+            out.append(tok.encode(text)[: c.max_answer_tokens] if text else [])
+        return out
+
+    def _encode(self, batch: dict, answers: list[list[int]] | None, lm: bool = False) -> _Seq:
+        """The embedded sequences of a batch with the given answer ids (None: no answers);
+        ``lm``: also list the LM-loss positions and labels."""
         c, tok = self.config, self.tokenizer
         prompts = list(batch["prompt"])
         n = len(prompts)
-        kinds = list(batch.get("kind", ["driving"] * n))
-        answers = list(batch.get("answer", [""] * n))
+        answers = answers if answers is not None else [[] for _ in range(n)]
         tail = ([-2] if self.query_head is not None else []) + [tok.control_id]
-        rows, n_prompt = [], []
-        for i in range(n):
-            ids = tok.encode(prompts[i])[: c.max_prompt_tokens]
-            ans: list[int] = []
-            if with_answers and kinds[i] != "driving":
-                text = ANCHOR_TOKEN_RE.sub("", answers[i]).strip()
-                ans = tok.encode(text)[: c.max_prompt_tokens] if text else []
-            n_prompt.append(len(ids))
-            rows.append((ids, ans))
+        ctrl = tok.control_id
+        rows = [(tok.encode(prompts[i])[: c.max_prompt_tokens], list(answers[i]))
+                for i in range(n)]
         width = max(len(p) + len(tail) + len(a) for p, a in rows)
         s = self.scene_len
         ids_t = torch.full((n, width), tok.pad_id, dtype=torch.long)
         tmask = torch.zeros(n, width, dtype=torch.bool)
         tp_sel = torch.full((n, width), -1, dtype=torch.long)
         lm_pos, lm_lab = [], []
+        ctrl_pos, query_pos, last_pos = [], [], []
         for i, (p, a) in enumerate(rows):
-            seq = [*p, *tail, *a]
+            seq = [*p, *a, *tail] if c.reason_first else [*p, *tail, *a]
             ids_t[i, : len(seq)] = torch.tensor([t if t >= 0 else tok.pad_id for t in seq])
             tmask[i, : len(seq)] = True
-            tps = [j for j, t in enumerate(p) if t == self._tp_id]
-            for r, j in enumerate(tps):
+            for r, j in enumerate([j for j, t in enumerate(p) if t == self._tp_id]):
                 tp_sel[i, j] = min(r, 1)
-            start = s + len(p) + len(tail)
-            for j in range(1, len(a)):
-                lm_pos.append(i * (s + width) + start + j - 1)
-                lm_lab.append(a[j])
+            row0 = i * (s + width)
+            if c.reason_first:
+                query_pos.append(s + len(p) + len(a))
+                last_pos.append(s + len(p) + len(a) - 1)
+                if lm:  # the last prompt token predicts a[0], ..., a[-1] predicts <ANCHOR>
+                    for j, label in enumerate([*a, ctrl]):
+                        lm_pos.append(row0 + s + len(p) - 1 + j)
+                        lm_lab.append(label)
+            else:
+                query_pos.append(s + len(p))
+                last_pos.append(s + len(p) - 1)
+                start = s + len(p) + len(tail)
+                if lm:
+                    for j in range(1, len(a)):
+                        lm_pos.append(row0 + start + j - 1)
+                        lm_lab.append(a[j])
+            ctrl_pos.append(query_pos[-1] + len(tail) - 1)
         dev = self.device
         ids_t, tmask, tp_sel = ids_t.to(dev), tmask.to(dev), tp_sel.to(dev)
-        np_t = torch.tensor(n_prompt, device=dev)
         emb = self.backbone.embed_tokens(ids_t)
         tp = self.scene.target_points(batch).to(emb.dtype)
         emb = torch.where((tp_sel == 0)[..., None], tp[:, 0:1], emb)
         emb = torch.where((tp_sel == 1)[..., None], tp[:, 1:2], emb)
-        query_pos = s + np_t
+        qpos = torch.tensor(query_pos, dtype=torch.long, device=dev)
         if self.query_head is not None:
-            is_q = torch.arange(width, device=dev)[None] == np_t[:, None]
+            is_q = torch.arange(width, device=dev)[None] == (qpos - s)[:, None]
             emb = torch.where(is_q[..., None], self.query_head.query.to(emb.dtype), emb)
         scene, smask = self.scene(batch)
         return _Seq(
             embeds=torch.cat([scene.to(emb.dtype), emb], dim=1),
             mask=torch.cat([smask, tmask], dim=1),
-            ctrl_pos=query_pos + len(tail) - 1,
-            query_pos=query_pos,
+            ctrl_pos=torch.tensor(ctrl_pos, dtype=torch.long, device=dev),
+            query_pos=qpos,
+            last_pos=torch.tensor(last_pos, dtype=torch.long, device=dev),
             lm_pos=torch.tensor(lm_pos, dtype=torch.long, device=dev),
             lm_labels=torch.tensor(lm_lab, dtype=torch.long, device=dev),
         )
 
     # -- pieces --------------------------------------------------------------------------------
-    def _decision_logits(self, hidden: torch.Tensor, seq: _Seq) -> torch.Tensor | None:
+    def _head_logits(self, hidden: torch.Tensor, seq: _Seq) -> torch.Tensor | None:
+        """The trained anchor head's logits: the AR head, the query head, or the auxiliary
+        query head of ``none``."""
         rows = torch.arange(hidden.shape[0], device=hidden.device)
         if self.config.decision == "ar":
             return self.ar_head(self.backbone.logits(hidden[rows, seq.ctrl_pos]))
-        if self.config.decision == "query":
-            assert self.query_head is not None
+        if self.query_head is not None:
             return self.query_head(hidden[rows, seq.query_pos])
         return None
+
+    def _decision_logits(self, hidden: torch.Tensor, seq: _Seq) -> torch.Tensor | None:
+        """The decision's logits (None for ``decision="none"``: no decision at inference)."""
+        return None if self.config.decision == "none" else self._head_logits(hidden, seq)
 
     def _topm(self, logits: torch.Tensor | None, b: int) -> torch.Tensor:
         k = self.config.num_anchors
@@ -214,16 +288,19 @@ class AnchorVLA(nn.Module):
 
     # -- stage 1 -------------------------------------------------------------------------------
     def stage1_loss(self, batch: dict) -> tuple[torch.Tensor, dict[str, float]]:
-        """DAAR soft-target CE of the selected head + ``lm_loss_weight`` x the answer LM loss."""
+        """DAAR soft-target CE of the selected head (the auxiliary head for ``none``) +
+        ``lm_loss_weight`` x the answer LM loss."""
         batch = self._batch(batch)
-        w = float(self.config.lm_loss_weight)
-        seq = self._encode(batch, with_answers=w > 0)
+        c = self.config
+        w = float(c.lm_loss_weight)
+        answers = self.answer_ids(batch) if (c.reason_first or w > 0) else None
+        seq = self._encode(batch, answers, lm=w > 0)
         hidden = self.backbone(seq.embeds, seq.mask)
-        logits = self._decision_logits(hidden, seq)
+        logits = self._head_logits(hidden, seq)
         loss = hidden.sum() * 0.0
         logs: dict[str, float] = {}
         if logits is not None:
-            q = soft_targets(batch["topn_ids"], batch["topn_weights"], self.config.num_anchors)
+            q = soft_targets(batch["topn_ids"], batch["topn_weights"], c.num_anchors)
             ce = soft_target_ce(logits, q)
             loss = loss + ce
             logs["decision_ce"] = float(ce.detach())
@@ -240,29 +317,54 @@ class AnchorVLA(nn.Module):
 
     # -- stage 2 -------------------------------------------------------------------------------
     def _context(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        seq = self._encode(batch, with_answers=False)
+        answers = self.answer_ids(batch) if self.config.reason_first else None
+        seq = self._encode(batch, answers)
         hidden = self.backbone(seq.embeds, seq.mask)
         return hidden, seq.mask, self._decision_logits(hidden, seq)
+
+    def ego_state(self, batch: dict) -> torch.Tensor:
+        """The ego state DARF's ego token reads: speed, history and both target points, scaled
+        like the backbone's scene inputs: ``(B, 1 + 2H + 4)``."""
+        parts = [batch["speed"].float().reshape(-1, 1), batch["history"].float().flatten(1),
+                 batch["target_point"].float().reshape(-1, 2),
+                 batch["target_point_next"].float().reshape(-1, 2)]
+        return torch.cat(parts, dim=1) * COORD_SCALE
+
+    def flow_target(self, gt: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+        """What the flow generates, in its unit space: the residual ``gt - a`` (``residual``,
+        ``deterministic``) or the trajectory (``full``), through :attr:`flow_norm`."""
+        x = gt if self.config.flow == "full" else gt - anchor
+        return self.flow_norm.encode(x)
+
+    def flow_output(self, z: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
+        """Trajectories in metres from the flow's unit-space output (inverse of
+        :meth:`flow_target`)."""
+        x = self.flow_norm.decode(z)
+        return x if self.config.flow == "full" else anchors + x
 
     def stage2_loss(self, batch: dict,
                     generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
         """DARF loss: flow L1 on the matched anchor ``k† = argmin_{top-M} d(tau_gt, a_k)`` +
         confidence CE over the top-M with ``k†`` as label. The backbone and the decision head
-        run under ``torch.no_grad`` (the top-M from their detached probabilities)."""
+        run under ``torch.no_grad``; in training the top-M is drawn with
+        ``candidate_temperature`` (:func:`gumbel_topm`), at validation it is the plain top-M."""
         c = self.config
         batch = self._batch(batch)
         with torch.no_grad():
             hidden, mask, logits = self._context(batch)
             b = hidden.shape[0]
-            topm = self._topm(logits, b)
-        ctx = self.darf.context(hidden)
+            if logits is not None and self.training and c.candidate_temperature > 0:
+                topm = gumbel_topm(logits.detach(), c.top_m, c.candidate_temperature, generator)
+            else:
+                topm = self._topm(logits, b)
+        ctx, mask = self.darf.context(hidden, mask, self.ego_state(batch))
         cand = self.anchors[topm]  # (B, M, T, 2)
         gt = batch["trajectory"].float()
         match = paper_distance(gt, cand).argmin(1)  # (B,) index into M
         rows = torch.arange(b, device=gt.device)
         a = cand[rows, match]  # (B, T, 2)
         dev = gt.device
-        r = gt / c.full_scale if c.flow == "full" else (gt - a) / c.residual_scale
+        r = self.flow_target(gt, a)
         if c.flow == "deterministic":
             z, t, v_star = torch.zeros_like(r), torch.zeros(b, device=dev), r
         else:
@@ -284,24 +386,89 @@ class AnchorVLA(nn.Module):
         }
         return loss, logs
 
+    def forward(self, batch: dict, stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss of a training stage (1: DAAR + LM, 2: DARF) — what DDP wraps."""
+        return self.stage1_loss(batch) if stage == 1 else self.stage2_loss(batch)
+
     # -- inference -----------------------------------------------------------------------------
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
 
+    def _generate(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, _Seq, list[list[int]]]:
+        """Greedy answer generation, then the sequence with the answer and the control token.
+
+        Every pass runs the whole sequence ``[scene][prompt][answer so far][query?][<ANCHOR>]``;
+        the causal mask keeps the tail from touching earlier positions, so the logits at the
+        last answer position give the next token, and the pass in which a row emits
+        ``<ANCHOR>`` (or reaches ``max_answer_tokens``) already is that row's final sequence.
+        Anchor tokens and padding are never generated (they follow the control token only).
+        Returns ``(hidden, mask, seq, answers)`` of the final sequences, right-padded.
+        """
+        c, tok = self.config, self.tokenizer
+        n = len(batch["prompt"])
+        answers: list[list[int]] = [[] for _ in range(n)]
+        done_h: list[torch.Tensor | None] = [None] * n
+        done_m: list[torch.Tensor | None] = [None] * n
+        done_ctrl = [0] * n
+        done_query = [0] * n
+        banned = torch.tensor([tok.pad_id, *tok.anchor_ids], device=self.device)
+        active = list(range(n))
+        while active:
+            sub = _subset(batch, active) if len(active) < n else batch
+            seq = self._encode(sub, [answers[i] for i in active])
+            hidden = self.backbone(seq.embeds, seq.mask)
+            rows = torch.arange(len(active), device=hidden.device)
+            logits = self.backbone.logits(hidden[rows, seq.last_pos]).float()
+            logits[:, banned] = float("-inf")
+            nxt = logits.argmax(-1).tolist()
+            still = []
+            for j, i in enumerate(active):
+                if nxt[j] == tok.control_id or len(answers[i]) >= c.max_answer_tokens:
+                    length = int(seq.ctrl_pos[j]) + 1  # the control token ends the row
+                    done_h[i], done_m[i] = hidden[j, :length], seq.mask[j, :length]
+                    done_ctrl[i], done_query[i] = int(seq.ctrl_pos[j]), int(seq.query_pos[j])
+                else:
+                    answers[i].append(int(nxt[j]))
+                    still.append(i)
+            active = still
+        width = max(int(h.shape[0]) for h in done_h if h is not None)
+        dim = done_h[0].shape[-1] if done_h[0] is not None else 0
+        hid = torch.zeros(n, width, dim, device=self.device, dtype=done_h[0].dtype)
+        mask = torch.zeros(n, width, dtype=torch.bool, device=self.device)
+        for i in range(n):
+            h, m = done_h[i], done_m[i]
+            assert h is not None and m is not None
+            hid[i, : h.shape[0]] = h
+            mask[i, : m.shape[0]] = m
+        empty = torch.zeros(0, dtype=torch.long, device=self.device)
+        seq = _Seq(embeds=hid, mask=mask,
+                   ctrl_pos=torch.tensor(done_ctrl, device=self.device),
+                   query_pos=torch.tensor(done_query, device=self.device),
+                   last_pos=torch.tensor(done_query, device=self.device) - 1,
+                   lm_pos=empty, lm_labels=empty)
+        return hid, mask, seq, answers
+
     @torch.no_grad()
     def predict(self, batch: dict, flow_steps: int | None = None,
                 generator: torch.Generator | None = None) -> Prediction:
         """Top-M anchors, a candidate per anchor from ``z_0 = eps`` by ``flow_steps`` Euler
-        steps (``tau_k = a_k + residual_scale * z_1``; ``full_scale * z_1`` for ``full``; one
-        regression pass for ``deterministic``), the argmax-confidence candidate. Fills
-        :attr:`timings` (seconds in ``backbone``, ``decision``, ``darf``)."""
+        steps (decoded by :meth:`flow_output`; one regression pass for ``deterministic``), the
+        argmax-confidence candidate. With ``reason_first`` (and an LM loss to have taught it)
+        the answer is generated first and the decision reads the control token after it.
+        Fills :attr:`timings` and ``Prediction.timings`` (seconds in ``backbone`` — generation
+        included —, ``decision``, ``darf``)."""
         c = self.config
         steps = c.flow_steps if flow_steps is None else int(flow_steps)
         batch = self._batch(batch)
         t0 = time.perf_counter()
-        seq = self._encode(batch, with_answers=False)
-        hidden = self.backbone(seq.embeds, seq.mask)
+        texts: list[str] = []
+        if c.reason_first and c.lm_loss_weight > 0 and c.max_answer_tokens > 0:
+            hidden, mask, seq, ans = self._generate(batch)
+            texts = [self.tokenizer.decode(a) for a in ans]
+        else:
+            seq = self._encode(batch, None)
+            hidden, mask = self.backbone(seq.embeds, seq.mask), seq.mask
         self._sync()
         t1 = time.perf_counter()
         logits = self._decision_logits(hidden, seq)
@@ -311,24 +478,25 @@ class AnchorVLA(nn.Module):
             logits = torch.zeros(b, c.num_anchors, device=self.device)
         self._sync()
         t2 = time.perf_counter()
-        ctx = self.darf.context(hidden)
+        ctx, mask = self.darf.context(hidden, mask, self.ego_state(batch))
         cand_a = self.anchors[topm]  # (B, M, T, 2)
         m = topm.shape[1]
-        conf = self.darf.confidence(cand_a, ctx, seq.mask)
+        conf = self.darf.confidence(cand_a, ctx, mask)
 
         def vel(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return self.darf.velocity(z, t, cand_a, ctx, seq.mask)
+            return self.darf.velocity(z, t, cand_a, ctx, mask)
 
         if c.flow == "deterministic":
             z1 = vel(torch.zeros_like(cand_a), torch.zeros(b, m, device=self.device))
         else:
-            z0 = fm.sample_noise(tuple(cand_a.shape), self.device, generator)
+            z0 = c.noise_scale * fm.sample_noise(tuple(cand_a.shape), self.device, generator)
             z1 = fm.euler_integrate(vel, z0, steps, (b, m))
-        cands = c.full_scale * z1 if c.flow == "full" else cand_a + c.residual_scale * z1
+        cands = self.flow_output(z1, cand_a)
         chosen = conf.argmax(1)
         traj = cands[torch.arange(b, device=self.device), chosen]
         self._sync()
         t3 = time.perf_counter()
         self.timings = {"backbone": t1 - t0, "decision": t2 - t1, "darf": t3 - t2}
         return Prediction(anchor_logits=logits, topm_ids=topm, candidates=cands,
-                          confidence=conf, trajectory=traj, chosen=chosen)
+                          confidence=conf, trajectory=traj, chosen=chosen, answers=texts,
+                          timings=dict(self.timings))

@@ -28,18 +28,21 @@ def save_checkpoint(
     model: torch.nn.Module,
     optimizer: torch.optim.Optimizer | None,
     state: dict[str, Any],
+    name: str = "last",
 ) -> Path:
-    """Write weights (safetensors), optimizer state and ``state.json``; returns the folder."""
-    final = Path(run_dir) / CHECKPOINT_DIR
+    """Write weights (safetensors), optimizer state and ``state.json`` to
+    ``RUN/checkpoints/NAME`` (``last``: resume; ``best``: the selected epoch); returns the
+    folder."""
+    final = Path(run_dir) / "checkpoints" / name
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f".last.tmp-{uuid.uuid4().hex[:8]}"
+    tmp = final.parent / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
         save_model(model, str(tmp / "model.safetensors"))
         torch.save(optimizer.state_dict() if optimizer is not None else {}, tmp / "optimizer.pt")
         (tmp / "state.json").write_text(json.dumps(state, indent=2, default=str) + "\n")
         if final.exists():
-            old = final.parent / f".last.old-{uuid.uuid4().hex[:8]}"
+            old = final.parent / f".{name}.old-{uuid.uuid4().hex[:8]}"
             os.replace(final, old)
             os.replace(tmp, final)
             shutil.rmtree(old, ignore_errors=True)
@@ -51,15 +54,16 @@ def save_checkpoint(
     return final
 
 
-def read_state(run_dir: str | Path) -> dict[str, Any]:
-    """The last checkpoint's ``state.json``.
+def read_state(run_dir: str | Path, name: str = "last") -> dict[str, Any]:
+    """A checkpoint's ``state.json`` (``RUN/checkpoints/NAME``).
 
     Raises:
         InputError: the run has no (readable) checkpoint.
     """
-    path = Path(run_dir) / CHECKPOINT_DIR / "state.json"
+    rel = Path("checkpoints") / name / "state.json"
+    path = Path(run_dir) / rel
     if not path.is_file():
-        raise InputError(run_dir, f"run has no checkpoint ({CHECKPOINT_DIR / 'state.json'})")
+        raise InputError(run_dir, f"run has no checkpoint ({rel})")
     try:
         return json.loads(path.read_text())
     except ValueError as err:
@@ -71,11 +75,12 @@ def load_checkpoint(
     model: torch.nn.Module,
     optimizer: torch.optim.Optimizer | None = None,
     map_location: str | torch.device = "cpu",
+    name: str = "last",
 ) -> dict[str, Any]:
-    """Load the last checkpoint's weights (strict) and, if given, optimizer state; returns the
+    """Load a checkpoint's weights (strict) and, if given, optimizer state; returns the
     state dict."""
-    state = read_state(run_dir)
-    folder = Path(run_dir) / CHECKPOINT_DIR
+    state = read_state(run_dir, name)
+    folder = Path(run_dir) / "checkpoints" / name
     try:
         missing, unexpected = load_model(model, str(folder / "model.safetensors"), strict=True)
     except (RuntimeError, OSError) as err:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 __all__ = ["TrainConfig"]
 
 DEVICES = ("cpu", "cuda")
+SCHEDULES = ("cosine", "constant")
+SELECTS = ("best", "last")
 
 
 @dataclass
@@ -15,8 +18,15 @@ class TrainConfig:
     """Optimisation parameters of a two-stage run.
 
     ``model`` holds overrides of ``ModelConfig`` fields (``hidden``, ``decision``, ``flow``,
-    ``backbone``, ...); the shape fields (K, T, H, A, F) and the flow scales always come from the
-    dataset and the residual statistics.
+    ``backbone``, ...); the shape fields (K, T, H, A, F) always come from the dataset, and the
+    flow's per-coordinate normalisation is fitted on the train rows.
+
+    ``schedule``: ``cosine`` (linear warm-up over the first ``warmup`` fraction of each stage's
+    steps, then cosine decay to 10 % of the rate) or ``constant``. ``select``: ``best`` keeps,
+    per stage, the epoch with the lowest validation loss (stage 2 starts from stage 1's best and
+    eval reads the best stage-2 epoch), ``last`` the last epoch. ``calibrate_candidates``: set
+    the stage-2 candidate temperature so that the nearest anchor is among the train rows' drawn
+    top-M as often as among the validation rows' plain top-M.
     """
 
     stage1_epochs: int = 2
@@ -28,6 +38,10 @@ class TrainConfig:
     grad_clip: float = 1.0
     seed: int = 0
     device: str = "cpu"
+    schedule: str = "cosine"
+    warmup: float = 0.05
+    select: str = "best"
+    calibrate_candidates: bool = True
     model: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -42,6 +56,12 @@ class TrainConfig:
             raise ValueError(f"stage2_lr must be > 0, got {self.stage2_lr}")
         if self.grad_clip < 0:
             raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if not 0 <= self.warmup < 1:
+            raise ValueError(f"warmup must be in [0, 1), got {self.warmup}")
+        if self.select not in SELECTS:
+            raise ValueError(f"select must be one of {SELECTS}, got {self.select!r}")
         if self.device not in DEVICES:
             raise ValueError(f"device must be one of {DEVICES}, got {self.device!r}")
 
@@ -49,6 +69,17 @@ class TrainConfig:
     def total_epochs(self) -> int:
         """Stage 1 plus stage 2 epochs."""
         return self.stage1_epochs + self.stage2_epochs
+
+    def lr_factor(self, step_in_stage: int, stage_steps: int) -> float:
+        """The learning-rate multiplier at a 0-based step of a stage of ``stage_steps``."""
+        if self.schedule == "constant" or stage_steps <= 0:
+            return 1.0
+        warm = max(1, round(self.warmup * stage_steps)) if self.warmup > 0 else 0
+        if step_in_stage < warm:
+            return (step_in_stage + 1) / warm
+        span = max(1, stage_steps - warm)
+        frac = min(1.0, (step_in_stage - warm) / span)
+        return 0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * frac))
 
     def stage_of(self, epoch: int) -> int:
         """The stage (1 or 2) of a 0-based global epoch index."""

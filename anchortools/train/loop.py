@@ -31,6 +31,7 @@ from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.errors import InputError
 from anchortools.store import OutputDir, write_manifest
 from anchortools.train import distributed as D
+from anchortools.train.calibrate import calibrate_candidate_temperature, fit_flow_normalisation
 from anchortools.train.checkpoint import load_checkpoint, read_state, save_checkpoint
 from anchortools.train.config import TrainConfig
 from anchortools.train.inputs import RunInputs, read_inputs
@@ -121,9 +122,10 @@ def _validate(model: Any, loader: DataLoader, stage: int, device: torch.device) 
     was = model.training
     model.eval()
     total, n = 0.0, 0
+    gen = torch.Generator().manual_seed(20_240_611)  # the same flow noise every epoch
     for batch in loader:
         b = move_batch(batch, device)
-        loss, _ = model.stage1_loss(b) if stage == 1 else model.stage2_loss(b)
+        loss, _ = model.stage1_loss(b) if stage == 1 else model.stage2_loss(b, generator=gen)
         bs = len(batch["anchor_id"])
         total += float(loss) * bs
         n += bs
@@ -195,6 +197,11 @@ def train(
             lm = None
             try:
                 model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
+                if model_cfg.flow_scale is None:
+                    center, scale = fit_flow_normalisation(train_ds.data, inputs.anchors,
+                                                           model_cfg.flow)
+                    model_cfg = ModelConfig(**{**model_cfg.to_dict(), "flow_center": center,
+                                               "flow_scale": scale})
             except (TypeError, ValueError) as err:
                 raise InputError(inputs.dataset_dir, f"bad model configuration: {err}") from None
             if dinfo.is_main:
@@ -234,9 +241,20 @@ def train(
         t_start = time.perf_counter()
         opt = None
         opt_stage = None
+        best: dict[str, Any] | None = state.get("best") if state is not None else None
+        calibration = state.get("calibration") if state is not None else None
         for epoch in range(start_epoch, cfg.total_epochs):
             stage = cfg.stage_of(epoch)
             if opt_stage != stage:
+                if stage == 2 and opt_state_stage != 2:  # entering stage 2 afresh
+                    if (cfg.select == "best" and best is not None and best["stage"] == 1
+                            and best["epoch"] != epoch):
+                        load_checkpoint(run_dir, model, name="best")
+                        D.barrier(dinfo)
+                    if cfg.calibrate_candidates and model_cfg.decision != "none":
+                        calibration = calibrate_candidate_temperature(
+                            model, train_ds, val_ds, cfg.batch_size, device)
+                        model_cfg.candidate_temperature = float(calibration["temperature"])
                 params = _stage_params(model, stage)
                 if not params:
                     raise InputError(run_dir, f"the model has no stage-{stage} parameters")
@@ -264,6 +282,10 @@ def train(
                 loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True,
                                     generator=gen)
             torch.manual_seed(seed + dinfo.rank)
+            stage_first = 0 if stage == 1 else cfg.stage1_epochs
+            stage_epochs = cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs
+            per_epoch = len(loader)
+            base_lr = cfg.lr if stage == 1 or cfg.stage2_lr is None else cfg.stage2_lr
             model.train()
             t0 = time.perf_counter()
             tot, n = 0.0, 0
@@ -274,7 +296,11 @@ def train(
                 disable=(None if progress is None else not progress) if dinfo.is_main else True,
                 leave=False,
             )
-            for batch in bar:
+            for i_batch, batch in enumerate(bar):
+                factor = cfg.lr_factor((epoch - stage_first) * per_epoch + i_batch,
+                                       stage_epochs * per_epoch)
+                for group in opt.param_groups:
+                    group["lr"] = base_lr * factor
                 b = move_batch(batch, device)
                 loss, logs = wrapped(b)
                 if not torch.isfinite(loss):
@@ -307,7 +333,14 @@ def train(
                     model, DataLoader(val_ds, batch_size=cfg.batch_size), stage, device
                 )
                 rec["wall_s"] = time.perf_counter() - t0
+                rec["lr_last"] = float(opt.param_groups[0]["lr"])
+                if stage == 2 and calibration is not None:
+                    rec["candidate_temperature"] = model_cfg.candidate_temperature
                 history.append(rec)
+                improved = rec["val_loss"] is not None and (
+                    best is None or best["stage"] != stage or rec["val_loss"] < best["val_loss"])
+                if cfg.select == "best" and improved:
+                    best = {"stage": stage, "epoch": epoch + 1, "val_loss": rec["val_loss"]}
                 new_state = {
                     "model_config": model_cfg.to_dict(),
                     "train_config": cfg.to_dict(),
@@ -319,12 +352,18 @@ def train(
                     "seeds": {"seed": cfg.seed, "epoch_seed": seed,
                               "rule": "seed*100003 + epoch*7919 + 17 (+ rank for draws)"},
                     "history": history,
+                    "best": best,
+                    "calibration": calibration,
                 }
                 save_checkpoint(run_dir, model, opt, new_state)
+                if cfg.select == "best" and improved:
+                    save_checkpoint(run_dir, model, None, {**new_state, "selected": best},
+                                    name="best")
                 _write_run_manifest(run_dir, inputs, model_cfg, cfg, history, warnings,
                                     complete=epoch + 1 == cfg.total_epochs,
                                     wall=time.perf_counter() - t_start,
-                                    world_size=dinfo.world_size)
+                                    world_size=dinfo.world_size, selected=best,
+                                    calibration=calibration)
                 if on_epoch is not None:
                     on_epoch(rec)
             D.barrier(dinfo)
@@ -355,6 +394,8 @@ def _write_run_manifest(
     complete: bool,
     wall: float,
     world_size: int = 1,
+    selected: dict[str, Any] | None = None,
+    calibration: dict[str, Any] | None = None,
 ) -> None:
     write_manifest(
         run_dir,
@@ -365,6 +406,8 @@ def _write_run_manifest(
         complete=complete,
         counts={"epochs": len(history), "steps": history[-1]["step"] if history else 0},
         epochs=history,
+        selected=selected,
+        calibration=calibration,
         wall_s={"this_invocation": wall, "epochs_total": sum(h["wall_s"] for h in history)},
         warnings=warnings,
     )

@@ -29,10 +29,13 @@ class TrainedRun:
     labels: list[str]
     dt: float
     codebook_sha256: str
+    checkpoint: Path  # the checkpoint folder the weights came from (best, else last)
 
 
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> TrainedRun:
-    """Rebuild the model of ``run_dir`` from its ``checkpoints/last``.
+    """Rebuild the model of ``run_dir`` from its selected checkpoint: ``checkpoints/best`` (the
+    lowest validation loss of the stage the run reached) when there is one, else
+    ``checkpoints/last``.
 
     Raises:
         InputError: not a run folder, or weights that do not fit the saved config.
@@ -43,6 +46,11 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
     run_dir = Path(run_dir)
     manifest = read_manifest(run_dir, kind="run")
     state = read_state(run_dir)
+    checkpoint = "last"
+    if (run_dir / "checkpoints" / "best" / "state.json").is_file():
+        best = read_state(run_dir, "best")
+        if best.get("stage") == state.get("stage"):  # the selected epoch of the stage reached
+            state, checkpoint = best, "best"
     try:
         cfg = ModelConfig.from_dict(state["model_config"])
     except (KeyError, ValueError) as err:
@@ -56,7 +64,7 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
     cb = json.loads(cpath.read_text())
     tokenizer, lm = load_tokenizer_and_lm(run_dir, cfg)
     model = build_model(cfg, anchors, tokenizer, lm)
-    load_checkpoint(run_dir, model)
+    load_checkpoint(run_dir, model, name=checkpoint)
     model.to(device).eval()
     return TrainedRun(
         model=model,
@@ -67,4 +75,5 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
         labels=list(cb["labels"]),
         dt=float(cb["dt"]),
         codebook_sha256=str(cb["anchors_sha256"]),
+        checkpoint=run_dir / "checkpoints" / checkpoint,
     )

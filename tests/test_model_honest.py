@@ -1,0 +1,153 @@
+"""The planner's training parts: flow normalisation, candidate draws and their calibration,
+the learning-rate schedule, the ``none`` decision's supervision, DARF's ego token, the noise
+scale."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from anchortools.model.config import ModelConfig
+from anchortools.model.flow import FlowNorm, fit_flow_norm
+from anchortools.model.planner import AnchorVLA, gumbel_topm
+from anchortools.model.synthetic import synthetic_anchors, synthetic_batch
+from anchortools.model.tokenizer import build_tokenizer
+from anchortools.train.calibrate import nearest_in_topm_rate, temperature_for_rate
+from anchortools.train.config import TrainConfig
+
+K, T, H, A = 8, 6, 3, 2
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _setup(decision="ar", **kw):
+    torch.manual_seed(0)
+    anchors = synthetic_anchors(K, T)
+    batch = synthetic_batch(anchors, 8, H, A, noise=0.5, seed=4)
+    tok = build_tokenizer(batch["prompt"] + batch["answer"], K)
+    cfg = ModelConfig(num_anchors=K, steps=T, history_steps=H, max_agents=A, agent_features=8,
+                      hidden=32, heads=4, top_m=3, decision=decision, **kw)
+    return AnchorVLA(cfg, anchors, tok), batch, anchors
+
+
+def test_flow_norm_is_an_inverse_pair_and_fits_robustly():
+    rng = np.random.default_rng(0)
+    x = rng.normal([[1.0, 0.0]] * T, [[0.5, 0.05]] * T, size=(4000, T, 2))
+    x[:10] = 1e3  # ten wild rows do not set the scale
+    center, scale = fit_flow_norm(x)
+    c, s = np.reshape(center, (T, 2)), np.reshape(scale, (T, 2))
+    lo, hi = np.percentile(x, [1, 99], axis=0)
+    ref = np.clip(x, lo, hi).std(0)
+    np.testing.assert_allclose(s, np.maximum(ref, max(0.02, 0.05 * ref.max())), rtol=1e-9)
+    assert np.all(np.abs(s[:, 0] - 0.5) < 0.05) and np.all(np.abs(c[:, 0] - 1.0) < 0.05)
+    assert np.all(s[:, 1] >= 0.02)  # the floor: 0.05 m std is floored at 5 % of the max
+    norm = FlowNorm(torch.tensor(c), torch.tensor(s))
+    z = torch.randn(3, 4, T, 2)
+    torch.testing.assert_close(norm.encode(norm.decode(z)), z, rtol=1e-5, atol=1e-5)
+    y = torch.tensor(x[100:110], dtype=torch.float32)
+    torch.testing.assert_close(norm.decode(norm.encode(y)), y, rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError):
+        fit_flow_norm(np.full((3, T, 2), np.nan))
+    with pytest.raises(ValueError):
+        FlowNorm(torch.zeros(T, 2), torch.zeros(T, 2))
+
+
+def test_model_decodes_what_it_encodes():
+    center = list(np.linspace(-1, 1, 2 * T))
+    scale = list(np.linspace(0.1, 2, 2 * T))
+    for flow in ("residual", "full", "deterministic"):
+        model, batch, anchors = _setup(flow=flow, flow_center=center, flow_scale=scale)
+        gt = batch["trajectory"].float()
+        a = anchors[:8]
+        r = model.flow_target(gt, a)
+        expect = (gt if flow == "full" else gt - a) - torch.tensor(center).reshape(T, 2)
+        torch.testing.assert_close(r, (expect / torch.tensor(scale).reshape(T, 2)).float())
+        torch.testing.assert_close(model.flow_output(r, a), gt, rtol=1e-5, atol=1e-5)
+
+
+def test_gumbel_topm_draws_from_the_softmax():
+    logits = torch.tensor([[math.log(0.6), math.log(0.3), math.log(0.1)]]).repeat(20000, 1)
+    torch.testing.assert_close(gumbel_topm(logits, 2, 0.0), logits.topk(2).indices)
+    first = gumbel_topm(logits, 1, 1.0, torch.Generator().manual_seed(0))[:, 0]
+    freq = torch.bincount(first, minlength=3).float() / len(first)
+    torch.testing.assert_close(freq, torch.tensor([0.6, 0.3, 0.1]), atol=0.015, rtol=0)
+    two = gumbel_topm(logits, 2, 1.0, torch.Generator().manual_seed(1))
+    assert bool((two[:, 0] != two[:, 1]).all())  # without replacement
+
+
+def test_candidate_temperature_matches_the_target_rate():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2000, 20, generator=g) * 4
+    nearest = logits.argmax(1)  # a confident, always-right head: plain top-3 rate 1
+    assert nearest_in_topm_rate(logits, nearest, 3) == 1.0
+    rates = [nearest_in_topm_rate(logits, nearest, 3, t) for t in (0.5, 2.0, 8.0)]
+    assert rates[0] > rates[1] > rates[2]
+    tau = temperature_for_rate(logits, nearest, 3, 0.9)
+    assert nearest_in_topm_rate(logits, nearest, 3, tau) == pytest.approx(0.9, abs=0.01)
+    assert temperature_for_rate(logits, (nearest + 1) % 20, 3, 0.99) == 0.0  # already harder
+
+
+def test_cosine_schedule_warms_up_then_decays():
+    cfg = TrainConfig(warmup=0.1)
+    f = [cfg.lr_factor(i, 100) for i in range(100)]
+    assert f[0] == pytest.approx(0.1) and f[9] == pytest.approx(1.0)
+    assert all(b <= a + 1e-12 for a, b in itertools.pairwise(f[10:]))
+    assert f[-1] == pytest.approx(0.1, abs=1e-3)
+    assert TrainConfig(schedule="constant").lr_factor(57, 100) == 1.0
+    with pytest.raises(ValueError):
+        TrainConfig(schedule="step")
+
+
+def test_none_decision_trains_the_backbone_with_the_anchor_targets():
+    model, batch, _ = _setup("none", lm_loss_weight=0.0)
+    loss, logs = model.stage1_loss(batch)
+    assert "decision_ce" in logs and logs["decision_ce"] > 0
+    loss.backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0
+               for p in model.backbone_parameters())
+    model.zero_grad(set_to_none=True)
+    pred = model.predict(batch, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(pred.topm_ids, torch.arange(K).expand(8, K))  # all K at inference
+    assert float(pred.anchor_logits.abs().sum()) == 0.0
+
+
+def test_darf_reads_the_ego_state_through_its_own_token():
+    model, batch, anchors = _setup(reason_first=False)
+    b = model._batch(batch)
+    with torch.no_grad():
+        hidden, mask, _ = model._context(b)
+        for p in model.darf.parameters():  # a non-trivial field (adaLN-zero starts at -z)
+            p.add_(0.1 * torch.randn_like(p))
+        z = torch.randn(8, 1, T, 2)
+        t = torch.full((8, 1), 0.3)
+        a = anchors[:8, None]
+
+        def vel(batch_):
+            ctx, m = model.darf.context(hidden, mask, model.ego_state(batch_))
+            return model.darf.velocity(z, t, a, ctx, m)
+
+        v0 = vel(b)
+        v1 = vel(dict(b, speed=b["speed"] + 3.0))  # the same backbone features, faster ego
+    assert (v0 - v1).abs().amax() > 1e-3
+    off, _, _ = _setup(reason_first=False, darf_ego_token=False)
+    assert off.darf.ego is None
+
+
+def test_zero_noise_scale_gives_deterministic_candidates():
+    model, batch, _ = _setup(reason_first=False, noise_scale=0.0)
+    a = model.predict(batch, generator=torch.Generator().manual_seed(0))
+    b = model.predict(batch, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a.candidates, b.candidates, rtol=0, atol=0)
+    model.config.noise_scale = 1.0
+    c = model.predict(batch, generator=torch.Generator().manual_seed(1))
+    assert (c.candidates - b.candidates).abs().amax() > 1e-4
