@@ -151,3 +151,31 @@ def test_zero_noise_scale_gives_deterministic_candidates():
     model.config.noise_scale = 1.0
     c = model.predict(batch, generator=torch.Generator().manual_seed(1))
     assert (c.candidates - b.candidates).abs().amax() > 1e-4
+
+
+def test_joint_selection_multiplies_the_two_experts():
+    model, _batch, _ = _setup(reason_first=False, selection="joint")
+    conf = torch.tensor([[2.0, 0.0, 0.0], [0.0, 0.1, 0.0]])
+    logits = torch.tensor([[0.0, 5.0, 0.0, 0.0], [3.0, 0.0, 0.0, 0.0]])
+    topm = torch.tensor([[0, 1, 2], [0, 1, 2]])
+    joint = torch.log_softmax(conf, 1) + torch.log_softmax(logits.gather(1, topm), 1)
+    assert torch.equal(model.select(conf, logits, topm), joint.argmax(1))
+    assert model.select(conf, logits, topm).tolist() == [1, 0]
+    model.config.selection = "confidence"
+    assert model.select(conf, logits, topm).tolist() == [0, 1]
+
+
+def test_topm_supervision_trains_every_candidate():
+    model, batch, anchors = _setup(reason_first=False, flow="deterministic",
+                                   flow_supervision="topm")
+    model.eval()
+    b = model._batch(batch)
+    with torch.no_grad():
+        hidden, mask, logits = model._context(b)
+        topm = logits.topk(3, dim=1).indices
+        ctx, m = model.darf.context(hidden, mask, model.ego_state(b))
+        cand = anchors[topm]
+        v = model.darf.velocity(torch.zeros_like(cand), torch.zeros(8, 3), cand, ctx, m)
+        ref = (v - model.flow_target(batch["trajectory"][:, None], cand)).abs().mean()
+    _, logs = model.stage2_loss(batch)
+    assert logs["flow_l1"] == pytest.approx(float(ref), rel=1e-5)

@@ -56,6 +56,12 @@ class ModelConfig:
             top-M. The trainer calibrates it on the validation split at the start of stage 2.
         darf_ego_token: DARF's context gets one more token, an MLP of the ego state (speed,
             history, target points), beside the backbone's hidden states.
+        flow_supervision: ``matched`` (the paper: the flow loss on the matched anchor only) or
+            ``topm`` (on every top-M candidate's residual, so that DARF refines whichever
+            candidate the confidence picks).
+        selection: the final candidate: ``confidence`` (argmax of DARF's confidence branch, the
+            paper) or ``joint`` (argmax of the confidence's and the decision's
+            log-probabilities over the top-M).
         noise_scale: the flow starts from ``z_0 = noise_scale * eps`` at inference (1 = the
             paper; smaller values move each candidate toward its conditional mean).
     """
@@ -85,6 +91,8 @@ class ModelConfig:
     max_answer_tokens: int = 48
     candidate_temperature: float = 0.0
     darf_ego_token: bool = True
+    flow_supervision: str = "matched"
+    selection: str = "confidence"
     noise_scale: float = 1.0
 
     def __post_init__(self) -> None:
@@ -126,6 +134,10 @@ class ModelConfig:
         need(isinstance(self.reason_first, bool), "reason_first", "must be true or false")
         need(isinstance(self.max_answer_tokens, int) and self.max_answer_tokens >= 0,
              "max_answer_tokens", "must be an integer >= 0")
+        need(self.flow_supervision in ("matched", "topm"), "flow_supervision",
+             "must be matched or topm")
+        need(self.selection in ("confidence", "joint"), "selection",
+             "must be confidence or joint")
         need(isinstance(self.darf_ego_token, bool), "darf_ego_token", "must be true or false")
         need(isinstance(self.noise_scale, (int, float)) and 0 <= self.noise_scale <= 10,
              "noise_scale", "must be in [0, 10]")

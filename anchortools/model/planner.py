@@ -344,7 +344,8 @@ class AnchorVLA(nn.Module):
 
     def stage2_loss(self, batch: dict,
                     generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-        """DARF loss: flow L1 on the matched anchor ``k† = argmin_{top-M} d(tau_gt, a_k)`` +
+        """DARF loss: flow L1 on the matched anchor ``k† = argmin_{top-M} d(tau_gt, a_k)`` (or,
+        with ``flow_supervision="topm"``, on every candidate's residual ``tau_gt - a_k``) +
         confidence CE over the top-M with ``k†`` as label. The backbone and the decision head
         run under ``torch.no_grad``; in training the top-M is drawn with
         ``candidate_temperature`` (:func:`gumbel_topm`), at validation it is the plain top-M."""
@@ -362,16 +363,18 @@ class AnchorVLA(nn.Module):
         gt = batch["trajectory"].float()
         match = paper_distance(gt, cand).argmin(1)  # (B,) index into M
         rows = torch.arange(b, device=gt.device)
-        a = cand[rows, match]  # (B, T, 2)
         dev = gt.device
-        r = self.flow_target(gt, a)
+        # the flow's anchors: the matched one (the paper), or every candidate (topm)
+        a = cand if c.flow_supervision == "topm" else cand[rows, match][:, None]  # (B, S, T, 2)
+        r = self.flow_target(gt[:, None], a)
+        shape_t = tuple(r.shape[:2])
         if c.flow == "deterministic":
-            z, t, v_star = torch.zeros_like(r), torch.zeros(b, device=dev), r
+            z, t, v_star = torch.zeros_like(r), torch.zeros(shape_t, device=dev), r
         else:
             eps = fm.sample_noise(tuple(r.shape), dev, generator)
-            t = fm.sample_time((b,), dev, generator)
+            t = fm.sample_time(shape_t, dev, generator)
             z, v_star = fm.interpolate(eps, r, t), fm.target_velocity(eps, r)
-        v = self.darf.velocity(z[:, None], t[:, None], a[:, None], ctx, mask)[:, 0]
+        v = self.darf.velocity(z, t, a, ctx, mask)
         flow_l1 = (v - v_star).abs().mean()
         conf = self.darf.confidence(cand, ctx, mask)
         conf_ce = F.cross_entropy(conf, match)
@@ -449,6 +452,17 @@ class AnchorVLA(nn.Module):
                    lm_pos=empty, lm_labels=empty)
         return hid, mask, seq, answers
 
+    def select(self, conf: torch.Tensor, logits: torch.Tensor, topm: torch.Tensor
+               ) -> torch.Tensor:
+        """The chosen candidate per row: argmax confidence (the paper), or with
+        ``selection="joint"`` argmax of the confidence's plus the decision's log-probabilities
+        over the candidates (a product of the two experts; ``none`` has no decision, so its
+        confidence alone)."""
+        if self.config.selection == "joint" and self.config.decision != "none":
+            prior = torch.log_softmax(logits.float().gather(1, topm), dim=1)
+            return (torch.log_softmax(conf.float(), dim=1) + prior).argmax(1)
+        return conf.argmax(1)
+
     @torch.no_grad()
     def predict(self, batch: dict, flow_steps: int | None = None,
                 generator: torch.Generator | None = None) -> Prediction:
@@ -492,7 +506,7 @@ class AnchorVLA(nn.Module):
             z0 = c.noise_scale * fm.sample_noise(tuple(cand_a.shape), self.device, generator)
             z1 = fm.euler_integrate(vel, z0, steps, (b, m))
         cands = self.flow_output(z1, cand_a)
-        chosen = conf.argmax(1)
+        chosen = self.select(conf, logits, topm)
         traj = cands[torch.arange(b, device=self.device), chosen]
         self._sync()
         t3 = time.perf_counter()
