@@ -12,7 +12,9 @@ __all__ = [
     "AGENTS_SCHEMA",
     "FORMAT_VERSION",
     "FRAMES_SCHEMA",
+    "NAV_SOURCES",
     "POSES_SCHEMA",
+    "ROUTES_SCHEMA",
     "samples_schema",
     "targets_schema",
 ]
@@ -67,6 +69,26 @@ FRAMES_SCHEMA = pa.schema(
 )
 
 
+#: Route messages of a log (``nav_msgs/Path`` and the like), one row per route point, in the
+#: log's world frame (the poses' frame: the same transform as the poses). ``t_ns`` is the time
+#: of the message (the log's clock), ``seq`` numbers the messages in time order, ``point`` is the
+#: point's index within its message (the order of the polyline).
+ROUTES_SCHEMA = pa.schema(
+    [
+        pa.field("log_id", pa.string(), nullable=False),
+        pa.field("t_ns", pa.int64(), nullable=False),
+        pa.field("seq", pa.int32(), nullable=False),
+        pa.field("point", pa.int32(), nullable=False),
+        pa.field("x", pa.float64(), nullable=False),
+        pa.field("y", pa.float64(), nullable=False),
+    ]
+)
+
+#: Values of the sample store's ``nav_source``: target points and command from the log's
+#: route, or from the driven path (the fallback where the log has no usable route).
+NAV_SOURCES: tuple[str, ...] = ("route", "driven")
+
+
 def samples_schema(history_steps: int, steps: int, path_points: int) -> pa.Schema:
     """Schema of the sample store for a trajectory spec (fixed-size lists map to numpy)."""
 
@@ -88,6 +110,8 @@ def samples_schema(history_steps: int, steps: int, path_points: int) -> pa.Schem
             pa.field("target_point", vec(2), nullable=False),
             pa.field("target_point_next", vec(2), nullable=False),
             pa.field("command", pa.int8(), nullable=False),
+            pa.field("nav_source", pa.string(), nullable=False),
+            pa.field("split", pa.string(), nullable=False),
         ]
     )
 

@@ -25,6 +25,7 @@ __all__ = [
     "PoseBuilder",
     "RawLog",
     "ReadFn",
+    "RouteArrays",
 ]
 
 Clock = Literal["auto", "header", "log"]
@@ -135,6 +136,31 @@ class FrameRefs:
 
 
 @dataclass
+class RouteArrays:
+    """Route messages (``nav_msgs/Path`` and the like), one row per route point, world frame.
+
+    ``t_ns`` is the time of the message the point belongs to (the log's clock), ``seq`` numbers
+    the messages in time order (0, 1, ...), ``point`` is the point's index within its message.
+    """
+
+    t_ns: np.ndarray
+    seq: np.ndarray
+    point: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.t_ns = np.asarray(self.t_ns, dtype=np.int64)
+        self.seq = np.asarray(self.seq, dtype=np.int32)
+        self.point = np.asarray(self.point, dtype=np.int32)
+        self.x = np.asarray(self.x, dtype=np.float64)
+        self.y = np.asarray(self.y, dtype=np.float64)
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass
 class RawLog:
     """One log as a reader found it.
 
@@ -145,6 +171,8 @@ class RawLog:
         poses: ego poses in read order, uncleaned.
         agents: other road users, or ``None``.
         frames: camera frame references, or ``None``.
+        routes: route messages in the poses' world frame, or ``None`` (see
+            :class:`RouteArrays`); ``info["route_source"]`` says which topic they came from.
         info: what the manifest should say about how the poses were found: at least
             ``pose_source`` (e.g. ``{"topic": "/odom", "type": "nav_msgs/msg/Odometry",
             "frame": "odom", "child_frame": "base_link"}``), ``clock`` (the clock used),
@@ -160,6 +188,7 @@ class RawLog:
     frames: FrameRefs | None = None
     info: dict[str, Any] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    routes: RouteArrays | None = None
 
 
 @dataclass(frozen=True)
@@ -174,6 +203,8 @@ class IngestOptions:
         preset: a named table preset (``av2-scenario``, ``av2-city-se3``, ``interaction``,
             ``kitti``, ``comma2k19``, ``euroc``), ``None`` to detect from the content.
         agents_topic: the agents topic (message logs); ``None`` takes every detection topic.
+        route_topic: the route topic (a ``nav_msgs/Path``; message logs); ``None`` picks the
+            best-named one (see ``anchortools.ingest.messages.rank_route_sources``).
     """
 
     topic: str | None = None
@@ -182,6 +213,7 @@ class IngestOptions:
     time_unit: str = "ns"
     preset: str | None = None
     agents_topic: str | None = None
+    route_topic: str | None = None
 
 
 class ReadFn(Protocol):

@@ -457,6 +457,24 @@ def _finish(log: _Log, path: Path, damage_warnings: list[str], path_used: str,
     return raw
 
 
+def _scenario(fh: BinaryIO, summary: Any) -> dict[str, str]:
+    """``{"scenario": name}`` where a metadata record of the file names one (``simulate``'s
+    ``anchortools.sim`` record does), else ``{}``: the log's group for a stratified split."""
+    if not getattr(summary, "metadata_indexes", None):
+        return {}
+    try:
+        from mcap.reader import SeekingReader
+
+        fh.seek(0)
+        for rec in SeekingReader(fh, record_size_limit=_RECORD_LIMIT).iter_metadata():
+            name = rec.metadata.get("scenario")
+            if name:
+                return {"scenario": str(name)}
+    except Exception:  # metadata is optional: a log without readable metadata has no group
+        return {}
+    return {}
+
+
 def read_mcap(path: Path, options: IngestOptions, *, fast: bool = True) -> Iterator[RawLog]:
     """Read one MCAP file: one :class:`RawLog` (see the module docstring).
 
@@ -504,7 +522,9 @@ def read_mcap(path: Path, options: IngestOptions, *, fast: bool = True) -> Itera
                                    options)
                         done = set()
                 _read_indexed(fh, size, summary, log, set(log.asm.decode_topics) - done)
-                yield _finish(log, path, [], path_used, container)
+                raw = _finish(log, path, [], path_used, container)
+                raw.info.update(_scenario(fh, summary))
+                yield raw
                 return
             except InputError:
                 raise

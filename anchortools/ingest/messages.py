@@ -27,6 +27,11 @@ How a reader uses it (the whole API)::
   FrameTransform(s); ``static`` in the topic name marks static ones), ``gnss`` (NavSatFix,
   Foxglove LocationFix), ``agents`` (vision_msgs Detection3DArray, Foxglove SceneUpdate),
   ``frames`` (sensor_msgs Image / CompressedImage, Foxglove CompressedImage / RawImage).
+- ``route`` (nav_msgs Path): one route topic per log, chosen by :func:`rank_route_sources`
+  (a route or global plan over a plain plan over a local plan / trajectory);
+  ``options.route_topic`` forces one. Its points land in ``RawLog.routes`` in the poses' world
+  frame (a route in the ego's body frame is moved there with the ego pose of its stamp; one in
+  another frame is skipped with a warning).
 - Clock: every message keeps its header stamp and its log time; ``finish`` picks one with
   :func:`choose_clock` (``auto``: header stamps when valid, else log time with a warning).
 - ``finish`` raises :class:`~anchortools.errors.InputError` when the chosen source yielded no
@@ -51,12 +56,20 @@ import numpy as np
 
 from anchortools.errors import InputError
 from anchortools.geometry import quat_to_rotmat, quat_to_yaw, rotmat_to_yaw, wrap_angle
-from anchortools.ingest.base import AgentArrays, FrameRefs, IngestOptions, PoseArrays, RawLog
+from anchortools.ingest.base import (
+    AgentArrays,
+    FrameRefs,
+    IngestOptions,
+    PoseArrays,
+    RawLog,
+    RouteArrays,
+)
 from anchortools.ingest.cdr_fast import FAST_TYPES
 
 __all__ = [
     "LogAssembler",
     "PoseSource",
+    "RouteSource",
     "canonical_type",
     "choose_clock",
     "choose_pose_source",
@@ -65,6 +78,7 @@ __all__ = [
     "header_stamps_valid",
     "pose_from_msg",
     "rank_pose_sources",
+    "rank_route_sources",
     "solve_tf_chain",
     "stamp_ns",
     "transforms_from_msg",
@@ -113,6 +127,7 @@ _TF_TYPES = {
 }
 _GNSS_TYPES = {"sensor_msgs/msg/NavSatFix": 5, "foxglove.LocationFix": 5}
 _AGENT_TYPES = {"vision_msgs/msg/Detection3DArray", "foxglove.SceneUpdate"}
+_ROUTE_TYPES = {"nav_msgs/msg/Path"}
 _FRAME_TYPES = {
     "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image",
     "foxglove.CompressedImage", "foxglove.RawImage",
@@ -405,6 +420,47 @@ def choose_pose_source(
     if not cands:
         raise InputError(path, f"no pose source; topics: {_topic_list(topics)}")
     return cands[0], cands
+
+
+@dataclass
+class RouteSource:
+    """A candidate route topic: ``tier`` 0 a route / global plan, 1 a plan or path, 2 a local
+    plan or trajectory (the controller's short horizon, the least like a route)."""
+
+    topic: str
+    type: str
+    count: int
+    tier: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"topic": self.topic, "type": self.type, "count": self.count}
+
+
+_ROUTE_WORDS = ("route", "global", "mission")
+_LOCAL_WORDS = ("local", "trajectory", "traj", "controller", "smoothed")
+
+
+def _route_tier(topic: str) -> int:
+    low = topic.lower()
+    if any(w in low for w in _LOCAL_WORDS):
+        return 2
+    if any(w in low for w in _ROUTE_WORDS):
+        return 0
+    return 1
+
+
+def rank_route_sources(
+    topics: Mapping[str, str], counts: Mapping[str, int] | None = None
+) -> list[RouteSource]:
+    """Route candidates (``nav_msgs/Path`` topics), best first: by name tier, then topic."""
+    counts = counts or {}
+    out = [
+        RouteSource(t, canonical_type(y), int(counts.get(t, -1)), _route_tier(t))
+        for t, y in topics.items()
+        if canonical_type(y) in _ROUTE_TYPES
+    ]
+    out.sort(key=lambda r: (r.tier, r.topic))
+    return out
 
 
 # --------------------------------------------------------------------------- clock
@@ -702,6 +758,22 @@ class LogAssembler:
                 self._roles.setdefault(t, "agents")
             elif ct in _FRAME_TYPES:
                 self._roles.setdefault(t, "frames")
+        self.route_candidates = rank_route_sources(self.topics, self.counts)
+        self.route_source: RouteSource | None = None
+        forced = self.options.route_topic
+        if forced is not None:
+            names = [forced, "/" + forced.lstrip("/"), forced.lstrip("/")]
+            hit = [r for r in self.route_candidates if r.topic in names]
+            if not hit:
+                listed = ", ".join(r.topic for r in self.route_candidates) or "none"
+                raise InputError(self.path, f"route topic {forced!r} is not a nav_msgs/Path "
+                                            f"topic of this log; route candidates: {listed}")
+            self.route_source = hit[0]
+        elif self.route_candidates:
+            self.route_source = self.route_candidates[0]
+        if self.route_source is not None:
+            self._roles.setdefault(self.route_source.topic, "route")
+        self._routes: list[tuple[int, int, str, np.ndarray]] = []
         self._pose = _Cols(_POSE_COLS)
         self._frame_ids: Counter[str] = Counter()
         self._child_ids: Counter[str] = Counter()
@@ -716,7 +788,7 @@ class LogAssembler:
 
     # -- what to decode
     def role(self, topic: str) -> str | None:
-        """``pose``, ``tf``, ``tf_static``, ``gnss``, ``agents``, ``frames`` or None (skip)."""
+        """``pose``, ``tf``, ``tf_static``, ``gnss``, ``agents``, ``frames``, ``route`` or None."""
         return self._roles.get(topic)
 
     def wants(self, topic: str) -> bool:
@@ -772,6 +844,11 @@ class LogAssembler:
         elif role == "frames":
             t, fmt = _frame_from_msg(ct, msg)
             self.add_frame(topic, log_time_ns, t, fmt)
+        elif role == "route":
+            t, frame = _header(msg)
+            pts = [_pose7(_g(p, "pose"))[:2] for p in (_g(msg, "poses") or [])]
+            xy = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+            self._routes.append((t if t is not None else 0, log_time_ns, frame, xy))
 
     def add_decoded(self, topic: str, cols: Mapping[str, Any], log_time_ns: Any) -> None:
         """Add a batch decoded by :mod:`anchortools.ingest.cdr_fast` (same topic, read order)."""
@@ -839,8 +916,69 @@ class LogAssembler:
         frames = self._finish_frames(clock)
         if frames is not None:
             info["frame_topics"] = dict(self._frame_count)
+        routes = self._finish_routes(poses, clock, world, pose_source.get("child_frame", ""), info)
         return RawLog(log_id=log_id, source=Path(source), format=format, poses=poses,
-                      agents=agents, frames=frames, info=info, warnings=list(self.warnings))
+                      agents=agents, frames=frames, info=info, warnings=list(self.warnings),
+                      routes=routes)
+
+    def _finish_routes(
+        self, poses: PoseArrays, clock: str, world: str, base: str, info: dict[str, Any]
+    ) -> RouteArrays | None:
+        """Route messages in the world frame, in time order (``info["route_source"]``)."""
+        rs = self.route_source
+        others = [r.as_dict() for r in self.route_candidates if rs is None or r.topic != rs.topic]
+        if rs is None:
+            info["route_source"] = None
+            return None
+        kept: list[tuple[int, np.ndarray]] = []
+        skipped: Counter[str] = Counter()
+        order = np.argsort(poses.t_ns, kind="stable")
+        pt = poses.t_ns[order]
+        frames_seen: Counter[str] = Counter()
+        for h, log_t, frame, xy in self._routes:
+            t = h if clock == "header" else log_t
+            frames_seen[frame] += 1
+            if clock == "header" and h <= 0:
+                skipped["no header stamp"] += 1
+                continue
+            xy = xy[np.isfinite(xy).all(axis=1)]
+            if len(xy) == 0:
+                skipped["no points"] += 1
+                continue
+            f = frame.lstrip("/")
+            if f == "" or f == world.lstrip("/"):
+                kept.append((t, xy))
+            elif base and f == base.lstrip("/"):
+                if len(pt) == 0 or not pt[0] <= t <= pt[-1]:
+                    skipped["body frame, outside the poses' time range"] += 1
+                    continue
+                ex = float(np.interp(t, pt, poses.x[order]))
+                ey = float(np.interp(t, pt, poses.y[order]))
+                eyaw = float(np.interp(t, pt, np.unwrap(poses.yaw[order])))
+                c, s_ = math.cos(eyaw), math.sin(eyaw)
+                kept.append((t, np.stack([ex + c * xy[:, 0] - s_ * xy[:, 1],
+                                          ey + s_ * xy[:, 0] + c * xy[:, 1]], axis=1)))
+            else:
+                skipped[f"frame {frame!r} is neither {world!r} nor {base!r}"] += 1
+        for why, n in sorted(skipped.items()):
+            self.warnings.append(f"{rs.topic}: {n} route message(s) skipped ({why})")
+        info["route_source"] = {
+            "topic": rs.topic, "type": rs.type,
+            "frame": frames_seen.most_common(1)[0][0] if frames_seen else "",
+            "messages": len(kept), "points": int(sum(len(xy) for _, xy in kept)),
+            "skipped": int(sum(skipped.values())), "candidates": others,
+        }
+        if not kept:
+            return None
+        kept.sort(key=lambda m: m[0])
+        n = [len(xy) for _, xy in kept]
+        allxy = np.concatenate([xy for _, xy in kept])
+        return RouteArrays(
+            t_ns=np.repeat([t for t, _ in kept], n),
+            seq=np.repeat(np.arange(len(kept)), n),
+            point=np.concatenate([np.arange(k) for k in n]),
+            x=allxy[:, 0], y=allxy[:, 1],
+        )
 
     def _finish_pose(self, ps: dict[str, Any]) -> tuple[PoseArrays, str]:
         c = self._pose

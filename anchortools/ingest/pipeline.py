@@ -1,8 +1,9 @@
 """``ingest``: driving logs of any supported format -> one log store.
 
 The store (DESIGN.md, "Stores"): ``manifest.json``, ``poses/log_id=ID/part-0.parquet``
-(:data:`~anchortools.schema.POSES_SCHEMA`), and where the logs have them ``agents/`` and
-``frames/``, partitioned the same way. One log is one unit of work: :func:`ingest_unit` reads,
+(:data:`~anchortools.schema.POSES_SCHEMA`), and where the logs have them ``agents/``,
+``frames/`` and ``routes/`` (:data:`~anchortools.schema.ROUTES_SCHEMA`), partitioned the same
+way. One log is one unit of work: :func:`ingest_unit` reads,
 cleans and returns one input's logs as Arrow tables, so a user with thousands of logs can map it
 over machines (Ray, Dask) and write the results with :func:`write_log_tables`.
 """
@@ -26,7 +27,7 @@ from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.clean import CleanOptions, clean_agents, clean_poses
 from anchortools.ingest.detect import FORMATS, find_logs, sniff_format
 from anchortools.ingest.registry import reader_for
-from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA
+from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA, ROUTES_SCHEMA
 from anchortools.store import OutputDir, file_digest, safe_id, write_manifest, write_partition
 
 __all__ = ["LogTables", "discover", "ingest", "ingest_unit", "write_log_tables"]
@@ -47,6 +48,7 @@ class LogTables:
     agents: pa.Table | None
     frames: pa.Table | None
     record: dict[str, Any] = field(default_factory=dict)
+    routes: pa.Table | None = None
 
 
 def discover(
@@ -145,6 +147,23 @@ def _frames_table(log_id: str, raw: RawLog) -> pa.Table | None:
     )
 
 
+def _routes_table(log_id: str, raw: RawLog) -> pa.Table | None:
+    r = raw.routes
+    if r is None or len(r) == 0:
+        return None
+    return pa.Table.from_arrays(
+        [
+            pa.repeat(pa.scalar(log_id, pa.string()), len(r)),
+            pa.array(r.t_ns, pa.int64()),
+            pa.array(r.seq, pa.int32()),
+            pa.array(r.point, pa.int32()),
+            pa.array(r.x, pa.float64()),
+            pa.array(r.y, pa.float64()),
+        ],
+        schema=ROUTES_SCHEMA,
+    )
+
+
 def _summary(
     raw: RawLog, counts: dict[str, int], gap_ns: int, t: np.ndarray, xy: np.ndarray
 ) -> dict[str, Any]:
@@ -200,7 +219,12 @@ def ingest_unit(
                 record["agents"] = agent_counts
             if frames is not None:
                 record["frames"] = {"rows": frames.num_rows}
-            out.append(LogTables(raw.log_id, poses, agents, frames, record))
+            routes = _routes_table(raw.log_id, raw)
+            record.setdefault("route_source", None)
+            if routes is not None:
+                record["routes"] = {"rows": routes.num_rows,
+                                    "messages": len(np.unique(raw.routes.seq))}
+            out.append(LogTables(raw.log_id, poses, agents, frames, record, routes))
     except InputError:
         raise
     except Exception as err:  # a library choking on damaged bytes is bad input, said in one line
@@ -231,6 +255,8 @@ def write_log_tables(folder: str | Path, log: LogTables) -> None:
         write_partition(folder, "agents", log.log_id, log.agents)
     if log.frames is not None:
         write_partition(folder, "frames", log.log_id, log.frames)
+    if log.routes is not None:
+        write_partition(folder, "routes", log.log_id, log.routes)
 
 
 def _unique_id(log_id: str, taken: set[str]) -> str:
@@ -255,7 +281,8 @@ def _rename(log: LogTables, new_id: str) -> LogTables:
     log.record["log_id"] = new_id
     log.record.setdefault("warnings", []).append(f"log id {log.log_id!r} was taken; renamed")
     return LogTables(
-        new_id, relabel(log.poses), relabel(log.agents), relabel(log.frames), log.record
+        new_id, relabel(log.poses), relabel(log.agents), relabel(log.frames), log.record,
+        relabel(log.routes),
     )
 
 
@@ -372,6 +399,8 @@ def ingest(
             "segments": sum(r["counts"]["segments"] for r in logs),
             "agent_rows": sum(r.get("agents", {}).get("rows", 0) for r in logs),
             "frames": sum(r.get("frames", {}).get("rows", 0) for r in logs),
+            "route_points": sum(r.get("routes", {}).get("rows", 0) for r in logs),
+            "logs_with_route": sum(1 for r in logs if r.get("routes")),
         }
         warnings = [f"{r['log_id']}: {w}" for r in logs for w in r.get("warnings", [])]
         manifest = write_manifest(
