@@ -104,12 +104,14 @@ def ego_futures(
 
 def write_sample_store(
     folder, traj: np.ndarray, dt: float = 0.25, n_logs: int = 3, history_steps: int = 4,
-    path_points: int = 20, preset: str = "synthetic",
+    path_points: int = 20, preset: str = "synthetic", splits: dict[str, str] | None = None,
 ):
     """Write ``traj`` (N, T, 2) as a sample store (manifest + ``samples/log_id=ID/part-0``).
 
-    Only ``future`` carries data; the other columns are zeros of the right shape. For tests
-    and benchmarks of the anchor stages.
+    Only ``future`` carries data; the other columns are zeros of the right shape. Sample ``i``
+    belongs to log ``log{i % n_logs:03d}``. ``splits`` maps log ids to ``train`` / ``val`` /
+    ``test`` (the manifest's ``split``, as ``normalize`` writes it); default every log train.
+    For tests and benchmarks of the anchor stages.
     """
     from pathlib import Path
 
@@ -123,6 +125,8 @@ def write_sample_store(
     n, t = traj.shape[:2]
     schema = samples_schema(history_steps, t, path_points)
     logs = np.arange(n) % n_logs
+    ids = [f"log{li:03d}" for li in range(n_logs)]
+    splits = dict(splits) if splits is not None else dict.fromkeys(ids, "train")
 
     def fsl(arr: np.ndarray, size: int) -> pa.Array:
         return pa.FixedSizeListArray.from_arrays(pa.array(arr.ravel(), pa.float32()), size)
@@ -146,11 +150,18 @@ def write_sample_store(
                 "target_point": fsl(np.zeros((m, 2), np.float32), 2),
                 "target_point_next": fsl(np.zeros((m, 2), np.float32), 2),
                 "command": pa.array(np.full(m, 4, np.int8)),
+                "nav_source": pa.array(["driven"] * m, pa.string()),
+                "split": pa.array([splits[log_id]] * m, pa.string()),
             },
             schema=schema,
         )
         write_partition(folder, "samples", log_id, table)
     spec = {"steps": t, "dt": dt, "history_steps": history_steps, "path_points": path_points,
             "preset": preset}
-    write_manifest(folder, "samples", spec=spec, counts={"samples": n, "logs": n_logs})
+    names = ("train", "val", "test")
+    n_by = {s_: sum(1 for v in splits.values() if v == s_) for s_ in names}
+    split = {"by": "log", "seed": 0, "logs": splits, "counts": n_by,
+             "fractions": {s_: n_by[s_] / max(len(splits), 1) for s_ in names}}
+    write_manifest(folder, "samples", spec=spec, counts={"samples": n, "logs": n_logs},
+                   split=split)
     return folder

@@ -29,9 +29,14 @@ class PathShort(str, Enum):
 def _human(m: dict[str, Any], out: Path) -> str:
     c = m["counts"]
     dropped = ", ".join(f"{k} {v}" for k, v in c["dropped"].items() if v) or "none"
+    ns = c.get("nav_source", {})
+    sp = m.get("split", {}).get("counts", {})
     return (
         f"{c['samples']} samples from {c['windows']} windows of {c['logs']} log(s) -> {out}\n"
-        f"dropped: {dropped}"
+        f"dropped: {dropped}\n"
+        f"nav inputs: {ns.get('route', 0)} from the route, {ns.get('driven', 0)} from the driven "
+        f"path; split by log: {sp.get('train', 0)} train, {sp.get('val', 0)} val, "
+        f"{sp.get('test', 0)} test"
     )
 
 
@@ -82,6 +87,16 @@ def register(app: typer.Typer) -> None:
         max_accel: Annotated[
             float | None, typer.Option(help="Implausible acceleration (m/s^2).")
         ] = None,
+        route_max_offset: Annotated[
+            float | None,
+            typer.Option(help="A route farther than this from the ego (m) is not used there."),
+        ] = None,
+        split: Annotated[
+            str,
+            typer.Option(help="Fractions of logs for train,val,test (by log, stratified by "
+                              "scenario; every later fit uses the train logs)."),
+        ] = "0.8,0.1,0.1",
+        split_seed: Annotated[int, typer.Option(help="Seed of the split's log hash.")] = 0,
         workers: Annotated[int, typer.Option(help="Processes (one log per task).")] = 1,
         overwrite: Annotated[bool, typer.Option(help="Replace an existing output.")] = False,
         as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
@@ -110,6 +125,7 @@ def register(app: typer.Typer) -> None:
                 target_max_m=target_max,
                 route_spacing_m=route_spacing,
                 command_distance_m=command_distance,
+                route_max_offset_m=route_max_offset,
                 drop_stationary=drop_stationary or None,
                 stationary_m=stationary,
                 max_speed=max_speed,
@@ -117,7 +133,14 @@ def register(app: typer.Typer) -> None:
             )
         except ValueError as err:
             raise fail(f"invalid trajectory spec: {err}") from None
-        manifest = guarded(lambda: normalize(logs, out, spec, workers=workers, overwrite=overwrite))
+        from anchortools.normalize.split import parse_split
+
+        try:
+            fractions = parse_split(split)
+        except ValueError as err:
+            raise fail(f"--split: {err}") from None
+        manifest = guarded(lambda: normalize(logs, out, spec, workers=workers, overwrite=overwrite,
+                                             split=fractions, split_seed=split_seed))
         summary = {
             "out": str(out),
             "spec": manifest["spec"],

@@ -58,6 +58,9 @@ def write_synthetic_stores(
     rate = 20.0
     truth: dict[str, Any] = {"logs": logs_dir, "samples": samples_dir, "per_log": {}}
     sschema = samples_schema(history_steps, steps, path_points)
+    from anchortools.normalize.split import assign_log_splits, split_counts
+
+    splits, _ = assign_log_splits([f"log{li:03d}" for li in range(n_logs)])
     n_samples = 0
     for li in range(n_logs):
         log = f"log{li:03d}"
@@ -168,6 +171,8 @@ def write_synthetic_stores(
                 "target_point": _fsl(np.tile([[20.0, 0.0]], (len(idx), 1)), 2),
                 "target_point_next": _fsl(np.tile([[45.0, 0.0]], (len(idx), 1)), 2),
                 "command": np.full(len(idx), 4, np.int8),
+                "nav_source": ["driven"] * len(idx),
+                "split": [splits[log]] * len(idx),
             },
             schema=sschema,
         )
@@ -192,7 +197,9 @@ def write_synthetic_stores(
         "path_points": path_points,
         "preset": "synthetic",
     }
-    write_manifest(samples_dir, "samples", spec=spec, counts={"samples": n_samples})
+    split = {"by": "log", "seed": 0, "fractions": {"train": 0.8, "val": 0.1, "test": 0.1},
+             "logs": splits, "counts": split_counts(splits)}
+    write_manifest(samples_dir, "samples", spec=spec, counts={"samples": n_samples}, split=split)
     truth["spec"] = spec
     return truth
 

@@ -57,6 +57,7 @@ __all__ = [
     "segment_nav",
     "segment_nav_reference",
     "target_points",
+    "target_points_at",
 ]
 
 LEFT, RIGHT, STRAIGHT, FOLLOW, LANE_CHANGE_LEFT, LANE_CHANGE_RIGHT = 1, 2, 3, 4, 5, 6
@@ -173,6 +174,13 @@ def target_points(
     point (the last route point is used).
     """
     _, s0 = route.position(t0_ns, x0, y0)
+    return target_points_at(route, s0, x0, y0, spec)
+
+
+def target_points_at(
+    route: Route, s0: float, x0: float, y0: float, spec: TrajectorySpec
+) -> tuple[tuple[float, float], tuple[float, float], bool, bool]:
+    """:func:`target_points` for an ego at arc length ``s0`` of the route (however found)."""
     n = len(route.node_s)
     r0 = max(int(np.searchsorted(route.node_s, s0, side="right")) - 1, 0)
     k = math.ceil(spec.target_max_m / spec.route_spacing_m) + 3

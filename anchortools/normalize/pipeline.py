@@ -22,13 +22,23 @@ from tqdm.auto import tqdm
 
 from anchortools.errors import InputError
 from anchortools.normalize.nav import Route, SegmentNav, build_route, segment_nav
+from anchortools.normalize.route_nav import RouteNav, prepare_route, route_nav_batch
 from anchortools.normalize.smooth import smooth_xy
 from anchortools.normalize.spec import TrajectorySpec
+from anchortools.normalize.split import DEFAULT_FRACTIONS, assign_log_splits, split_counts
 from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
 from anchortools.schema import samples_schema
 from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest, write_partition
 
-__all__ = ["NAV_COUNTS", "NavFn", "normalize", "normalize_log", "normalize_log_with"]
+__all__ = [
+    "NAV_COUNTS",
+    "NavFn",
+    "RouteNavFn",
+    "log_routes",
+    "normalize",
+    "normalize_log",
+    "normalize_log_with",
+]
 
 #: Per-sample notes (the sample is kept): what had to be padded or clamped.
 NAV_COUNTS: tuple[str, ...] = (
@@ -36,6 +46,8 @@ NAV_COUNTS: tuple[str, ...] = (
     "target_point_short",
     "target_point_next_short",
     "command_route_short",
+    "before_route",
+    "route_far",
 )
 _REQUIRED = ("log_id", "segment", "t_ns", "x", "y", "yaw")
 _ROW_KEYS = (
@@ -50,11 +62,14 @@ _ROW_KEYS = (
     "target_point",
     "target_point_next",
     "command",
+    "nav_source",
 )
 #: The nav step: ``(route, t0_ns, x0, y0, yaw0, spec) -> SegmentNav`` for one segment's windows.
 NavFn = Callable[
     [Route, np.ndarray, np.ndarray, np.ndarray, np.ndarray, TrajectorySpec], SegmentNav
 ]
+#: The route nav step: ``(route, x0, y0, yaw0, spec) -> RouteNav`` for windows of one route.
+RouteNavFn = Callable[[Route, np.ndarray, np.ndarray, np.ndarray, TrajectorySpec], RouteNav]
 
 
 def _empty_counts() -> dict[str, Any]:
@@ -68,7 +83,73 @@ def _empty_counts() -> dict[str, Any]:
         "nav": dict.fromkeys(NAV_COUNTS, 0),
         "commands": {str(c): 0 for c in (1, 2, 3, 4, 5, 6)},
         "speed_from_log": 0,
+        "nav_source": {"route": 0, "driven": 0},
     }
+
+
+def log_routes(
+    routes: pa.Table | None, spec: TrajectorySpec
+) -> tuple[np.ndarray, list[Route | None]]:
+    """One log's route messages: ``(t_ns (M,), routes)`` in time order (``None``: no length).
+
+    ``routes`` holds the log store's ``routes`` rows of one log (any order).
+    """
+    if routes is None or routes.num_rows == 0:
+        return np.zeros(0, np.int64), []
+    seq = np.asarray(routes.column("seq").to_numpy(), np.int64)
+    point = np.asarray(routes.column("point").to_numpy(), np.int64)
+    t = np.asarray(routes.column("t_ns").to_numpy(), np.int64)
+    x = np.asarray(routes.column("x").to_numpy(), np.float64)
+    y = np.asarray(routes.column("y").to_numpy(), np.float64)
+    order = np.lexsort((point, seq))
+    seq, t, x, y = seq[order], t[order], x[order], y[order]
+    starts = np.flatnonzero(np.r_[True, np.diff(seq) != 0])
+    ends = np.r_[starts[1:], len(seq)]
+    msg_t = t[starts]
+    by_t = np.argsort(msg_t, kind="stable")
+    out = [prepare_route(x[a:b], y[a:b], spec) for a, b in zip(starts, ends, strict=True)]
+    return msg_t[by_t], [out[i] for i in by_t]
+
+
+def _route_inputs(
+    msg_t: np.ndarray,
+    msgs: list[Route | None],
+    t0: np.ndarray,
+    x0: np.ndarray,
+    y0: np.ndarray,
+    yaw0: np.ndarray,
+    spec: TrajectorySpec,
+    route_fn: RouteNavFn,
+    nv: SegmentNav,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Replace ``nv``'s target points and command by the route's where a route applies.
+
+    Each window uses the latest route message at or before its t0 (never a later one). Returns
+    the windows' nav source (``route`` / ``driven``) and two masks: windows before the first
+    route message, and windows whose route was farther than ``route_max_offset_m``.
+    """
+    src = np.full(len(t0), "driven", dtype=object)
+    far = np.zeros(len(t0), bool)
+    if not msgs:
+        return src, far.copy(), far
+    m = np.searchsorted(msg_t, t0, side="right") - 1
+    for k in np.unique(m[m >= 0]):
+        route = msgs[int(k)]
+        w = np.flatnonzero(m == k)
+        if route is None:
+            continue
+        rn = route_fn(route, x0[w], y0[w], yaw0[w], spec)
+        near = rn.offset <= spec.route_max_offset_m
+        far[w[~near]] = True
+        u = w[near]
+        nv.target_point[u] = rn.target_point[near]
+        nv.target_point_next[u] = rn.target_point_next[near]
+        nv.target_point_short[u] = rn.target_point_short[near]
+        nv.target_point_next_short[u] = rn.target_point_next_short[near]
+        nv.command[u] = rn.command[near]
+        nv.command_short[u] = rn.command_short[near]
+        src[u] = "route"
+    return src, m < 0, far
 
 
 def _columns(table: pa.Table) -> dict[str, np.ndarray]:
@@ -111,13 +192,23 @@ def _fixed(values: np.ndarray, width: int) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(flat, width)
 
 
-def normalize_log(poses: pa.Table, spec: TrajectorySpec) -> tuple[pa.Table, dict[str, Any]]:
+def normalize_log(
+    poses: pa.Table,
+    spec: TrajectorySpec,
+    routes: pa.Table | None = None,
+    split: str = "train",
+) -> tuple[pa.Table, dict[str, Any]]:
     """Samples and counts of one log.
 
     Args:
         poses: one log's rows of the log store's ``poses`` table (``log_id, segment, t_ns, x,
             y, yaw`` required, ``speed`` optional), sorted by ``(segment, t_ns)``.
         spec: the trajectory spec.
+        routes: the log's rows of the log store's ``routes`` table, or ``None``. Where a
+            route applies, the target points and the command come from it
+            (:mod:`anchortools.normalize.route_nav`); elsewhere from the driven path. The
+            ``nav_source`` column says which.
+        split: the log's split, written in every row's ``split`` column.
 
     Returns:
         ``(table, counts)``: rows with :func:`anchortools.schema.samples_schema` of the spec,
@@ -127,14 +218,23 @@ def normalize_log(poses: pa.Table, spec: TrajectorySpec) -> tuple[pa.Table, dict
     Raises:
         ValueError: the table lacks columns, holds several logs, or is unsorted.
     """
-    return normalize_log_with(poses, spec, segment_nav)
+    return normalize_log_with(poses, spec, segment_nav, routes=routes, split=split)
 
 
 def normalize_log_with(
-    poses: pa.Table, spec: TrajectorySpec, nav: NavFn
+    poses: pa.Table,
+    spec: TrajectorySpec,
+    nav: NavFn,
+    *,
+    routes: pa.Table | None = None,
+    route_fn: RouteNavFn = route_nav_batch,
+    split: str = "train",
 ) -> tuple[pa.Table, dict[str, Any]]:
-    """:func:`normalize_log` with the nav step ``nav`` (e.g.
-    :func:`anchortools.normalize.nav.segment_nav_reference`, the per-window definition)."""
+    """:func:`normalize_log` with the nav steps ``nav`` and ``route_fn`` (e.g.
+    :func:`anchortools.normalize.nav.segment_nav_reference` and
+    :func:`anchortools.normalize.route_nav.route_nav_batch_reference`, the per-window
+    definitions)."""
+    msg_t, msgs = log_routes(routes, spec)
     schema = samples_schema(spec.history_steps, spec.steps, spec.path_points)
     counts = _empty_counts()
     if poses.num_rows == 0:
@@ -177,6 +277,8 @@ def normalize_log_with(
             if len(w):
                 route = build_route(t, x, y, spec)
                 nv = nav(route, t0[ok][w], st.x0[w], st.y0[w], st.yaw0[w], spec)
+                src, before, far = _route_inputs(msg_t, msgs, t0[ok][w], st.x0[w], st.y0[w],
+                                                 st.yaw0[w], spec, route_fn, nv)
                 padded = nv.path_padded
                 keep = np.ones(len(w), bool)
                 if spec.path_short == "drop":
@@ -188,6 +290,8 @@ def normalize_log_with(
                 nav_counts["target_point_short"] += int(nv.target_point_short[keep].sum())
                 nav_counts["target_point_next_short"] += int(nv.target_point_next_short[keep].sum())
                 nav_counts["command_route_short"] += int(nv.command_short[keep].sum())
+                nav_counts["before_route"] += int(before[keep].sum())
+                nav_counts["route_far"] += int(far[keep].sum())
                 commands += np.bincount(nv.command[keep], minlength=7)[:7]
                 parts["segment"].append(np.full(len(wk), segment, np.int32))
                 parts["t0_ns"].append(t0[ok][wk])
@@ -200,6 +304,7 @@ def normalize_log_with(
                 parts["target_point"].append(nv.target_point[keep])
                 parts["target_point_next"].append(nv.target_point_next[keep])
                 parts["command"].append(nv.command[keep])
+                parts["nav_source"].append(src[keep])
                 counts["speed_from_log"] += int(st.speed_from_log[wk].sum())
             reason[np.flatnonzero(ok)] = sub
         dropped += np.bincount(reason[reason != KEPT], minlength=len(REASONS))
@@ -212,6 +317,8 @@ def normalize_log_with(
     if n == 0:
         return schema.empty_table(), counts
     rows = {k: np.concatenate(v) for k, v in parts.items()}
+    n_route = int((rows["nav_source"] == "route").sum())
+    counts["nav_source"] = {"route": n_route, "driven": n - n_route}
     h, f, p = spec.history_steps, spec.steps, spec.path_points
     t0_arr, seg_arr = rows["t0_ns"], rows["segment"]
     ids = [f"{log_id}:{s}:{t}" for s, t in zip(seg_arr.tolist(), t0_arr.tolist(), strict=True)]
@@ -229,6 +336,8 @@ def normalize_log_with(
         _fixed(rows["target_point"], 2),
         _fixed(rows["target_point_next"], 2),
         pa.array(rows["command"].astype(np.int8)),
+        pa.array(rows["nav_source"].tolist(), pa.string()),
+        pa.array([split] * n, pa.string()),
     ]
     return pa.Table.from_arrays(arrays, schema=schema), counts
 
@@ -268,21 +377,50 @@ def _log_partitions(logs_dir: Path, manifest: dict[str, Any]) -> tuple[dict[str,
     return found, warnings
 
 
-def _run_one(log_id: str, path: str, spec: TrajectorySpec) -> tuple[str, pa.Table, dict[str, Any]]:
+def _read_part(path: str, log_id: str, what: str) -> pa.Table:
     try:
         table = pq.read_table(path)
     except (OSError, pa.ArrowInvalid) as err:
-        raise InputError(path, f"unreadable poses partition: {err}") from None
+        raise InputError(path, f"unreadable {what} partition: {err}") from None
     if "log_id" not in table.column_names:  # Hive partition column dropped by the writer
         table = table.append_column("log_id", pa.array([log_id] * table.num_rows, pa.string()))
     ids = set(table.column("log_id").unique().to_pylist())
     if ids and ids != {log_id}:
         raise InputError(path, f"holds log_id(s) {sorted(ids)} but sits in log_id={log_id}")
+    return table
+
+
+def _run_one(
+    log_id: str,
+    path: str,
+    spec: TrajectorySpec,
+    routes_path: str | None = None,
+    split: str = "train",
+) -> tuple[str, pa.Table, dict[str, Any]]:
+    table = _read_part(path, log_id, "poses")
+    routes = None
+    if routes_path is not None:
+        routes = _read_part(routes_path, log_id, "routes")
+        missing = [c for c in ("t_ns", "seq", "point", "x", "y") if c not in routes.column_names]
+        if missing:
+            raise InputError(routes_path, f"routes partition lacks column(s) {missing}")
     try:
-        out, counts = normalize_log(table, spec)
+        out, counts = normalize_log(table, spec, routes=routes, split=split)
     except ValueError as err:
         raise InputError(path, str(err)) from None
     return log_id, out, counts
+
+
+def _route_partitions(logs_dir: Path) -> dict[str, Path]:
+    """``{log_id: routes part file}`` of a log store (empty when it has no routes/ table)."""
+    found: dict[str, Path] = {}
+    for d in sorted((logs_dir / "routes").glob("log_id=*")):
+        files = sorted(d.glob("*.parquet"))
+        if len(files) > 1:
+            raise InputError(d, f"expected one part file per log, found {len(files)}")
+        if files:
+            found[d.name.split("=", 1)[1]] = files[0]
+    return found
 
 
 def normalize(
@@ -294,6 +432,8 @@ def normalize(
     overwrite: bool = False,
     progress: bool = True,
     executor: cf.Executor | None = None,
+    split: tuple[float, float, float] = DEFAULT_FRACTIONS,
+    split_seed: int = 0,
 ) -> dict[str, Any]:
     """Make a sample store from a log store.
 
@@ -306,9 +446,14 @@ def normalize(
         progress: show a progress bar on stderr (auto-hidden when not a terminal).
         executor: run the logs on this ``concurrent.futures.Executor`` instead of a local
             process pool (e.g. a Dask cluster's ``Client.get_executor()``); one log per task.
+        split: fractions of logs for train / val / test
+            (:func:`anchortools.normalize.split.assign_log_splits`, stratified by the log
+            store's ``scenario`` of each log where it records one).
+        split_seed: seed of the split's hash.
 
     Returns:
-        The manifest written (spec, inputs, counts in total and per log, warnings).
+        The manifest written (spec, inputs, split, nav sources, counts in total and per log,
+        warnings).
 
     Raises:
         InputError: not a log store, unreadable or malformed partitions, an existing output
@@ -320,6 +465,14 @@ def normalize(
         raise InputError(out_dir, f"workers must be >= 1, got {workers}")
     manifest_in = read_manifest(logs_dir, kind="log_store")
     parts, warnings = _log_partitions(logs_dir, manifest_in)
+    route_parts = _route_partitions(logs_dir)
+    records = {r.get("log_id"): r for r in manifest_in.get("logs", []) if isinstance(r, dict)}
+    groups = {lid: (records.get(lid) or {}).get("scenario") for lid in parts}
+    try:
+        assignment, split_warnings = assign_log_splits(list(parts), split, split_seed, groups)
+    except ValueError as err:
+        raise InputError(out_dir, f"--split: {err}") from None
+    warnings.extend(split_warnings)
     inputs = {
         "logs_dir": str(logs_dir.absolute()),
         "manifest_sha256": file_sha256(logs_dir / "manifest.json"),
@@ -327,20 +480,29 @@ def normalize(
             lid: {"path": str(p.relative_to(logs_dir)), "sha256": file_sha256(p)}
             for lid, p in parts.items()
         },
+        "routes": {
+            lid: {"path": str(p.relative_to(logs_dir)), "sha256": file_sha256(p)}
+            for lid, p in route_parts.items()
+        },
     }
+
+    def job(lid: str) -> tuple[Any, ...]:
+        rp = route_parts.get(lid)
+        return lid, str(parts[lid]), spec, None if rp is None else str(rp), assignment[lid]
+
     results: dict[str, tuple[pa.Table, dict[str, Any]]] = {}
     bar = tqdm(total=len(parts), desc="normalize", unit="log", disable=None if progress else True)
     try:
         if executor is None and (workers == 1 or len(parts) == 1):
-            for lid, p in parts.items():
-                _, table, counts = _run_one(lid, str(p), spec)
+            for lid in parts:
+                _, table, counts = _run_one(*job(lid))
                 results[lid] = (table, counts)
                 bar.update()
         else:
             own = executor is None
             pool = executor or cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
             try:
-                futs = [pool.submit(_run_one, lid, str(p), spec) for lid, p in parts.items()]
+                futs = [pool.submit(_run_one, *job(lid)) for lid in parts]
                 for fut in cf.as_completed(futs):
                     lid, table, counts = fut.result()
                     results[lid] = (table, counts)
@@ -373,6 +535,33 @@ def normalize(
             f"{total['unsmoothed_segments']} segment(s) shorter than the Savitzky-Golay window "
             "were left unsmoothed"
         )
+    nav_per_log = {}
+    for lid, c in per_log.items():
+        ns = c["nav_source"]
+        nav_per_log[lid] = ("route" if ns["route"] and not ns["driven"] else
+                            "driven" if ns["driven"] and not ns["route"] else
+                            "mixed" if ns["route"] else "none")
+        c["split"] = assignment[lid]
+        c["route_topic"] = ((records.get(lid) or {}).get("route_source") or {}).get("topic")
+    driven_logs = sorted(lid for lid, v in nav_per_log.items() if v in ("driven", "mixed"))
+    if driven_logs:
+        warnings.append(
+            f"{len(driven_logs)} log(s) have samples whose target points and command come from "
+            "the driven path (no usable route): their rows carry nav_source='driven'"
+        )
+    split_info = {
+        "by": "log",
+        "method": "sha256(seed:log_id) order within each group; n >= 3 logs: "
+                  "max(1, round(n*f)) to val and test",
+        "seed": int(split_seed),
+        "fractions": dict(zip(("train", "val", "test"), (float(f) for f in split), strict=True)),
+        "stratify_by": "scenario" if any(groups.values()) else None,
+        "groups": {lid: g for lid, g in sorted(groups.items()) if g},
+        "logs": dict(sorted(assignment.items())),
+        "counts": split_counts(assignment),
+        "samples": {s_: sum(per_log[lid]["samples"] for lid in per_log if assignment[lid] == s_)
+                    for s_ in ("train", "val", "test")},
+    }
     with OutputDir(out_dir, overwrite=overwrite) as tmp:
         for lid in sorted(results):
             table = results[lid][0]
@@ -389,8 +578,15 @@ def normalize(
                 "frame": "ego REP-103 (x forward, y left)",
             },
             inputs=inputs,
-            parameters={"workers": workers},
+            parameters={"workers": workers, "split": list(split), "split_seed": split_seed},
             counts=total,
             logs=per_log,
+            split=split_info,
+            nav={
+                "sources": nav_per_log,
+                "rule": "target points and command from the log's route (the latest route "
+                        "message at or before t0, within route_max_offset_m of the ego) where "
+                        "there is one; else from the driven path",
+            },
             warnings=warnings,
         )

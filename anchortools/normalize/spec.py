@@ -40,6 +40,8 @@ class TrajectorySpec:
         route_min_step_m: driven poses closer than this to the previous kept one are skipped when
             the route polyline is built (GNSS jitter while stopped).
         command_distance_m: route length ahead of the ego the command is read from.
+        route_max_offset_m: a log's route farther than this from the ego at t0 is not used
+            for that window (the driven path stands in, counted as ``route_far``).
         turn_deg: heading change of the route over that length above which it is a turn.
         lane_change_max_deg: heading change below which a lateral shift may be a lane change.
         lane_change_min_m, lane_change_max_m: lateral shift (beyond what a constant-curvature arc
@@ -66,6 +68,7 @@ class TrajectorySpec:
     route_spacing_m: float = 10.0
     route_min_step_m: float = 0.1
     command_distance_m: float = 40.0
+    route_max_offset_m: float = 10.0
     turn_deg: float = 45.0
     lane_change_max_deg: float = 5.0
     lane_change_min_m: float = 2.5
@@ -97,6 +100,7 @@ class TrajectorySpec:
             "savgol_window_s",
             "route_spacing_m",
             "command_distance_m",
+            "route_max_offset_m",
             "max_speed",
             "max_accel",
         ):
