@@ -17,7 +17,7 @@ from anchortools.dataset.dream import (
 from anchortools.dataset.instructions import make_dreams
 from anchortools.dataset.scene import CATEGORIES, empty_scene, path_coordinates
 from anchortools.dataset.seeding import sample_keys
-from anchortools.dataset.split import assign_splits, parse_split
+from anchortools.dataset.split import parse_split
 
 STEPS, DT = 10, 0.25
 
@@ -292,20 +292,7 @@ def test_path_coordinates_on_a_straight_and_a_turning_path() -> None:
     assert abs(s[0, 0] - 10 * np.pi / 4) < 0.05 and abs(d[0, 0] + 2.0) < 0.01
 
 
-def test_split_assignment_by_log() -> None:
-    counts = {f"l{i}": 100 + 10 * i for i in range(20)}
-    a, w = assign_splits(counts, (0.8, 0.1, 0.1), seed=3)
-    assert set(a) == set(counts) and not w
-    share = {
-        s: sum(counts[g] for g in a if a[g] == s) / sum(counts.values())
-        for s in ("train", "val", "test")
-    }
-    assert abs(share["train"] - 0.8) < 0.1 and share["val"] > 0 and share["test"] > 0
-    a3, w3 = assign_splits({"a": 5, "b": 500, "c": 50}, (0.8, 0.1, 0.1))
-    assert sorted(a3.values()) == ["test", "train", "val"] and not w3
-    a2, w2 = assign_splits({"a": 5, "b": 50}, (0.8, 0.1, 0.1))
-    assert sorted(a2.values()) == ["train", "val"] and len(w2) == 1 and "test" in w2[0]
-    assert assign_splits(counts, (0.8, 0.1, 0.1), seed=3)[0] == a
+def test_parse_split() -> None:
     assert parse_split("8,1,1") == pytest.approx((0.8, 0.1, 0.1))
     with pytest.raises(ValueError):
         parse_split("0.8,0.2")

@@ -23,7 +23,13 @@ import pyarrow.parquet as pq
 
 from anchortools.anchors import kmeans as _km
 from anchortools.anchors import labels as _labels
-from anchortools.anchors.io import iter_future_chunks, read_futures, samples_spec, store_inputs
+from anchortools.anchors.io import (
+    fit_selection,
+    iter_future_chunks,
+    read_futures,
+    samples_spec,
+    store_inputs,
+)
 from anchortools.anchors.soft_targets import nearest_anchor
 from anchortools.errors import InputError
 from anchortools.schema import FORMAT_VERSION
@@ -305,10 +311,14 @@ def build_codebook(
     tol: float = 1e-4,
     overwrite: bool = False,
     progress: Callable[[int], None] | None = None,
+    fit_split: str = "train",
 ) -> dict[str, Any]:
     """The ``build-codebook`` stage: k-means over a sample store's futures -> codebook folder.
 
-    Returns the summary (also stored in ``codebook.json``).
+    ``fit_split="train"`` (the default) fits on the sample store's train logs only (the split
+    ``normalize`` decided); ``"all"`` fits on every log and records it. Coverage is reported
+    on the fitted rows and, separately, on the held-out ones. Returns the summary (also stored
+    in ``codebook.json``).
 
     Raises:
         InputError: bad sample store, fewer than K (distinct) trajectories, a bad method, or an
@@ -335,27 +345,37 @@ def build_codebook(
         raise InputError(samples, f"K must be positive, got {k}")
     # guard the output folder before the expensive work
     OutputDir(out, overwrite=overwrite)
+    fit_logs, fit_record, fit_warnings = fit_selection(samples, fit_split)
     est = AnchorCodebook(n_anchors=k, method=method, seed=seed, n_init=n_init,
                          max_iter=max_iter, tol=tol, init=init)
-    warnings: list[str] = []
+    warnings: list[str] = list(fit_warnings)
+    held_cov: dict[str, float] | None = None
     if method == "lloyd":
-        fut = read_futures(samples)
-        n = len(fut)
+        everything = read_futures(samples)
+        mask = (np.ones(len(everything), bool) if fit_logs is None
+                else np.isin(everything.log_ids.astype(str), sorted(fit_logs)))
+        fut_traj = np.ascontiguousarray(everything.traj[mask])
+        n = len(fut_traj)
         if n < k:
             raise InputError(samples, f"{n} samples for K={k} anchors (need at least K)")
         try:
-            est.fit(fut.traj, progress=progress)
+            est.fit(fut_traj, progress=progress)
         except ValueError as err:
             raise InputError(samples, str(err)) from None
-        anchor_id, dist = nearest_anchor(fut.traj, est.anchors_)
+        anchor_id, dist = nearest_anchor(fut_traj, est.anchors_)
+        if (~mask).any():
+            held_cov = coverage_stats(nearest_anchor(everything.traj[~mask], est.anchors_)[1])
     else:
         files = sorted((samples / "samples").rglob("*.parquet"))
-        n = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+        if fit_logs is None:
+            n = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+        else:
+            n = sum(len(t) for t, _, _ in iter_future_chunks(samples, logs=fit_logs))
         if n < k:
             raise InputError(samples, f"{n} samples for K={k} anchors (need at least K)")
 
         def chunks():
-            for traj, _, _ in iter_future_chunks(samples):
+            for traj, _, _ in iter_future_chunks(samples, logs=fit_logs):
                 yield traj
 
         try:
@@ -400,6 +420,8 @@ def build_codebook(
         "inertia_per_sample": est.inertia_ / n,
         "coverage_distance": "paper: 1/T sum_t ||tau_t - a_t||_2 to the nearest anchor (m)",
         "coverage": cov,
+        "coverage_held_out": held_cov,
+        "fit": fit_record,
         "cluster_sizes": est.cluster_sizes_.tolist(),
         "nearest_counts": nearest_counts.tolist(),
         "labels": labels,
@@ -420,11 +442,12 @@ def build_codebook(
         write_manifest(
             tmp, "codebook",
             parameters={"k": k, "seed": seed, "n_init": n_init, "max_iter": max_iter,
-                        "method": method, "tol": tol,
+                        "method": method, "tol": tol, "fit_split": fit_split,
                         "init_from": None if init_from is None else str(init_from)},
             inputs={"samples": store_inputs(samples)},
             spec=spec,
             anchors_sha256=info["anchors_sha256"],
+            fit=fit_record,
             counts={"samples": n, "anchors": k},
             warnings=warnings,
         )
@@ -435,6 +458,7 @@ def build_codebook(
         "iterations": est.n_iter_,
         "inertia": est.inertia_,
         "coverage": cov,
+        "fit_split": fit_record["fit_split"],
         "label_counts": info["label_counts"],
         "anchors_sha256": info["anchors_sha256"],
         "warnings": warnings,

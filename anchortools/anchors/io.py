@@ -21,8 +21,10 @@ from anchortools.errors import InputError
 from anchortools.store import file_sha256, read_manifest
 
 __all__ = [
+    "FIT_SPLITS",
     "Futures",
     "check_spec_match",
+    "fit_selection",
     "iter_future_chunks",
     "read_futures",
     "sample_files",
@@ -73,6 +75,46 @@ def samples_spec(folder: str | Path) -> tuple[dict[str, Any], dict[str, Any]]:
     return spec, manifest
 
 
+#: Values of ``--fit-split``: the train logs of the sample store's split, or every log.
+FIT_SPLITS: tuple[str, ...] = ("train", "all")
+
+
+def fit_selection(
+    folder: str | Path, fit_split: str = "train"
+) -> tuple[set[str] | None, dict[str, Any], list[str]]:
+    """The logs a stage may fit on: ``(log ids or None for all, manifest record, warnings)``.
+
+    ``train`` takes the sample store's train logs (``manifest.json`` ``split.logs``, decided
+    by ``normalize``); ``all`` takes every log and says so. A store without a split (written
+    before splits were assigned in ``normalize``) is fitted on all logs, with a warning.
+
+    Raises:
+        InputError: an unknown ``fit_split``, or a split with no train log.
+    """
+    if fit_split not in FIT_SPLITS:
+        raise InputError(
+            folder, f"unknown --fit-split {fit_split!r} (one of {', '.join(FIT_SPLITS)})"
+        )
+    _, manifest = samples_spec(folder)
+    split = manifest.get("split")
+    logs = split.get("logs") if isinstance(split, dict) else None
+    record: dict[str, Any] = {"fit_split": fit_split}
+    if fit_split == "all":
+        record["logs"] = "all"
+        return None, record, [f"fitted on all splits (--fit-split all): val and test logs of "
+                              f"{folder} shape this output"]
+    if not isinstance(logs, dict):
+        record.update(fit_split="all", logs="all", requested="train")
+        return None, record, [f"{folder} records no split (made before normalize assigned "
+                              "one): fitted on all its logs"]
+    train = {str(k) for k, v in logs.items() if v == "train"}
+    if not train:
+        raise InputError(Path(folder) / "manifest.json", "the split has no train log")
+    record.update(logs=sorted(train), n_logs=len(train),
+                  held_out=sorted(str(k) for k, v in logs.items() if v != "train"))
+    return train, record, []
+
+
 def sample_files(folder: str | Path) -> list[Path]:
     """The store's ``samples/**/*.parquet`` files, sorted (raises InputError if none)."""
     files = sorted((Path(folder) / "samples").rglob("*.parquet"))
@@ -119,23 +161,31 @@ def _read_file(path: Path, steps: int, columns: list[str]) -> pa.Table:
 
 
 def iter_future_chunks(
-    folder: str | Path, *, with_ids: bool = False
+    folder: str | Path, *, with_ids: bool = False, logs: set[str] | None = None
 ) -> Iterator[tuple[np.ndarray, np.ndarray | None, Path]]:
-    """Yield ``(traj (n, T, 2) float32, sample_ids or None, file)`` one parquet file at a time.
+    """Yield ``(traj (n, T, 2) float32, sample_ids or None, file)`` one parquet file at a time
+    (only the rows of ``logs`` when given).
 
     For data too large to hold in memory (``build-codebook --method minibatch``).
     """
     spec, _ = samples_spec(folder)
     steps = int(spec["steps"])
     cols = ["sample_id", "future"] if with_ids else ["future"]
+    if logs is not None:
+        cols = [*cols, "log_id"]
     for f in sample_files(folder):
         table = _read_file(f, steps, cols)
+        if logs is not None:
+            lid = table.column("log_id").to_numpy(zero_copy_only=False).astype(str)
+            table = table.filter(pa.array(np.isin(lid, sorted(logs))))
+            if table.num_rows == 0:
+                continue
         ids = table.column("sample_id").to_numpy(zero_copy_only=False) if with_ids else None
         yield _future_array(table, f, steps), ids, f
 
 
-def read_futures(folder: str | Path) -> Futures:
-    """Read every sample's future of a sample store.
+def read_futures(folder: str | Path, logs: set[str] | None = None) -> Futures:
+    """Read every sample's future of a sample store (only those of ``logs`` when given).
 
     Raises:
         InputError: not a sample store, no parquet files, a ``future`` column of the wrong size,
@@ -146,6 +196,9 @@ def read_futures(folder: str | Path) -> Futures:
     trajs, sids, lids = [], [], []
     for f in sample_files(folder):
         table = _read_file(f, steps, ["sample_id", "log_id", "future"])
+        if logs is not None:
+            lid = table.column("log_id").to_numpy(zero_copy_only=False).astype(str)
+            table = table.filter(pa.array(np.isin(lid, sorted(logs))))
         trajs.append(_future_array(table, f, steps))
         sids.append(table.column("sample_id").to_numpy(zero_copy_only=False))
         lids.append(table.column("log_id").to_numpy(zero_copy_only=False))

@@ -26,7 +26,13 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from anchortools.anchors.codebook import load_codebook
-from anchortools.anchors.io import check_spec_match, read_futures, samples_spec, store_inputs
+from anchortools.anchors.io import (
+    check_spec_match,
+    fit_selection,
+    read_futures,
+    samples_spec,
+    store_inputs,
+)
 from anchortools.anchors.soft_targets import nearest_anchor
 from anchortools.errors import InputError
 from anchortools.schema import FORMAT_VERSION
@@ -131,8 +137,12 @@ def build_residual_stats(
     min_count: int = DEFAULT_MIN_COUNT,
     overwrite: bool = False,
     progress: Callable[[int], None] | None = None,
+    fit_split: str = "train",
 ) -> dict[str, Any]:
     """The ``residual-stats`` stage: sample store + codebook -> residuals folder.
+
+    ``fit_split="train"`` (the default) computes the statistics on the sample store's train
+    logs only; ``"all"`` on every log (recorded in the manifest and ``residuals.json``).
 
     Writes ``residuals/part-0.parquet`` (:data:`RESIDUALS_SCHEMA`), ``residuals.json``
     (scales, ratio, thin anchors), ``residual_hist.png`` and ``manifest.json``
@@ -145,9 +155,11 @@ def build_residual_stats(
     cb = load_codebook(codebook)
     check_spec_match(spec, samples, cb.spec, codebook)
     OutputDir(out, overwrite=overwrite)  # refuse an existing output before the work
-    fut = read_futures(samples)
+    fit_logs, fit_record, fit_warnings = fit_selection(samples, fit_split)
+    fut = read_futures(samples, logs=fit_logs)
     if len(fut) == 0:
-        raise InputError(samples, "sample store has no samples")
+        raise InputError(samples, "sample store has no samples"
+                         + (" in its train logs" if fit_logs is not None else ""))
     st = residual_stats(fut.traj, cb.anchors)
     if progress is not None:
         progress(len(fut))
@@ -165,7 +177,7 @@ def build_residual_stats(
         },
         schema=RESIDUALS_SCHEMA,
     )
-    warnings = []
+    warnings = list(fit_warnings)
     if thin:
         warnings.append(f"{len(thin)} anchors have fewer than {min_count} samples")
     info = {
@@ -181,6 +193,7 @@ def build_residual_stats(
                       "sqrt((var_x + var_y) / 2); residual = tau - a_k for the nearest anchor k "
                       "under the paper's distance",
         "min_count": min_count,
+        "fit": fit_record,
         "thin_anchors": thin,
         "empty_anchors": [int(i) for i in np.flatnonzero(st.count == 0)],
     }
@@ -196,7 +209,8 @@ def build_residual_stats(
         plot_residual_hist(rn, fn, tmp / "residual_hist.png")
         write_manifest(
             tmp, "residuals",
-            parameters={"min_count": min_count},
+            parameters={"min_count": min_count, "fit_split": fit_split},
+            fit=fit_record,
             inputs={"samples": store_inputs(samples),
                     "codebook": {"path": str(Path(codebook).absolute()),
                                  "anchors_sha256": cb.sha256}},
@@ -212,6 +226,7 @@ def build_residual_stats(
         "full_std": st.scales["full_std"],
         "ratio": st.scales["ratio"],
         "thin_anchors": len(thin),
+        "fit_split": fit_record["fit_split"],
         "codebook_sha256": cb.sha256,
         "warnings": warnings,
     }

@@ -23,6 +23,9 @@ def build_codebook_cmd(
                                "(streams the parquet files)."),
     init_from: Path = typer.Option(None, "--init-from", help="Refit from an existing "
                                    "codebook's anchors (T must match)."),
+    fit_split: str = typer.Option("train", "--fit-split", help="train: fit on the sample "
+                                  "store's train logs only (the split normalize decided); all: "
+                                  "every log (recorded in the manifest)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
 ) -> None:
@@ -42,11 +45,13 @@ def build_codebook_cmd(
             lambda: build_codebook(
                 samples, output, k=k, seed=seed, n_init=n_init, max_iter=max_iter,
                 method=method, init_from=init_from, overwrite=overwrite, progress=bar.update,
+                fit_split=fit_split,
             )
         )
     cov = summary["coverage"]
     human = (
-        f"codebook: {summary['K']} anchors from {summary['n_samples']:,} samples in "
+        f"codebook: {summary['K']} anchors from {summary['n_samples']:,} samples "
+        f"({summary['fit_split']} logs) in "
         f"{summary['iterations']} full-data Lloyd iteration(s) after the seeding runs -> "
         f"{summary['output']}\n"
         f"coverage (paper's distance): mean {cov['mean']:.3f} m, p90 {cov['p90']:.3f} m, "

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from anchortools.cli.common import emit, fail, guarded
+from anchortools.cli.common import emit, guarded
 
 
 def make_dataset_cmd(
@@ -24,9 +24,6 @@ def make_dataset_cmd(
             "default: driving data 0.5 split a third each, dream 0.5)."
         ),
     ] = None,
-    split: Annotated[
-        str, typer.Option(help="train,val,test fractions of samples, assigned by whole logs.")
-    ] = "0.8,0.1,0.1",
     seed: Annotated[int, typer.Option(help="Seed of every per-row choice.")] = 0,
     max_agents: Annotated[int, typer.Option(min=0, help="Nearest agents kept per row.")] = 16,
     top_n: Annotated[int, typer.Option(min=1, help="Anchors sharing the soft target.")] = 8,
@@ -41,8 +38,10 @@ def make_dataset_cmd(
     as_json: Annotated[bool, typer.Option("--json", help="Print info.json as JSON.")] = False,
 ) -> None:
     """Build SimLingo-style training rows (driving, commentary, VQA, dream) with anchor targets,
-    split by log, from a sample store and a codebook (and optionally the log store's agents and
-    camera frames).
+    from a sample store and a codebook (and optionally the log store's agents and camera
+    frames). Rows go to the split the sample store gives their log (normalize --split); each
+    row's nav_source says whether its target points and command came from a route or from the
+    driven path.
 
     Example:
 
@@ -51,12 +50,6 @@ def make_dataset_cmd(
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --mix driving=1,dream=1
     """
     from anchortools.dataset.build import make_dataset
-    from anchortools.dataset.split import parse_split
-
-    try:
-        fractions = parse_split(split)
-    except ValueError as err:
-        raise fail(f"--split: {err}") from None
     info = guarded(
         lambda: make_dataset(
             samples,
@@ -64,7 +57,6 @@ def make_dataset_cmd(
             output,
             logs_dir=logs,
             mix=mix,
-            split=fractions,
             seed=seed,
             max_agents=max_agents,
             top_n=top_n,

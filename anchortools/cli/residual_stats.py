@@ -16,6 +16,8 @@ def residual_stats_cmd(
     output: Path = typer.Option(..., "-o", "--output", help="Residuals folder to write."),
     min_count: int = typer.Option(10, "--min-count", help="Anchors with fewer samples are "
                                   "listed as thin."),
+    fit_split: str = typer.Option("train", "--fit-split", help="train: statistics of the "
+                                  "sample store's train logs only; all: every log (recorded)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
 ) -> None:
@@ -31,11 +33,13 @@ def residual_stats_cmd(
     with tqdm(desc="residuals", unit="sample", disable=None, leave=False) as bar:
         summary = guarded(
             lambda: build_residual_stats(samples, codebook, output, min_count=min_count,
-                                         overwrite=overwrite, progress=bar.update)
+                                         overwrite=overwrite, progress=bar.update,
+                                         fit_split=fit_split)
         )
     ratio = "n/a" if summary["ratio"] is None else f"{summary['ratio']:.3f}"
     human = (
-        f"residuals: {summary['n_samples']:,} samples -> {summary['output']}\n"
+        f"residuals: {summary['n_samples']:,} samples ({summary['fit_split']} logs) -> "
+        f"{summary['output']}\n"
         f"residual std {summary['residual_std']:.3f} m vs full-trajectory std "
         f"{summary['full_std']:.3f} m (ratio {ratio}); "
         f"{summary['thin_anchors']} thin anchors"

@@ -31,7 +31,7 @@ from anchortools.dataset.instructions import make_dreams
 from anchortools.dataset.safety import DEFAULT_SPEED_LIMIT_KMH, REFUSALS
 from anchortools.dataset.scene import AGENT_FEATURES, CATEGORIES, LogScene, empty_scene
 from anchortools.dataset.seeding import sample_keys, uniform
-from anchortools.dataset.split import SPLITS, assign_splits
+from anchortools.dataset.split import SPLITS, sample_store_split
 from anchortools.dataset.vqa import vqa_pairs
 from anchortools.errors import InputError
 from anchortools.schema import FORMAT_VERSION
@@ -119,6 +119,7 @@ def row_schema(
             pa.field("target_point", vec(2), nullable=False),
             pa.field("target_point_next", vec(2), nullable=False),
             pa.field("command", pa.int8(), nullable=False),
+            pa.field("nav_source", pa.string(), nullable=False),
             pa.field("speed", pa.float32(), nullable=False),
             pa.field("history", vec(2 * history_steps), nullable=False),
             pa.field("path", vec(2 * path_points), nullable=False),
@@ -357,6 +358,9 @@ def _build_log(
         "target_point": _fixed(tp),
         "target_point_next": _fixed(tpn),
         "command": pa.array(command.astype(np.int8), pa.int8()),
+        "nav_source": (table.column("nav_source").combine_chunks().cast(pa.string())
+                       if "nav_source" in table.column_names
+                       else pa.array(["driven"] * n, pa.string())),
         "speed": pa.array(speed.astype(np.float32), pa.float32()),
         "history": _fixed(history),
         "path": _fixed(path.reshape(n, -1)),
@@ -385,7 +389,6 @@ def make_dataset(
     out_dir: str | Path,
     logs_dir: str | Path | None = None,
     mix: str | Mapping[str, float] | None = None,
-    split: tuple[float, float, float] = (0.8, 0.1, 0.1),
     seed: int = 0,
     max_agents: int = 16,
     top_n: int = DEFAULT_TOP_N,
@@ -405,7 +408,6 @@ def make_dataset(
         out_dir: output folder (written atomically).
         logs_dir: optional log store for agents and camera frames.
         mix: kind weights (``"driving=1,commentary=1,vqa=1,dream=3"``); default SimLingo's.
-        split: fractions of samples for train / val / test, assigned by whole logs.
         seed: every random choice of a row depends only on ``(seed, sample_id)``.
         max_agents: agents per row (nearest first, padded).
         top_n, gamma: soft targets (the paper's N and temperature in metres).
@@ -447,7 +449,9 @@ def make_dataset(
     counts = {
         log: sum(pq.ParquetFile(f).metadata.num_rows for f in fs) for log, fs in groups.items()
     }
-    assignment, warnings = assign_splits(counts, split, seed)
+    assignment, split_record, warnings = sample_store_split(samples_dir, s_manifest, groups)
+    fr = split_record.get("fractions") or {}
+    split = [float(fr.get(s, 0.0)) for s in SPLITS] if isinstance(fr, dict) else [0.0] * 3
     logs_path = Path(logs_dir) if logs_dir is not None else None
     parts: dict[str, dict[str, list[Path]]] = {}
     inputs: dict[str, Any] = {
@@ -575,6 +579,7 @@ def make_dataset(
             "mix": weights,
             "seed": int(seed),
             "split_fractions": dict(zip(SPLITS, (float(x) for x in split), strict=True)),
+            "split_source": split_record["source"],
             "splits": split_info,
             "rows": int(sum(writer.rows.values())),
             "max_agents": int(max_agents),

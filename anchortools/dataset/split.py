@@ -1,88 +1,55 @@
-"""Assign whole logs to the train / val / test splits (never samples).
+"""The dataset's split: the sample store's, decided by ``normalize`` (never re-drawn here).
 
-The logs are shuffled with the seed, then each log in turn goes to the split whose share of
-samples lags its target fraction the most (``target * samples_so_far - assigned``). With at
-least as many logs as non-empty fractions, a split that would stay empty takes the smallest log
-of the split with the most logs, so every split with a positive fraction gets a log. With fewer
-logs than that, the logs go to train first, then val, then test, and the empty splits are
-reported as warnings.
+``make-dataset`` writes each log's rows to the split the sample store's manifest gives it
+(``split.logs``; see :mod:`anchortools.normalize.split`), so the dataset, the codebook and the
+residual statistics agree on which logs are held out. A sample store written before splits
+were assigned in ``normalize`` gets the same assignment computed here from its log ids (default
+fractions and seed, no strata), with a warning.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
 
-import numpy as np
+from anchortools.errors import InputError
+from anchortools.normalize.split import (
+    DEFAULT_FRACTIONS,
+    SPLITS,
+    assign_log_splits,
+    parse_split,
+)
 
-__all__ = ["SPLITS", "assign_splits", "parse_split"]
-
-SPLITS: tuple[str, ...] = ("train", "val", "test")
+__all__ = ["SPLITS", "parse_split", "sample_store_split"]
 
 
-def parse_split(text: str | Sequence[float]) -> tuple[float, float, float]:
-    """``"0.8,0.1,0.1"`` (or a sequence) -> three non-negative fractions that sum to 1.
+def sample_store_split(
+    samples_dir: str | Path, manifest: Mapping[str, Any], log_ids: Iterable[str]
+) -> tuple[dict[str, str], dict[str, Any], list[str]]:
+    """``({log_id: split}, split record, warnings)`` of a sample store's logs.
 
     Raises:
-        ValueError: not three numbers, a negative one, or a zero sum.
+        InputError: a log of the store has no split, or a split name is unknown.
     """
-    parts = (
-        [float(p) for p in text.split(",")] if isinstance(text, str) else [float(p) for p in text]
-    )
-    if len(parts) != 3 or any(not np.isfinite(p) or p < 0 for p in parts) or sum(parts) <= 0:
-        raise ValueError(
-            f"split must be three non-negative fractions like 0.8,0.1,0.1, got {text!r}"
-        )
-    total = sum(parts)
-    a, b, c = (p / total for p in parts)
-    return a, b, c
-
-
-def assign_splits(
-    log_counts: Mapping[str, int], fractions: Sequence[float], seed: int = 0
-) -> tuple[dict[str, str], list[str]]:
-    """Map each log id to a split name; also return warnings (empty splits).
-
-    Args:
-        log_counts: samples per log.
-        fractions: target share of samples of (train, val, test).
-        seed: shuffles the logs.
-    """
-    logs = sorted(log_counts)
-    frac = np.asarray(fractions, np.float64)
-    rng = np.random.default_rng(seed)
-    order = [logs[i] for i in rng.permutation(len(logs))]
-    assigned: dict[str, str] = {}
-    wanted = [i for i in range(3) if frac[i] > 0]
-    if len(logs) < len(wanted):
-        for log, i in zip(order, wanted, strict=False):
-            assigned[log] = SPLITS[i]
-    else:
-        got = np.zeros(3)
-        total = 0.0
-        for log in order:
-            n = float(max(log_counts[log], 1))
-            total += n
-            deficit = np.where(frac > 0, frac * total - got, -np.inf)
-            i = int(np.argmax(deficit))
-            assigned[log] = SPLITS[i]
-            got[i] += n
-        members = {s: [g for g in order if assigned[g] == s] for s in SPLITS}
-        for i in wanted:
-            s = SPLITS[i]
-            if members[s]:
-                continue
-            donor = max(SPLITS, key=lambda d: (len(members[d]), -SPLITS.index(d)))
-            if len(members[donor]) < 2:
-                break
-            small = min(members[donor], key=lambda g: (log_counts[g], g))
-            members[donor].remove(small)
-            members[s].append(small)
-            assigned[small] = s
-    warnings = []
-    for i, s in enumerate(SPLITS):
-        if frac[i] > 0 and s not in assigned.values():
-            warnings.append(
-                f"split {s!r} is empty: {len(logs)} log(s) for {len(wanted)} non-empty splits "
-                "(splits are by log, never by sample)"
-            )
-    return assigned, warnings
+    logs = sorted(set(log_ids))
+    split = manifest.get("split")
+    where = Path(samples_dir) / "manifest.json"
+    if not isinstance(split, Mapping) or not isinstance(split.get("logs"), Mapping):
+        assignment, warnings = assign_log_splits(logs, DEFAULT_FRACTIONS, 0)
+        record = {"source": "computed (the sample store records no split)",
+                  "fractions": dict(zip(SPLITS, DEFAULT_FRACTIONS, strict=True)), "seed": 0}
+        return assignment, record, [
+            f"{samples_dir} records no split (made before normalize assigned one): split "
+            "computed from its log ids; rerun normalize so the codebook fit and the dataset "
+            "share one", *warnings]
+    given = {str(k): str(v) for k, v in split["logs"].items()}
+    missing = [lid for lid in logs if lid not in given]
+    if missing:
+        raise InputError(where, f"split.logs has no entry for log(s) {missing[:5]}")
+    bad = sorted({v for v in given.values() if v not in SPLITS})
+    if bad:
+        raise InputError(where, f"split.logs has unknown split name(s) {bad}")
+    record = {"source": "sample store", "fractions": split.get("fractions"),
+              "seed": split.get("seed"), "stratify_by": split.get("stratify_by")}
+    return {lid: given[lid] for lid in logs}, record, []
