@@ -63,9 +63,12 @@ def test_codebook_covers_the_real_futures(run: Path) -> None:
     fut = np.asarray(samples["future"].to_list(), dtype=np.float64).reshape(-1, 10, 2)
     d = np.linalg.norm(fut[:, None] - anchors[None].astype(np.float64), axis=-1).mean(-1)
     nearest = d.min(1)
+    train = (samples["split"] == "train").to_numpy()  # the codebook is fitted on train logs
+    assert 0 < train.sum() < len(train) and info["fit"]["fit_split"] == "train"
     cov = info["coverage"]
-    assert cov["mean"] == pytest.approx(nearest.mean(), abs=1e-4)
-    assert cov["p90"] == pytest.approx(np.quantile(nearest, 0.9), abs=1e-3)
+    assert cov["mean"] == pytest.approx(nearest[train].mean(), abs=1e-4)
+    assert cov["p90"] == pytest.approx(np.quantile(nearest[train], 0.9), abs=1e-3)
+    assert info["coverage_held_out"]["mean"] == pytest.approx(nearest[~train].mean(), abs=1e-4)
     assert nearest.mean() < 1.0  # 32 anchors cover 2.5 s of real driving to well under a metre
     assert (run / "codebook" / "fan.png").stat().st_size > 10_000
     # soft targets: nearest anchor = an independent argmin, weights exp(-d/gamma) renormalised
@@ -84,6 +87,7 @@ def test_residuals_are_more_compact_than_trajectories(run: Path) -> None:
     scales = json.loads((run / "residuals" / "residuals.json").read_text())["scales"]
     anchors = np.load(run / "codebook" / "anchors.npy").astype(np.float64)
     samples = pl.read_parquet(run / "samples" / "samples" / "**" / "*.parquet")
+    samples = samples.filter(pl.col("split") == "train")  # fitted on the train logs only
     fut = np.asarray(samples["future"].to_list(), dtype=np.float64).reshape(-1, 10, 2)
     k = np.linalg.norm(fut[:, None] - anchors[None], axis=-1).mean(-1).argmin(1)
     r = fut - anchors[k]
