@@ -8,6 +8,10 @@ window at a time (the implementation before the vectorisation). Each contender i
 once and timed as the best of ``--repeat`` runs; the outputs are checked equal (counts, ids,
 commands exactly; float32 columns to one float32 ulp; float64 nav outputs to 1e-6 m).
 
+The same comparison runs with a route (a ``routes`` table: the driven path decimated to 5 m
+and shifted 1.5 m to its left, as a lane beside the one driven): ``normalize_log(...,
+routes=)`` against ``route_fn=route_nav_batch_reference`` (``route_nav`` one window at a time).
+
 Run: ``.venv/bin/python benchmarks/normalize.py [--hours 1.0] [--repeat 3]``
 """
 
@@ -30,7 +34,8 @@ from anchortools.ingest.pipeline import ingest
 from anchortools.normalize import TrajectorySpec
 from anchortools.normalize.nav import segment_nav, segment_nav_reference
 from anchortools.normalize.pipeline import normalize_log, normalize_log_with
-from anchortools.schema import POSES_SCHEMA
+from anchortools.normalize.route_nav import route_nav_batch_reference
+from anchortools.schema import POSES_SCHEMA, ROUTES_SCHEMA
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -152,15 +157,55 @@ def run(name: str, tab: pa.Table, spec: TrajectorySpec, repeat: int) -> None:
     )
 
 
+def side_route(tab: pa.Table, offset: float = 1.5, spacing: float = 5.0) -> pa.Table:
+    """A route beside the driven path: its poses every ``spacing`` m, ``offset`` m to the left."""
+    x, y, yaw = (tab.column(c).to_numpy() for c in ("x", "y", "yaw"))
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    keep = np.searchsorted(s, np.arange(0.0, s[-1], spacing))
+    rx, ry = x[keep] - offset * np.sin(yaw[keep]), y[keep] + offset * np.cos(yaw[keep])
+    n = len(keep)
+    lid = tab.column("log_id")[0].as_py()
+    t0 = int(tab.column("t_ns").to_numpy()[0])
+    return pa.Table.from_pydict(
+        {"log_id": [lid] * n, "t_ns": np.full(n, t0, np.int64), "seq": np.zeros(n, np.int32),
+         "point": np.arange(n, dtype=np.int32), "x": rx, "y": ry}, schema=ROUTES_SCHEMA)
+
+
+def run_route(name: str, tab: pa.Table, spec: TrajectorySpec, repeat: int) -> None:
+    routes = side_route(tab)
+    t_fast, (out, c) = best_of(lambda: normalize_log(tab, spec, routes=routes), repeat)
+    t_ref, (ref, c_ref) = best_of(lambda: normalize_log_with(
+        tab, spec, segment_nav, routes=routes, route_fn=route_nav_batch_reference), 1)
+    assert c == c_ref, "counts differ"
+    for col in ("sample_id", "command", "nav_source"):
+        assert out.column(col).to_pylist() == ref.column(col).to_pylist(), col
+    diff = 0.0
+    for col in ("target_point", "target_point_next"):
+        a = np.asarray(out.column(col).to_pylist(), np.float64)
+        b = np.asarray(ref.column(col).to_pylist(), np.float64)
+        np.testing.assert_allclose(a, b, rtol=2.4e-7, atol=1e-6, err_msg=col)
+        diff = max(diff, float(np.abs(a - b).max(initial=0.0)))
+    w = c["windows"]
+    print(f"{name} with a {routes.num_rows:,}-point route: {c['nav_source']}, commands "
+          f"{ {k: v for k, v in c['commands'].items() if v} }")
+    print(f"  ours (vectorised route nav)  {t_fast:8.4f} s  {w / t_fast:10,.0f} windows/s")
+    print(f"  per-window route_nav         {t_ref:8.4f} s  {w / t_ref:10,.0f} windows/s")
+    print(f"  identical: counts, ids, commands, nav_source; max |diff| target points {diff:.1e}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--hours", type=float, default=1.0, help="length of the synthetic log")
     ap.add_argument("--repeat", type=int, default=3, help="timed runs per contender (best)")
     args = ap.parse_args()
     spec = TrajectorySpec()  # simlingo preset: 10 x 0.25 s, stride 0.5 s, 20-point path
-    run(f"synthetic {args.hours:g} h @ 10 Hz", synthetic_log(args.hours), spec, args.repeat)
+    synth = synthetic_log(args.hours)
+    run(f"synthetic {args.hours:g} h @ 10 Hz", synth, spec, args.repeat)
     with tempfile.TemporaryDirectory() as tmp:
-        run("KITTI 00 (ingest)", kitti_log(Path(tmp)), spec, args.repeat)
+        kitti = kitti_log(Path(tmp))
+        run("KITTI 00 (ingest)", kitti, spec, args.repeat)
+    run_route("KITTI 00", kitti, spec, args.repeat)
+    run_route(f"synthetic {args.hours:g} h", synth, spec, args.repeat)
 
 
 if __name__ == "__main__":

@@ -286,3 +286,92 @@ def test_ingest_normalize_fit_and_dataset_share_one_split(tmp_path: Path) -> Non
         assert ds["splits"][s]["logs"] == sorted(k for k, v in split.items() if v == s)
         rows = pq.read_table(tmp_path / "ds" / s)
         assert set(rows.column("nav_source").to_pylist()) == {"route"}
+
+
+def _write_ros1_with_plans(path: Path) -> None:
+    """/odom (ego at (i, 0), heading +y), a global plan in odom, a local plan in base_link."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    g = ts.types
+    hdr, tm = g["std_msgs/msg/Header"], g["builtin_interfaces/msg/Time"]
+    pt, qt, pose = (g["geometry_msgs/msg/Point"], g["geometry_msgs/msg/Quaternion"],
+                    g["geometry_msgs/msg/Pose"])
+    q = qt(0.0, 0.0, math.sin(math.pi / 4), math.cos(math.pi / 4))  # yaw = 90 deg
+    cov = np.zeros(36)
+
+    def path_msg(i: int, frame: str, pts: list[tuple[float, float]]) -> object:
+        h = hdr(i, tm(100 + i, 0), frame)
+        return g["nav_msgs/msg/Path"](h, [g["geometry_msgs/msg/PoseStamped"](
+            h, pose(pt(x, y, 0.0), qt(0.0, 0.0, 0.0, 1.0))) for x, y in pts])
+
+    with Writer(path) as w:
+        odom = w.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
+        glob_ = w.add_connection("/move_base/GlobalPlanner/plan", "nav_msgs/msg/Path",
+                                 typestore=ts)
+        local = w.add_connection("/move_base/local_plan", "nav_msgs/msg/Path", typestore=ts)
+        for i in range(6):
+            msg = g["nav_msgs/msg/Odometry"](
+                hdr(i, tm(100 + i, 0), "odom"), "base_link",
+                g["geometry_msgs/msg/PoseWithCovariance"](pose(pt(float(i), 0.0, 0.0), q), cov),
+                g["geometry_msgs/msg/TwistWithCovariance"](g["geometry_msgs/msg/Twist"](
+                    g["geometry_msgs/msg/Vector3"](1.0, 0.0, 0.0),
+                    g["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0)), cov))
+            t = 10**9 * (i + 1)
+            w.write(odom, t, ts.serialize_ros1(msg, "nav_msgs/msg/Odometry"))
+            if i in (1, 3):
+                w.write(glob_, t + 1, ts.serialize_ros1(
+                    path_msg(i, "odom", [(float(i), 0.0), (float(i), 10.0 + i)]),
+                    "nav_msgs/msg/Path"))
+                w.write(local, t + 2, ts.serialize_ros1(
+                    path_msg(i, "base_link", [(0.0, 0.0), (2.0, 1.0)]), "nav_msgs/msg/Path"))
+
+
+def test_bags_routes_ranked_and_moved_into_the_world_frame(tmp_path: Path) -> None:
+    from rosbags.convert import convert
+
+    from anchortools.ingest.bag_reader import read_ros1, read_ros2
+    from anchortools.ingest.base import IngestOptions
+    from anchortools.ingest.mcap_reader import read_mcap
+
+    bag = tmp_path / "plans.bag"
+    _write_ros1_with_plans(bag)
+    cases = [(read_ros1, bag)]
+    for storage in ("sqlite3", "mcap"):
+        dst = tmp_path / f"plans_{storage}"
+        convert([bag], dst, storage, 8, None, "none", None, None, [], [], [], [])
+        cases.append((read_ros2, dst))
+    cases.append((read_mcap, next((tmp_path / "plans_mcap").glob("*.mcap"))))  # CDR in MCAP
+    for fn, path in cases:
+        raw = next(iter(fn(path, IngestOptions())))
+        src = raw.info["route_source"]
+        assert src["topic"] == "/move_base/GlobalPlanner/plan" and src["messages"] == 2
+        assert [c["topic"] for c in src["candidates"]] == ["/move_base/local_plan"]
+        r = raw.routes
+        np.testing.assert_array_equal(r.seq, [0, 0, 1, 1])
+        np.testing.assert_array_equal(r.t_ns, np.repeat([101, 103], 2) * 10**9)
+        np.testing.assert_allclose(np.stack([r.x, r.y], 1), [[1, 0], [1, 11], [3, 0], [3, 13]])
+        # the local plan is in base_link: ego at (i, 0) heading +y, so (2, 1) -> (i - 1, 2)
+        raw = next(iter(fn(path, IngestOptions(route_topic="/move_base/local_plan"))))
+        np.testing.assert_allclose(np.stack([raw.routes.x, raw.routes.y], 1),
+                                   [[1, 0], [0, 2], [3, 0], [2, 2]], atol=1e-9)
+
+
+def test_pruned_projection_equals_the_search_over_every_segment(monkeypatch) -> None:
+    from anchortools.normalize import route_nav as rn
+
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        xy = _wiggly_route(rng) * rng.uniform(0.3, 1.0)  # tighter: the route crosses itself
+        route = prepare_route(xy[:, 0], xy[:, 1], SPEC)
+        k = rng.integers(0, len(xy), 700)
+        x0 = np.r_[xy[k, 0] + rng.normal(0, 3, 700), rng.uniform(-900, 900, 100)]
+        y0 = np.r_[xy[k, 1] + rng.normal(0, 3, 700), rng.uniform(-900, 900, 100)]
+        yaw0 = rng.uniform(-np.pi, np.pi, 800)
+        fast = rn.project_onto_route(route, x0, y0, yaw0)
+        monkeypatch.setattr(rn, "_LOCAL_M", -1.0)  # no local pass: every segment, every block
+        full = rn.project_onto_route(route, x0, y0, yaw0)
+        monkeypatch.undo()
+        for a, b in zip(fast, full, strict=True):
+            np.testing.assert_array_equal(a, b)

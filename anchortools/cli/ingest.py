@@ -45,6 +45,10 @@ def ingest_cmd(
         ),
     ] = "auto",
     topic: Annotated[str | None, typer.Option(help="Pose topic (default: the best one).")] = None,
+    route_topic: Annotated[
+        str | None,
+        typer.Option(help="Route topic, a nav_msgs/Path (default: the best-named one)."),
+    ] = None,
     clock: Annotated[
         ClockChoice, typer.Option(help="Stamps: header, log (receive) time, or auto.")
     ] = ClockChoice.auto,
@@ -84,6 +88,7 @@ def ingest_cmd(
 
     options = IngestOptions(
         topic=topic,
+        route_topic=route_topic,
         clock=clock.value,  # type: ignore[arg-type]
         mapping=_parse_mapping(mapping),
         time_unit=time_unit,

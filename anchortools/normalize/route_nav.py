@@ -72,8 +72,26 @@ def prepare_route(x: np.ndarray, y: np.ndarray, spec: TrajectorySpec) -> Route |
     return Route(np.zeros(len(rx), np.int64), rx, ry, s, node_x, node_y, node_s)
 
 
-#: Windows per block of the (W, segments) projection.
-_BLOCK = 1024
+#: Windows per block of the projection (nearby in time, so nearby in space).
+_BLOCK = 64
+#: Radius (m) of the first, local search around a block of windows.
+_LOCAL_M = 25.0
+
+
+def _project_block(
+    ax: np.ndarray, ay: np.ndarray, dx: np.ndarray, dy: np.ndarray, l2: np.ndarray,
+    x0: np.ndarray, y0: np.ndarray, yaw0: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(k, u, dist, has_aligned)`` of each window's chosen segment among those given."""
+    ex, ey = x0[:, None] - ax[None, :], y0[:, None] - ay[None, :]
+    u = np.clip((ex * dx + ey * dy) / l2, 0.0, 1.0)
+    dist = np.hypot(ex - u * dx, ey - u * dy)
+    aligned = (np.cos(yaw0)[:, None] * dx + np.sin(yaw0)[:, None] * dy) > 0
+    has = aligned.any(axis=1)
+    cost = np.where(has[:, None], np.where(aligned, dist, np.inf), dist)
+    k = np.argmin(cost, axis=1)
+    r = np.arange(len(k))
+    return k, u[r, k], dist[r, k], has
 
 
 def project_onto_route(
@@ -81,7 +99,10 @@ def project_onto_route(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(s0, px, py, heading, offset)`` of W egos projected onto the route (see the module).
 
-    Ties go to the first segment of the route.
+    Ties go to the first segment of the route. The result is the search over every segment;
+    for speed, a block of windows first searches the segments within ``_LOCAL_M`` of its
+    bounding box, then exactly those that could still be nearer (segment-to-box distance at
+    most the farthest local answer), and all segments only where no aligned segment was near.
     """
     x0, y0, yaw0 = (np.atleast_1d(np.asarray(v, np.float64)) for v in (x0, y0, yaw0))
     ax, ay = route.x[:-1], route.y[:-1]
@@ -89,20 +110,31 @@ def project_onto_route(
     seg_len = np.diff(route.s)
     l2 = dx * dx + dy * dy
     head = np.arctan2(dy, dx)
+    lo_x, hi_x = np.minimum(ax, ax + dx), np.maximum(ax, ax + dx)
+    lo_y, hi_y = np.minimum(ay, ay + dy), np.maximum(ay, ay + dy)
     n = len(x0)
     s0, px, py, hd, off = (np.zeros(n) for _ in range(5))
     for i in range(0, n, _BLOCK):
         sl = slice(i, min(i + _BLOCK, n))
-        ex, ey = x0[sl, None] - ax[None, :], y0[sl, None] - ay[None, :]
-        u = np.clip((ex * dx + ey * dy) / l2, 0.0, 1.0)
-        qx, qy = ax + u * dx, ay + u * dy
-        dist = np.hypot(x0[sl, None] - qx, y0[sl, None] - qy)
-        aligned = (np.cos(yaw0[sl])[:, None] * dx + np.sin(yaw0[sl])[:, None] * dy) > 0
-        cost = np.where(aligned.any(axis=1)[:, None], np.where(aligned, dist, np.inf), dist)
-        k = np.argmin(cost, axis=1)
-        r = np.arange(len(k))
-        s0[sl] = route.s[k] + u[r, k] * seg_len[k]
-        px[sl], py[sl], hd[sl], off[sl] = qx[r, k], qy[r, k], head[k], dist[r, k]
+        bx, by, byaw = x0[sl], y0[sl], yaw0[sl]
+        gap = np.hypot(np.maximum.reduce([lo_x - bx.max(), bx.min() - hi_x, 0 * lo_x]),
+                       np.maximum.reduce([lo_y - by.max(), by.min() - hi_y, 0 * lo_y]))
+        idx = np.flatnonzero(gap <= _LOCAL_M)
+        done = False
+        if len(idx):
+            k, u, dist, has = _project_block(ax[idx], ay[idx], dx[idx], dy[idx], l2[idx],
+                                             bx, by, byaw)
+            if has.all():
+                idx = np.flatnonzero(gap <= dist.max())  # a superset of every nearer segment
+                done = True
+        if not done:
+            idx = np.arange(len(ax))
+        k, u, dist, _ = _project_block(ax[idx], ay[idx], dx[idx], dy[idx], l2[idx],
+                                       bx, by, byaw)
+        k = idx[k]
+        s0[sl] = route.s[k] + u * seg_len[k]
+        px[sl], py[sl] = ax[k] + u * dx[k], ay[k] + u * dy[k]
+        hd[sl], off[sl] = head[k], dist
     return s0, px, py, hd, off
 
 
