@@ -493,6 +493,7 @@ def make_dataset(
             "instruction_type": Counter(),
             "safe": Counter(),
             "dream_mode": Counter(),
+            "nav_source": Counter(),
         }
         for s in SPLITS
     }
@@ -537,7 +538,7 @@ def make_dataset(
                 )
                 sp = assignment[log]
                 writer.write(sp, to_frame(rows, frame))
-                for col in ("kind", "instruction_type", "safe", "dream_mode"):
+                for col in ("kind", "instruction_type", "safe", "dream_mode", "nav_source"):
                     vals = rows.column(col).to_pylist()
                     stats[sp][col].update(str(v).lower() for v in vals if v is not None)
                 if scene_src is not None:
