@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["AnchortoolsError", "CompatibilityError", "InputError"]
+__all__ = ["AnchortoolsError", "CompatibilityError", "InputError", "Interrupted"]
 
 
 class AnchortoolsError(Exception):
@@ -34,3 +34,18 @@ class InputError(AnchortoolsError):
 
 class CompatibilityError(InputError):
     """A store or manifest written with a format version this reader does not know."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM, carrying what the interrupted command left on disk.
+
+    Args:
+        signum: the signal (2 SIGINT, 15 SIGTERM); the CLI exits with ``128 + signum``.
+        left: what is on disk now, e.g. ``"RUN holds epoch 3 of 4; continue with --resume"``
+            (None: nothing was written).
+    """
+
+    def __init__(self, signum: int = 2, left: str | None = None) -> None:
+        super().__init__(signum, left)
+        self.signum = signum
+        self.left = left

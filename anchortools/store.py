@@ -2,7 +2,8 @@
 
 Every stage writes one output folder through :class:`OutputDir`: files go to a temporary
 sibling, which is renamed into place only when the stage succeeds. A failed or interrupted run
-never leaves a folder that looks valid.
+never leaves a folder that looks valid; ``--overwrite`` replaces only an earlier anchortools
+output, never a command's input; one process at a time writes a given output.
 """
 
 from __future__ import annotations
@@ -26,12 +27,19 @@ from anchortools.errors import CompatibilityError, InputError
 from anchortools.schema import FORMAT_VERSION
 
 __all__ = [
+    "KINDS",
     "OutputDir",
+    "OutputLock",
+    "check_not_input",
+    "check_output",
+    "clean_stale",
     "file_digest",
     "file_sha256",
     "read_manifest",
     "read_table",
     "safe_id",
+    "sibling_name",
+    "stale_siblings",
     "write_manifest",
     "write_partition",
 ]
@@ -78,41 +86,263 @@ def file_digest(path: str | Path) -> str:
     return f"xxh3_128:{h.hexdigest()}"
 
 
-class OutputDir:
-    """Write a stage's output folder atomically.
+#: ``manifest.json`` kinds that anchortools writes; ``--overwrite`` replaces only these.
+KINDS = frozenset(
+    {"log_store", "samples", "codebook", "dataset", "residuals", "targets", "sim_logs", "run",
+     "eval"}
+)
 
-    Use as a context manager: ``with OutputDir(out, overwrite=True) as tmp: ...``. Inside, write
-    under ``tmp``; on a clean exit the folder is renamed to ``out`` (replacing an existing one
-    when ``overwrite``), on an exception the temporary folder is removed and ``out`` is left as
-    it was.
+_SIBLING = re.compile(r"^\.(?P<name>.+)\.(?P<what>tmp|old)-(?P<pid>\d+)-[0-9a-f]{8}$")
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (a zombie counts as alive until it is reaped)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def sibling_name(out: Path, what: str) -> Path:
+    """``.NAME.tmp-PID-HEX`` / ``.NAME.old-PID-HEX`` beside ``out``: the owner's PID lets a
+    later run tell a dead run's leftover from a live run's folder."""
+    return out.parent / f".{out.name}.{what}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def stale_siblings(out: Path) -> list[Path]:
+    """Temporary siblings of ``out`` whose owner process is gone (e.g. killed by SIGKILL)."""
+    out = Path(out).absolute()
+    found = []
+    try:
+        entries = list(out.parent.iterdir())
+    except OSError:
+        return []
+    for p in entries:
+        m = _SIBLING.match(p.name)
+        if m and m["name"] == out.name and not _pid_alive(int(m["pid"])):
+            found.append(p)
+    return sorted(found)
+
+
+def _relation(out: Path, inp: Path) -> str | None:
+    if out == inp:
+        return "is"
+    if inp in out.parents:
+        return "lies inside"
+    if out in inp.parents:
+        return "contains"
+    return None
+
+
+def check_not_input(out: str | Path, inputs: Iterable[str | Path | None]) -> None:
+    """Refuse an output that is, contains or lies inside one of ``inputs`` (links resolved).
 
     Raises:
-        InputError: ``out`` exists and is not empty while ``overwrite`` is false.
+        InputError: naming ``out`` and the input.
+    """
+    real = Path(os.path.realpath(Path(out).absolute()))
+    for inp in inputs:
+        if inp is None:
+            continue
+        rel = _relation(real, Path(os.path.realpath(Path(inp).absolute())))
+        if rel is not None:
+            raise InputError(out, f"output {rel} the input {inp}; choose another -o")
+
+
+def check_output(
+    out: str | Path, *, overwrite: bool = False, inputs: Iterable[str | Path | None] = ()
+) -> Path:
+    """Check that a command may write (or replace) the output folder ``out``; returns it
+    absolute.
+
+    ``out`` must not exist, be an empty folder, or (with ``overwrite``) be a folder whose
+    ``manifest.json`` names an anchortools kind; it may not be, contain or lie inside any of
+    ``inputs`` (symbolic links resolved).
+
+    Raises:
+        InputError: naming ``out`` and what is wrong.
+    """
+    out = Path(out).absolute()
+    check_not_input(out, inputs)
+    if out.is_symlink():
+        raise InputError(out, "output is a symbolic link; name the folder itself")
+    if not out.exists():
+        return out
+    if not out.is_dir():
+        raise InputError(out, "output exists and is a file, not a folder")
+    try:
+        empty = not any(out.iterdir())
+    except OSError as err:
+        raise InputError(out, f"unreadable output folder: {err.strerror or err}") from None
+    if empty:
+        return out
+    if not overwrite:
+        raise InputError(out, "output folder exists and is not empty (use --overwrite)")
+    kind = None
+    try:
+        manifest = json.loads((out / "manifest.json").read_text())
+        kind = manifest.get("kind") if isinstance(manifest, dict) else None
+    except (OSError, ValueError):
+        pass
+    if kind not in KINDS:
+        what = "no readable manifest.json" if kind is None else f"manifest kind {kind!r}"
+        raise InputError(
+            out, f"--overwrite replaces only an anchortools output, and this folder has {what}"
+        )
+    return out
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    return (st.st_dev, st.st_ino)
+
+
+class OutputLock:
+    """One writer per output: an exclusive advisory lock (``fcntl.flock``) on ``.NAME.lock``
+    beside ``out``, removed on release.
+
+    Raises:
+        InputError: another process holds the lock (its PID is named when known).
     """
 
-    def __init__(self, out: str | Path, *, overwrite: bool = False) -> None:
+    def __init__(self, out: str | Path) -> None:
         self.out = Path(out).absolute()
+        self.path = self.out.parent / f".{self.out.name}.lock"
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def acquire(self) -> OutputLock:
+        import fcntl
+
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                try:
+                    owner = os.read(fd, 32).decode(errors="replace").strip()
+                finally:
+                    os.close(fd)
+                who = f" (pid {owner})" if owner.isdigit() else ""
+                raise InputError(
+                    self.out, f"another anchortools run{who} is writing this output; "
+                    "wait for it to finish or choose another -o",
+                ) from None
+            # the previous holder may have removed the file between our open and our lock
+            if _identity(self.path) == (os.fstat(fd).st_dev, os.fstat(fd).st_ino):
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> OutputLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+
+def clean_stale(out: Path) -> None:
+    """Remove temporary siblings of ``out`` left by dead runs (call with the lock held); a dead
+    run's ``.old`` folder is moved back to ``out`` when it was killed mid-replace."""
+    for p in stale_siblings(out):
+        if ".old-" in p.name and not out.exists() and p.is_dir():
+            os.replace(p, out)  # the previous output, killed between the two renames
+        else:
+            shutil.rmtree(p, ignore_errors=True)
+
+
+class OutputDir:
+    """Write a stage's output folder atomically, one writer at a time.
+
+    Use as a context manager: ``with OutputDir(out, overwrite=True, inputs=[src]) as tmp:``.
+    Inside, write under ``tmp`` (``.NAME.tmp-PID-HEX`` beside ``out``); on a clean exit it is
+    renamed to ``out`` (replacing an existing anchortools output when ``overwrite``), on an
+    exception it is removed and ``out`` is left as it was. Constructing it checks ``out`` (see
+    :func:`check_output`); entering takes the output's lock (:class:`OutputLock`, unless
+    ``lock`` is one already held), removes dead runs' siblings and checks again that no other
+    run has written ``out`` since.
+
+    Raises:
+        InputError: ``out`` may not be written (see :func:`check_output`), another run is
+            writing it, or another run wrote it while this one was working.
+    """
+
+    def __init__(
+        self,
+        out: str | Path,
+        *,
+        overwrite: bool = False,
+        inputs: Iterable[str | Path | None] = (),
+        lock: OutputLock | None = None,
+    ) -> None:
+        self.inputs = list(inputs)
+        self.out = check_output(out, overwrite=overwrite, inputs=self.inputs)
         self.overwrite = overwrite
-        if self.out.exists() and not overwrite and any(self.out.iterdir()):
-            raise InputError(self.out, "output folder exists and is not empty (use --overwrite)")
-        self.tmp = self.out.parent / f".{self.out.name}.tmp-{uuid.uuid4().hex[:8]}"
+        self._seen = _identity(self.out)
+        self._lock = lock
+        self._own_lock = lock is None
+        self.tmp = sibling_name(self.out, "tmp")
 
     def __enter__(self) -> Path:
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp.mkdir()
+        if self._own_lock:
+            self._lock = OutputLock(self.out).acquire()
+        try:
+            clean_stale(self.out)
+            if _identity(self.out) != self._seen:
+                raise InputError(self.out, "another run wrote this output while this one was "
+                                 "working; not replacing it")
+            check_output(self.out, overwrite=self.overwrite, inputs=self.inputs)
+            self.tmp.mkdir()
+        except BaseException:
+            self._release()
+            raise
         return self.tmp
 
+    def _release(self) -> None:
+        if self._own_lock and self._lock is not None:
+            self._lock.release()
+
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-        if exc_type is not None:
+        try:
+            if exc_type is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                return
+            if self.out.exists():
+                old = sibling_name(self.out, "old")
+                os.replace(self.out, old)
+                os.replace(self.tmp, self.out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(self.tmp, self.out)
+        except BaseException:
             shutil.rmtree(self.tmp, ignore_errors=True)
-            return
-        if self.out.exists():
-            old = self.out.parent / f".{self.out.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(self.out, old)
-            os.replace(self.tmp, self.out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(self.tmp, self.out)
+            raise
+        finally:
+            self._release()
 
 
 def write_manifest(folder: str | Path, kind: str, **fields: Any) -> dict[str, Any]:

@@ -1,17 +1,20 @@
-"""Shared behaviour of every command: error handling, exit codes, ``--json`` output."""
+"""Shared behaviour of every command: error handling, exit codes, signals, ``--json`` output."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
 import typer
 
-from anchortools.errors import AnchortoolsError, InputError
+from anchortools.errors import AnchortoolsError, InputError, Interrupted
 
-__all__ = ["EXIT_BAD_INPUT", "emit", "fail", "guarded"]
+__all__ = ["EXIT_BAD_INPUT", "emit", "fail", "guarded", "terminate_as_interrupt"]
 
 EXIT_BAD_INPUT = 2
 
@@ -24,16 +27,45 @@ def fail(message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
     return typer.Exit(code)
 
 
-def guarded(fn: Callable[[], T]) -> T:
-    """Run a library call; bad input becomes one line on stderr and exit code 2."""
+def _raise_interrupted(signum: int, frame: Any) -> None:
+    from anchortools.workers import stop_children
+
+    stop_children()  # pool workers stop now rather than finish their tasks
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """Inside, SIGTERM and SIGINT raise :class:`Interrupted` (a KeyboardInterrupt), so the same
+    clean-up runs for both (worker processes stopped, temporary output removed, locks
+    released). A no-op off the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        return fn()
+        yield
+    finally:
+        for s, handler in previous.items():
+            if handler is not None:
+                signal.signal(s, handler)
+
+
+def guarded(fn: Callable[[], T]) -> T:
+    """Run a library call; bad input becomes one line on stderr and exit code 2; SIGINT and
+    SIGTERM become one line saying what was left on disk, exit code 130 / 143."""
+    try:
+        with terminate_as_interrupt():
+            return fn()
     except InputError as err:
         raise fail(str(err)) from None
     except AnchortoolsError as err:
         raise fail(str(err), code=1) from None
-    except KeyboardInterrupt:
-        raise fail("interrupted; nothing was written", code=130) from None
+    except KeyboardInterrupt as err:
+        signum = int(getattr(err, "signum", signal.SIGINT))
+        left = getattr(err, "left", None) or "nothing was written"
+        what = "terminated" if signum == signal.SIGTERM else "interrupted"
+        raise fail(f"{what}; {left}", code=128 + signum) from None
 
 
 def emit(summary: dict[str, Any], as_json: bool, human: str) -> None:

@@ -15,18 +15,28 @@ def train_cmd(
     output: Path = typer.Option(..., "-o", "--output", help="Run folder to write."),
     residuals: Path | None = typer.Option(
         None, "--residuals", help="residual-stats folder (flow scales); default scales 1."),
-    decision: str = typer.Option("ar", "--decision", help="DAAR head: ar | query | none."),
-    flow: str = typer.Option("residual", "--flow", help="DARF: residual | full | deterministic."),
-    backbone: str = typer.Option("small", "--backbone", help="small | hf."),
+    decision: str = typer.Option(None, "--decision", help="DAAR head: ar (default) | query | "
+                                 "none."),
+    flow: str = typer.Option(None, "--flow", help="DARF: residual (default) | full | "
+                             "deterministic."),
+    backbone: str = typer.Option(None, "--backbone", help="small (default) | hf."),
     hf_path: Path | None = typer.Option(None, "--hf-path", help="Local Hugging Face model."),
-    hidden: int = typer.Option(128, "--hidden", help="Width of the small backbone and DARF."),
-    stage1_epochs: int = typer.Option(2, "--stage1-epochs", help="Epochs of stage 1 (DAAR)."),
-    stage2_epochs: int = typer.Option(2, "--stage2-epochs", help="Epochs of stage 2 (DARF)."),
-    batch_size: int = typer.Option(32, "--batch-size", help="Rows per batch (per process)."),
-    lr: float = typer.Option(3e-4, "--lr", help="AdamW learning rate."),
-    seed: int = typer.Option(0, "--seed", help="Seed of initialisation, data order and noise."),
-    device: str = typer.Option("cpu", "--device", help="cpu | cuda."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint."),
+    hidden: int = typer.Option(None, "--hidden", help="Width of the small backbone and DARF "
+                               "(default 128)."),
+    stage1_epochs: int = typer.Option(None, "--stage1-epochs", help="Epochs of stage 1 (DAAR; "
+                                      "default 2)."),
+    stage2_epochs: int = typer.Option(None, "--stage2-epochs", help="Epochs of stage 2 (DARF; "
+                                      "default 2)."),
+    batch_size: int = typer.Option(None, "--batch-size", help="Rows per batch (per process; "
+                                   "default 32)."),
+    lr: float = typer.Option(None, "--lr", help="AdamW learning rate (default 3e-4)."),
+    seed: int = typer.Option(None, "--seed", help="Seed of initialisation, data order and noise "
+                             "(default 0)."),
+    device: str = typer.Option(None, "--device", help="cpu (default) | cuda."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint: "
+                                "flags not given keep the run's values; a flag that changes "
+                                "the model or the data order is an error; epoch counts may "
+                                "grow."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing run."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
 ) -> None:
@@ -48,11 +58,19 @@ def train_cmd(
 
     model = {"decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
              "hf_path": str(hf_path) if hf_path else None}
-    try:
-        cfg = TrainConfig(stage1_epochs=stage1_epochs, stage2_epochs=stage2_epochs,
-                          batch_size=batch_size, lr=lr, seed=seed, device=device, model=model)
-    except ValueError as err:
-        raise fail(str(err)) from None
+    given = {"stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
+             "batch_size": batch_size, "lr": lr, "seed": seed, "device": device}
+    if resume:
+        from anchortools.train.run_dir import resume_config
+
+        cfg = guarded(lambda: resume_config(output, given, model))
+    else:
+        defaults = {"decision": "ar", "flow": "residual", "backbone": "small", "hidden": 128}
+        model = {k: v if v is not None else defaults.get(k) for k, v in model.items()}
+        try:
+            cfg = TrainConfig(**{k: v for k, v in given.items() if v is not None}, model=model)
+        except ValueError as err:
+            raise fail(str(err)) from None
     try:
         summary = guarded(lambda: train(dataset, codebook, output, cfg, residuals=residuals,
                                         resume=resume, overwrite=overwrite))

@@ -10,7 +10,6 @@ over machines (Ray, Dask) and write the results with :func:`write_log_tables`.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import multiprocessing as mp
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -28,6 +27,7 @@ from anchortools.ingest.detect import FORMATS, find_logs, sniff_format
 from anchortools.ingest.registry import reader_for
 from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA
 from anchortools.store import OutputDir, file_digest, safe_id, write_manifest, write_partition
+from anchortools.workers import process_pool
 
 __all__ = ["LogTables", "discover", "ingest", "ingest_unit", "write_log_tables"]
 
@@ -297,14 +297,16 @@ def ingest(
     """
     options = options or IngestOptions()
     clean = clean or CleanOptions()
-    units, bad, ignored = discover(list(inputs), fmt)
+    inputs = list(inputs)
+    OutputDir(out, overwrite=overwrite, inputs=inputs)  # refuse a bad -o before the work
+    units, bad, ignored = discover(inputs, fmt)
     if bad and on_error == "fail":
         raise InputError(bad[0]["path"], bad[0]["reason"])
     skipped: list[dict[str, str]] = list(bad)
     if not units:
         raise InputError(", ".join(str(i) for i in inputs), "no driving logs found")
 
-    with OutputDir(out, overwrite=overwrite) as tmp:
+    with OutputDir(out, overwrite=overwrite, inputs=inputs) as tmp:
         results: dict[int, tuple[list[LogTables], dict[str, Any]]] = {}
         bar = tqdm(total=len(units), desc="ingest", unit="log", disable=None if progress else True)
 
@@ -326,7 +328,7 @@ def ingest(
                 bar.update()
         else:
             own = executor is None
-            pool = executor or cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+            pool = executor or process_pool(workers, "spawn")
             futs = {
                 pool.submit(ingest_unit, path, f, options, clean): i
                 for i, (path, f) in enumerate(units)

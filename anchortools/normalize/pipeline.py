@@ -9,7 +9,6 @@ sample store atomically.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import multiprocessing as mp
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -27,6 +26,7 @@ from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
 from anchortools.schema import samples_schema
 from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest, write_partition
+from anchortools.workers import process_pool
 
 __all__ = ["NAV_COUNTS", "NavFn", "normalize", "normalize_log", "normalize_log_with"]
 
@@ -318,6 +318,7 @@ def normalize(
     logs_dir, out_dir = Path(logs_dir), Path(out_dir)
     if workers < 1:
         raise InputError(out_dir, f"workers must be >= 1, got {workers}")
+    OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir])  # refuse a bad -o before the work
     manifest_in = read_manifest(logs_dir, kind="log_store")
     parts, warnings = _log_partitions(logs_dir, manifest_in)
     inputs = {
@@ -338,7 +339,7 @@ def normalize(
                 bar.update()
         else:
             own = executor is None
-            pool = executor or cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+            pool = executor or process_pool(workers, "spawn")
             try:
                 futs = [pool.submit(_run_one, lid, str(p), spec) for lid, p in parts.items()]
                 for fut in cf.as_completed(futs):
@@ -373,7 +374,7 @@ def normalize(
             f"{total['unsmoothed_segments']} segment(s) shorter than the Savitzky-Golay window "
             "were left unsmoothed"
         )
-    with OutputDir(out_dir, overwrite=overwrite) as tmp:
+    with OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir]) as tmp:
         for lid in sorted(results):
             table = results[lid][0]
             if table.num_rows:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Iterator
-from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,7 @@ import numpy as np
 
 from anchortools.errors import AnchortoolsError, InputError
 from anchortools.store import OutputDir, write_manifest
+from anchortools.workers import process_pool
 
 __all__ = [
     "DRIVERS",
@@ -264,7 +265,7 @@ def _execute(
             yield simulate_episode(spec, folder)
         return
     own = executor is None
-    pool = executor or ProcessPoolExecutor(max_workers=min(workers, len(specs)))
+    pool = executor or process_pool(min(workers, len(specs)))
     try:
         futures = [pool.submit(simulate_episode, spec, folder) for spec in specs]
         for fut in as_completed(futures):

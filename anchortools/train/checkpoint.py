@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +16,7 @@ import torch
 from safetensors.torch import load_model, save_model
 
 from anchortools.errors import InputError
+from anchortools.store import clean_stale, sibling_name
 
 __all__ = ["CHECKPOINT_DIR", "load_checkpoint", "read_state", "save_checkpoint"]
 
@@ -30,16 +30,17 @@ def save_checkpoint(
     state: dict[str, Any],
 ) -> Path:
     """Write weights (safetensors), optimizer state and ``state.json``; returns the folder."""
-    final = Path(run_dir) / CHECKPOINT_DIR
+    final = Path(run_dir).absolute() / CHECKPOINT_DIR
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f".last.tmp-{uuid.uuid4().hex[:8]}"
+    clean_stale(final)  # a killed save's leftovers (their owner process is gone)
+    tmp = sibling_name(final, "tmp")
     tmp.mkdir()
     try:
         save_model(model, str(tmp / "model.safetensors"))
         torch.save(optimizer.state_dict() if optimizer is not None else {}, tmp / "optimizer.pt")
         (tmp / "state.json").write_text(json.dumps(state, indent=2, default=str) + "\n")
         if final.exists():
-            old = final.parent / f".last.old-{uuid.uuid4().hex[:8]}"
+            old = sibling_name(final, "old")
             os.replace(final, old)
             os.replace(tmp, final)
             shutil.rmtree(old, ignore_errors=True)

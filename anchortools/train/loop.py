@@ -28,12 +28,13 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from anchortools.dataset.torch_dataset import AnchorDataset
-from anchortools.errors import InputError
-from anchortools.store import OutputDir, write_manifest
+from anchortools.errors import InputError, Interrupted
+from anchortools.store import write_manifest
 from anchortools.train import distributed as D
 from anchortools.train.checkpoint import load_checkpoint, read_state, save_checkpoint
 from anchortools.train.config import TrainConfig
 from anchortools.train.inputs import RunInputs, read_inputs
+from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
 
 __all__ = ["build_model", "epoch_seed", "move_batch", "train"]
 
@@ -179,7 +180,14 @@ def train(
     dinfo, device = D.setup(cfg.device)
     warnings: list[str] = []
     history: list[dict[str, Any]] = []
+    folder: RunFolder | None = None
     try:
+        folder = RunFolder(run_dir, resume=resume, overwrite=overwrite, is_main=dinfo.is_main,
+                           inputs=[inputs.dataset_dir, inputs.codebook_dir, inputs.residuals_path])
+        if not resume and cfg.total_epochs < 1:
+            raise InputError(run_dir, "nothing to train: --stage1-epochs and --stage2-epochs "
+                             "are both 0")
+        folder.lock_now()
         train_ds = AnchorDataset(inputs.dataset_dir, "train")
         val_ds = AnchorDataset(inputs.dataset_dir, "val")
         if len(train_ds) == 0:
@@ -187,6 +195,7 @@ def train(
         if resume:
             state = read_state(run_dir)
             warnings += _check_resume(state, inputs, run_dir)
+            check_resume_flags(state, cfg, run_dir, world_size=dinfo.world_size)
             model_cfg = ModelConfig.from_dict(state["model_config"])
             history = list(state.get("history", []))
             tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
@@ -197,8 +206,6 @@ def train(
                 model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
             except (TypeError, ValueError) as err:
                 raise InputError(inputs.dataset_dir, f"bad model configuration: {err}") from None
-            if dinfo.is_main:
-                OutputDir(run_dir, overwrite=overwrite)  # refuse an existing run early
             if model_cfg.backbone == "hf":
                 tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
             else:
@@ -215,20 +222,20 @@ def train(
             start_epoch, step = int(state["epochs_done"]), int(state["step"])
             opt_state_stage = int(state["stage"])
         elif dinfo.is_main:
-            with OutputDir(run_dir, overwrite=overwrite) as tmp:
-                np.save(tmp / "anchors.npy", inputs.anchors)
-                (tmp / "codebook.json").write_text(json.dumps({
-                    "anchors_sha256": inputs.codebook_sha256,
-                    "frame": inputs.info.get("frame", "rep103"),
-                    "dt": inputs.dt,
-                    "labels": inputs.labels,
-                }, indent=2) + "\n")
-                if model_cfg.backbone != "hf":
-                    tokenizer.save(tmp / "tokenizer.json")
-                else:
-                    (tmp / "tokenizer.json").write_text(
-                        json.dumps({"hf_path": str(model_cfg.hf_path)}) + "\n"
-                    )
+            tmp = folder.start()  # the temporary sibling until the first checkpoint
+            np.save(tmp / "anchors.npy", inputs.anchors)
+            (tmp / "codebook.json").write_text(json.dumps({
+                "anchors_sha256": inputs.codebook_sha256,
+                "frame": inputs.info.get("frame", "rep103"),
+                "dt": inputs.dt,
+                "labels": inputs.labels,
+            }, indent=2) + "\n")
+            if model_cfg.backbone != "hf":
+                tokenizer.save(tmp / "tokenizer.json")
+            else:
+                (tmp / "tokenizer.json").write_text(
+                    json.dumps({"hf_path": str(model_cfg.hf_path)}) + "\n"
+                )
         D.barrier(dinfo)
 
         t_start = time.perf_counter()
@@ -301,6 +308,7 @@ def train(
                 "train_loss": tot / n if n else math.nan,
                 "train_logs": {k: v / n for k, v in logs_sum.items()} if n else {},
                 "wall_s": time.perf_counter() - t0,
+                "config": epoch_config(cfg, stage, device, dinfo.world_size),
             }
             if dinfo.is_main:
                 rec["val_loss"] = _validate(
@@ -319,12 +327,14 @@ def train(
                     "seeds": {"seed": cfg.seed, "epoch_seed": seed,
                               "rule": "seed*100003 + epoch*7919 + 17 (+ rank for draws)"},
                     "history": history,
+                    "world_size": dinfo.world_size,
                 }
-                save_checkpoint(run_dir, model, opt, new_state)
-                _write_run_manifest(run_dir, inputs, model_cfg, cfg, history, warnings,
+                save_checkpoint(folder.path, model, opt, new_state)
+                _write_run_manifest(folder.path, inputs, model_cfg, cfg, history, warnings,
                                     complete=epoch + 1 == cfg.total_epochs,
                                     wall=time.perf_counter() - t_start,
                                     world_size=dinfo.world_size)
+                folder.checkpointed(epoch + 1, cfg.total_epochs)
                 if on_epoch is not None:
                     on_epoch(rec)
             D.barrier(dinfo)
@@ -341,7 +351,18 @@ def train(
             "warnings": warnings,
             "world_size": dinfo.world_size,
         }
+    except KeyboardInterrupt as err:
+        if folder is not None:
+            folder.close(err)
+        left = folder.left() if folder is not None else None
+        raise Interrupted(getattr(err, "signum", 2), left) from None
+    except BaseException as err:
+        if folder is not None:
+            folder.close(err)
+        raise
     finally:
+        if folder is not None:
+            folder.close()
         D.cleanup(dinfo)
 
 
