@@ -265,14 +265,18 @@ class OutputLock:
         self.release()
 
 
-def clean_stale(out: Path) -> None:
+def clean_stale(out: Path) -> bool:
     """Remove temporary siblings of ``out`` left by dead runs (call with the lock held); a dead
-    run's ``.old`` folder is moved back to ``out`` when it was killed mid-replace."""
+    run's ``.old`` folder is moved back to ``out`` when it was killed mid-replace (returns
+    True then)."""
+    restored = False
     for p in stale_siblings(out):
         if ".old-" in p.name and not out.exists() and p.is_dir():
             os.replace(p, out)  # the previous output, killed between the two renames
+            restored = True
         else:
             shutil.rmtree(p, ignore_errors=True)
+    return restored
 
 
 class OutputDir:
@@ -311,7 +315,8 @@ class OutputDir:
         if self._own_lock:
             self._lock = OutputLock(self.out).acquire()
         try:
-            clean_stale(self.out)
+            if clean_stale(self.out):  # undo a killed replace, then decide as usual
+                self._seen = _identity(self.out)
             if _identity(self.out) != self._seen:
                 raise InputError(self.out, "another run wrote this output while this one was "
                                  "working; not replacing it")

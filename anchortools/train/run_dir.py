@@ -68,6 +68,7 @@ class RunFolder:
             return
         self.lock = OutputLock(self.final).acquire()
         if self.resume:
+            clean_stale(self.final)
             clean_stale(self.final / CHECKPOINT_DIR)
 
     def start(self) -> Path:
