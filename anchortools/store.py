@@ -172,6 +172,9 @@ def check_output(
     if out.is_symlink():
         raise InputError(out, "output is a symbolic link; name the folder itself")
     if not out.exists():
+        parent = next((p for p in out.parents if p.exists()), None)
+        if parent is not None and not parent.is_dir():
+            raise InputError(out, f"the output's parent {parent} is a file, not a folder")
         return out
     if not out.is_dir():
         raise InputError(out, "output exists and is a file, not a folder")
@@ -225,9 +228,13 @@ class OutputLock:
     def acquire(self) -> OutputLock:
         import fcntl
 
-        self.out.parent.mkdir(parents=True, exist_ok=True)
         while True:
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                self.out.parent.mkdir(parents=True, exist_ok=True)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as err:
+                raise InputError(self.out, f"cannot write beside the output: "
+                                 f"{err.strerror or err}") from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:

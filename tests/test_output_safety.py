@@ -86,6 +86,7 @@ def test_overwrite_never_deletes_an_input(store: Path, tmp_path: Path) -> None:
         (["-o", str(link / "samples"), "--overwrite"], "is the input"),  # via a symlink
         (["-o", str(store / "notes.txt")], "is a file"),
         (["-o", str(store / "notes.txt"), "--overwrite"], "is a file"),
+        (["-o", str(store / "notes.txt" / "cb")], "parent"),
     ]
     for extra, why in cases:
         res = runner.invoke(app, ["build-codebook", str(samples), "-k", "8", *extra])
