@@ -8,14 +8,18 @@ output, never a command's input; one process at a time writes a given output.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
 import os
 import re
 import shutil
+import signal
+import threading
+import time
 import uuid
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -339,22 +343,60 @@ class OutputDir:
             self._lock.release()
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        old: Path | None = None
         try:
             if exc_type is not None:
                 shutil.rmtree(self.tmp, ignore_errors=True)
                 return
-            if self.out.exists():
-                old = sibling_name(self.out, "old")
-                os.replace(self.out, old)
-                os.replace(self.tmp, self.out)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(self.tmp, self.out)
+            with _signals_deferred():  # the renames are not cut in half by Ctrl-C or SIGTERM
+                if self.out.exists():
+                    old = sibling_name(self.out, "old")
+                    os.replace(self.out, old)
+                    try:
+                        os.replace(self.tmp, self.out)
+                    except BaseException:
+                        os.replace(old, self.out)
+                        raise
+                else:
+                    os.replace(self.tmp, self.out)
+                WRITTEN.append((time.monotonic(), self.out))
         except BaseException:
             shutil.rmtree(self.tmp, ignore_errors=True)
             raise
         finally:
+            if old is not None and self.out.exists():
+                shutil.rmtree(old, ignore_errors=True)
             self._release()
+
+
+#: ``(time.monotonic(), folder)`` of every output this process has moved into place, so an
+#: interrupt after a commit can say what was written.
+WRITTEN: list[tuple[float, Path]] = []
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM until the block ends, then act on them as before (main thread; a
+    no-op elsewhere)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {}
+    for s in (signal.SIGINT, signal.SIGTERM):
+        previous[s] = signal.getsignal(s)
+        signal.signal(s, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        for signum in caught[:1]:
+            handler = previous[signum]
+            if callable(handler):
+                handler(signum, None)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), signum)
 
 
 def write_manifest(folder: str | Path, kind: str, **fields: Any) -> dict[str, Any]:

@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+import typer
 from typer.testing import CliRunner
 
 from anchortools.cli.common import guarded
@@ -313,13 +314,38 @@ def test_sigkill_leftover_is_swept_by_the_next_run(tmp_path: Path) -> None:
     assert sorted(p_.name for p_ in tmp_path.iterdir()) == ["store"]
 
 
-def test_guarded_says_what_an_interrupt_left() -> None:
+def test_guarded_says_what_an_interrupt_left(tmp_path: Path, capsys) -> None:
     def stop() -> None:
         raise Interrupted(signal.SIGTERM, "RUN holds a checkpoint after epoch 1 of 4")
 
-    with pytest.raises(Exception) as exc:
+    with pytest.raises(typer.Exit) as exc:
         guarded(stop)
-    assert getattr(exc.value, "exit_code", None) == 143
+    assert exc.value.exit_code == 143
+    assert capsys.readouterr().err == (
+        "error: terminated; RUN holds a checkpoint after epoch 1 of 4\n")
+
+    def write_then_stop() -> None:  # interrupted after its output was moved into place
+        with OutputDir(tmp_path / "a") as tmp:
+            write_manifest(tmp, "samples")
+        raise KeyboardInterrupt
+
+    with pytest.raises(typer.Exit) as exc:
+        guarded(write_then_stop)
+    assert exc.value.exit_code == 130
+    assert capsys.readouterr().err == (
+        f"error: interrupted; {tmp_path / 'a'} was written before the interrupt\n")
+
+
+def test_commit_defers_signals_to_its_end() -> None:
+    from anchortools.cli.common import terminate_as_interrupt
+    from anchortools.store import _signals_deferred
+
+    reached = False
+    with pytest.raises(Interrupted), terminate_as_interrupt(), _signals_deferred():
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.05)
+        reached = True  # the signal waited for the block's end
+    assert reached
 
 
 def _children(pid: int) -> list[int]:
@@ -367,7 +393,7 @@ def test_killed_workers_run_leaves_no_orphans(shared_data: Path, tmp_path: Path,
     _, err = p.communicate(timeout=60)
     if sig == signal.SIGTERM:
         assert p.returncode == 143
-        assert err.strip().splitlines()[-1] == "error: terminated; nothing was written"
+        assert err.strip().splitlines() == ["error: terminated; nothing was written"]
     else:
         assert p.returncode == -signal.SIGKILL
     deadline = time.monotonic() + 10

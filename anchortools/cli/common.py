@@ -7,6 +7,7 @@ import json
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
@@ -51,9 +52,16 @@ def terminate_as_interrupt() -> Iterator[None]:
                 signal.signal(s, handler)
 
 
+def _written_since(t0: float) -> str | None:
+    store = sys.modules.get("anchortools.store")  # not imported: nothing was written
+    done = [str(p) for t, p in getattr(store, "WRITTEN", []) if t >= t0]
+    return f"{', '.join(done)} was written before the interrupt" if done else None
+
+
 def guarded(fn: Callable[[], T]) -> T:
     """Run a library call; bad input becomes one line on stderr and exit code 2; SIGINT and
     SIGTERM become one line saying what was left on disk, exit code 130 / 143."""
+    t0 = time.monotonic()
     try:
         with terminate_as_interrupt():
             return fn()
@@ -63,7 +71,7 @@ def guarded(fn: Callable[[], T]) -> T:
         raise fail(str(err), code=1) from None
     except KeyboardInterrupt as err:
         signum = int(getattr(err, "signum", signal.SIGINT))
-        left = getattr(err, "left", None) or "nothing was written"
+        left = getattr(err, "left", None) or _written_since(t0) or "nothing was written"
         what = "terminated" if signum == signal.SIGTERM else "interrupted"
         raise fail(f"{what}; {left}", code=128 + signum) from None
 
