@@ -409,7 +409,10 @@ def write_manifest(folder: str | Path, kind: str, **fields: Any) -> dict[str, An
     }
     manifest.update(fields)
     path = Path(folder) / "manifest.json"
-    path.write_text(json.dumps(manifest, indent=2, sort_keys=False, default=_json_default) + "\n")
+    text = json.dumps(manifest, indent=2, sort_keys=False, default=_json_default) + "\n"
+    tmp = path.with_name(f".manifest.json.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)  # a run updated in place never holds half a manifest
     return manifest
 
 

@@ -122,6 +122,8 @@ def test_a_new_run_interrupted_before_its_checkpoint_leaves_nothing(
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(InputError, match="nothing to train"):
         _train(data, tmp_path / "run", tiny_cfg(0, 0))
+    with pytest.raises(InputError, match="no run to resume"):
+        _train(data, tmp_path / "new" / "run", tiny_cfg(1, 1), resume=True)
     assert list(tmp_path.iterdir()) == []
 
 

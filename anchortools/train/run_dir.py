@@ -58,6 +58,8 @@ class RunFolder:
         self.total_epochs: int | None = None
         if is_main:
             if resume:
+                if not self.final.is_dir():
+                    raise InputError(self.final, "no run to resume (no such folder)")
                 check_not_input(self.final, inputs)
             else:
                 check_output(self.final, overwrite=overwrite, inputs=inputs)
