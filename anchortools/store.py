@@ -159,14 +159,19 @@ def check_not_input(out: str | Path, inputs: Iterable[str | Path | None]) -> Non
 
 
 def check_output(
-    out: str | Path, *, overwrite: bool = False, inputs: Iterable[str | Path | None] = ()
+    out: str | Path,
+    *,
+    overwrite: bool = False,
+    inputs: Iterable[str | Path | None] = (),
+    kind: str | None = None,
 ) -> Path:
     """Check that a command may write (or replace) the output folder ``out``; returns it
     absolute.
 
     ``out`` must not exist, be an empty folder, or (with ``overwrite``) be a folder whose
-    ``manifest.json`` names an anchortools kind; it may not be, contain or lie inside any of
-    ``inputs`` (symbolic links resolved).
+    ``manifest.json`` names an anchortools kind (``kind``, when given: an earlier output of the
+    same kind); it may not be, contain or lie inside any of ``inputs`` (symbolic links
+    resolved).
 
     Raises:
         InputError: naming ``out`` and what is wrong.
@@ -190,18 +195,22 @@ def check_output(
         return out
     if not overwrite:
         raise InputError(out, "output folder exists and is not empty (use --overwrite)")
-    kind = None
-    try:
-        manifest = json.loads((out / "manifest.json").read_text())
-        kind = manifest.get("kind") if isinstance(manifest, dict) else None
-    except (OSError, ValueError):
-        pass
-    if kind not in KINDS:
-        what = "no readable manifest.json" if kind is None else f"manifest kind {kind!r}"
-        raise InputError(
-            out, f"--overwrite replaces only an anchortools output, and this folder has {what}"
-        )
+    found = kind_of(out)
+    if found not in KINDS or (kind is not None and found != kind):
+        what = "no readable manifest.json" if found is None else f"manifest kind {found!r}"
+        wanted = "an anchortools output" if kind is None else f"an earlier {kind!r} output"
+        raise InputError(out, f"--overwrite replaces only {wanted}, and this folder has {what}")
     return out
+
+
+def kind_of(folder: Path) -> str | None:
+    """The ``kind`` in ``folder/manifest.json``, None if there is none (or it is unreadable)."""
+    try:
+        manifest = json.loads((Path(folder) / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return None
+    kind = manifest.get("kind") if isinstance(manifest, dict) else None
+    return kind if isinstance(kind, str) else None
 
 
 def _identity(path: Path) -> tuple[int, int] | None:
@@ -295,7 +304,8 @@ class OutputDir:
 
     Use as a context manager: ``with OutputDir(out, overwrite=True, inputs=[src]) as tmp:``.
     Inside, write under ``tmp`` (``.NAME.tmp-PID-HEX`` beside ``out``); on a clean exit it is
-    renamed to ``out`` (replacing an existing anchortools output when ``overwrite``), on an
+    renamed to ``out`` (replacing an earlier anchortools output, of ``kind`` when given, if
+    ``overwrite``), on an
     exception it is removed and ``out`` is left as it was. Constructing it checks ``out`` (see
     :func:`check_output`); entering takes the output's lock (:class:`OutputLock`, unless
     ``lock`` is one already held), removes dead runs' siblings and checks again that no other
@@ -312,10 +322,12 @@ class OutputDir:
         *,
         overwrite: bool = False,
         inputs: Iterable[str | Path | None] = (),
+        kind: str | None = None,
         lock: OutputLock | None = None,
     ) -> None:
         self.inputs = list(inputs)
-        self.out = check_output(out, overwrite=overwrite, inputs=self.inputs)
+        self.kind = kind
+        self.out = check_output(out, overwrite=overwrite, inputs=self.inputs, kind=kind)
         self.overwrite = overwrite
         self._seen = _identity(self.out)
         self._lock = lock
@@ -331,7 +343,7 @@ class OutputDir:
             if _identity(self.out) != self._seen:
                 raise InputError(self.out, "another run wrote this output while this one was "
                                  "working; not replacing it")
-            check_output(self.out, overwrite=self.overwrite, inputs=self.inputs)
+            check_output(self.out, overwrite=self.overwrite, inputs=self.inputs, kind=self.kind)
             self.tmp.mkdir()
         except BaseException:
             self._release()

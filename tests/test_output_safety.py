@@ -113,8 +113,14 @@ def test_overwrite_replaces_only_an_anchortools_output(store: Path, tmp_path: Pa
     res = runner.invoke(app, ["build-codebook", samples, "-k", "8", "-o", str(user),
                               "--overwrite"])
     assert "manifest kind 'photos'" in _one_error_line(res)
+    (user / "manifest.json").write_text(json.dumps({"kind": "dataset"}))  # another stage's
+    res = runner.invoke(app, ["build-codebook", samples, "-k", "8", "-o", str(user),
+                              "--overwrite"])
+    assert _one_error_line(res) == (
+        f"error: {user}: --overwrite replaces only an earlier 'codebook' output, and this "
+        "folder has manifest kind 'dataset'")
     assert (user / "thesis.tex").read_text() == "years of work\n"
-    # an earlier anchortools output of another kind is replaced; an empty folder is filled
+    # an earlier output of the same kind is replaced; an empty folder is filled
     cb = tmp_path / "cb"
     res = runner.invoke(app, ["build-codebook", samples, "-k", "8", "-o", str(cb)])
     assert res.exit_code == 0, res.output

@@ -334,7 +334,7 @@ def build_codebook(
     if k < 1:
         raise InputError(samples, f"K must be positive, got {k}")
     # guard the output folder before the expensive work
-    OutputDir(out, overwrite=overwrite, inputs=[samples, init_from])
+    OutputDir(out, overwrite=overwrite, inputs=[samples, init_from], kind="codebook")
     est = AnchorCodebook(n_anchors=k, method=method, seed=seed, n_init=n_init,
                          max_iter=max_iter, tol=tol, init=init)
     warnings: list[str] = []
@@ -410,7 +410,7 @@ def build_codebook(
     }
     from anchortools.anchors.plots import plot_coverage, plot_fan
 
-    with OutputDir(out, overwrite=overwrite, inputs=[samples, init_from]) as tmp:
+    with OutputDir(out, overwrite=overwrite, inputs=[samples, init_from], kind="codebook") as tmp:
         np.save(tmp / "anchors.npy", est.anchors_.astype(np.float32))
         info["anchors_sha256"] = file_sha256(tmp / "anchors.npy")
         (tmp / "codebook.json").write_text(json.dumps(info, indent=2) + "\n")

@@ -144,7 +144,8 @@ def build_residual_stats(
     spec, _ = samples_spec(samples)
     cb = load_codebook(codebook)
     check_spec_match(spec, samples, cb.spec, codebook)
-    OutputDir(out, overwrite=overwrite, inputs=[samples, codebook])  # refuse a bad -o first
+    # refuse a bad -o before the work
+    OutputDir(out, overwrite=overwrite, inputs=[samples, codebook], kind="residuals")
     fut = read_futures(samples)
     if len(fut) == 0:
         raise InputError(samples, "sample store has no samples")
@@ -189,7 +190,7 @@ def build_residual_stats(
     resid = fut.traj.astype(np.float64) - cb.anchors[st.anchor_id].astype(np.float64)
     rn = np.hypot(resid[..., 0], resid[..., 1]).ravel()
     fn = np.hypot(fut.traj[..., 0], fut.traj[..., 1]).ravel()
-    with OutputDir(out, overwrite=overwrite, inputs=[samples, codebook]) as tmp:
+    with OutputDir(out, overwrite=overwrite, inputs=[samples, codebook], kind="residuals") as tmp:
         (tmp / "residuals").mkdir()
         pq.write_table(table, tmp / "residuals" / "part-0.parquet", compression="zstd")
         (tmp / "residuals.json").write_text(json.dumps(info, indent=2, allow_nan=False) + "\n")

@@ -322,7 +322,8 @@ def build_soft_targets(
         raise InputError(codebook, f"--top-n {top_n} must be between 1 and K={cb.k}")
     if not gamma > 0:
         raise InputError(samples, f"--gamma must be > 0 metres, got {gamma}")
-    OutputDir(out, overwrite=overwrite, inputs=[samples, codebook])  # refuse a bad -o first
+    # refuse a bad -o before the work
+    OutputDir(out, overwrite=overwrite, inputs=[samples, codebook], kind="targets")
     fut = read_futures(samples)
     schema = targets_schema(top_n)
     st_parts, chunk = [], 65536
@@ -334,7 +335,7 @@ def build_soft_targets(
     if st_parts:
         st = SoftTargets(*(np.concatenate(f) for f in zip(*st_parts, strict=True)))
     logs = _unique_in_order(fut.log_ids)
-    with OutputDir(out, overwrite=overwrite, inputs=[samples, codebook]) as tmp:
+    with OutputDir(out, overwrite=overwrite, inputs=[samples, codebook], kind="targets") as tmp:
         for log in logs:
             m = fut.log_ids == log
             table = pa.table(

@@ -422,7 +422,8 @@ def make_dataset(
     """
     samples_dir, codebook_dir = Path(samples_dir), Path(codebook_dir)
     inputs_in = [samples_dir, codebook_dir, logs_dir]
-    OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in)  # refuse a bad -o before the work
+    # refuse a bad -o before the work
+    OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset")
     if frame not in FRAMES:
         raise InputError(out_dir, f"unknown --frame {frame!r} (one of {', '.join(FRAMES)})")
     try:
@@ -495,7 +496,7 @@ def make_dataset(
         for s in SPLITS
     }
     n_scene = n_frames = 0
-    with OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in) as tmp:
+    with OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset") as tmp:
         writer = _SplitWriter(tmp, schema, rows_per_part)
         bar = tqdm(
             total=sum(counts.values()),

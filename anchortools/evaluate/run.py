@@ -136,7 +136,8 @@ def evaluate(
         raise InputError(out, f"flow_steps must be >= 1, got {flow_steps}")
     dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
     info = read_info(dataset_dir)
-    OutputDir(out, overwrite=overwrite, inputs=[run_dir, dataset_dir])  # refuse a bad -o first
+    # refuse a bad -o before the work
+    OutputDir(out, overwrite=overwrite, inputs=[run_dir, dataset_dir], kind="eval")
     dev = torch.device(device)
     trained = load_run(run_dir, dev)
     if info["codebook"]["sha256"] != trained.codebook_sha256:
@@ -152,7 +153,7 @@ def evaluate(
     metrics.update(split=split, flow_steps=flow_steps, device=str(dev),
                    model=trained.model_config.to_dict())
     wall = time.perf_counter() - t0
-    with OutputDir(out, overwrite=overwrite, inputs=[run_dir, dataset_dir]) as tmp:
+    with OutputDir(out, overwrite=overwrite, inputs=[run_dir, dataset_dir], kind="eval") as tmp:
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         np.savez_compressed(tmp / "predictions.npz", **preds)
         (tmp / "summary.md").write_text(summary_markdown(metrics, run_dir, dataset_dir))

@@ -298,7 +298,8 @@ def ingest(
     options = options or IngestOptions()
     clean = clean or CleanOptions()
     inputs = list(inputs)
-    OutputDir(out, overwrite=overwrite, inputs=inputs)  # refuse a bad -o before the work
+    # refuse a bad -o before the work
+    OutputDir(out, overwrite=overwrite, inputs=inputs, kind="log_store")
     units, bad, ignored = discover(inputs, fmt)
     if bad and on_error == "fail":
         raise InputError(bad[0]["path"], bad[0]["reason"])
@@ -306,7 +307,7 @@ def ingest(
     if not units:
         raise InputError(", ".join(str(i) for i in inputs), "no driving logs found")
 
-    with OutputDir(out, overwrite=overwrite, inputs=inputs) as tmp:
+    with OutputDir(out, overwrite=overwrite, inputs=inputs, kind="log_store") as tmp:
         results: dict[int, tuple[list[LogTables], dict[str, Any]]] = {}
         bar = tqdm(total=len(units), desc="ingest", unit="log", disable=None if progress else True)
 

@@ -318,7 +318,8 @@ def normalize(
     logs_dir, out_dir = Path(logs_dir), Path(out_dir)
     if workers < 1:
         raise InputError(out_dir, f"workers must be >= 1, got {workers}")
-    OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir])  # refuse a bad -o before the work
+    # refuse a bad -o before the work
+    OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir], kind="samples")
     manifest_in = read_manifest(logs_dir, kind="log_store")
     parts, warnings = _log_partitions(logs_dir, manifest_in)
     inputs = {
@@ -374,7 +375,7 @@ def normalize(
             f"{total['unsmoothed_segments']} segment(s) shorter than the Savitzky-Golay window "
             "were left unsmoothed"
         )
-    with OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir]) as tmp:
+    with OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir], kind="samples") as tmp:
         for lid in sorted(results):
             table = results[lid][0]
             if table.num_rows:

@@ -334,7 +334,7 @@ def simulate(
 
     t_start = time.perf_counter()
     results: list[dict[str, Any]] = []
-    with OutputDir(out, overwrite=overwrite) as tmp:
+    with OutputDir(out, overwrite=overwrite, kind="sim_logs") as tmp:
         bar = tqdm(total=len(specs), desc="simulate", unit="episode",
                    disable=None if progress else True)
         for entry in _execute(specs, tmp, workers, executor):

@@ -62,7 +62,7 @@ class RunFolder:
                     raise InputError(self.final, "no run to resume (no such folder)")
                 check_not_input(self.final, inputs)
             else:
-                check_output(self.final, overwrite=overwrite, inputs=inputs)
+                check_output(self.final, overwrite=overwrite, inputs=inputs, kind="run")
 
     def lock_now(self) -> None:
         """Take the run's lock (main process); on resume, tidy a killed save's leftovers."""
@@ -79,7 +79,7 @@ class RunFolder:
         self.lock_now()
         if self.is_main and not self.resume and self._out is None:
             self._out = OutputDir(self.final, overwrite=self.overwrite, inputs=self.inputs,
-                                  lock=self.lock)
+                                  kind="run", lock=self.lock)
             self.path = self._out.__enter__()
         return self.path
 
