@@ -120,7 +120,7 @@ def sibling_name(out: Path, what: str) -> Path:
 
 def stale_siblings(out: Path) -> list[Path]:
     """Temporary siblings of ``out`` whose owner process is gone (e.g. killed by SIGKILL)."""
-    out = Path(out).absolute()
+    out = Path(os.path.abspath(out))
     found = []
     try:
         entries = list(out.parent.iterdir())
@@ -176,7 +176,7 @@ def check_output(
     Raises:
         InputError: naming ``out`` and what is wrong.
     """
-    out = Path(out).absolute()
+    out = Path(os.path.abspath(out))
     check_not_input(out, inputs)
     if out.is_symlink():
         raise InputError(out, "output is a symbolic link; name the folder itself")
@@ -230,7 +230,7 @@ class OutputLock:
     """
 
     def __init__(self, out: str | Path) -> None:
-        self.out = Path(out).absolute()
+        self.out = Path(os.path.abspath(out))
         self.path = self.out.parent / f".{self.out.name}.lock"
         self._fd: int | None = None
 

@@ -9,6 +9,7 @@ until its first checkpoint, then renamed into place (replacing an earlier run on
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +47,7 @@ class RunFolder:
 
     def __init__(self, run_dir: str | Path, *, resume: bool, overwrite: bool,
                  inputs: list[Any], is_main: bool = True) -> None:
-        self.final = Path(run_dir).absolute()
+        self.final = Path(os.path.abspath(run_dir))
         self.resume = resume
         self.overwrite = overwrite
         self.inputs = inputs
