@@ -367,6 +367,13 @@ def _children(pid: int) -> list[int]:
     return out
 
 
+def _cmdline(pid: int) -> str:
+    try:  # a short-lived child may be gone already
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+    except OSError:
+        return ""
+
+
 def _alive(pid: int) -> bool:
     try:
         state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
@@ -388,9 +395,7 @@ def test_killed_workers_run_leaves_no_orphans(shared_data: Path, tmp_path: Path,
     deadline = time.monotonic() + 60
     workers: list[int] = []
     while time.monotonic() < deadline and p.poll() is None:
-        workers = [c for c in _children(p.pid)
-                   if "spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes().decode(
-                       errors="replace")]
+        workers = [c for c in _children(p.pid) if "spawn_main" in _cmdline(c)]
         if len(workers) >= 2:
             break
         time.sleep(0.05)
