@@ -2,19 +2,24 @@
 
 Every stage writes one output folder through :class:`OutputDir`: files go to a temporary
 sibling, which is renamed into place only when the stage succeeds. A failed or interrupted run
-never leaves a folder that looks valid.
+never leaves a folder that looks valid; ``--overwrite`` replaces only an earlier anchortools
+output, never a command's input; one process at a time writes a given output.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
 import os
 import re
 import shutil
+import signal
+import threading
+import time
 import uuid
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,12 +31,19 @@ from anchortools.errors import CompatibilityError, InputError
 from anchortools.schema import FORMAT_VERSION
 
 __all__ = [
+    "KINDS",
     "OutputDir",
+    "OutputLock",
+    "check_not_input",
+    "check_output",
+    "clean_stale",
     "file_digest",
     "file_sha256",
     "read_manifest",
     "read_table",
     "safe_id",
+    "sibling_name",
+    "stale_siblings",
     "write_manifest",
     "write_partition",
 ]
@@ -78,41 +90,325 @@ def file_digest(path: str | Path) -> str:
     return f"xxh3_128:{h.hexdigest()}"
 
 
-class OutputDir:
-    """Write a stage's output folder atomically.
+#: ``manifest.json`` kinds that anchortools writes; ``--overwrite`` replaces only these.
+KINDS = frozenset(
+    {"log_store", "samples", "codebook", "dataset", "residuals", "targets", "sim_logs", "run",
+     "eval"}
+)
 
-    Use as a context manager: ``with OutputDir(out, overwrite=True) as tmp: ...``. Inside, write
-    under ``tmp``; on a clean exit the folder is renamed to ``out`` (replacing an existing one
-    when ``overwrite``), on an exception the temporary folder is removed and ``out`` is left as
-    it was.
+_SIBLING = re.compile(r"^\.(?P<name>.+)\.(?P<what>tmp|old)-(?P<pid>\d+)-[0-9a-f]{8}$")
+
+
+def _pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (a zombie counts as alive until it is reaped)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def sibling_name(out: Path, what: str) -> Path:
+    """``.NAME.tmp-PID-HEX`` / ``.NAME.old-PID-HEX`` beside ``out``: the owner's PID lets a
+    later run tell a dead run's leftover from a live run's folder."""
+    return out.parent / f".{out.name}.{what}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def stale_siblings(out: Path) -> list[Path]:
+    """Temporary siblings of ``out`` whose owner process is gone (e.g. killed by SIGKILL)."""
+    out = Path(os.path.abspath(out))
+    found = []
+    try:
+        entries = list(out.parent.iterdir())
+    except OSError:
+        return []
+    for p in entries:
+        m = _SIBLING.match(p.name)
+        if m and m["name"] == out.name and not _pid_alive(int(m["pid"])):
+            found.append(p)
+    return sorted(found)
+
+
+def _relation(out: Path, inp: Path) -> str | None:
+    if out == inp:
+        return "is"
+    if inp in out.parents:
+        return "lies inside"
+    if out in inp.parents:
+        return "contains"
+    return None
+
+
+def check_not_input(out: str | Path, inputs: Iterable[str | Path | None]) -> None:
+    """Refuse an output that is, contains or lies inside one of ``inputs`` (links resolved).
 
     Raises:
-        InputError: ``out`` exists and is not empty while ``overwrite`` is false.
+        InputError: naming ``out`` and the input.
+    """
+    real = Path(os.path.realpath(Path(out).absolute()))
+    for inp in inputs:
+        if inp is None:
+            continue
+        rel = _relation(real, Path(os.path.realpath(Path(inp).absolute())))
+        if rel is not None:
+            raise InputError(out, f"output {rel} the input {inp}; choose another -o")
+
+
+def check_output(
+    out: str | Path,
+    *,
+    overwrite: bool = False,
+    inputs: Iterable[str | Path | None] = (),
+    kind: str | None = None,
+) -> Path:
+    """Check that a command may write (or replace) the output folder ``out``; returns it
+    absolute.
+
+    ``out`` must not exist, be an empty folder, or (with ``overwrite``) be a folder whose
+    ``manifest.json`` names an anchortools kind (``kind``, when given: an earlier output of the
+    same kind); it may not be, contain or lie inside any of ``inputs`` (symbolic links
+    resolved).
+
+    Raises:
+        InputError: naming ``out`` and what is wrong.
+    """
+    out = Path(os.path.abspath(out))
+    check_not_input(out, inputs)
+    if out.is_symlink():
+        raise InputError(out, "output is a symbolic link; name the folder itself")
+    if not out.exists():
+        parent = next((p for p in out.parents if p.exists()), None)
+        if parent is not None and not parent.is_dir():
+            raise InputError(out, f"the output's parent {parent} is a file, not a folder")
+        return out
+    if not out.is_dir():
+        raise InputError(out, "output exists and is a file, not a folder")
+    try:
+        empty = not any(out.iterdir())
+    except OSError as err:
+        raise InputError(out, f"unreadable output folder: {err.strerror or err}") from None
+    if empty:
+        return out
+    if not overwrite:
+        raise InputError(out, "output folder exists and is not empty (use --overwrite)")
+    found = kind_of(out)
+    if found not in KINDS or (kind is not None and found != kind):
+        what = "no readable manifest.json" if found is None else f"manifest kind {found!r}"
+        wanted = "an anchortools output" if kind is None else f"an earlier {kind!r} output"
+        raise InputError(out, f"--overwrite replaces only {wanted}, and this folder has {what}")
+    return out
+
+
+def kind_of(folder: Path) -> str | None:
+    """The ``kind`` in ``folder/manifest.json``, None if there is none (or it is unreadable)."""
+    try:
+        manifest = json.loads((Path(folder) / "manifest.json").read_text())
+    except (OSError, ValueError):
+        return None
+    kind = manifest.get("kind") if isinstance(manifest, dict) else None
+    return kind if isinstance(kind, str) else None
+
+
+def _identity(path: Path) -> tuple[int, int] | None:
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return None
+    return (st.st_dev, st.st_ino)
+
+
+class OutputLock:
+    """One writer per output: an exclusive advisory lock (``fcntl.flock``) on ``.NAME.lock``
+    beside ``out``, removed on release.
+
+    Raises:
+        InputError: another process holds the lock (its PID is named when known).
     """
 
-    def __init__(self, out: str | Path, *, overwrite: bool = False) -> None:
-        self.out = Path(out).absolute()
+    def __init__(self, out: str | Path) -> None:
+        self.out = Path(os.path.abspath(out))
+        self.path = self.out.parent / f".{self.out.name}.lock"
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def acquire(self) -> OutputLock:
+        import fcntl
+
+        while True:
+            try:
+                self.out.parent.mkdir(parents=True, exist_ok=True)
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as err:
+                raise InputError(self.out, f"cannot write beside the output: "
+                                 f"{err.strerror or err}") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                try:
+                    owner = os.read(fd, 32).decode(errors="replace").strip()
+                finally:
+                    os.close(fd)
+                who = f" (pid {owner})" if owner.isdigit() else ""
+                raise InputError(
+                    self.out, f"another anchortools run{who} is writing this output; "
+                    "wait for it to finish or choose another -o",
+                ) from None
+            # the previous holder may have removed the file between our open and our lock
+            if _identity(self.path) == (os.fstat(fd).st_dev, os.fstat(fd).st_ino):
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            self.path.unlink(missing_ok=True)
+        finally:
+            os.close(self._fd)
+            self._fd = None
+
+    def __enter__(self) -> OutputLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.release()
+
+
+def clean_stale(out: Path) -> bool:
+    """Remove temporary siblings of ``out`` left by dead runs (call with the lock held); a dead
+    run's ``.old`` folder is moved back to ``out`` when it was killed mid-replace (returns
+    True then)."""
+    restored = False
+    for p in stale_siblings(out):
+        if ".old-" in p.name and not out.exists() and p.is_dir():
+            os.replace(p, out)  # the previous output, killed between the two renames
+            restored = True
+        else:
+            shutil.rmtree(p, ignore_errors=True)
+    return restored
+
+
+class OutputDir:
+    """Write a stage's output folder atomically, one writer at a time.
+
+    Use as a context manager: ``with OutputDir(out, overwrite=True, inputs=[src]) as tmp:``.
+    Inside, write under ``tmp`` (``.NAME.tmp-PID-HEX`` beside ``out``); on a clean exit it is
+    renamed to ``out`` (replacing an earlier anchortools output, of ``kind`` when given, if
+    ``overwrite``), on an
+    exception it is removed and ``out`` is left as it was. Constructing it checks ``out`` (see
+    :func:`check_output`); entering takes the output's lock (:class:`OutputLock`, unless
+    ``lock`` is one already held), removes dead runs' siblings and checks again that no other
+    run has written ``out`` since.
+
+    Raises:
+        InputError: ``out`` may not be written (see :func:`check_output`), another run is
+            writing it, or another run wrote it while this one was working.
+    """
+
+    def __init__(
+        self,
+        out: str | Path,
+        *,
+        overwrite: bool = False,
+        inputs: Iterable[str | Path | None] = (),
+        kind: str | None = None,
+        lock: OutputLock | None = None,
+    ) -> None:
+        self.inputs = list(inputs)
+        self.kind = kind
+        self.out = check_output(out, overwrite=overwrite, inputs=self.inputs, kind=kind)
         self.overwrite = overwrite
-        if self.out.exists() and not overwrite and any(self.out.iterdir()):
-            raise InputError(self.out, "output folder exists and is not empty (use --overwrite)")
-        self.tmp = self.out.parent / f".{self.out.name}.tmp-{uuid.uuid4().hex[:8]}"
+        self._seen = _identity(self.out)
+        self._lock = lock
+        self._own_lock = lock is None
+        self.tmp = sibling_name(self.out, "tmp")
 
     def __enter__(self) -> Path:
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp.mkdir()
+        if self._own_lock:
+            self._lock = OutputLock(self.out).acquire()
+        try:
+            if clean_stale(self.out):  # undo a killed replace, then decide as usual
+                self._seen = _identity(self.out)
+            if _identity(self.out) != self._seen:
+                raise InputError(self.out, "another run wrote this output while this one was "
+                                 "working; not replacing it")
+            check_output(self.out, overwrite=self.overwrite, inputs=self.inputs, kind=self.kind)
+            self.tmp.mkdir()
+        except BaseException:
+            self._release()
+            raise
         return self.tmp
 
+    def _release(self) -> None:
+        if self._own_lock and self._lock is not None:
+            self._lock.release()
+
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
-        if exc_type is not None:
+        old: Path | None = None
+        try:
+            if exc_type is not None:
+                shutil.rmtree(self.tmp, ignore_errors=True)
+                return
+            with _signals_deferred():  # the renames are not cut in half by Ctrl-C or SIGTERM
+                if self.out.exists():
+                    old = sibling_name(self.out, "old")
+                    os.replace(self.out, old)
+                    try:
+                        os.replace(self.tmp, self.out)
+                    except BaseException:
+                        os.replace(old, self.out)
+                        raise
+                else:
+                    os.replace(self.tmp, self.out)
+                WRITTEN.append((time.monotonic(), self.out))
+        except BaseException:
             shutil.rmtree(self.tmp, ignore_errors=True)
-            return
-        if self.out.exists():
-            old = self.out.parent / f".{self.out.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(self.out, old)
-            os.replace(self.tmp, self.out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(self.tmp, self.out)
+            raise
+        finally:
+            if old is not None and self.out.exists():
+                shutil.rmtree(old, ignore_errors=True)
+            self._release()
+
+
+#: ``(time.monotonic(), folder)`` of every output this process has moved into place, so an
+#: interrupt after a commit can say what was written.
+WRITTEN: list[tuple[float, Path]] = []
+
+
+@contextlib.contextmanager
+def _signals_deferred() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM until the block ends, then act on them as before (main thread; a
+    no-op elsewhere)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {}
+    for s in (signal.SIGINT, signal.SIGTERM):
+        previous[s] = signal.getsignal(s)
+        signal.signal(s, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        for signum in caught[:1]:
+            handler = previous[signum]
+            if callable(handler):
+                handler(signum, None)
+            elif handler == signal.SIG_DFL:
+                os.kill(os.getpid(), signum)
 
 
 def write_manifest(folder: str | Path, kind: str, **fields: Any) -> dict[str, Any]:
@@ -125,7 +421,10 @@ def write_manifest(folder: str | Path, kind: str, **fields: Any) -> dict[str, An
     }
     manifest.update(fields)
     path = Path(folder) / "manifest.json"
-    path.write_text(json.dumps(manifest, indent=2, sort_keys=False, default=_json_default) + "\n")
+    text = json.dumps(manifest, indent=2, sort_keys=False, default=_json_default) + "\n"
+    tmp = path.with_name(f".manifest.json.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)  # a run updated in place never holds half a manifest
     return manifest
 
 

@@ -9,7 +9,6 @@ sample store atomically.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import multiprocessing as mp
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -29,6 +28,7 @@ from anchortools.normalize.split import DEFAULT_FRACTIONS, assign_log_splits, sp
 from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
 from anchortools.schema import samples_schema
 from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest, write_partition
+from anchortools.workers import process_pool
 
 __all__ = [
     "NAV_COUNTS",
@@ -463,6 +463,8 @@ def normalize(
     logs_dir, out_dir = Path(logs_dir), Path(out_dir)
     if workers < 1:
         raise InputError(out_dir, f"workers must be >= 1, got {workers}")
+    # refuse a bad -o before the work
+    OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir], kind="samples")
     manifest_in = read_manifest(logs_dir, kind="log_store")
     parts, warnings = _log_partitions(logs_dir, manifest_in)
     route_parts = _route_partitions(logs_dir)
@@ -500,7 +502,7 @@ def normalize(
                 bar.update()
         else:
             own = executor is None
-            pool = executor or cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))
+            pool = executor or process_pool(workers, "spawn")
             try:
                 futs = [pool.submit(_run_one, *job(lid)) for lid in parts]
                 for fut in cf.as_completed(futs):
@@ -562,7 +564,7 @@ def normalize(
         "samples": {s_: sum(per_log[lid]["samples"] for lid in per_log if assignment[lid] == s_)
                     for s_ in ("train", "val", "test")},
     }
-    with OutputDir(out_dir, overwrite=overwrite) as tmp:
+    with OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir], kind="samples") as tmp:
         for lid in sorted(results):
             table = results[lid][0]
             if table.num_rows:
