@@ -17,12 +17,19 @@ def eval_cmd(
     flow_steps: int = typer.Option(2, "--flow-steps", help="Euler steps of DARF."),
     batch_size: int = typer.Option(64, "--batch-size", help="Rows per batch."),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda."),
+    spread_samples: int = typer.Option(
+        8, "--spread-samples", help="Flow samples per row for DARF's sample spread (0: skip)."),
+    latency_frames: int = typer.Option(
+        32, "--latency-frames", help="Rows predicted one at a time for the latency per frame."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing report."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
 ) -> None:
     """Predict a split with the run's last checkpoint and write REPORT/metrics.json (ADE, FDE,
-    L2 per-step and cumulative, minADE, miss rate, anchor accuracy, collisions, comfort,
-    latency; overall and per maneuver), summary.md, predictions.npz and plots.
+    L2 per-step and cumulative, minADE, miss rate, anchor accuracy, collisions, comfort; for
+    the model and, on the same rows, constant velocity, the top-1 anchor without DARF and the
+    oracle nearest anchor as an upper bound; expert and dream rows apart; DARF's sample
+    spread; latency per frame at batch 1 and throughput), summary.md, predictions.npz and
+    plots.
 
     Example:
 
@@ -32,15 +39,30 @@ def eval_cmd(
 
     metrics = guarded(lambda: evaluate(run, dataset, output, split=split, flow_steps=flow_steps,
                                        batch_size=batch_size, device=device,
-                                       overwrite=overwrite))
+                                       overwrite=overwrite, spread_samples=spread_samples,
+                                       latency_frames=latency_frames))
     o = metrics["overall"]
     l2 = ", ".join(f"{h} {v:.3f}" for h, v in o["l2_per_step"].items())
-    human = (
-        f"eval: {o['n']} samples -> {output}\n"
-        f"ADE {o['ade']:.3f} m, FDE {o['fde']:.3f} m, L2 (per-step) {l2}, "
-        f"miss rate {o['miss_rate']:.3f}, comfort {o['comfort']['pass_rate']:.3f}"
-    )
-    emit({"output": str(output), "overall": o, "latency": metrics["latency"]}, as_json, human)
+    lines = [
+        f"eval: {o['n']} samples -> {output}",
+        f"model: ADE {o['ade']:.3f} m, FDE {o['fde']:.3f} m, L2 (per-step) {l2}, "
+        f"miss rate {o['miss_rate']:.3f}, comfort {o['comfort']['pass_rate']:.3f}",
+    ]
+    for name, m in metrics["methods"].items():
+        for rows in ("expert", "dream"):
+            g = m["rows"][rows]
+            if g["n"]:
+                lines.append(f"  {name:<18} {rows:<6} n {g['n']:>5}  ADE {g['ade']:.3f}  "
+                             f"FDE {g['fde']:.3f}  comfort {g['comfort']['pass_rate']:.3f}")
+    tp = metrics.get("throughput") or {}
+    lat = metrics["latency"].get("total")
+    if lat and tp.get("samples_per_s"):
+        lines.append(f"latency per frame (batch 1) median {lat['median_s'] * 1e3:.2f} ms; "
+                     f"throughput {tp['samples_per_s']:.1f} samples/s at batch "
+                     f"{tp['batch_size']}")
+    summary = {k: metrics[k] for k in ("overall", "methods", "latency", "throughput",
+                                       "sample_spread") if k in metrics}
+    emit({"output": str(output), **summary}, as_json, "\n".join(lines))
 
 
 def register(app: typer.Typer) -> None:

@@ -13,7 +13,11 @@ Protocols (stated in every report):
 - anchor ``top-1`` / ``top-M``: the nearest anchor of the ground truth (``anchor_id``) is the
   arg-max of the decision logits / among the ``M`` selected anchors.
 - ``collision rate``: see :mod:`anchortools.evaluate.collision`; over samples with agents only.
-- ``comfort``: see :mod:`anchortools.evaluate.comfort`; share of plans within every bound.
+- ``comfort``: see :mod:`anchortools.evaluate.comfort`; share of plans within every bound, with
+  Bench2Drive's Savitzky-Golay filter (``pass_rate``) and without (``unfiltered_pass_rate``), for
+  the plans and for the ground truth of the same rows (``gt_*``).
+- row groups (:func:`row_groups`): ``all``, ``expert`` (``kind != "dream"``: the logged future
+  is the target) and ``dream`` (instruction rows: the target is the instruction's rollout).
 """
 
 from __future__ import annotations
@@ -24,7 +28,13 @@ from typing import Any
 import numpy as np
 
 from anchortools.evaluate.collision import collisions
-from anchortools.evaluate.comfort import COMFORT_BOUNDS, comfort_pass
+from anchortools.evaluate.comfort import (
+    COMFORT_BOUNDS,
+    SAVGOL_DT,
+    SAVGOL_ORDER,
+    SAVGOL_WINDOW,
+    comfort_pass,
+)
 
 __all__ = [
     "HORIZONS_S",
@@ -35,6 +45,7 @@ __all__ = [
     "horizon_steps",
     "latency_stats",
     "per_sample",
+    "row_groups",
 ]
 
 HORIZONS_S: tuple[float, ...] = (1.0, 2.0, 3.0)
@@ -55,10 +66,33 @@ PROTOCOLS: dict[str, str] = {
         "agent moved at constant velocity, at a step where the ground truth does not"
     ),
     "comfort_pass_rate": (
-        "share of plans within every Bench2Drive comfort bound (finite differences on the "
-        "T x dt plan with the origin prepended, no filter)"
+        "share of plans within every Bench2Drive comfort bound at every point, Bench2Drive's "
+        f"definition: the plan with the origin prepended, resampled to {1 / SAVGOL_DT:g} Hz "
+        f"(cubic spline), Savitzky-Golay filter window {SAVGOL_WINDOW}, order {SAVGOL_ORDER}"
     ),
-    "latency": "seconds per sample (batch time / batch size): median and p95 over samples",
+    "comfort_unfiltered_pass_rate": (
+        "the same bounds by plain finite differences on the T x dt plan, no filter (stricter)"
+    ),
+    "comfort_gt_pass_rate": "the same two checks applied to the ground truth of the same rows",
+    "rows": (
+        "expert: rows whose target is the logged future (kind != dream); dream: instruction "
+        "rows (kind == dream), whose target is the instruction's rollout"
+    ),
+    "latency": (
+        "per frame at batch size 1 (one row per predict call, after warm-up frames), seconds: "
+        "median and p95 over frames, per part (backbone, decision, DARF: the model's own "
+        "synchronised timings) and total (the whole predict call)"
+    ),
+    "throughput": (
+        "rows per second of predict calls at the eval batch size (total rows / summed predict "
+        "wall time; data loading excluded)"
+    ),
+    "sample_spread": (
+        "S flow samples per row for the chosen anchor a_k (independent noise): sample_std = "
+        "sqrt(mean over rows of the variance over samples, ddof 1), per step and coordinate; "
+        "residual_std = std over the same rows of the true residual tau - a_k (ddof 1); "
+        "sample_mean_rmse = RMS of (mean of the samples - tau)"
+    ),
 }
 
 
@@ -86,8 +120,10 @@ def per_sample(
     anchor_id: np.ndarray | None = None,
     agents: np.ndarray | None = None,
     agents_mask: np.ndarray | None = None,
+    gt_comfort: bool = True,
 ) -> dict[str, np.ndarray]:
-    """Every per-sample metric as ``(N,)`` arrays (float64, or bool for rates)."""
+    """Every per-sample metric as ``(N,)`` arrays (float64, or bool for rates); with
+    ``gt_comfort`` also the ground truth's comfort (``gt_comfort``, ``gt_comfort_unfiltered``)."""
     pred = np.asarray(pred, np.float64)
     gt = np.asarray(gt, np.float64)
     if pred.shape != gt.shape or pred.ndim != 3 or pred.shape[-1] != 2:
@@ -114,10 +150,14 @@ def per_sample(
         out["has_agents"] = col["has_agents"]
         out["collides"] = col["collides"]
         out["gt_collides"] = col["gt_collides"]
-    comf = comfort_pass(pred, dt)
+    comf = comfort_pass(pred, dt, "savgol")
     out["comfort"] = comf["all"]
     for name, _, _ in COMFORT_BOUNDS:
         out[f"comfort_{name}"] = comf[name]
+    out["comfort_unfiltered"] = comfort_pass(pred, dt, "finite")["all"]
+    if gt_comfort:
+        out["gt_comfort"] = comfort_pass(gt, dt, "savgol")["all"]
+        out["gt_comfort_unfiltered"] = comfort_pass(gt, dt, "finite")["all"]
     return out
 
 
@@ -158,7 +198,13 @@ def aggregate(ps: dict[str, np.ndarray], steps: int, dt: float) -> dict[str, Any
             name: _mean(ps[f"comfort_{name}"].astype(float)) for name, _, _ in COMFORT_BOUNDS
         },
         "bounds": {name: [lo, hi] for name, lo, hi in COMFORT_BOUNDS},
+        "method": "savgol",
     }
+    for key in ("comfort_unfiltered", "gt_comfort", "gt_comfort_unfiltered"):
+        if key in ps:
+            name = {"comfort_unfiltered": "unfiltered_pass_rate", "gt_comfort": "gt_pass_rate",
+                    "gt_comfort_unfiltered": "gt_unfiltered_pass_rate"}[key]
+            res["comfort"][name] = _mean(ps[key].astype(float))
     return res
 
 
@@ -174,8 +220,36 @@ def by_label(
     return out
 
 
+def row_groups(
+    ps: dict[str, np.ndarray], kinds: Sequence[str], steps: int, dt: float,
+    nav_source: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """``{"rows": {"all", "expert", "dream"}}`` of :func:`aggregate` blocks, plus
+    ``"by_nav_source": {source: {"all", "expert", "dream"}}`` when ``nav_source`` is given.
+
+    ``expert`` rows are those whose ``kind`` is not ``"dream"``; every group is aggregated from
+    the same per-sample arrays, so the counts add up (``expert + dream = all``).
+    """
+    dream = np.asarray(kinds, dtype=str) == "dream"
+    n = len(dream)
+
+    def groups(sel: np.ndarray) -> dict[str, Any]:
+        return {
+            name: aggregate({k: v[sel & m] for k, v in ps.items()}, steps, dt)
+            for name, m in (("all", np.ones(n, bool)), ("expert", ~dream), ("dream", dream))
+        }
+
+    out: dict[str, Any] = {"rows": groups(np.ones(n, bool))}
+    if nav_source is not None:
+        src = np.asarray(nav_source, dtype=str)
+        if len(src) != n:
+            raise ValueError(f"{len(src)} nav_source values for {n} rows")
+        out["by_nav_source"] = {v: groups(src == v) for v in sorted(set(src.tolist()))}
+    return out
+
+
 def latency_stats(per_sample_s: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
-    """Median and p95 (seconds per sample) of each part's per-sample latency."""
+    """Median and p95 (seconds) of each part's latency samples (one per frame)."""
     out: dict[str, dict[str, float]] = {}
     for part, v in per_sample_s.items():
         v = np.asarray(v, np.float64)

@@ -7,7 +7,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_ade_hist", "plot_trajectories", "summary_markdown"]
+__all__ = ["METHOD_TITLES", "comparison_table", "plot_ade_hist", "plot_trajectories",
+           "summary_markdown"]
 
 
 def _f(v: Any, nd: int = 3) -> str:
@@ -30,8 +31,68 @@ def _row(name: str, m: dict[str, Any], hz: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+#: How the summary names each method.
+METHOD_TITLES = {
+    "model": "model",
+    "constant_velocity": "constant velocity",
+    "top1_anchor": "top-1 anchor, no DARF",
+    "oracle_anchor": "oracle nearest anchor (upper bound)",
+}
+
+_CMP_HEAD = ["method", "rows", "n", "ADE", "FDE", "minADE", "miss", "comfort", "comfort unfilt.",
+             "collision (n agents)"]
+
+
+def _cmp_row(method: str, rows: str, m: dict[str, Any]) -> str:
+    col = m.get("collision") or {}
+    c = m["comfort"]
+    cells = [method, rows, str(m["n"]), _f(m["ade"]), _f(m["fde"]), _f(m.get("min_ade")),
+             _f(m["miss_rate"]), _f(c["pass_rate"]), _f(c.get("unfiltered_pass_rate")),
+             f"{_f(col.get('rate'))} ({col.get('samples_with_agents', 0)})"]
+    return "| " + " | ".join(cells) + " |"
+
+
+def _gt_row(rows: str, m: dict[str, Any]) -> str:
+    c = m["comfort"]
+    cells = ["ground truth", rows, str(m["n"]), "–", "–", "–", "–", _f(c.get("gt_pass_rate")),
+             _f(c.get("gt_unfiltered_pass_rate")), "–"]
+    return "| " + " | ".join(cells) + " |"
+
+
+def comparison_table(groups: dict[str, dict[str, Any]],
+                     rows: tuple[str, ...] = ("expert", "dream")) -> list[str]:
+    """Markdown lines: every method (and the ground truth's comfort) per row group, side by
+    side; ``groups`` maps a method to its ``{"all", "expert", "dream"}`` blocks."""
+    lines = ["| " + " | ".join(_CMP_HEAD) + " |", "|" + "|".join("---" for _ in _CMP_HEAD) + "|"]
+    for r in rows:
+        for name, g in groups.items():
+            if g[r]["n"]:
+                lines.append(_cmp_row(METHOD_TITLES.get(name, name), r, g[r]))
+        first = next(iter(groups.values()))[r]
+        if first["n"]:
+            lines.append(_gt_row(r, first))
+    return lines
+
+
+def _spread_lines(spread: dict[str, Any]) -> list[str]:
+    lines = ["| rows | n | samples | sample std x | sample std y | residual std x | "
+             "residual std y | ratio | sample-mean RMSE | residual RMS |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s in spread.items():
+        if not s["n"]:
+            continue
+        ss, rs = s["sample_std"], s["residual_std"]
+        lines.append("| " + " | ".join([
+            name, str(s["n"]), str(s["samples"]), _f(ss["mean_x"]), _f(ss["mean_y"]),
+            _f(rs["mean_x"]), _f(rs["mean_y"]), _f(s["ratio"]),
+            _f(s["sample_mean_rmse"]["mean"]), _f(s["residual_rms"]["mean"])]) + " |")
+    return lines
+
+
 def summary_markdown(metrics: dict[str, Any], run_dir: Path, dataset_dir: Path) -> str:
-    """Markdown summary: overall row, per-maneuver table, per-kind table, latency."""
+    """Markdown summary: the baselines and the model side by side on expert and dream rows
+    (and per ``nav_source``), DARF's sample spread, latency and throughput, then the model's
+    per-maneuver and per-kind tables."""
     hz = list(metrics["horizons"])
     head = (
         ["", "n", "ADE", "FDE"]
@@ -53,8 +114,28 @@ def summary_markdown(metrics: dict[str, Any], run_dir: Path, dataset_dir: Path) 
     missing = metrics["overall"]["l2_unavailable"]
     if missing:
         lines.append(f"Not available at this horizon: L2@{', '.join(missing)}.")
+    methods = metrics.get("methods") or {}
+    if methods:
+        lines += ["", "## Baselines and model, same rows", "",
+                  "Expert rows: the target is the logged future (kind != dream); dream rows: "
+                  "the instruction's rollout. The oracle looks at the answer (an upper bound, not "
+                  "a baseline). Comfort: Bench2Drive's bounds after its Savitzky-Golay filter; "
+                  "unfilt.: plain finite differences.", ""]
+        lines += comparison_table({k: v["rows"] for k, v in methods.items()})
+        navs = sorted({s for v in methods.values() for s in v.get("by_nav_source", {})})
+        for src in navs:
+            lines += ["", f"### Rows whose nav inputs come from: {src}", ""]
+            lines += comparison_table({k: v["by_nav_source"][src] for k, v in methods.items()
+                                       if src in v.get("by_nav_source", {})})
+    spread = metrics.get("sample_spread")
+    if spread:
+        lines += ["", "## DARF sample spread (m)", "",
+                  "Independent flow samples for the chosen anchor, per row: their spread "
+                  "(sample std) beside the spread of the true residual tau - a_k over the same "
+                  "rows (residual std); ratio near 1 = samples at the residual's own noise level.",
+                  "", *_spread_lines(spread)]
     table = ["| " + " | ".join(head) + " |", sep]
-    lines += ["", "## Overall", "", *table, _row("all", metrics["overall"], hz)]
+    lines += ["", "## Model, overall", "", *table, _row("all", metrics["overall"], hz)]
     lines += ["", "## By maneuver of the ground truth's anchor", "", *table]
     lines += [_row(k, v, hz) for k, v in metrics["by_maneuver"].items()]
     lines += ["", "## By row kind", "", *table]
@@ -65,9 +146,16 @@ def summary_markdown(metrics: dict[str, Any], run_dir: Path, dataset_dir: Path) 
     for name, share in comf["per_bound"].items():
         lo, hi = comf["bounds"][name]
         lines.append(f"| {name} | ({lo:g}, {hi:g}) | {_f(share)} |")
-    lines += ["", "## Latency (ms per sample)", "", "| part | median | p95 |", "|---|---|---|"]
+    nf = metrics.get("latency_frames", 0)
+    lines += ["", f"## Latency per frame at batch size 1 (ms, {nf} frames after warm-up)", "",
+              "| part | median | p95 |", "|---|---|---|"]
     for part, v in metrics["latency"].items():
         lines.append(f"| {part} | {v['median_s'] * 1e3:.3f} | {v['p95_s'] * 1e3:.3f} |")
+    tp = metrics.get("throughput")
+    if tp and tp.get("samples_per_s") is not None:
+        lines += ["", f"Throughput at the eval batch size {tp['batch_size']}: "
+                      f"{tp['samples_per_s']:.1f} samples/s ({tp['rows']} rows, "
+                      f"{tp['wall_s']:.2f} s of predict calls)."]
     return "\n".join(lines) + "\n"
 
 

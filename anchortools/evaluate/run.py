@@ -1,8 +1,11 @@
 """The ``eval`` stage: predict a split with a trained run and write the report folder.
 
-Report folder: ``metrics.json`` (every number with its protocol), ``summary.md``,
-``predictions.npz`` (what the metrics were computed from, per sample), ``trajectories.png``,
-``ade_hist.png`` and ``manifest.json`` (kind ``"eval"``).
+Report folder: ``metrics.json`` (every number with its protocol; the model and the baselines of
+:mod:`anchortools.evaluate.baselines` on the same rows, split into expert and dream rows and by
+``nav_source`` where the dataset has it; DARF's sample spread; latency per frame at batch 1 and
+throughput at the eval batch size), ``summary.md``, ``predictions.npz`` (what the metrics were
+computed from, per sample), ``trajectories.png``, ``ade_hist.png`` and ``manifest.json`` (kind
+``"eval"``).
 """
 
 from __future__ import annotations
@@ -16,20 +19,22 @@ import numpy as np
 
 from anchortools.errors import InputError
 from anchortools.evaluate import metrics as M
+from anchortools.evaluate.baselines import BASELINES, MODEL, baseline_plans
+from anchortools.evaluate.latency import frame_latency, throughput
 from anchortools.evaluate.report import plot_ade_hist, plot_trajectories, summary_markdown
+from anchortools.evaluate.spread import draw_samples, spread_stats
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import OutputDir, file_sha256, write_manifest
 
-__all__ = ["compute_report", "evaluate", "predict_split"]
-
-PARTS = ("backbone", "decision", "darf")
+__all__ = ["compute_report", "evaluate", "predict_split", "read_nav_source"]
 
 
 def predict_split(
     trained: Any, dataset: Any, batch_size: int, flow_steps: int | None, device: Any,
     progress: bool | None = None,
 ) -> dict[str, np.ndarray]:
-    """Run ``predict`` over a dataset; per-sample arrays plus per-part seconds per sample."""
+    """Run ``predict`` over a dataset: per-sample arrays, plus ``batch_wall_s`` (seconds of
+    each batch's predict call) and ``batch_rows`` (its rows) for the throughput."""
     import torch
     from torch.utils.data import DataLoader
     from tqdm import tqdm
@@ -40,16 +45,19 @@ def predict_split(
     out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     for k in ("gt", "anchor_id", "agents", "agents_mask", "sample_id", "kind", "speed"):
         out[k] = []
-    lat: dict[str, list[np.ndarray]] = {p: [] for p in (*PARTS, "total")}
+    walls: list[float] = []
+    rows: list[int] = []
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     model = trained.model
     with torch.no_grad():
         for batch in tqdm(loader, desc="eval", disable=None if progress is None else not progress,
                           leave=False):
             b = move_batch(batch, device)
+            _sync(device)
             t0 = time.perf_counter()
             pred = model.predict(b, flow_steps=flow_steps)
-            wall = time.perf_counter() - t0
+            _sync(device)
+            walls.append(time.perf_counter() - t0)
             bs = len(batch["anchor_id"])
             for k in keys:
                 out[k].append(getattr(pred, k).detach().float().cpu().numpy()
@@ -60,24 +68,51 @@ def predict_split(
                 out[k].append(batch[k].numpy())
             out["sample_id"].append(np.array(batch["sample_id"], dtype=str))
             out["kind"].append(np.array(batch["kind"], dtype=str))
-            timings = dict(getattr(model, "timings", {}) or {})
-            for p in PARTS:
-                if p in timings:
-                    lat[p].append(np.full(bs, float(timings[p]) / bs))
-            lat["total"].append(np.full(bs, wall / bs))
+            rows.append(bs)
     res = {k: np.concatenate(v) if v else np.zeros(0) for k, v in out.items()}
-    for p, v in lat.items():
-        res[f"latency_{p}"] = np.concatenate(v) if v else np.zeros(0)
+    res["batch_wall_s"] = np.asarray(walls, np.float64)
+    res["batch_rows"] = np.asarray(rows, np.int64)
     return res
 
 
+def _sync(device: Any) -> None:
+    import torch
+
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+
+
+def read_nav_source(dataset_dir: str | Path, split: str) -> np.ndarray | None:
+    """The split's ``nav_source`` column (``"route"`` / ``"driven"``) in row order, or ``None``
+    when some part of the split does not carry it (datasets built before it existed)."""
+    import pyarrow.parquet as pq
+
+    from anchortools.dataset.reader import split_files
+
+    files = split_files(dataset_dir, split)
+    if not files or any("nav_source" not in pq.read_schema(f).names for f in files):
+        return None
+    vals = [pq.read_table(f, columns=["nav_source"]).column("nav_source").to_pylist()
+            for f in files]
+    return np.array([str(v) for part in vals for v in part], dtype=str)
+
+
 def compute_report(
-    preds: dict[str, np.ndarray], labels: list[str], dt: float, decision: str = "ar"
+    preds: dict[str, np.ndarray], labels: list[str], dt: float, decision: str = "ar",
+    anchors: np.ndarray | None = None, nav_source: np.ndarray | None = None,
+    latency_s: dict[str, np.ndarray] | None = None, throughput_info: dict[str, Any] | None = None,
+    spread_samples: np.ndarray | None = None,
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """``(metrics dict, per-sample arrays)`` from saved predictions (pure numpy).
+    """``(metrics dict, the model's per-sample arrays)`` from saved predictions (pure numpy).
 
     Without a decision head (``decision="none"``) there are no anchor logits and every anchor
-    is a candidate, so the anchor accuracies are left out.
+    is a candidate, so the anchor accuracies and the top-1 anchor baseline are left out.
+    With ``anchors`` the anchor baselines are scored beside the model and constant velocity
+    (``methods``); ``nav_source`` adds ``by_nav_source`` groups; ``latency_s`` (per-frame
+    seconds per part, :func:`~anchortools.evaluate.latency.frame_latency`), ``throughput_info``
+    and ``spread_samples`` (``(N, S, T, 2)`` for the chosen anchors) fill ``latency``,
+    ``throughput`` and ``sample_spread``.
     """
     gt = preds["gt"]
     steps = gt.shape[1]
@@ -90,10 +125,17 @@ def compute_report(
         agents=preds["agents"], agents_mask=preds["agents_mask"],
     )
     lab = [labels[int(a)] for a in preds["anchor_id"]]
-    latency = M.latency_stats(
-        {p: preds[f"latency_{p}"] for p in (*PARTS, "total") if len(preds[f"latency_{p}"])}
-    )
-    metrics = {
+    kinds = [str(k) for k in preds["kind"]]
+    methods: dict[str, Any] = {"model": {**MODEL, **M.row_groups(ps, kinds, steps, dt,
+                                                                 nav_source)}}
+    if anchors is not None:
+        for name, plan in baseline_plans(preds, anchors, dt, decision).items():
+            bps = M.per_sample(plan["trajectory"], gt, dt, candidates=plan["candidates"],
+                               agents=preds["agents"], agents_mask=preds["agents_mask"])
+            desc, upper = BASELINES[name]
+            methods[name] = {"description": desc, "upper_bound": upper,
+                             **M.row_groups(bps, kinds, steps, dt, nav_source)}
+    metrics: dict[str, Any] = {
         "format_version": FORMAT_VERSION,
         "protocols": M.PROTOCOLS,
         "steps": int(steps),
@@ -102,9 +144,23 @@ def compute_report(
         "horizons": M.horizon_steps(steps, dt)[0],
         "overall": M.aggregate(ps, steps, dt),
         "by_maneuver": M.by_label(ps, lab, steps, dt),
-        "by_kind": M.by_label(ps, [str(k) for k in preds["kind"]], steps, dt),
-        "latency": latency,
+        "by_kind": M.by_label(ps, kinds, steps, dt),
+        "methods": methods,
+        "latency": M.latency_stats(latency_s or {}),
     }
+    if latency_s:
+        metrics["latency_frames"] = len(latency_s.get("total", ()))
+    if throughput_info is not None:
+        metrics["throughput"] = throughput_info
+    if spread_samples is not None and anchors is not None:
+        n = len(gt)
+        ids = np.asarray(preds["topm_ids"])[np.arange(n), np.asarray(preds["chosen"])]
+        a = np.asarray(anchors, np.float64)[ids]
+        dream = np.asarray(kinds) == "dream"
+        metrics["sample_spread"] = {
+            name: spread_stats(spread_samples[m], a[m], gt[m])
+            for name, m in (("all", np.ones(n, bool)), ("expert", ~dream), ("dream", dream))
+        }
     return metrics, ps
 
 
@@ -119,12 +175,19 @@ def evaluate(
     overwrite: bool = False,
     progress: bool | None = None,
     n_plots: int = 6,
+    spread_samples: int = 8,
+    latency_frames: int = 32,
+    latency_warmup: int = 3,
 ) -> dict[str, Any]:
     """Evaluate ``run_dir``'s last checkpoint on ``dataset_dir``'s ``split``; returns metrics.
 
+    ``spread_samples`` extra predict passes (0: none) give DARF's sample spread;
+    ``latency_frames`` rows are predicted one at a time (after ``latency_warmup``) for the
+    latency per frame.
+
     Raises:
-        InputError: not a run, a dataset built with another codebook, an empty split, or an
-            existing report folder without ``overwrite``.
+        InputError: not a run, a dataset built with another codebook, an empty split, a
+            negative count, or an existing report folder without ``overwrite``.
     """
     import torch
 
@@ -134,6 +197,10 @@ def evaluate(
 
     if flow_steps is not None and flow_steps < 1:
         raise InputError(out, f"flow_steps must be >= 1, got {flow_steps}")
+    for name, v in (("spread_samples", spread_samples), ("latency_frames", latency_frames),
+                    ("latency_warmup", latency_warmup)):
+        if v < 0:
+            raise InputError(out, f"{name} must be >= 0, got {v}")
     dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
     info = read_info(dataset_dir)
     OutputDir(out, overwrite=overwrite)  # refuse an existing report before the work
@@ -147,10 +214,28 @@ def evaluate(
     t0 = time.perf_counter()
     torch.manual_seed(0)  # the flow's noise: the same report for the same run
     preds = predict_split(trained, ds, batch_size, flow_steps, dev, progress)
-    metrics, ps = compute_report(preds, trained.labels, trained.dt,
-                                 trained.model_config.decision)
+    nav = read_nav_source(dataset_dir, split)
+    if nav is not None and len(nav) != len(preds["gt"]):
+        raise InputError(dataset_dir, f"nav_source has {len(nav)} values for "
+                                      f"{len(preds['gt'])} rows of split {split!r}")
+    spread = None
+    if spread_samples:
+        chosen_ids = preds["topm_ids"][np.arange(len(preds["gt"])), preds["chosen"]]
+        spread = draw_samples(trained, ds, chosen_ids, spread_samples, batch_size, flow_steps,
+                              dev, seed=0, progress=progress)
+        preds["spread_samples"] = spread.astype(np.float32)
+    if nav is not None:
+        preds["nav_source"] = nav
+    lat = frame_latency(trained, ds, flow_steps, dev, latency_frames, latency_warmup)
+    metrics, ps = compute_report(
+        preds, trained.labels, trained.dt, trained.model_config.decision,
+        anchors=trained.anchors, nav_source=nav, latency_s=lat,
+        throughput_info=throughput(preds["batch_wall_s"], len(preds["gt"]), batch_size),
+        spread_samples=spread,
+    )
     metrics.update(split=split, flow_steps=flow_steps, device=str(dev),
                    model=trained.model_config.to_dict())
+    preds.update({f"latency_{k}": v for k, v in lat.items()})
     wall = time.perf_counter() - t0
     with OutputDir(out, overwrite=overwrite) as tmp:
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
@@ -162,7 +247,8 @@ def evaluate(
         write_manifest(
             tmp, "eval",
             parameters={"split": split, "flow_steps": flow_steps, "batch_size": batch_size,
-                        "device": str(dev)},
+                        "device": str(dev), "spread_samples": spread_samples,
+                        "latency_frames": latency_frames, "latency_warmup": latency_warmup},
             inputs={
                 "run": {"path": str(run_dir.absolute()),
                         "weights_sha256": file_sha256(ck / "model.safetensors"),

@@ -1,0 +1,104 @@
+"""DARF's sample spread: how far apart independent flow samples for one anchor lie, beside how
+far the true residual varies over the same rows.
+
+If the flow has learned a context-conditional residual, its samples for a row spread much less
+than the residual varies across rows (``ratio`` well below 1) and their mean is close to the
+truth; samples as spread as the residual itself (``ratio`` near 1) are noise-level.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+__all__ = ["draw_samples", "spread_stats"]
+
+
+def spread_stats(samples: np.ndarray, anchor: np.ndarray, gt: np.ndarray) -> dict[str, Any]:
+    """Spread of ``samples (N, S, T, 2)`` (trajectories for anchors ``anchor (N, T, 2)``) and of
+    the true residual ``gt - anchor`` over the same ``N`` rows (metres, float64).
+
+    Returns ``n``, ``samples``; ``sample_std`` and ``residual_std`` as ``{"x": [T], "y": [T],
+    "mean_x", "mean_y", "mean"}``; ``residual_rms`` and ``sample_mean_rmse`` (same keys, no
+    per-step lists); ``ratio`` = ``sample_std.mean / residual_std.mean``. Values are ``None``
+    where there are too few rows or samples (std needs 2). Rows with a non-finite sample are
+    left out (``n`` counts the rows used).
+    """
+    x = np.asarray(samples, np.float64)
+    ok = np.isfinite(x).reshape(len(x), -1).all(1)  # rows with every sample (see draw_samples)
+    x = x[ok]
+    a = np.asarray(anchor, np.float64)[ok]
+    g = np.asarray(gt, np.float64)[ok]
+    n, s = x.shape[0], (x.shape[1] if x.ndim == 4 else 0)
+    res = g - a  # (N, T, 2)
+
+    def block(v: np.ndarray | None, per_step: bool = True) -> dict[str, Any]:
+        if v is None:
+            out: dict[str, Any] = {"mean_x": None, "mean_y": None, "mean": None}
+            if per_step:
+                out.update(x=None, y=None)
+            return out
+        out = {"mean_x": float(v[:, 0].mean()), "mean_y": float(v[:, 1].mean()),
+               "mean": float(v.mean())}
+        if per_step:
+            out.update(x=[float(u) for u in v[:, 0]], y=[float(u) for u in v[:, 1]])
+        return out
+
+    sample_std = (np.sqrt(x.var(axis=1, ddof=1).mean(0)) if n and s >= 2 else None)  # (T, 2)
+    residual_std = res.std(axis=0, ddof=1) if n >= 2 else None
+    residual_rms = np.sqrt((res ** 2).mean(0)) if n else None
+    mean_rmse = np.sqrt(((x.mean(1) - g) ** 2).mean(0)) if n and s else None
+    ss, rs = block(sample_std), block(residual_std)
+    ratio = (ss["mean"] / rs["mean"]
+             if ss["mean"] is not None and rs["mean"] not in (None, 0.0) else None)
+    return {
+        "n": int(n),
+        "samples": int(s),
+        "sample_std": ss,
+        "residual_std": rs,
+        "residual_rms": block(residual_rms, per_step=False),
+        "sample_mean_rmse": block(mean_rmse, per_step=False),
+        "ratio": ratio,
+    }
+
+
+def draw_samples(
+    trained: Any, dataset: Any, anchor_ids: np.ndarray, samples: int, batch_size: int,
+    flow_steps: int | None, device: Any, seed: int = 0, progress: bool | None = None,
+) -> np.ndarray:
+    """``(N, S, T, 2)``: ``samples`` predictions per row for its anchor ``anchor_ids[i]`` (the
+    chosen anchor of the main pass), each from its own ``torch.Generator`` (``seed + 1 + s``).
+
+    Rows whose anchor is not among a pass's top-M (a decision that is not deterministic) get
+    NaN for that sample.
+    """
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from anchortools.train.loop import move_batch
+
+    dev = torch.device(device)
+    gens = [torch.Generator(device=dev).manual_seed(seed + 1 + k) for k in range(samples)]
+    ids = np.asarray(anchor_ids, np.int64)
+    out: list[np.ndarray] = []
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    start = 0
+    with torch.no_grad():
+        for batch in tqdm(loader, desc="spread", leave=False,
+                          disable=None if progress is None else not progress):
+            b = move_batch(batch, dev)
+            bs = len(batch["anchor_id"])
+            want = ids[start:start + bs]
+            start += bs
+            chunk = np.full((bs, samples, trained.model_config.steps, 2), np.nan)
+            for k, g in enumerate(gens):
+                pred = trained.model.predict(b, flow_steps=flow_steps, generator=g)
+                cand = pred.candidates.detach().float().cpu().numpy()
+                topm = pred.topm_ids.detach().cpu().numpy()
+                hit = topm == want[:, None]
+                rows = np.nonzero(hit.any(1))[0]
+                chunk[rows, k] = cand[rows, hit[rows].argmax(1)]
+            out.append(chunk)
+    return np.concatenate(out) if out else np.zeros((0, samples, 0, 2))
