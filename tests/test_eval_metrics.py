@@ -7,9 +7,17 @@ import math
 import numpy as np
 import pytest
 
+from anchortools.evaluate.baselines import baseline_plans, constant_velocity
 from anchortools.evaluate.collision import box_corners, boxes_overlap, collisions
-from anchortools.evaluate.comfort import comfort_pass, kinematics
-from anchortools.evaluate.metrics import aggregate, by_label, horizon_steps, per_sample
+from anchortools.evaluate.comfort import comfort_pass, kinematics, kinematics_savgol
+from anchortools.evaluate.metrics import (
+    aggregate,
+    by_label,
+    horizon_steps,
+    per_sample,
+    row_groups,
+)
+from anchortools.evaluate.spread import spread_stats
 
 DT = 0.25
 T = 10
@@ -157,3 +165,128 @@ def test_by_label_splits_samples() -> None:
     res = by_label(ps, ["cruise", "turn", "cruise"], T, DT)
     assert res["cruise"]["n"] == 2 and res["cruise"]["ade"] == pytest.approx(2.5)
     assert res["turn"]["ade"] == pytest.approx(2.0)
+
+
+# ------------------------------------------------------- Bench2Drive's filtered comfort check
+
+
+def test_savgol_comfort_constant_acceleration_is_exact_and_passes() -> None:
+    t = (np.arange(T) + 1) * DT
+    gentle = np.stack([8.0 * t + 0.5 * 1.5 * t * t, np.zeros(T)], -1)  # +1.5 m/s^2
+    brake = np.stack([14.0 * t - 0.5 * 3.0 * t * t, np.zeros(T)], -1)  # -3 m/s^2
+    hard = np.stack([14.0 * t - 0.5 * 5.0 * t * t, np.zeros(T)], -1)  # -5 m/s^2: below -4.05
+    kin = kinematics_savgol(np.stack([gentle, brake]), DT)
+    # resampled to 10 Hz over the 2.5 s plan with the origin: 26 points
+    assert kin["lon_acc"].shape == (2, 26)
+    np.testing.assert_allclose(kin["lon_acc"][0], 1.5, atol=1e-9)
+    np.testing.assert_allclose(kin["lon_acc"][1], -3.0, atol=1e-9)
+    np.testing.assert_allclose(kin["speed"][0], 8.0 + 1.5 * np.arange(26) * 0.1, atol=1e-9)
+    for name in ("jerk", "lon_jerk", "lat_acc", "yaw_rate", "yaw_acc"):
+        np.testing.assert_allclose(kin[name], 0.0, atol=1e-9)
+    res = comfort_pass(np.stack([gentle, brake, hard]), DT, "savgol")
+    assert res["all"].tolist() == [True, True, False]
+    assert res["lon_acc"].tolist() == [True, True, False]
+
+
+def test_savgol_comfort_fails_a_jerky_zigzag_and_forgives_centimetre_noise() -> None:
+    t = (np.arange(T) + 1) * DT
+    alt = (-1.0) ** np.arange(T)
+    zigzag = np.stack([10.0 * t, 0.3 * alt], -1)  # 0.3 m left-right every 0.25 s
+    wobble = np.stack([10.0 * t, 0.03 * alt], -1)  # 3 cm of the same
+    res = comfort_pass(np.stack([zigzag, wobble]), DT, "savgol")
+    assert res["all"].tolist() == [False, True]
+    assert not res["lat_acc"][0] and not res["yaw_rate"][0]
+    # the unfiltered check fails both: the filter is what forgives the wobble
+    assert comfort_pass(np.stack([zigzag, wobble]), DT, "finite")["all"].tolist() == [False, False]
+
+
+def test_savgol_comfort_on_a_circle() -> None:
+    # the spline's ends bend a tight circle (2.5 rad in 2.5 s) by a few per cent
+    for v, radius, ok, tol in ((8.0, 50.0, True, 2e-3), (10.0, 10.0, False, 0.05)):
+        th = v * (np.arange(T) + 1) * DT / radius
+        traj = np.stack([radius * np.sin(th), radius * (1 - np.cos(th))], -1)
+        kin = kinematics_savgol(traj[None], DT)
+        np.testing.assert_allclose(kin["yaw_rate"], v / radius, rtol=tol)
+        np.testing.assert_allclose(kin["lat_acc"], v * v / radius, rtol=tol)
+        assert bool(comfort_pass(traj[None], DT, "savgol")["yaw_rate"][0]) is ok
+
+
+def test_per_sample_reports_both_comfort_checks_for_plan_and_ground_truth() -> None:
+    t = (np.arange(T) + 1) * DT
+    smooth = np.stack([10.0 * t, np.zeros(T)], -1)
+    zigzag = np.stack([10.0 * t, 0.3 * (-1.0) ** np.arange(T)], -1)
+    ps = per_sample(np.stack([zigzag, smooth]), np.stack([smooth, smooth]), DT)
+    assert ps["comfort"].tolist() == [False, True]
+    assert ps["gt_comfort"].tolist() == [True, True]
+    agg = aggregate(ps, T, DT)["comfort"]
+    assert agg["pass_rate"] == 0.5 and agg["gt_pass_rate"] == 1.0
+    assert agg["unfiltered_pass_rate"] == 0.5 and agg["method"] == "savgol"
+    with pytest.raises(ValueError, match="unknown comfort method"):
+        comfort_pass(smooth[None], DT, "butterworth")
+
+
+# ------------------------------------------------------------------ row groups, baselines
+
+
+def test_row_groups_split_expert_and_dream_and_nav_source() -> None:
+    gt = np.stack([_line(10.0)] * 5)
+    offs = np.array([1.0, 2.0, 3.0, 4.0, 6.0])
+    ps = per_sample(gt + np.stack([np.zeros(5), offs], -1)[:, None], gt, DT)
+    kinds = ["driving", "dream", "vqa", "dream", "commentary"]
+    nav = ["route", "route", "driven", "driven", "route"]
+    g = row_groups(ps, kinds, T, DT, nav_source=nav)
+    rows = g["rows"]
+    assert (rows["all"]["n"], rows["expert"]["n"], rows["dream"]["n"]) == (5, 3, 2)
+    assert rows["expert"]["ade"] == pytest.approx((1 + 3 + 6) / 3)
+    assert rows["dream"]["ade"] == pytest.approx(3.0)
+    assert set(g["by_nav_source"]) == {"route", "driven"}
+    route = g["by_nav_source"]["route"]
+    assert (route["all"]["n"], route["expert"]["n"], route["dream"]["n"]) == (3, 2, 1)
+    assert route["expert"]["ade"] == pytest.approx(3.5)
+    assert g["by_nav_source"]["driven"]["dream"]["ade"] == pytest.approx(4.0)
+    assert "by_nav_source" not in row_groups(ps, kinds, T, DT)
+    with pytest.raises(ValueError, match="nav_source"):
+        row_groups(ps, kinds, T, DT, nav_source=nav[:4])
+
+
+def test_constant_velocity_and_anchor_baselines() -> None:
+    cv = constant_velocity(np.array([0.0, 8.0, np.nan]), T, DT)
+    np.testing.assert_allclose(cv[1], _line(8.0))
+    np.testing.assert_allclose(cv[[0, 2]], 0.0)
+    anchors = np.stack([_line(v) for v in (2.0, 5.0, 9.0)])
+    preds = {"gt": np.stack([_line(8.0), _line(4.0)]), "speed": np.array([8.0, 4.0]),
+             "topm_ids": np.array([[1, 2], [0, 1]]), "anchor_id": np.array([2, 1])}
+    plans = baseline_plans(preds, anchors, DT)
+    np.testing.assert_allclose(plans["constant_velocity"]["trajectory"], preds["gt"])
+    np.testing.assert_allclose(plans["top1_anchor"]["trajectory"], anchors[[1, 0]])
+    assert plans["top1_anchor"]["candidates"].shape == (2, 2, T, 2)
+    np.testing.assert_allclose(plans["oracle_anchor"]["trajectory"], anchors[[2, 1]])
+    assert "top1_anchor" not in baseline_plans(preds, anchors, DT, decision="none")
+
+
+# --------------------------------------------------------------------------- sample spread
+
+
+def test_spread_stats_recover_known_spreads() -> None:
+    rng = np.random.default_rng(0)
+    n, s = 4000, 8
+    anchor = np.broadcast_to(_line(10.0), (n, T, 2))
+    resid = rng.normal(0.0, [0.8, 0.3], (n, T, 2))  # across rows: x 0.8 m, y 0.3 m
+    gt = anchor + resid
+    # a conditional flow: samples centred on the truth with 0.2 m of spread
+    good = gt[:, None] + rng.normal(0.0, 0.2, (n, s, T, 2))
+    st = spread_stats(good, anchor, gt)
+    assert st["n"] == n and st["samples"] == s and len(st["sample_std"]["x"]) == T
+    assert st["sample_std"]["mean"] == pytest.approx(0.2, rel=0.02)
+    assert st["residual_std"]["mean_x"] == pytest.approx(0.8, rel=0.02)
+    assert st["residual_std"]["mean_y"] == pytest.approx(0.3, rel=0.03)
+    assert st["sample_mean_rmse"]["mean"] == pytest.approx(0.2 / math.sqrt(s), rel=0.03)
+    assert st["ratio"] == pytest.approx(0.2 / 0.55, rel=0.03)
+    # noise-level samples: the residual's marginal spread around the anchor, whatever the row
+    noise = anchor[:, None] + rng.normal(0.0, [0.8, 0.3], (n, s, T, 2))
+    st2 = spread_stats(noise, anchor, gt)
+    assert st2["ratio"] == pytest.approx(1.0, rel=0.03)
+    assert st2["sample_mean_rmse"]["mean_x"] == pytest.approx(
+        math.sqrt(0.8 ** 2 * (1 + 1 / s)), rel=0.03)
+    one = spread_stats(good[:1, :1], anchor[:1], gt[:1])
+    assert one["sample_std"]["mean"] is None and one["ratio"] is None

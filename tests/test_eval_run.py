@@ -17,6 +17,7 @@ from anchortools.cli.main import app
 from anchortools.dataset.build import make_dataset
 from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
 from anchortools.dataset.torch_dataset import AnchorDataset
+from anchortools.evaluate.report import summary_markdown
 from anchortools.evaluate.run import predict_split
 from anchortools.train.config import TrainConfig
 from anchortools.train.loop import train
@@ -114,3 +115,148 @@ def test_eval_refuses_bad_inputs(setup: dict, tmp_path: Path) -> None:
                                  "-o", str(tmp_path / "rep")])
     assert r.exit_code == 2 and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "rep").exists()
+
+
+def _report(setup: dict) -> tuple[dict, dict, np.ndarray]:
+    rep, run = setup["root"] / "rep", setup["root"] / "run"
+    m = json.loads((rep / "metrics.json").read_text())
+    p = dict(np.load(rep / "predictions.npz"))
+    return m, p, np.load(run / "anchors.npy").astype(np.float64)
+
+
+def _ade_fde(plan: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    err = np.sqrt(((plan - gt) ** 2).sum(-1))
+    return err.mean(1), err[:, -1]
+
+
+def test_baselines_equal_an_independent_computation(setup: dict) -> None:
+    m, p, anchors = _report(setup)
+    gt = p["gt"].astype(np.float64)
+    n, steps = gt.shape[:2]
+    dt = m["dt"]
+    dream = p["kind"] == "dream"
+    assert set(m["methods"]) == {"model", "constant_velocity", "top1_anchor", "oracle_anchor"}
+    assert m["methods"]["oracle_anchor"]["upper_bound"] is True
+    assert not any(v["upper_bound"] for k, v in m["methods"].items() if k != "oracle_anchor")
+    # constant velocity: straight ahead at the row's speed
+    t = (np.arange(steps) + 1) * dt
+    cv = np.stack([p["speed"][:, None] * t, np.zeros((n, steps))], -1)
+    top1 = anchors[p["topm_ids"][:, 0]]
+    oracle = anchors[p["anchor_id"]]
+    for name, plan in (("constant_velocity", cv), ("top1_anchor", top1),
+                       ("oracle_anchor", oracle), ("model", p["trajectory"])):
+        ade, fde = _ade_fde(plan, gt)
+        for rows, sel in (("all", np.ones(n, bool)), ("expert", ~dream), ("dream", dream)):
+            got = m["methods"][name]["rows"][rows]
+            assert got["n"] == int(sel.sum())
+            assert got["ade"] == pytest.approx(ade[sel].mean()), (name, rows)
+            assert got["fde"] == pytest.approx(fde[sel].mean()), (name, rows)
+            assert got["miss_rate"] == pytest.approx((fde[sel] > 2.0).mean())
+    # the model's own "all" rows are the report's overall block
+    assert m["methods"]["model"]["rows"]["all"]["ade"] == pytest.approx(m["overall"]["ade"])
+    # minADE of the top-1 baseline: over the M selected anchors themselves
+    cerr = np.sqrt(((anchors[p["topm_ids"]] - gt[:, None]) ** 2).sum(-1)).mean(-1).min(1)
+    assert m["methods"]["top1_anchor"]["rows"]["all"]["min_ade"] == pytest.approx(cerr.mean())
+    # the oracle's ADE is the dataset's own distance to the nearest anchor (make-dataset's)
+    ds = AnchorDataset(setup["root"] / "ds", "test")
+    assert m["methods"]["oracle_anchor"]["rows"]["all"]["ade"] == pytest.approx(
+        np.asarray(ds.data["anchor_dist"], np.float64).mean(), abs=1e-5)
+    oracle_all = m["methods"]["oracle_anchor"]["rows"]["all"]
+    for name in ("model", "top1_anchor"):
+        assert oracle_all["ade"] <= m["methods"][name]["rows"]["all"]["ade"] + 1e-9
+    # a constant-velocity plan has no acceleration: it passes every comfort bound
+    assert m["methods"]["constant_velocity"]["rows"]["all"]["comfort"]["pass_rate"] == 1.0
+    # the ground truth's comfort is the same number beside every method
+    gts = {v["rows"]["expert"]["comfort"]["gt_pass_rate"] for v in m["methods"].values()}
+    assert len(gts) == 1
+
+
+def test_row_groups_add_up_for_every_method(setup: dict) -> None:
+    m, p, _ = _report(setup)
+    n = len(p["gt"])
+    assert 0 < int((p["kind"] == "dream").sum()) < n  # both kinds of rows are in the split
+    for name, meth in m["methods"].items():
+        r = meth["rows"]
+        assert r["expert"]["n"] + r["dream"]["n"] == r["all"]["n"] == n, name
+        weighted = r["expert"]["ade"] * r["expert"]["n"] + r["dream"]["ade"] * r["dream"]["n"]
+        assert weighted == pytest.approx(r["all"]["ade"] * n)
+        assert "by_nav_source" not in meth  # the synthetic dataset has no nav_source column
+    assert sum(v["n"] for v in m["by_kind"].values()) == n
+
+
+def test_nav_source_groups_when_the_dataset_has_the_column(setup: dict, tmp_path: Path) -> None:
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from anchortools.evaluate.run import compute_report, read_nav_source
+
+    m, p, anchors = _report(setup)
+    assert read_nav_source(setup["root"] / "ds", "test") is None
+    ds = tmp_path / "ds"
+    shutil.copytree(setup["root"] / "ds", ds)
+    files = sorted((ds / "test").glob("part-*.parquet"))
+    want = []
+    for f in files:
+        tab = pq.read_table(f)
+        src = ["route" if i % 3 else "driven" for i in range(tab.num_rows)]
+        want += src
+        pq.write_table(tab.append_column("nav_source", pa.array(src, pa.string())), f)
+    nav = read_nav_source(ds, "test")
+    assert nav is not None and nav.tolist() == want
+    labels = json.loads((setup["root"] / "run" / "codebook.json").read_text())["labels"]
+    rep, _ = compute_report(p, labels, m["dt"], anchors=anchors, nav_source=nav)
+    jsonschema.validate(rep | {"split": "test", "flow_steps": 2, "model": {}, "throughput": {
+        "batch_size": 64, "rows": len(nav), "wall_s": 1.0, "samples_per_s": 1.0}},
+        json.loads((SCHEMAS / "eval_metrics.schema.json").read_text()))
+    for meth in rep["methods"].values():
+        by = meth["by_nav_source"]
+        assert set(by) == {"route", "driven"}
+        assert by["route"]["all"]["n"] + by["driven"]["all"]["n"] == len(nav)
+        sel = (nav == "driven") & (p["kind"] != "dream")
+        assert by["driven"]["expert"]["n"] == int(sel.sum())
+    err = np.sqrt(((p["trajectory"] - p["gt"]) ** 2).sum(-1)).mean(1)
+    assert rep["methods"]["model"]["by_nav_source"]["route"]["all"]["ade"] == pytest.approx(
+        err[nav == "route"].mean())
+    assert "### Rows whose nav inputs come from: driven" in summary_markdown(rep, ds, ds)
+
+
+def test_sample_spread_equals_a_recomputation_from_the_samples(setup: dict) -> None:
+    m, p, anchors = _report(setup)
+    s = p["spread_samples"].astype(np.float64)
+    n, steps = p["gt"].shape[:2]
+    assert s.shape == (n, 8, steps, 2) and np.isfinite(s).all()
+    a = anchors[p["topm_ids"][np.arange(n), p["chosen"]]]
+    sp = m["sample_spread"]["all"]
+    want_std = np.sqrt(s.var(1, ddof=1).mean(0))  # (T, 2)
+    np.testing.assert_allclose(sp["sample_std"]["x"], want_std[:, 0], rtol=1e-5)
+    np.testing.assert_allclose(sp["sample_std"]["y"], want_std[:, 1], rtol=1e-5)
+    res = p["gt"] - a
+    np.testing.assert_allclose(sp["residual_std"]["x"], res[..., 0].std(0, ddof=1), rtol=1e-5)
+    assert sp["ratio"] == pytest.approx(want_std.mean() / res.std(0, ddof=1).mean(), rel=1e-5)
+    # the flow samples with fresh noise: samples of one row differ, and each lies near its anchor
+    assert want_std.mean() > 1e-4
+    assert sp["n"] == n and sp["samples"] == 8
+    e = m["sample_spread"]["expert"]
+    assert e["n"] + m["sample_spread"]["dream"]["n"] == n
+
+
+def test_latency_per_frame_and_throughput_are_reported_apart(setup: dict) -> None:
+    m, p, _ = _report(setup)
+    assert m["latency_frames"] == 32 and len(p["latency_total"]) == 32
+    parts = p["latency_backbone"] + p["latency_decision"] + p["latency_darf"]
+    assert (p["latency_total"] >= parts - 1e-6).all()  # the whole call encloses its parts
+    tp = m["throughput"]
+    assert tp["batch_size"] == 64 and tp["rows"] == len(p["gt"])
+    assert tp["samples_per_s"] == pytest.approx(tp["rows"] / p["batch_wall_s"].sum())
+    assert p["batch_rows"].sum() == len(p["gt"])
+    summary = (setup["root"] / "rep" / "summary.md").read_text()
+    assert "## Latency per frame at batch size 1" in summary and "samples/s" in summary
+    table = summary.split("## Baselines and model, same rows")[1].split("## DARF")[0]
+    for title in ("| model | expert", "| constant velocity | dream",
+                  "| top-1 anchor, no DARF | expert", "| oracle nearest anchor (upper bound) |",
+                  "| ground truth | expert"):
+        assert title in table
+    cli = setup["cli"]
+    assert set(cli["methods"]) == set(m["methods"]) and "sample_spread" in cli
