@@ -45,14 +45,17 @@ def constant_velocity(speed: np.ndarray, steps: int, dt: float) -> np.ndarray:
 
 
 def baseline_plans(
-    preds: dict[str, np.ndarray], anchors: np.ndarray, dt: float, decision: str = "ar"
+    preds: dict[str, np.ndarray], anchors: np.ndarray | None, dt: float, decision: str = "ar"
 ) -> dict[str, dict[str, np.ndarray]]:
     """``{name: {"trajectory": (N, T, 2), "candidates": (N, C, T, 2)}}`` for every baseline
-    that applies, from the arrays of :func:`~anchortools.evaluate.run.predict_split`."""
-    anchors = np.asarray(anchors, np.float64)
+    that applies, from the arrays of :func:`~anchortools.evaluate.run.predict_split` (the
+    anchor baselines only with ``anchors``)."""
     gt = preds["gt"]
     cv = constant_velocity(preds["speed"], gt.shape[1], dt)
     out = {"constant_velocity": {"trajectory": cv, "candidates": cv[:, None]}}
+    if anchors is None:
+        return out
+    anchors = np.asarray(anchors, np.float64)
     if decision != "none":
         topm = np.asarray(preds["topm_ids"], np.int64)
         out["top1_anchor"] = {"trajectory": anchors[topm[:, 0]], "candidates": anchors[topm]}

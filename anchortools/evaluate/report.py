@@ -160,9 +160,10 @@ def summary_markdown(metrics: dict[str, Any], run_dir: Path, dataset_dir: Path) 
 
 
 def plot_trajectories(
-    path: Path, preds: dict[str, np.ndarray], anchors: np.ndarray, n: int = 6
+    path: Path, preds: dict[str, np.ndarray], anchors: np.ndarray, n: int = 6, dt: float = 0.25
 ) -> None:
-    """Grid of the first ``n`` samples: ground truth, plan, the M candidates, chosen anchor."""
+    """Grid of the first ``n`` samples: ground truth, plan, the M candidates, chosen anchor and
+    the constant-velocity baseline (waypoints ``dt`` apart)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -181,6 +182,9 @@ def plot_trajectories(
         aid = int(preds["topm_ids"][i][int(preds["chosen"][i])])
         a = anchors[aid]
         ax.plot(a[:, 1], a[:, 0], "--", color="tab:orange", label=f"anchor {aid}")
+        steps = len(preds["gt"][i])
+        cv_x = float(np.nan_to_num(preds["speed"][i])) * dt * (np.arange(steps) + 1)
+        ax.plot(np.zeros(steps), cv_x, ":", color="tab:green", label="const. velocity")
         ax.plot(preds["gt"][i][:, 1], preds["gt"][i][:, 0], "-o", ms=3, color="k", label="gt")
         ax.plot(preds["trajectory"][i][:, 1], preds["trajectory"][i][:, 0], "-o", ms=3,
                 color="tab:blue", label="plan")

@@ -108,8 +108,8 @@ def compute_report(
 
     Without a decision head (``decision="none"``) there are no anchor logits and every anchor
     is a candidate, so the anchor accuracies and the top-1 anchor baseline are left out.
-    With ``anchors`` the anchor baselines are scored beside the model and constant velocity
-    (``methods``); ``nav_source`` adds ``by_nav_source`` groups; ``latency_s`` (per-frame
+    ``methods`` scores the model and constant velocity, with ``anchors`` also the anchor
+    baselines; ``nav_source`` adds ``by_nav_source`` groups; ``latency_s`` (per-frame
     seconds per part, :func:`~anchortools.evaluate.latency.frame_latency`), ``throughput_info``
     and ``spread_samples`` (``(N, S, T, 2)`` for the chosen anchors) fill ``latency``,
     ``throughput`` and ``sample_spread``.
@@ -128,13 +128,12 @@ def compute_report(
     kinds = [str(k) for k in preds["kind"]]
     methods: dict[str, Any] = {"model": {**MODEL, **M.row_groups(ps, kinds, steps, dt,
                                                                  nav_source)}}
-    if anchors is not None:
-        for name, plan in baseline_plans(preds, anchors, dt, decision).items():
-            bps = M.per_sample(plan["trajectory"], gt, dt, candidates=plan["candidates"],
-                               agents=preds["agents"], agents_mask=preds["agents_mask"])
-            desc, upper = BASELINES[name]
-            methods[name] = {"description": desc, "upper_bound": upper,
-                             **M.row_groups(bps, kinds, steps, dt, nav_source)}
+    for name, plan in baseline_plans(preds, anchors, dt, decision).items():
+        bps = M.per_sample(plan["trajectory"], gt, dt, candidates=plan["candidates"],
+                           agents=preds["agents"], agents_mask=preds["agents_mask"])
+        desc, upper = BASELINES[name]
+        methods[name] = {"description": desc, "upper_bound": upper,
+                         **M.row_groups(bps, kinds, steps, dt, nav_source)}
     metrics: dict[str, Any] = {
         "format_version": FORMAT_VERSION,
         "protocols": M.PROTOCOLS,
@@ -241,7 +240,8 @@ def evaluate(
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         np.savez_compressed(tmp / "predictions.npz", **preds)
         (tmp / "summary.md").write_text(summary_markdown(metrics, run_dir, dataset_dir))
-        plot_trajectories(tmp / "trajectories.png", preds, trained.anchors, n_plots)
+        plot_trajectories(tmp / "trajectories.png", preds, trained.anchors, n_plots,
+                          trained.dt)
         plot_ade_hist(tmp / "ade_hist.png", ps["ade"])
         ck = run_dir / "checkpoints" / "last"
         write_manifest(
