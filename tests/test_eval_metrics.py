@@ -282,11 +282,16 @@ def test_spread_stats_recover_known_spreads() -> None:
     assert st["residual_std"]["mean_y"] == pytest.approx(0.3, rel=0.03)
     assert st["sample_mean_rmse"]["mean"] == pytest.approx(0.2 / math.sqrt(s), rel=0.03)
     assert st["ratio"] == pytest.approx(0.2 / 0.55, rel=0.03)
+    assert st["gain"] == pytest.approx(1 - 0.2 / math.sqrt(s) / 0.55, rel=0.01)
+    # samples sitting on the anchor do not correct it at all, however little they spread
+    still = np.broadcast_to(anchor[:, None], (n, s, T, 2))
+    assert spread_stats(still, anchor, gt)["gain"] == pytest.approx(0.0, abs=1e-12)
     # noise-level samples: the residual's marginal spread around the anchor, whatever the row
     noise = anchor[:, None] + rng.normal(0.0, [0.8, 0.3], (n, s, T, 2))
     st2 = spread_stats(noise, anchor, gt)
     assert st2["ratio"] == pytest.approx(1.0, rel=0.03)
     assert st2["sample_mean_rmse"]["mean_x"] == pytest.approx(
         math.sqrt(0.8 ** 2 * (1 + 1 / s)), rel=0.03)
+    assert st2["gain"] == pytest.approx(1 - math.sqrt(1 + 1 / s), abs=0.02)  # worse than none
     one = spread_stats(good[:1, :1], anchor[:1], gt[:1])
     assert one["sample_std"]["mean"] is None and one["ratio"] is None

@@ -40,7 +40,7 @@ def setup(tmp_path_factory: pytest.TempPathFactory) -> dict:
                       model=dict(TINY))
     train(root / "ds", root / "cb", root / "run", cfg, residuals=root / "res", progress=False)
     res = CliRunner().invoke(app, ["eval", str(root / "run"), "--dataset", str(root / "ds"),
-                                   "-o", str(root / "rep"), "--json"])
+                                   "-o", str(root / "rep"), "--json", "--threads", "1"])
     assert res.exit_code == 0, res.output
     return {"root": root, "cli": json.loads(res.stdout), "cfg": cfg}
 
@@ -235,6 +235,8 @@ def test_sample_spread_equals_a_recomputation_from_the_samples(setup: dict) -> N
     res = p["gt"] - a
     np.testing.assert_allclose(sp["residual_std"]["x"], res[..., 0].std(0, ddof=1), rtol=1e-5)
     assert sp["ratio"] == pytest.approx(want_std.mean() / res.std(0, ddof=1).mean(), rel=1e-5)
+    rmse = np.sqrt(((s.mean(1) - p["gt"]) ** 2).mean(0)).mean()
+    assert sp["gain"] == pytest.approx(1 - rmse / np.sqrt((res ** 2).mean(0)).mean(), rel=1e-4)
     # the flow samples with fresh noise: samples of one row differ, and each lies near its anchor
     assert want_std.mean() > 1e-4
     assert sp["n"] == n and sp["samples"] == 8
@@ -245,6 +247,7 @@ def test_sample_spread_equals_a_recomputation_from_the_samples(setup: dict) -> N
 def test_latency_per_frame_and_throughput_are_reported_apart(setup: dict) -> None:
     m, p, _ = _report(setup)
     assert m["latency_frames"] == 32 and len(p["latency_total"]) == 32
+    assert m["latency_threads"] == 1  # --threads 1
     parts = p["latency_backbone"] + p["latency_decision"] + p["latency_darf"]
     assert (p["latency_total"] >= parts - 1e-6).all()  # the whole call encloses its parts
     tp = m["throughput"]

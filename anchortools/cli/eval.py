@@ -21,6 +21,8 @@ def eval_cmd(
         8, "--spread-samples", help="Flow samples per row for DARF's sample spread (0: skip)."),
     latency_frames: int = typer.Option(
         32, "--latency-frames", help="Rows predicted one at a time for the latency per frame."),
+    threads: int = typer.Option(
+        0, "--threads", help="torch CPU threads (0: torch's default); latency is per frame."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing report."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
 ) -> None:
@@ -40,7 +42,8 @@ def eval_cmd(
     metrics = guarded(lambda: evaluate(run, dataset, output, split=split, flow_steps=flow_steps,
                                        batch_size=batch_size, device=device,
                                        overwrite=overwrite, spread_samples=spread_samples,
-                                       latency_frames=latency_frames))
+                                       latency_frames=latency_frames,
+                                       threads=threads or None))
     o = metrics["overall"]
     l2 = ", ".join(f"{h} {v:.3f}" for h, v in o["l2_per_step"].items())
     lines = [

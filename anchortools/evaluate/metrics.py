@@ -91,7 +91,8 @@ PROTOCOLS: dict[str, str] = {
         "S flow samples per row for the chosen anchor a_k (independent noise): sample_std = "
         "sqrt(mean over rows of the variance over samples, ddof 1), per step and coordinate; "
         "residual_std = std over the same rows of the true residual tau - a_k (ddof 1); "
-        "sample_mean_rmse = RMS of (mean of the samples - tau)"
+        "sample_mean_rmse = RMS of (mean of the samples - tau); gain = 1 - sample_mean_rmse / "
+        "residual_rms (share of the anchor's error the samples' mean removes)"
     ),
 }
 

@@ -76,8 +76,8 @@ def comparison_table(groups: dict[str, dict[str, Any]],
 
 def _spread_lines(spread: dict[str, Any]) -> list[str]:
     lines = ["| rows | n | samples | sample std x | sample std y | residual std x | "
-             "residual std y | ratio | sample-mean RMSE | residual RMS |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "residual std y | ratio | sample-mean RMSE | residual RMS | gain |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, s in spread.items():
         if not s["n"]:
             continue
@@ -85,7 +85,8 @@ def _spread_lines(spread: dict[str, Any]) -> list[str]:
         lines.append("| " + " | ".join([
             name, str(s["n"]), str(s["samples"]), _f(ss["mean_x"]), _f(ss["mean_y"]),
             _f(rs["mean_x"]), _f(rs["mean_y"]), _f(s["ratio"]),
-            _f(s["sample_mean_rmse"]["mean"]), _f(s["residual_rms"]["mean"])]) + " |")
+            _f(s["sample_mean_rmse"]["mean"]), _f(s["residual_rms"]["mean"]),
+            _f(s.get("gain"))]) + " |")
     return lines
 
 
@@ -130,10 +131,19 @@ def summary_markdown(metrics: dict[str, Any], run_dir: Path, dataset_dir: Path) 
     spread = metrics.get("sample_spread")
     if spread:
         lines += ["", "## DARF sample spread (m)", "",
-                  "Independent flow samples for the chosen anchor, per row: their spread "
+                  "Independent flow samples for the chosen anchor a_k, per row: their spread "
                   "(sample std) beside the spread of the true residual tau - a_k over the same "
-                  "rows (residual std); ratio near 1 = samples at the residual's own noise level.",
+                  "rows (residual std). gain = 1 - sample-mean RMSE / residual RMS: the share of "
+                  "the anchor's error the samples' mean removes (0: none).",
                   "", *_spread_lines(spread)]
+        steps = spread["all"]["sample_std"].get("x")
+        if steps:
+            ss, rs = spread["all"]["sample_std"], spread["all"]["residual_std"]
+            lines += ["", "Per step (all rows), x / y: sample std "
+                      + ", ".join(f"{a:.3f}/{b:.3f}" for a, b in zip(ss["x"], ss["y"], strict=True))
+                      + "; residual std "
+                      + ", ".join(f"{a:.3f}/{b:.3f}" for a, b in
+                                  zip(rs["x"] or [], rs["y"] or [], strict=True)) + "."]
     table = ["| " + " | ".join(head) + " |", sep]
     lines += ["", "## Model, overall", "", *table, _row("all", metrics["overall"], hz)]
     lines += ["", "## By maneuver of the ground truth's anchor", "", *table]
@@ -147,7 +157,9 @@ def summary_markdown(metrics: dict[str, Any], run_dir: Path, dataset_dir: Path) 
         lo, hi = comf["bounds"][name]
         lines.append(f"| {name} | ({lo:g}, {hi:g}) | {_f(share)} |")
     nf = metrics.get("latency_frames", 0)
-    lines += ["", f"## Latency per frame at batch size 1 (ms, {nf} frames after warm-up)", "",
+    threads = metrics.get("latency_threads")
+    on = f", {threads} torch threads" if threads else ""
+    lines += ["", f"## Latency per frame at batch size 1 (ms, {nf} frames after warm-up{on})", "",
               "| part | median | p95 |", "|---|---|---|"]
     for part, v in metrics["latency"].items():
         lines.append(f"| {part} | {v['median_s'] * 1e3:.3f} | {v['p95_s'] * 1e3:.3f} |")

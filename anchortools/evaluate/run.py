@@ -177,12 +177,14 @@ def evaluate(
     spread_samples: int = 8,
     latency_frames: int = 32,
     latency_warmup: int = 3,
+    threads: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``run_dir``'s last checkpoint on ``dataset_dir``'s ``split``; returns metrics.
 
     ``spread_samples`` extra predict passes (0: none) give DARF's sample spread;
     ``latency_frames`` rows are predicted one at a time (after ``latency_warmup``) for the
-    latency per frame.
+    latency per frame. ``threads`` sets torch's intra-op threads (default: torch's own); on a
+    shared CPU one thread gives a steadier batch-1 latency.
 
     Raises:
         InputError: not a run, a dataset built with another codebook, an empty split, a
@@ -200,10 +202,14 @@ def evaluate(
                     ("latency_warmup", latency_warmup)):
         if v < 0:
             raise InputError(out, f"{name} must be >= 0, got {v}")
+    if threads is not None and threads < 1:
+        raise InputError(out, f"threads must be >= 1, got {threads}")
     dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
     info = read_info(dataset_dir)
     OutputDir(out, overwrite=overwrite)  # refuse an existing report before the work
     dev = torch.device(device)
+    if threads is not None:
+        torch.set_num_threads(threads)
     trained = load_run(run_dir, dev)
     if info["codebook"]["sha256"] != trained.codebook_sha256:
         raise InputError(dataset_dir, "dataset was built with another codebook than the run's")
@@ -233,7 +239,7 @@ def evaluate(
         spread_samples=spread,
     )
     metrics.update(split=split, flow_steps=flow_steps, device=str(dev),
-                   model=trained.model_config.to_dict())
+                   model=trained.model_config.to_dict(), latency_threads=torch.get_num_threads())
     preds.update({f"latency_{k}": v for k, v in lat.items()})
     wall = time.perf_counter() - t0
     with OutputDir(out, overwrite=overwrite) as tmp:
@@ -248,7 +254,8 @@ def evaluate(
             tmp, "eval",
             parameters={"split": split, "flow_steps": flow_steps, "batch_size": batch_size,
                         "device": str(dev), "spread_samples": spread_samples,
-                        "latency_frames": latency_frames, "latency_warmup": latency_warmup},
+                        "latency_frames": latency_frames, "latency_warmup": latency_warmup,
+                        "threads": torch.get_num_threads()},
             inputs={
                 "run": {"path": str(run_dir.absolute()),
                         "weights_sha256": file_sha256(ck / "model.safetensors"),

@@ -1,9 +1,12 @@
 """DARF's sample spread: how far apart independent flow samples for one anchor lie, beside how
 far the true residual varies over the same rows.
 
-If the flow has learned a context-conditional residual, its samples for a row spread much less
-than the residual varies across rows (``ratio`` well below 1) and their mean is close to the
-truth; samples as spread as the residual itself (``ratio`` near 1) are noise-level.
+A flow that has learned a context-conditional residual moves the anchor towards the truth (the
+mean of its samples is closer to tau than the anchor is: ``gain`` > 0) and spreads its samples
+like its own uncertainty, which grows along the horizon as the residual does. Samples whose mean
+stays on the anchor (``gain`` near 0) and whose spread is flat over the steps are noise around
+the anchor, whatever their size; samples as spread as the residual itself (``ratio`` near 1)
+ignore the context.
 """
 
 from __future__ import annotations
@@ -21,7 +24,10 @@ def spread_stats(samples: np.ndarray, anchor: np.ndarray, gt: np.ndarray) -> dic
 
     Returns ``n``, ``samples``; ``sample_std`` and ``residual_std`` as ``{"x": [T], "y": [T],
     "mean_x", "mean_y", "mean"}``; ``residual_rms`` and ``sample_mean_rmse`` (same keys, no
-    per-step lists); ``ratio`` = ``sample_std.mean / residual_std.mean``. Values are ``None``
+    per-step lists); ``ratio`` = ``sample_std.mean / residual_std.mean``; ``gain`` = ``1 -
+    sample_mean_rmse.mean / residual_rms.mean``, the share of the anchor's error that the mean
+    of the samples removes (0: the flow does not move the anchor towards the truth; negative:
+    away from it). Values are ``None``
     where there are too few rows or samples (std needs 2). Rows with a non-finite sample are
     left out (``n`` counts the rows used).
     """
@@ -52,14 +58,18 @@ def spread_stats(samples: np.ndarray, anchor: np.ndarray, gt: np.ndarray) -> dic
     ss, rs = block(sample_std), block(residual_std)
     ratio = (ss["mean"] / rs["mean"]
              if ss["mean"] is not None and rs["mean"] not in (None, 0.0) else None)
+    rr, mr = block(residual_rms, per_step=False), block(mean_rmse, per_step=False)
+    gain = (1.0 - mr["mean"] / rr["mean"]
+            if mr["mean"] is not None and rr["mean"] not in (None, 0.0) else None)
     return {
         "n": int(n),
         "samples": int(s),
         "sample_std": ss,
         "residual_std": rs,
-        "residual_rms": block(residual_rms, per_step=False),
-        "sample_mean_rmse": block(mean_rmse, per_step=False),
+        "residual_rms": rr,
+        "sample_mean_rmse": mr,
         "ratio": ratio,
+        "gain": gain,
     }
 
 
