@@ -255,13 +255,17 @@ def test_constant_velocity_and_anchor_baselines() -> None:
     np.testing.assert_allclose(cv[[0, 2]], 0.0)
     anchors = np.stack([_line(v) for v in (2.0, 5.0, 9.0)])
     preds = {"gt": np.stack([_line(8.0), _line(4.0)]), "speed": np.array([8.0, 4.0]),
-             "topm_ids": np.array([[1, 2], [0, 1]]), "anchor_id": np.array([2, 1])}
+             "topm_ids": np.array([[1, 2], [0, 1]]), "anchor_id": np.array([2, 1]),
+             "chosen": np.array([1, 0])}
     plans = baseline_plans(preds, anchors, DT)
     np.testing.assert_allclose(plans["constant_velocity"]["trajectory"], preds["gt"])
     np.testing.assert_allclose(plans["top1_anchor"]["trajectory"], anchors[[1, 0]])
     assert plans["top1_anchor"]["candidates"].shape == (2, 2, T, 2)
+    np.testing.assert_allclose(plans["chosen_anchor"]["trajectory"], anchors[[2, 0]])
     np.testing.assert_allclose(plans["oracle_anchor"]["trajectory"], anchors[[2, 1]])
-    assert "top1_anchor" not in baseline_plans(preds, anchors, DT, decision="none")
+    headless = baseline_plans(preds, anchors, DT, decision="none")
+    assert set(headless) == {"constant_velocity", "oracle_anchor"}
+    assert set(baseline_plans(preds, None, DT)) == {"constant_velocity"}
 
 
 # --------------------------------------------------------------------------- sample spread

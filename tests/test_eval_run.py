@@ -135,7 +135,8 @@ def test_baselines_equal_an_independent_computation(setup: dict) -> None:
     n, steps = gt.shape[:2]
     dt = m["dt"]
     dream = p["kind"] == "dream"
-    assert set(m["methods"]) == {"model", "constant_velocity", "top1_anchor", "oracle_anchor"}
+    assert set(m["methods"]) == {"model", "constant_velocity", "top1_anchor", "chosen_anchor",
+                                 "oracle_anchor"}
     assert m["methods"]["oracle_anchor"]["upper_bound"] is True
     assert not any(v["upper_bound"] for k, v in m["methods"].items() if k != "oracle_anchor")
     # constant velocity: straight ahead at the row's speed
@@ -143,8 +144,10 @@ def test_baselines_equal_an_independent_computation(setup: dict) -> None:
     cv = np.stack([p["speed"][:, None] * t, np.zeros((n, steps))], -1)
     top1 = anchors[p["topm_ids"][:, 0]]
     oracle = anchors[p["anchor_id"]]
+    chosen = anchors[p["topm_ids"][np.arange(n), p["chosen"]]]
     for name, plan in (("constant_velocity", cv), ("top1_anchor", top1),
-                       ("oracle_anchor", oracle), ("model", p["trajectory"])):
+                       ("chosen_anchor", chosen), ("oracle_anchor", oracle),
+                       ("model", p["trajectory"])):
         ade, fde = _ade_fde(plan, gt)
         for rows, sel in (("all", np.ones(n, bool)), ("expert", ~dream), ("dream", dream)):
             got = m["methods"][name]["rows"][rows]
@@ -162,7 +165,7 @@ def test_baselines_equal_an_independent_computation(setup: dict) -> None:
     assert m["methods"]["oracle_anchor"]["rows"]["all"]["ade"] == pytest.approx(
         np.asarray(ds.data["anchor_dist"], np.float64).mean(), abs=1e-5)
     oracle_all = m["methods"]["oracle_anchor"]["rows"]["all"]
-    for name in ("model", "top1_anchor"):
+    for name in ("top1_anchor", "chosen_anchor"):  # no single anchor beats the nearest one
         assert oracle_all["ade"] <= m["methods"][name]["rows"]["all"]["ade"] + 1e-9
     # a constant-velocity plan has no acceleration: it passes every comfort bound
     assert m["methods"]["constant_velocity"]["rows"]["all"]["comfort"]["pass_rate"] == 1.0

@@ -5,6 +5,10 @@
 - ``top1_anchor``: the run's own decision without DARF: the anchor of ``topm_ids[:, 0]`` as the
   plan; its candidates (for minADE) are the M selected anchors themselves. Left out without a
   decision head (``decision="none"``), where the top-M is every anchor in id order.
+- ``chosen_anchor``: the anchor DARF's confidence picked (``topm_ids[b, chosen[b]]``) without
+  its generated residual: the model's plan minus what the flow added, so that the decision
+  (``top1_anchor``), the confidence's pick (``chosen_anchor``) and the flow (``model``) can be
+  told apart. Left out without a decision head, as ``top1_anchor``.
 - ``oracle_anchor``: the anchor nearest to the ground truth (the dataset's ``anchor_id``). It
   looks at the answer: an **upper bound** on any plan that picks one anchor, not a baseline to
   beat.
@@ -29,6 +33,9 @@ BASELINES: dict[str, tuple[str, bool]] = {
     "top1_anchor": (
         "the run's own top-1 anchor (topm_ids[:, 0]) as the plan, no DARF; minADE over the "
         "M selected anchors", False),
+    "chosen_anchor": (
+        "the anchor DARF's confidence chose (topm_ids[b, chosen[b]]) without its residual; "
+        "minADE over the M selected anchors", False),
     "oracle_anchor": (
         "UPPER BOUND, uses the answer: the anchor nearest to the ground truth (anchor_id)", True),
 }
@@ -59,6 +66,8 @@ def baseline_plans(
     if decision != "none":
         topm = np.asarray(preds["topm_ids"], np.int64)
         out["top1_anchor"] = {"trajectory": anchors[topm[:, 0]], "candidates": anchors[topm]}
+        picked = topm[np.arange(len(topm)), np.asarray(preds["chosen"], np.int64)]
+        out["chosen_anchor"] = {"trajectory": anchors[picked], "candidates": anchors[topm]}
     oracle = anchors[np.asarray(preds["anchor_id"], np.int64)]
     out["oracle_anchor"] = {"trajectory": oracle, "candidates": oracle[:, None]}
     return out

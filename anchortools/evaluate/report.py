@@ -36,6 +36,7 @@ METHOD_TITLES = {
     "model": "model",
     "constant_velocity": "constant velocity",
     "top1_anchor": "top-1 anchor, no DARF",
+    "chosen_anchor": "DARF's chosen anchor, no residual",
     "oracle_anchor": "oracle nearest anchor (upper bound)",
 }
 
