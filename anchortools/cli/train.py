@@ -15,29 +15,43 @@ def train_cmd(
     output: Path = typer.Option(..., "-o", "--output", help="Run folder to write."),
     residuals: Path | None = typer.Option(
         None, "--residuals", help="residual-stats folder (flow scales); default scales 1."),
-    decision: str = typer.Option("ar", "--decision", help="DAAR head: ar | query | none."),
-    flow: str = typer.Option("residual", "--flow", help="DARF: residual | full | deterministic."),
-    backbone: str = typer.Option("small", "--backbone", help="small | hf."),
+    decision: str = typer.Option(None, "--decision", help="DAAR head: ar (default) | query | "
+                                 "none."),
+    flow: str = typer.Option(None, "--flow", help="DARF: residual (default) | full | "
+                             "deterministic."),
+    backbone: str = typer.Option(None, "--backbone", help="small (default) | hf."),
     hf_path: Path | None = typer.Option(None, "--hf-path", help="Local Hugging Face model."),
-    hidden: int = typer.Option(128, "--hidden", help="Width of the small backbone and DARF."),
-    stage1_epochs: int = typer.Option(2, "--stage1-epochs", help="Epochs of stage 1 (DAAR)."),
-    stage2_epochs: int = typer.Option(2, "--stage2-epochs", help="Epochs of stage 2 (DARF)."),
-    batch_size: int = typer.Option(32, "--batch-size", help="Rows per batch (per process)."),
-    lr: float = typer.Option(3e-4, "--lr", help="AdamW learning rate."),
-    seed: int = typer.Option(0, "--seed", help="Seed of initialisation, data order and noise."),
+    hidden: int = typer.Option(None, "--hidden", help="Width of the small backbone and DARF "
+                               "(default 128)."),
+    stage1_epochs: int = typer.Option(None, "--stage1-epochs", help="Epochs of stage 1 (DAAR; "
+                                      "default 2)."),
+    stage2_epochs: int = typer.Option(None, "--stage2-epochs", help="Epochs of stage 2 (DARF; "
+                                      "default 2)."),
+    batch_size: int = typer.Option(None, "--batch-size", help="Rows per batch (per process; "
+                                   "default 32)."),
+    lr: float = typer.Option(None, "--lr", help="AdamW learning rate (default 3e-4)."),
+    seed: int = typer.Option(None, "--seed", help="Seed of initialisation, data order and noise "
+                             "(default 0)."),
     reason_first: bool = typer.Option(
-        True, "--reason-first/--no-reason-first",
+        None, "--reason-first/--no-reason-first",
         help="The answer text (commentary, reasoning) before the decision, generated at "
-             "inference (the paper); --no-reason-first: the no-reasoning variant."),
-    schedule: str = typer.Option("cosine", "--schedule",
-                                 help="Learning rate per stage: cosine (warm-up + decay) | "
-                                      "constant."),
-    select: str = typer.Option("best", "--select",
-                               help="Epoch eval reads: best (lowest val loss per stage) | last."),
-    noise_scale: float = typer.Option(
-        1.0, "--noise-scale", help="Flow start z0 = noise_scale * eps at inference (1: paper)."),
-    device: str = typer.Option("cpu", "--device", help="cpu | cuda."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint."),
+             "inference (the paper; default); --no-reason-first: the no-reasoning variant."),
+    schedule: str = typer.Option(None, "--schedule", help="Learning rate per stage: cosine "
+                                 "(warm-up + decay; default) | constant."),
+    select: str = typer.Option(None, "--select", help="Epoch eval reads: best (lowest val "
+                               "loss per stage; default) | last."),
+    selection: str = typer.Option(None, "--selection", help="Final candidate: confidence (the "
+                                  "paper; default) | joint (confidence x decision)."),
+    flow_supervision: str = typer.Option(None, "--flow-supervision", help="Flow loss on the "
+                                         "matched anchor (the paper; default) | topm (every "
+                                         "candidate)."),
+    noise_scale: float = typer.Option(None, "--noise-scale", help="Flow start z0 = noise_scale "
+                                      "* eps at inference (default 1, the paper)."),
+    device: str = typer.Option(None, "--device", help="cpu (default) | cuda."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint: "
+                                "flags not given keep the run's values; a flag that changes "
+                                "the model or the data order is an error; epoch counts may "
+                                "grow."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing run."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
 ) -> None:
@@ -59,13 +73,23 @@ def train_cmd(
 
     model = {"decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
              "hf_path": str(hf_path) if hf_path else None, "reason_first": reason_first,
+             "selection": selection, "flow_supervision": flow_supervision,
              "noise_scale": noise_scale}
-    try:
-        cfg = TrainConfig(stage1_epochs=stage1_epochs, stage2_epochs=stage2_epochs,
-                          batch_size=batch_size, lr=lr, seed=seed, device=device,
-                          schedule=schedule, select=select, model=model)
-    except ValueError as err:
-        raise fail(str(err)) from None
+    given = {"stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
+             "batch_size": batch_size, "lr": lr, "seed": seed, "device": device,
+             "schedule": schedule, "select": select}
+    if resume:
+        from anchortools.train.run_dir import resume_config
+
+        cfg = guarded(lambda: resume_config(output, given, model))
+    else:
+        defaults = {"decision": "ar", "flow": "residual", "backbone": "small", "hidden": 128}
+        model = {k: v if v is not None else defaults.get(k) for k, v in model.items()
+                 if v is not None or k in defaults or k == "hf_path"}
+        try:
+            cfg = TrainConfig(**{k: v for k, v in given.items() if v is not None}, model=model)
+        except ValueError as err:
+            raise fail(str(err)) from None
     try:
         summary = guarded(lambda: train(dataset, codebook, output, cfg, residuals=residuals,
                                         resume=resume, overwrite=overwrite))
