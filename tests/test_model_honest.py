@@ -179,3 +179,25 @@ def test_topm_supervision_trains_every_candidate():
         ref = (v - model.flow_target(batch["trajectory"][:, None], cand)).abs().mean()
     _, logs = model.stage2_loss(batch)
     assert logs["flow_l1"] == pytest.approx(float(ref), rel=1e-5)
+
+
+def test_anchor_offset_is_from_the_present_speed_only():
+    model, batch, anchors = _setup(reason_first=False, dt=0.5)
+    cand = anchors[:3][None].expand(8, 3, T, 2)
+    off = model.anchor_offset(batch, cand)
+    t = 0.5 * np.arange(1, T + 1)
+    speed = batch["speed"].numpy()
+    cv = np.zeros((8, 1, T, 2))
+    cv[..., 0] = speed[:, None, None] * t
+    np.testing.assert_allclose(off.numpy(), 0.1 * (cv - cand.numpy()), rtol=1e-5, atol=1e-5)
+    # the confidence reads it: the same backbone features with another speed, other scores
+    b = model._batch(batch)
+    with torch.no_grad():
+        hidden, mask, _ = model._context(b)
+        ctx, m = model.darf.context(hidden, mask, None)
+        c0 = model.darf.confidence(cand, ctx, m, off)
+        c1 = model.darf.confidence(cand, ctx, m, model.anchor_offset(
+            dict(batch, speed=batch["speed"] + 2.0), cand))
+    assert (c0 - c1).abs().amax() > 1e-4
+    off_model, _, _ = _setup(reason_first=False, darf_anchor_offset=False)
+    assert off_model.anchor_offset(batch, cand) is None and off_model.darf.off_pos_mlp is None

@@ -56,6 +56,9 @@ class ModelConfig:
             top-M. The trainer calibrates it on the validation split at the start of stage 2.
         darf_ego_token: DARF's context gets one more token, an MLP of the ego state (speed,
             history, target points), beside the backbone's hidden states.
+        darf_anchor_offset: DARF's velocity and confidence branches also read each candidate
+            anchor's offset from the ego's constant-velocity rollout (the present speed only).
+        dt: seconds between waypoints (from the dataset's spec).
         flow_supervision: ``matched`` (the paper: the flow loss on the matched anchor only) or
             ``topm`` (on every top-M candidate's residual, so that DARF refines whichever
             candidate the confidence picks).
@@ -91,6 +94,8 @@ class ModelConfig:
     max_answer_tokens: int = 48
     candidate_temperature: float = 0.0
     darf_ego_token: bool = True
+    darf_anchor_offset: bool = True
+    dt: float = 0.25
     flow_supervision: str = "matched"
     selection: str = "confidence"
     noise_scale: float = 1.0
@@ -138,6 +143,9 @@ class ModelConfig:
              "must be matched or topm")
         need(self.selection in ("confidence", "joint"), "selection",
              "must be confidence or joint")
+        need(isinstance(self.darf_anchor_offset, bool), "darf_anchor_offset",
+             "must be true or false")
+        need(isinstance(self.dt, (int, float)) and self.dt > 0, "dt", "must be > 0")
         need(isinstance(self.darf_ego_token, bool), "darf_ego_token", "must be true or false")
         need(isinstance(self.noise_scale, (int, float)) and 0 <= self.noise_scale <= 10,
              "noise_scale", "must be in [0, 10]")

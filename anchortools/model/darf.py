@@ -119,7 +119,8 @@ class DARF(nn.Module):
     """
 
     def __init__(self, ctx_dim: int, steps: int, hidden: int, heads: int, layers: int,
-                 num_feats: int = 16, ego_features: int = 0) -> None:
+                 num_feats: int = 16, ego_features: int = 0, anchor_offset: bool = False
+                 ) -> None:
         super().__init__()
         self.steps = steps
         self.num_feats = num_feats
@@ -129,6 +130,9 @@ class DARF(nn.Module):
         self.ego = (nn.Sequential(mlp(ego_features, hidden, hidden), nn.LayerNorm(hidden))
                     if ego_features else None)
         self.z_mlp = mlp(steps * 2 + d_in, hidden, hidden)
+        # each anchor's offset from the ego's constant-velocity rollout, for both branches
+        self.off_pos_mlp = mlp(steps * 2, hidden, hidden) if anchor_offset else None
+        self.off_conf_mlp = mlp(steps * 2, hidden, hidden) if anchor_offset else None
         self.a_pos_mlp = mlp(d_in, hidden, hidden)
         self.a_conf_mlp = mlp(d_in, hidden, hidden)
         self.t_mlp = nn.Sequential(nn.Linear(hidden, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
@@ -169,12 +173,16 @@ class DARF(nn.Module):
         return torch.cat([tok, ctx], dim=1), torch.cat([ones, mask.bool()], dim=1)
 
     def velocity(self, z: torch.Tensor, t: torch.Tensor, anchors: torch.Tensor,
-                 ctx: torch.Tensor, ctx_mask: torch.Tensor) -> torch.Tensor:
+                 ctx: torch.Tensor, ctx_mask: torch.Tensor,
+                 offset: torch.Tensor | None = None) -> torch.Tensor:
         """Velocity ``(B, M, T, 2)`` of noisy states ``z (B, M, T, 2)`` at ``t (B, M)`` for
         candidate anchors ``(B, M, T, 2)`` (metres); ``ctx`` from :meth:`context`, ``ctx_mask``
-        ``(B, L)`` True for real tokens."""
+        ``(B, L)`` True for real tokens; ``offset (B, M, T, 2)`` (unit-scale anchor offsets
+        from the ego's constant-velocity rollout) joins the anchor's positional feature."""
         h = self.z_mlp(self._noisy(z))
         h_pos = self.a_pos_mlp(self._traj(anchors))
+        if self.off_pos_mlp is not None and offset is not None:
+            h_pos = h_pos + self.off_pos_mlp(offset.float().flatten(-2))
         h_t = self.t_mlp(time_embed(t, self.hidden))
         pad = ~ctx_mask.bool()
         for mod, layer in zip(self.mods, self.vel_layers, strict=True):
@@ -185,9 +193,12 @@ class DARF(nn.Module):
         return v.reshape(*z.shape)
 
     def confidence(self, anchors: torch.Tensor, ctx: torch.Tensor,
-                   ctx_mask: torch.Tensor) -> torch.Tensor:
-        """Confidence logits ``(B, M)`` of candidate anchors ``(B, M, T, 2)``."""
+                   ctx_mask: torch.Tensor, offset: torch.Tensor | None = None) -> torch.Tensor:
+        """Confidence logits ``(B, M)`` of candidate anchors ``(B, M, T, 2)`` (``offset`` as in
+        :meth:`velocity`)."""
         h = self.a_conf_mlp(self._traj(anchors))
+        if self.off_conf_mlp is not None and offset is not None:
+            h = h + self.off_conf_mlp(offset.float().flatten(-2))
         pad = ~ctx_mask.bool()
         for layer in self.conf_layers:
             h = layer(h, h, ctx, pad)

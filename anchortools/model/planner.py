@@ -147,7 +147,8 @@ class AnchorVLA(nn.Module):
                            else None)
         self.ar_head = ARHead(tokenizer.anchor_ids)
         self.darf = DARF(dim, c.steps, c.hidden, c.heads, c.darf_layers,
-                         ego_features=1 + 2 * c.history_steps + 4 if c.darf_ego_token else 0)
+                         ego_features=1 + 2 * c.history_steps + 4 if c.darf_ego_token else 0,
+                         anchor_offset=c.darf_anchor_offset)
         self.flow_norm = self._flow_norm(c)
         self._tp_id = tokenizer.token_id(TARGET_POINT_TOKEN)
         self.timings: dict[str, float] = {}
@@ -330,6 +331,19 @@ class AnchorVLA(nn.Module):
                  batch["target_point_next"].float().reshape(-1, 2)]
         return torch.cat(parts, dim=1) * COORD_SCALE
 
+    def anchor_offset(self, batch: dict, anchors: torch.Tensor) -> torch.Tensor | None:
+        """Each candidate's offset from the ego's constant-velocity rollout (straight ahead at
+        the row's speed, ``dt`` apart), scaled like the scene inputs: ``(B, M, T, 2)`` for
+        anchors ``(B, M, T, 2)``; None without ``darf_anchor_offset``. Only the present speed
+        enters: nothing of the future."""
+        c = self.config
+        if not c.darf_anchor_offset:
+            return None
+        t = torch.arange(1, c.steps + 1, device=anchors.device, dtype=torch.float32) * c.dt
+        cv = torch.zeros(anchors.shape[0], 1, c.steps, 2, device=anchors.device)
+        cv[..., 0] = batch["speed"].float().reshape(-1, 1, 1).to(anchors.device) * t
+        return (cv - anchors.float()) * COORD_SCALE
+
     def flow_target(self, gt: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
         """What the flow generates, in its unit space: the residual ``gt - a`` (``residual``,
         ``deterministic``) or the trajectory (``full``), through :attr:`flow_norm`."""
@@ -374,9 +388,9 @@ class AnchorVLA(nn.Module):
             eps = fm.sample_noise(tuple(r.shape), dev, generator)
             t = fm.sample_time(shape_t, dev, generator)
             z, v_star = fm.interpolate(eps, r, t), fm.target_velocity(eps, r)
-        v = self.darf.velocity(z, t, a, ctx, mask)
+        v = self.darf.velocity(z, t, a, ctx, mask, self.anchor_offset(batch, a))
         flow_l1 = (v - v_star).abs().mean()
-        conf = self.darf.confidence(cand, ctx, mask)
+        conf = self.darf.confidence(cand, ctx, mask, self.anchor_offset(batch, cand))
         conf_ce = F.cross_entropy(conf, match)
         loss = flow_l1 + conf_ce
         nearest = batch["anchor_id"].long()
@@ -495,10 +509,11 @@ class AnchorVLA(nn.Module):
         ctx, mask = self.darf.context(hidden, mask, self.ego_state(batch))
         cand_a = self.anchors[topm]  # (B, M, T, 2)
         m = topm.shape[1]
-        conf = self.darf.confidence(cand_a, ctx, mask)
+        offset = self.anchor_offset(batch, cand_a)
+        conf = self.darf.confidence(cand_a, ctx, mask, offset)
 
         def vel(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return self.darf.velocity(z, t, cand_a, ctx, mask)
+            return self.darf.velocity(z, t, cand_a, ctx, mask, offset)
 
         if c.flow == "deterministic":
             z1 = vel(torch.zeros_like(cand_a), torch.zeros(b, m, device=self.device))

@@ -46,6 +46,7 @@ class RunInputs:
             "history_steps": int(spec["history_steps"]),
             "max_agents": int(self.info["max_agents"]),
             "agent_features": len(self.info["agent_features"]),
+            "dt": float(spec["dt"]),
         }
         if self.residuals is not None:
             scales = self.residuals.get("scales", {})
