@@ -27,8 +27,9 @@ TINY = {"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1, "top_m": 4,
 
 
 def tiny_cfg(e1: int, e2: int, **kw) -> TrainConfig:
+    model = kw.pop("model", dict(TINY))
     return TrainConfig(stage1_epochs=e1, stage2_epochs=e2, batch_size=16, lr=3e-3,
-                       model=dict(TINY), **kw)
+                       model=model, **kw)
 
 
 def make_data(root: Path) -> dict[str, Path]:
@@ -182,3 +183,28 @@ def test_cli_train_json_and_existing_run(data: dict[str, Path], tmp_path: Path) 
     res = CliRunner().invoke(app, [*args, "--overwrite", "--flow", "sideways"])
     assert res.exit_code == 2 and "flow" in res.stderr
     assert (out / "checkpoints/last/state.json").is_file()  # the old run is still there
+
+
+def test_inference_settings_are_chosen_on_validation(run: dict, data: dict[str, Path],
+                                                     tmp_path: Path) -> None:
+    man = json.loads((run["dir"] / "manifest.json").read_text())
+    inf = man["inference"]
+    table = inf["table"]
+    assert [(r["noise_scale"], r["selection"]) for r in table] == [
+        (1.0, "confidence"), (0.0, "confidence"), (1.0, "joint"), (0.0, "joint")]
+    best = min(table, key=lambda r: r["ade"])
+    assert inf["chosen"] == {"noise_scale": best["noise_scale"], "selection": best["selection"]}
+    for name in ("last", "best"):
+        state = json.loads((run["dir"] / "checkpoints" / name / "state.json").read_text())
+        assert state["model_config"]["noise_scale"] == best["noise_scale"]
+        assert state["model_config"]["selection"] == best["selection"]
+    from anchortools.train.restore import load_run
+
+    cfg = load_run(run["dir"]).model_config
+    assert (cfg.noise_scale, cfg.selection) == (best["noise_scale"], best["selection"])
+    # a setting the user gave is kept: only the other knob is compared
+    kept = tmp_path / "kept"
+    train(data["ds"], data["cb"], kept, tiny_cfg(1, 1, model={**TINY, "noise_scale": 1.0}),
+          progress=False)
+    inf2 = json.loads((kept / "manifest.json").read_text())["inference"]
+    assert {r["noise_scale"] for r in inf2["table"]} == {1.0} and len(inf2["table"]) == 2

@@ -15,6 +15,7 @@ __all__ = [
     "fit_flow_normalisation",
     "nearest_in_topm_rate",
     "temperature_for_rate",
+    "tune_inference",
 ]
 
 
@@ -109,3 +110,53 @@ def calibrate_candidate_temperature(model: Any, train_ds: Any, val_ds: Any, batc
     return {"temperature": tau, "val_rate": val_rate,
             "train_rate_plain": nearest_in_topm_rate(lt, nt, m),
             "train_rate": nearest_in_topm_rate(lt, nt, m, tau)}
+
+
+#: Inference settings the trainer compares on the validation split: (noise_scale, selection).
+INFERENCE_CHOICES = ((1.0, "confidence"), (0.0, "confidence"), (1.0, "joint"), (0.0, "joint"))
+
+
+@torch.no_grad()
+def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.device,
+                   rows: int = 1024, keep: dict[str, Any] | None = None
+                   ) -> dict[str, Any] | None:
+    """Choose the flow's start (``noise_scale``) and the final selection (``selection``) on the
+    validation split: the setting of :data:`INFERENCE_CHOICES` with the lowest ADE over the
+    first ``rows`` validation rows (the paper's ``(1.0, "confidence")`` on ties), with each
+    setting's ADE on all, expert (not dream) and dream rows. A key of ``keep`` (a setting the
+    user gave) is not tuned. Sets the model's config to the choice; None without validation
+    rows."""
+    from anchortools.train.loop import move_batch
+
+    if len(val_ds) == 0:
+        return None
+    keep = keep or {}
+    cfg = model.config
+    idx = list(range(min(rows, len(val_ds))))
+    loader = DataLoader(Subset(val_ds, idx), batch_size=batch_size, shuffle=False)
+    was = model.training
+    model.eval()
+    table = []
+    for noise, selection in INFERENCE_CHOICES:
+        if ("noise_scale" in keep and noise != keep["noise_scale"]) or (
+                "selection" in keep and selection != keep["selection"]):
+            continue
+        cfg.noise_scale, cfg.selection = noise, selection
+        gen = torch.Generator().manual_seed(0)
+        ade, kinds = [], []
+        for batch in loader:
+            b = move_batch(batch, device)
+            pred = model.predict(b, generator=gen)
+            gt = b["trajectory"].float()
+            ade.append((pred.trajectory - gt).norm(dim=-1).mean(-1).cpu())
+            kinds += list(batch["kind"])
+        a = torch.cat(ade).numpy()
+        dream = np.array([k == "dream" for k in kinds])
+        table.append({"noise_scale": noise, "selection": selection, "ade": float(a.mean()),
+                      "ade_expert": float(a[~dream].mean()) if (~dream).any() else None,
+                      "ade_dream": float(a[dream].mean()) if dream.any() else None})
+    model.train(was)
+    best = min(table, key=lambda r: r["ade"])  # first on ties: the paper's setting leads
+    cfg.noise_scale, cfg.selection = best["noise_scale"], best["selection"]
+    return {"rows": len(idx), "chosen": {"noise_scale": best["noise_scale"],
+                                         "selection": best["selection"]}, "table": table}

@@ -18,7 +18,13 @@ from safetensors.torch import load_model, save_model
 from anchortools.errors import InputError
 from anchortools.store import clean_stale, sibling_name
 
-__all__ = ["CHECKPOINT_DIR", "load_checkpoint", "read_state", "save_checkpoint"]
+__all__ = [
+    "CHECKPOINT_DIR",
+    "load_checkpoint",
+    "read_state",
+    "save_checkpoint",
+    "update_state",
+]
 
 CHECKPOINT_DIR = Path("checkpoints") / "last"
 
@@ -53,6 +59,17 @@ def save_checkpoint(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return final
+
+
+def update_state(run_dir: str | Path, name: str, **fields: Any) -> Path:
+    """Replace fields of a checkpoint's ``state.json`` (atomically; the weights are untouched)."""
+    path = Path(run_dir) / "checkpoints" / name / "state.json"
+    state = json.loads(path.read_text())
+    state.update(fields)
+    tmp = path.with_name(f".state.json.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(state, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+    return path
 
 
 def read_state(run_dir: str | Path, name: str = "last") -> dict[str, Any]:

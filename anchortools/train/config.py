@@ -26,7 +26,9 @@ class TrainConfig:
     per stage, the epoch with the lowest validation loss (stage 2 starts from stage 1's best and
     eval reads the best stage-2 epoch), ``last`` the last epoch. ``calibrate_candidates``: set
     the stage-2 candidate temperature so that the nearest anchor is among the train rows' drawn
-    top-M as often as among the validation rows' plain top-M.
+    top-M as often as among the validation rows' plain top-M. ``tune_inference``: after the
+    last epoch, choose the flow's start (``noise_scale`` 1 or 0) and the final selection
+    (``confidence`` or ``joint``) by the validation ADE (settings given as flags are kept).
     """
 
     stage1_epochs: int = 2
@@ -42,6 +44,7 @@ class TrainConfig:
     warmup: float = 0.05
     select: str = "best"
     calibrate_candidates: bool = True
+    tune_inference: bool = True
     model: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

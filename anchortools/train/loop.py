@@ -31,8 +31,17 @@ from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.errors import InputError, Interrupted
 from anchortools.store import write_manifest
 from anchortools.train import distributed as D
-from anchortools.train.calibrate import calibrate_candidate_temperature, fit_flow_normalisation
-from anchortools.train.checkpoint import load_checkpoint, read_state, save_checkpoint
+from anchortools.train.calibrate import (
+    calibrate_candidate_temperature,
+    fit_flow_normalisation,
+    tune_inference,
+)
+from anchortools.train.checkpoint import (
+    load_checkpoint,
+    read_state,
+    save_checkpoint,
+    update_state,
+)
 from anchortools.train.config import TrainConfig
 from anchortools.train.inputs import RunInputs, read_inputs
 from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
@@ -249,6 +258,7 @@ def train(
         opt = None
         opt_stage = None
         best: dict[str, Any] | None = state.get("best") if state is not None else None
+        inference: dict[str, Any] | None = state.get("inference") if state is not None else None
         calibration = state.get("calibration") if state is not None else None
         for epoch in range(start_epoch, cfg.total_epochs):
             stage = cfg.stage_of(epoch)
@@ -362,17 +372,21 @@ def train(
                     "history": history,
                     "best": best,
                     "calibration": calibration,
+                    "inference": inference,
                     "world_size": dinfo.world_size,
                 }
                 save_checkpoint(folder.path, model, opt, new_state)
                 if cfg.select == "best" and improved:
                     save_checkpoint(folder.path, model, None, {**new_state, "selected": best},
                                     name="best")
+                if epoch + 1 == cfg.total_epochs and cfg.tune_inference and stage == 2:
+                    inference = _tune_inference(folder.path, model, model_cfg, cfg, best,
+                                                epoch, val_ds, device)
                 _write_run_manifest(folder.path, inputs, model_cfg, cfg, history, warnings,
                                     complete=epoch + 1 == cfg.total_epochs,
                                     wall=time.perf_counter() - t_start,
                                     world_size=dinfo.world_size, selected=best,
-                                    calibration=calibration)
+                                    calibration=calibration, inference=inference)
                 folder.checkpointed(epoch + 1, cfg.total_epochs)
                 if on_epoch is not None:
                     on_epoch(rec)
@@ -405,6 +419,24 @@ def train(
         D.cleanup(dinfo)
 
 
+def _tune_inference(run_dir: Path, model: Any, model_cfg: Any, cfg: TrainConfig,
+                    best: dict[str, Any] | None, epoch: int, val_ds: Any,
+                    device: torch.device) -> dict[str, Any] | None:
+    """After the last epoch: choose the inference settings on the validation split with the
+    weights eval will read (the selected epoch's), and write them into the config of both
+    checkpoints (their weights stay as they are)."""
+    if cfg.select == "best" and best is not None and best["epoch"] != epoch + 1:
+        load_checkpoint(run_dir, model, name="best")
+    keep = {k: cfg.model[k] for k in ("noise_scale", "selection") if cfg.model.get(k) is not None}
+    result = tune_inference(model, val_ds, cfg.batch_size, device, keep=keep)
+    if result is None:
+        return None
+    for name in ("last", "best"):
+        if (run_dir / "checkpoints" / name / "state.json").is_file():
+            update_state(run_dir, name, model_config=model_cfg.to_dict(), inference=result)
+    return result
+
+
 def _write_run_manifest(
     run_dir: Path,
     inputs: RunInputs,
@@ -417,6 +449,7 @@ def _write_run_manifest(
     world_size: int = 1,
     selected: dict[str, Any] | None = None,
     calibration: dict[str, Any] | None = None,
+    inference: dict[str, Any] | None = None,
 ) -> None:
     write_manifest(
         run_dir,
@@ -429,6 +462,7 @@ def _write_run_manifest(
         epochs=history,
         selected=selected,
         calibration=calibration,
+        inference=inference,
         wall_s={"this_invocation": wall, "epochs_total": sum(h["wall_s"] for h in history)},
         warnings=warnings,
     )
