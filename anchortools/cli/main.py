@@ -23,6 +23,7 @@ COMMANDS: tuple[str, ...] = (
     "simulate",
     "train",
     "eval",
+    "drive",
 )
 
 app = typer.Typer(
@@ -30,7 +31,8 @@ app = typer.Typer(
     help=(
         "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
         "Pipeline: (simulate ->) ingest -> normalize -> build-codebook -> soft-targets -> "
-        "residual-stats -> make-dataset -> train -> eval; inspect shows any store. Every command: "
+        "residual-stats -> make-dataset -> train -> eval -> drive; inspect shows any store. "
+        "Every command: "
         "`anchortools CMD INPUT -o OUTPUT`, with an example in its --help."
     ),
     no_args_is_help=True,

@@ -86,8 +86,11 @@ class Message:
 
 
 def write_mcap(path: str | Path, messages: Iterable[Message],
-               metadata: dict[str, str] | None = None) -> dict[str, int]:
+               metadata: dict[str, str] | None = None,
+               topics: dict[str, str] | None = None) -> dict[str, int]:
     """Write ``messages`` (in time order) to a ROS2 MCAP file; returns counts per topic.
+
+    ``topics`` maps topic -> message type (default :data:`TOPICS`).
 
     The file is written next to ``path`` and renamed into place when complete. Nothing in it
     depends on the wall clock, so the same messages always give the same bytes.
@@ -104,7 +107,7 @@ def write_mcap(path: str | Path, messages: Iterable[Message],
             schemas: dict[str, Any] = {}
             sequence: dict[str, int] = {}
             for msg in messages:
-                datatype = TOPICS[msg.topic]
+                datatype = (topics or TOPICS)[msg.topic]
                 if datatype not in schemas:
                     schemas[datatype] = writer.register_msgdef(
                         datatype, msgdef(datatype)

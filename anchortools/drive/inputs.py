@@ -1,0 +1,257 @@
+"""Live simulator state -> the model's input row, through the functions the offline stages use.
+
+The live path consumes the same messages a simulated log holds (the recorder's ``/ego/odom``
+and ``/perception/objects`` dicts at the log rate), decoded by ingest's own message readers, and
+builds the row from them with the offline functions:
+
+* ego history and speed: :func:`anchortools.normalize.windows.window_states` on the poses seen
+  so far (the same interpolation at ``t0 - k dt``; the speed is the logged twist speed at t0);
+* target points and command: the scenario's route, through the nav rules of
+  :mod:`anchortools.normalize.nav` (:func:`route_nav`, the one nav function);
+* agents: :class:`anchortools.dataset.scene.LogScene` over the detections seen so far (nearest
+  ``max_agents``, ego frame at t0, as ``make-dataset`` gathers them);
+* the prompt of a plain driving row (``make-dataset``'s wording, target-point form).
+
+Two inputs cannot be computed offline's way online, because offline uses the pose *after*
+t0: ``accel`` and ``yaw_rate`` (central differences) and the agents' velocities (finite
+differences over the neighbouring detections). Online they are backward differences (for the
+agents: :class:`LogScene`'s own estimate at the newest frame). None of the three is a model input
+of a driving row except the agents' ``vx, vy``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from anchortools.dataset import prompts as P
+from anchortools.dataset.frames import points_to_frame
+from anchortools.dataset.scene import AGENT_FEATURES, LogScene
+from anchortools.geometry import quat_to_yaw
+from anchortools.ingest.messages import _agents_from_msg, pose_from_msg
+from anchortools.normalize.nav import Route, SegmentNav, segment_nav_reference
+from anchortools.normalize.pipeline import NavFn
+from anchortools.normalize.resample import arc_length
+from anchortools.normalize.spec import TrajectorySpec
+from anchortools.normalize.windows import window_states
+from anchortools.schema import AGENTS_SCHEMA, POSES_SCHEMA
+
+__all__ = ["LiveInputs", "PlannedRoute", "Row", "planned_route", "route_nav", "route_nav_fn"]
+
+#: Agent features mirrored by the ``carla`` export frame (y, heading, vy).
+_MIRRORED = np.array([a in ("y", "heading", "vy") for a in AGENT_FEATURES])
+
+
+class PlannedRoute(Route):
+    """A route known in advance (the scenario's lanes), not the driven path.
+
+    :class:`~anchortools.normalize.nav.Route` places the ego on a *driven* path by time; a
+    planned route has no times, so :meth:`position` places the ego by projection on the
+    polyline instead. Everything else (nodes every ``route_spacing_m``, the target-point rule,
+    the command) is normalize's own code.
+    """
+
+    def position(self, t0_ns: int, x0: float, y0: float) -> tuple[int, float]:
+        ax, ay = self.x[:-1], self.y[:-1]
+        dx, dy = np.diff(self.x), np.diff(self.y)
+        len2 = np.maximum(dx * dx + dy * dy, 1e-18)
+        u = np.clip(((x0 - ax) * dx + (y0 - ay) * dy) / len2, 0.0, 1.0)
+        dist = np.hypot(ax + u * dx - x0, ay + u * dy - y0)
+        j = int(np.argmin(dist))
+        s0 = float(self.s[j] + u[j] * math.sqrt(len2[j]))
+        return int(np.searchsorted(self.s, s0, side="right")), s0
+
+
+def planned_route(x: np.ndarray, y: np.ndarray, spec: TrajectorySpec) -> PlannedRoute:
+    """The route polyline ``(x, y)`` (world frame, driving order) with nodes as normalize
+    places them (every ``route_spacing_m`` from the start, plus the end)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    keep = np.concatenate([[True], np.hypot(np.diff(x), np.diff(y)) > 1e-9])
+    x, y = x[keep], y[keep]
+    s = arc_length(x, y)
+    node_s = np.arange(0.0, s[-1], spec.route_spacing_m)
+    if len(node_s) == 0 or s[-1] - node_s[-1] > 1e-9:
+        node_s = np.append(node_s, s[-1])
+    return PlannedRoute(np.zeros(len(x), np.int64), x, y, s, np.interp(node_s, s, x),
+                        np.interp(node_s, s, y), node_s)
+
+
+def route_nav(
+    route: PlannedRoute, t0_ns: np.ndarray, x0: np.ndarray, y0: np.ndarray, yaw0: np.ndarray,
+    spec: TrajectorySpec,
+) -> SegmentNav:
+    """Path, target points and command of the ego at ``(x0, y0, yaw0)`` along a planned route.
+
+    The rules of :mod:`anchortools.normalize.nav` (SimLingo's route planner for the target
+    points, the route-shape command), run per window by
+    :func:`~anchortools.normalize.nav.segment_nav_reference` on a :class:`PlannedRoute`.
+    """
+    return segment_nav_reference(route, np.asarray(t0_ns, np.int64), np.asarray(x0, float),
+                                 np.asarray(y0, float), np.asarray(yaw0, float), spec)
+
+
+def route_nav_fn(x: np.ndarray, y: np.ndarray) -> NavFn:
+    """A ``normalize_log_with`` nav step that reads the planned route ``(x, y)`` (world frame)
+    instead of the driven path: offline rows whose nav inputs match the live ones."""
+
+    def nav(_driven: Route, t0_ns, x0, y0, yaw0, spec: TrajectorySpec) -> SegmentNav:
+        return route_nav(planned_route(x, y, spec), t0_ns, x0, y0, yaw0, spec)
+
+    return nav
+
+
+@dataclass
+class Row:
+    """One live input row (ego frame REP-103 unless exported to ``carla``)."""
+
+    t0_ns: int
+    history: np.ndarray  # (H, 2)
+    speed: float
+    accel: float
+    yaw_rate: float
+    target_point: np.ndarray  # (2,)
+    target_point_next: np.ndarray  # (2,)
+    command: int
+    path: np.ndarray  # (P, 2) along the route
+    agents: np.ndarray  # (A, F) float32
+    agents_mask: np.ndarray  # (A,) bool
+    prompt: str
+    pose: tuple[float, float, float]  # world (x, y, yaw) of the ego at t0
+
+    def in_frame(self, frame: str) -> Row:
+        """The row in a dataset's export frame (``rep103`` or ``carla``: y mirrored)."""
+        if frame == "rep103":
+            return self
+        agents = self.agents.copy()
+        agents[:, _MIRRORED] *= -1.0
+        return Row(self.t0_ns, points_to_frame(self.history, frame), self.speed, self.accel,
+                   -self.yaw_rate, points_to_frame(self.target_point, frame),
+                   points_to_frame(self.target_point_next, frame), self.command,
+                   points_to_frame(self.path, frame), agents, self.agents_mask, self.prompt,
+                   self.pose)
+
+
+class LiveInputs:
+    """Accumulates the log stream of one episode and builds the row at any logged t0.
+
+    Args:
+        spec: the run's trajectory spec (the sample store's).
+        route_x, route_y: the scenario's route (world frame ``map``, driving order).
+        max_agents: agents per row (the dataset's ``max_agents``).
+        keep_s: seconds of stream kept (at least the history plus one step).
+    """
+
+    def __init__(self, spec: TrajectorySpec, route_x: np.ndarray, route_y: np.ndarray,
+                 max_agents: int, keep_s: float | None = None) -> None:
+        self.spec = spec
+        self.route = planned_route(route_x, route_y, spec)
+        self.max_agents = int(max_agents)
+        need = spec.deriv_history * spec.dt + 2 * spec.dt
+        self.keep_ns = round(max(keep_s or 0.0, need) * 1e9)
+        self._poses: deque[tuple[int, float, float, float, float]] = deque()
+        self._agents: deque[list[tuple]] = deque()  # per frame: rows of AGENTS_SCHEMA
+
+    # -- the stream ---------------------------------------------------------------------------
+    def observe(self, odom: dict[str, Any], detections: dict[str, Any]) -> None:
+        """Add one logged step: an ``nav_msgs/Odometry`` and a ``Detection3DArray`` message
+        (as the recorder builds them), decoded by ingest's readers."""
+        t, _frame, _child, p, speed = pose_from_msg("nav_msgs/msg/Odometry", odom)
+        yaw = float(quat_to_yaw(*p[3:]))
+        self._poses.append((int(t), p[0], p[1], yaw, speed))
+        rows = []
+        for ta, _f, aid, cat, (x, y, ayaw, ln, wd) in _agents_from_msg(
+            "vision_msgs/msg/Detection3DArray", detections
+        ):
+            rows.append((int(ta if ta is not None else t), aid, cat, x, y, ayaw, ln, wd))
+        self._agents.append(rows)
+        while self._poses and self._poses[-1][0] - self._poses[0][0] > self.keep_ns:
+            self._poses.popleft()
+            self._agents.popleft()
+
+    def prefill(self, odom: dict[str, Any], log_dt: float) -> None:
+        """Start the stream with a constant-velocity past of the first logged pose (the car
+        arrived at its start at its start speed), so a row exists from the first step."""
+        t, _frame, _child, p, speed = pose_from_msg("nav_msgs/msg/Odometry", odom)
+        yaw = float(quat_to_yaw(*p[3:]))
+        n = math.ceil(self.keep_ns / 1e9 / log_dt)
+        v = 0.0 if not math.isfinite(speed) else speed
+        for k in range(n, 0, -1):
+            d = -k * log_dt * v
+            self._poses.append((int(t - round(k * log_dt * 1e9)), p[0] + d * math.cos(yaw),
+                                p[1] + d * math.sin(yaw), yaw, speed))
+            self._agents.append([])
+
+    # -- the row ------------------------------------------------------------------------------
+    def _tables(self) -> tuple[pa.Table, pa.Table | None]:
+        t, x, y, yaw, v = (np.array(c) for c in zip(*self._poses, strict=True))
+        n = len(t)
+        poses = pa.Table.from_arrays(
+            [pa.array(["live"] * n, pa.string()), pa.array(np.zeros(n, np.int32)),
+             pa.array(t.astype(np.int64)), pa.array(x, pa.float64()), pa.array(y, pa.float64()),
+             pa.array(np.zeros(n)), pa.array(yaw, pa.float64()),
+             pa.array(v.astype(np.float32), pa.float32())],
+            schema=POSES_SCHEMA,
+        )
+        rows = [r for frame in self._agents for r in frame]
+        if not rows:
+            return poses, None
+        ta, aid, cat, ax, ay, ayaw, ln, wd = (list(c) for c in zip(*rows, strict=True))
+        m = len(rows)
+        nan = pa.array(np.full(m, np.nan, np.float32), pa.float32(),
+                       mask=np.ones(m, bool))
+        agents = pa.Table.from_arrays(
+            [pa.array(["live"] * m, pa.string()), pa.array(ta, pa.int64()),
+             pa.array(aid, pa.string()), pa.array(cat, pa.string()),
+             pa.array(ax, pa.float64()), pa.array(ay, pa.float64()),
+             pa.array(ayaw, pa.float64()), pa.array(np.float32(ln), pa.float32()),
+             pa.array(np.float32(wd), pa.float32()), nan, nan],
+            schema=AGENTS_SCHEMA,
+        )
+        return poses, agents
+
+    def row(self, t0_ns: int | None = None) -> Row:
+        """The input row at ``t0_ns`` (default: the newest logged step)."""
+        spec = self.spec
+        poses, agents = self._tables()
+        t = poses.column("t_ns").to_numpy()
+        t0 = int(t[-1] if t0_ns is None else t0_ns)
+        x = poses.column("x").to_numpy()
+        y = poses.column("y").to_numpy()
+        yaw_u = np.unwrap(poses.column("yaw").to_numpy())
+        speed = poses.column("speed").to_numpy(zero_copy_only=False).astype(np.float64)
+        st = window_states(t, x, y, yaw_u, speed, np.array([t0]), spec)
+        x0, y0, yaw0 = float(st.x0[0]), float(st.y0[0]), float(st.yaw0[0])
+        # backward differences (offline: central ones, which need the pose after t0)
+        tb = (t0 - t[0] - spec.dt_ns) / 1e9
+        ts = (t - t[0]) / 1e9
+        v_prev = float(np.interp(tb, ts, speed))
+        accel = (float(st.speed[0]) - v_prev) / spec.dt
+        yaw_rate = (yaw0 - float(np.interp(tb, ts, yaw_u))) / spec.dt
+        nav = route_nav(self.route, np.array([t0]), st.x0, st.y0, st.yaw0, spec)
+        scene = LogScene("live", poses, agents, None, Path("live"))
+        sc = scene.gather(np.array([t0]), spec.steps, spec.dt, max(self.max_agents, 32))
+        tp = nav.target_point[0]
+        v0 = float(np.float32(st.speed[0]))
+        prompt = (f"{P.speed_text(v0)} {P.nav_text(int(nav.command[0]), tp, False)} "
+                  "Predict the waypoints.")
+        return Row(
+            t0_ns=t0,
+            history=st.history[0],
+            speed=v0,
+            accel=accel,
+            yaw_rate=yaw_rate,
+            target_point=tp,
+            target_point_next=nav.target_point_next[0],
+            command=int(nav.command[0]),
+            path=nav.path[0],
+            agents=sc.agents[0, : self.max_agents],
+            agents_mask=sc.mask[0, : self.max_agents],
+            prompt=prompt,
+            pose=(x0, y0, yaw0),
+        )
