@@ -30,6 +30,9 @@ def drive_cmd(
     video: int = typer.Option(0, "--video", min=0,
                               help="Render the first N episodes of each driver (GIF/MP4)."),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda."),
+    time_limit: float = typer.Option(None, "--time-limit", min=0.5,
+                                     help="Seconds per episode instead of each route's own "
+                                          "limit (quick smoke runs; short routes time out)."),
     allow_train_seeds: bool = typer.Option(False, "--allow-train-seeds",
                                            help="Allow episodes a run was trained on."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing report."),
@@ -51,7 +54,7 @@ def drive_cmd(
         list(runs or []), output, scenario=scenario, episodes=episodes, seed=seed,
         planners=list(planner) if planner else None, plan_hz=plan_hz, flow_steps=flow_steps,
         workers=workers, record=record, video=video, device=device, overwrite=overwrite,
-        allow_train_seeds=allow_train_seeds, progress=not as_json,
+        allow_train_seeds=allow_train_seeds, progress=not as_json, time_limit_s=time_limit,
     ))
     lines = [f"drive: {metrics['episodes']} episodes per driver -> {output}"]
     for name, d in metrics["drivers"].items():

@@ -318,6 +318,9 @@ def drive_episode(task: Task) -> dict[str, Any]:
         road.act()
         road.step(dt)
         t = (step + 1) * dt
+        wx, wy, _ = _world(ego)
+        rc, dist = progress.update((wx, wy))
+        max_dist = max(max_dist, dist)
         if ego.crashed:
             kind, other = _collision(ego, road)
             inf = collisions.contact(t, other, kind, f"{kind.replace('_', ' ')} with {other} "
@@ -327,9 +330,6 @@ def drive_episode(task: Task) -> dict[str, Any]:
             end = "collision"  # highway-env freezes a crashed vehicle: the route ends
             break
         _clear_npc_crashes(road, ego)
-        wx, wy, _ = _world(ego)
-        rc, dist = progress.update((wx, wy))
-        max_dist = max(max_dist, dist)
         if rc >= COMPLETE_RC:
             end = "completed"
             break
@@ -404,10 +404,13 @@ def _route_ahead(road: Any, ego: Any, length: float) -> tuple[np.ndarray, np.nda
     pts, heads = route_points(road, lane_index, getattr(ego, "route", None),
                               length=length + max(s_ego, 0.0) + 2.0, spacing=1.0)
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
-    keep = (s >= s_ego) & (s <= s_ego + length)
-    if keep.sum() < 2:
-        keep[-2:] = True
-    return pts[keep], heads[keep]
+    keep = (s > s_ego) & (s <= s_ego + length)
+    if keep.sum() < 1:
+        keep[-1] = True
+    # the route starts exactly where the ego does
+    start = np.array([np.interp(s_ego, s, pts[:, 0]), np.interp(s_ego, s, pts[:, 1])])
+    h0 = float(np.interp(s_ego, s, np.unwrap(heads)))
+    return np.vstack([start, pts[keep]]), np.concatenate([[h0], heads[keep]])
 
 
 def _safe(name: str) -> str:

@@ -1,0 +1,291 @@
+"""``drive`` in the simulator: scored episodes, the live inputs against the offline stages, a
+tiny trained run end to end, and the one-line errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from anchortools.cli.main import app
+from anchortools.drive.episode import Task, drive_episode, plan_drive_episodes
+from anchortools.drive.planners import DriverSpec
+from anchortools.errors import InputError
+
+pytest.importorskip("highway_env", reason="the sim extra (highway-env) is not installed")
+torch = pytest.importorskip("torch", reason="the train extra (torch) is not installed")
+runner = CliRunner()
+SCHEMA = Path(__file__).resolve().parents[1] / "schemas" / "drive_metrics.schema.json"
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny run trained for one epoch per stage on synthetic driving rows (SimLingo spec)."""
+    from anchortools.dataset.build import make_dataset
+    from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+    from anchortools.train.config import TrainConfig
+    from anchortools.train.loop import train
+
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp("drive_run")
+    write_synthetic_stores(root, n_logs=2, duration_s=10.0, sample_every=8, seed=1)
+    write_synthetic_codebook(root / "cb", k=16)
+    make_dataset(root / "samples", root / "cb", root / "ds", logs_dir=root / "logs", seed=0,
+                 mix="driving=1")
+    cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=16, lr=3e-3,
+                      model={"hidden": 16, "layers": 1, "heads": 2, "darf_layers": 1,
+                             "top_m": 3, "max_prompt_tokens": 48})
+    train(root / "ds", root / "cb", root / "run", cfg, progress=False)
+    return root / "run"
+
+
+def _episode(scenario: str) -> object:
+    return next(e for e in plan_drive_episodes("all", 4, 1000) if e.scenario == scenario)
+
+
+def _lone_highway(monkeypatch: pytest.MonkeyPatch, obstacle_ahead: float | None) -> dict:
+    """Patch the highway scene: no traffic, optionally a stopped car ``obstacle_ahead`` m ahead
+    of the ego in its lane. Returns facts of the built scene."""
+    from highway_env.vehicle.kinematics import Vehicle
+
+    import anchortools.sim.scenarios as S
+
+    real = S.build_scene
+    facts: dict = {}
+
+    def build(name, seed, driver="expert", render=False):
+        scene = real(name, seed, driver, render)
+        ego, road = scene.ego, scene.road
+        road.vehicles = [ego]
+        scene.tick = None
+        facts.update(speed=float(ego.speed), length=float(ego.LENGTH))
+        if obstacle_ahead is not None:
+            lane = road.network.get_lane(ego.lane_index)
+            s = lane.local_coordinates(ego.position)[0] + obstacle_ahead
+            car = Vehicle(road, lane.position(s, 0.0), lane.heading_at(s), 0.0)
+            car.anchor_category = "car"
+            road.vehicles.append(car)
+            facts["obstacle_length"] = float(car.LENGTH)
+        return scene
+
+    monkeypatch.setattr(S, "build_scene", build)
+    return facts
+
+
+def test_scripted_collision_is_counted_once(monkeypatch):
+    facts = _lone_highway(monkeypatch, obstacle_ahead=80.0)
+    ep = _episode("highway")
+    r = drive_episode(Task(DriverSpec("constant-velocity", "constant-velocity"), ep))
+    assert r["infractions"] == ["collision_vehicle"]
+    assert r["end"] == "collision" and r["penalty"] == pytest.approx(0.6)
+    # the boxes meet when the centres are one car length apart (at 20 Hz, within one step)
+    contact = 80.0 - 0.5 * (facts["length"] + facts["obstacle_length"])
+    assert r["rc"] * r["route_m"] == pytest.approx(contact, abs=facts["speed"] / 20 + 0.1)
+    assert r["ds"] == pytest.approx(0.6 * r["rc"])
+    assert not r["success"]
+
+
+def test_route_completion_of_a_timed_out_route(monkeypatch):
+    facts = _lone_highway(monkeypatch, obstacle_ahead=None)
+    ep = _episode("highway")
+    r = drive_episode(Task(DriverSpec("constant-velocity", "constant-velocity"), ep,
+                           time_limit_s=4.0))
+    assert r["infractions"] == ["scenario_timeout"]
+    # constant speed on a straight lane for 4 s: 4 v metres of the route
+    assert r["rc"] == pytest.approx(4.0 * facts["speed"] / r["route_m"], rel=1e-3)
+    assert r["ds"] == pytest.approx(0.7 * r["rc"])
+    assert r["efficiency"] is None  # no traffic around: nothing to compare with
+    assert r["comfort"] == 1.0
+
+
+def test_live_inputs_equal_the_offline_rows(tmp_path):
+    """Record an episode, build its rows offline (ingest -> normalize -> make-dataset's scene),
+    replay the same episode through the live path: the inputs agree at every offline t0."""
+    from mcap_ros2.reader import read_ros2_messages
+
+    from anchortools.dataset import prompts as P
+    from anchortools.dataset.scene import LogScene
+    from anchortools.drive.inputs import route_nav_fn
+    from anchortools.ingest.pipeline import ingest
+    from anchortools.normalize.pipeline import normalize_log_with
+    from anchortools.normalize.spec import TrajectorySpec
+
+    spec = TrajectorySpec()
+    ep = _episode("roundabout")
+    r = drive_episode(Task(DriverSpec("expert", "expert"), ep, record_dir=str(tmp_path),
+                           probe_spec=spec, probe_agents=16, time_limit_s=8.0))
+    mcap = tmp_path / r["record"]
+    ingest([mcap], tmp_path / "logs", progress=False)
+    (route,) = list(read_ros2_messages(str(mcap), topics=["/route"]))
+    rx = np.array([p.pose.position.x for p in route.ros_msg.poses])
+    ry = np.array([p.pose.position.y for p in route.ros_msg.poses])
+    part = next((tmp_path / "logs" / "poses").iterdir())
+    log_id = part.name.split("=", 1)[1]
+    poses = pq.read_table(next(part.glob("*.parquet")))
+    if "log_id" not in poses.column_names:
+        poses = poses.append_column("log_id", pa.array([log_id] * poses.num_rows))
+    rows, _ = normalize_log_with(poses, spec, route_nav_fn(rx, ry))
+    agents = pq.read_table(next((tmp_path / "logs" / "agents").rglob("*.parquet")))
+    t0 = rows.column("t0_ns").to_numpy()
+    assert len(t0) >= 8
+    scene = LogScene(log_id, poses, agents, None, tmp_path / "logs").gather(
+        t0, spec.steps, spec.dt, 32)
+    live = {row.t0_ns: row for row in r["rows"]}
+
+    def vec(name: str, i: int) -> np.ndarray:
+        return np.asarray(rows.column(name)[i].as_py(), np.float64)
+
+    n_agents = 0
+    for i, t in enumerate(t0.tolist()):
+        row = live[t]
+        # float32 storage of the offline rows: 1e-5 m is ~100 float32 ulps at 1 km
+        assert np.abs(vec("history", i).reshape(-1, 2) - row.history).max() <= 1e-5
+        assert np.abs(vec("target_point", i) - row.target_point).max() <= 1e-5
+        assert np.abs(vec("target_point_next", i) - row.target_point_next).max() <= 1e-5
+        assert rows.column("command")[i].as_py() == row.command
+        assert rows.column("speed")[i].as_py() == pytest.approx(row.speed, abs=1e-6)
+        assert (scene.mask[i, :16] == row.agents_mask).all()
+        m = row.agents_mask
+        n_agents += int(m.sum())
+        # position, heading, size, category: equal; velocity: offline central vs live backward
+        # differences of 10 Hz detections (within what a 10 Hz step of IDM traffic changes)
+        pos = [0, 1, 2, 5, 6, 7]
+        assert np.abs(scene.agents[i, :16][m][:, pos] - row.agents[m][:, pos]).max() <= 1e-5
+        assert np.abs(scene.agents[i, :16][m][:, 3:5] - row.agents[m][:, 3:5]).max() < 2.0
+        prompt = (f"{P.speed_text(rows.column('speed')[i].as_py())} "
+                  f"{P.nav_text(rows.column('command')[i].as_py(), vec('target_point', i), False)}"
+                  " Predict the waypoints.")
+        assert prompt == row.prompt
+    assert n_agents > 0
+
+
+def _strip_timings(m: dict) -> dict:
+    m = json.loads(json.dumps(m))
+    m.pop("wall_s", None)
+    for d in m["drivers"].values():
+        d.pop("speed")
+        for lat in d["latency"].values():
+            lat.pop("median_s")
+            lat.pop("p95_s")
+    return m
+
+
+def test_same_seed_same_metrics(tiny_run, tmp_path):
+    from anchortools.drive.pipeline import drive
+
+    kw = dict(episodes=1, scenario="merge", time_limit_s=3.0, progress=False)
+    drive([tiny_run], tmp_path / "a", **kw)
+    drive([tiny_run], tmp_path / "b", **kw)
+    a = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    b = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert _strip_timings(a) == _strip_timings(b)
+    cols = ["driver", "rc", "ds", "infractions", "efficiency", "comfort", "steps"]
+    ta = pq.read_table(tmp_path / "a" / "episodes.parquet", columns=cols)
+    tb = pq.read_table(tmp_path / "b" / "episodes.parquet", columns=cols)
+    assert ta.equals(tb)
+    # another seed, other episodes
+    drive([tiny_run], tmp_path / "c", **{**kw, "seed": 7})
+    c = json.loads((tmp_path / "c" / "metrics.json").read_text())
+    assert c["seeds"] != a["seeds"]
+
+
+def test_tiny_run_drives_end_to_end(tiny_run, tmp_path):
+    import jsonschema
+    from mcap_ros2.reader import read_ros2_messages
+
+    from anchortools.ingest.pipeline import ingest
+
+    out = tmp_path / "report"
+    res = runner.invoke(app, ["drive", str(tiny_run), "-o", str(out), "--episodes", "2",
+                              "--time-limit", "3", "--record", "--video", "1", "--json"])
+    assert res.exit_code == 0, res.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    jsonschema.validate(metrics, json.loads(SCHEMA.read_text()))
+    assert list(metrics["drivers"]) == ["run", "expert", "constant-velocity"]
+    assert metrics["held_out"]["runs"]["run"]["checked"]  # synthetic data: no sim seeds
+    run = metrics["drivers"]["run"]
+    assert run["episodes"] == 2
+    table = pq.read_table(out / "episodes.parquet").to_pylist()
+    assert len(table) == 6 and {r["seed"] for r in table} == set(metrics["seeds"])
+    mine = [r for r in table if r["driver"] == "run"]
+    # one plan per 0.1 s of driving (10 Hz), each timed
+    assert run["latency"]["planner_step"]["n"] == sum(r["steps"] // 2 + 1 for r in mine)
+    summary = (out / "summary.md").read_text()
+    assert "| run |" in summary and "Give Way" in summary
+    # the recorded episodes carry the plan and re-ingest as logs
+    rec = out / "episodes" / mine[0]["record"]
+    plans = list(read_ros2_messages(str(rec), topics=["/plan", "/plan/anchor"]))
+    anchors = [m.ros_msg.data for m in plans if m.channel.topic == "/plan/anchor"]
+    assert len(anchors) == mine[0]["steps"] // 2 + 1 and all(0 <= a < 16 for a in anchors)
+    store = ingest([out / "episodes"], tmp_path / "logs", progress=False)
+    assert store["counts"]["logs"] == 6
+    assert len(list((out / "videos").iterdir())) == 3  # the first episode of every driver
+
+
+def _copy_run_with_dataset(run: Path, tmp: Path, edit_info=None, dataset_manifest=None) -> Path:
+    manifest = json.loads((run / "manifest.json").read_text())
+    ds = Path(manifest["inputs"]["dataset"]["path"])
+    new_ds, new_run = tmp / "ds", tmp / "run"
+    shutil.copytree(ds, new_ds)
+    shutil.copytree(run, new_run)
+    if edit_info is not None:
+        info = json.loads((new_ds / "info.json").read_text())
+        edit_info(info)
+        (new_ds / "info.json").write_text(json.dumps(info))
+    if dataset_manifest is not None:
+        dm = json.loads((new_ds / "manifest.json").read_text())
+        dm["inputs"] = dataset_manifest
+        (new_ds / "manifest.json").write_text(json.dumps(dm))
+    manifest["inputs"]["dataset"]["path"] = str(new_ds)
+    (new_run / "manifest.json").write_text(json.dumps(manifest))
+    return new_run
+
+
+def test_trajectory_spec_off_the_simulator_rate_is_one_line(tiny_run, tmp_path):
+    run = _copy_run_with_dataset(tiny_run, tmp_path,
+                                 edit_info=lambda i: i["spec"].update(dt=0.33))
+    res = runner.invoke(app, ["drive", str(run), "-o", str(tmp_path / "r")])
+    assert res.exit_code == 2
+    assert len(res.stderr.strip().splitlines()) == 1 and "dt=0.33" in res.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_missing_simulator_is_one_line(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "highway_env", None)
+    res = runner.invoke(app, ["drive", "-o", str(tmp_path / "r")])
+    assert res.exit_code == 2
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert "pip install 'anchortools[sim]'" in res.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_training_seeds_are_refused(tiny_run, tmp_path):
+    from anchortools.drive.pipeline import drive
+
+    seed0 = plan_drive_episodes("all", 2, 1000)[1].seed
+    sim, logs = tmp_path / "sim", tmp_path / "logs"
+    sim.mkdir()
+    logs.mkdir()
+    (sim / "manifest.json").write_text(json.dumps({
+        "format_version": 1, "kind": "sim_logs",
+        "episodes": [{"file": "merge_0001.mcap", "seed": seed0}, {"file": "x.mcap", "seed": 5}],
+    }))
+    (logs / "manifest.json").write_text(json.dumps({
+        "format_version": 1, "kind": "log_store",
+        "inputs": [{"path": str(sim / "merge_0001.mcap")}],
+    }))
+    run = _copy_run_with_dataset(tiny_run, tmp_path, dataset_manifest={"logs": {"path": str(logs)}})
+    with pytest.raises(InputError, match="allow-train-seeds"):
+        drive([run], tmp_path / "r", episodes=2, progress=False)
+    assert not (tmp_path / "r").exists()
+    m = drive([run], tmp_path / "r", episodes=2, scenario="all", allow_train_seeds=True,
+              time_limit_s=1.0, progress=False)
+    assert m["held_out"]["runs"]["run"]["overlap"] == [seed0]  # seed 5 is not a drive seed
+    assert any("training data" in w for w in m["warnings"])
