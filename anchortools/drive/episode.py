@@ -295,7 +295,7 @@ def drive_episode(task: Task) -> dict[str, Any]:
                 msgs.append(Message("/plan/anchor", t_ns, {"data": out["chosen_anchor"]}))
             rows.append(row)
         if video and step % (2 * log_every) == 0:
-            frames.append(_frame(scene, plan))
+            frames.append(_frame(scene, plan, route_w))
         if planner is not None and plan is not None:
             pose = _world(ego)
             tau = t - plan["t"]
@@ -446,7 +446,7 @@ def _write_record(path: Path, msgs: list[Any], ep: Episode, drv: DriverSpec,
     write_mcap(path, msgs, meta, topics={**TOPICS, **PLAN_TOPICS})
 
 
-def _frame(scene: Any, plan: dict[str, Any] | None) -> Any:
+def _frame(scene: Any, plan: dict[str, Any] | None, route: np.ndarray) -> Any:
     from anchortools.drive.video import draw_frame
 
-    return draw_frame(scene, plan)
+    return draw_frame(scene, plan, route)

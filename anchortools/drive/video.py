@@ -1,9 +1,9 @@
-"""Episode videos: highway-env's view of the scene with the plan drawn over it.
+"""Episode videos: highway-env's view of the scene with the route and the plan drawn over it.
 
-Each frame is :func:`anchortools.sim.scenarios.render_frame` (centred on the ego) with, when the
-driver is a run, the M candidates (grey), the chosen anchor (blue) and the executed plan (red)
-drawn in the viewer's own world-to-pixel transform. Written as an animated GIF (Pillow), or an
-MP4 where ``imageio-ffmpeg`` is installed.
+Each frame is :func:`anchortools.sim.scenarios.render_frame` (centred on the ego) with the route
+(yellow) and, when the driver is a run, the M candidates (grey), the chosen anchor (blue) and the
+executed plan (red), drawn in the viewer's own world-to-pixel transform. Written as an animated
+GIF (Pillow), or an MP4 where ``imageio-ffmpeg`` is installed.
 """
 
 from __future__ import annotations
@@ -26,15 +26,21 @@ def _world_to_sim_pix(scene: Any, pts: np.ndarray, pose: tuple[float, float, flo
     return [surf.pos2pix(float(a), float(-b)) for a, b in zip(wx, wy, strict=True)]
 
 
-def draw_frame(scene: Any, plan: dict[str, Any] | None) -> np.ndarray:
-    """One (H, W, 3) uint8 frame of the scene with ``plan`` (the last plan) over it."""
+def draw_frame(scene: Any, plan: dict[str, Any] | None,
+               route: np.ndarray | None = None) -> np.ndarray:
+    """One (H, W, 3) uint8 frame of the scene with the route (yellow, world frame) and ``plan``
+    (the last plan) over it."""
     from PIL import Image, ImageDraw
 
     from anchortools.sim.scenarios import render_frame
 
     img = Image.fromarray(render_frame(scene))
+    draw = ImageDraw.Draw(img)
+    if route is not None and len(route) > 1:
+        surf = scene.env.viewer.sim_surface
+        draw.line([surf.pos2pix(float(x), float(-y)) for x, y in route], fill=(240, 200, 0),
+                  width=1)
     if plan is not None:
-        draw = ImageDraw.Draw(img)
         out, pose = plan["out"], plan["pose"]
         origin = np.zeros((1, 2))
         for cand in out["candidates"]:
