@@ -10,6 +10,7 @@ ROS2 MCAP under ``episodes/`` and with ``--video N`` the first N episodes under 
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -66,7 +67,10 @@ def _execute(tasks: list[Task], workers: int,
             yield drive_episode(t)
         return
     own = executor is None
-    pool = executor or ProcessPoolExecutor(max_workers=min(workers, len(tasks)))
+    # spawn: the parent has loaded torch (and the runs); forking a process with its thread
+    # pools is unsafe
+    pool = executor or ProcessPoolExecutor(max_workers=min(workers, len(tasks)),
+                                           mp_context=mp.get_context("spawn"))
     try:
         futures = [pool.submit(drive_episode, t) for t in tasks]
         for fut in as_completed(futures):
