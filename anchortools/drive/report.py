@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from anchortools.drive.episode import ABILITIES
-from anchortools.drive.scoring import PENALTIES, mean_ci, wilson_ci
+from anchortools.drive.scoring import mean_ci, wilson_ci
 
 __all__ = ["PROTOCOLS", "aggregate", "summary_markdown", "write_episodes", "write_report"]
 
@@ -171,8 +171,3 @@ def write_report(folder: Path, metrics: dict[str, Any], results: list[dict[str, 
     (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     (folder / "summary.md").write_text(summary_markdown(metrics))
     write_episodes(folder / "episodes.parquet", results)
-
-
-def penalties() -> dict[str, float]:
-    """The coefficients used (for the metrics' protocol block)."""
-    return dict(PENALTIES)
