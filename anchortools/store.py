@@ -18,6 +18,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -26,15 +27,27 @@ from anchortools.errors import CompatibilityError, InputError
 from anchortools.schema import FORMAT_VERSION
 
 __all__ = [
+    "STORE_KINDS",
     "OutputDir",
     "file_digest",
     "file_sha256",
+    "load_npy",
+    "parquet_rows",
+    "parquet_schema",
+    "read_json",
     "read_manifest",
+    "read_parquet",
     "read_table",
     "safe_id",
     "write_manifest",
     "write_partition",
 ]
+
+#: The ``kind`` of every folder anchortools writes.
+STORE_KINDS = frozenset(
+    {"sim_logs", "log_store", "samples", "codebook", "targets", "residuals", "dataset", "run",
+     "eval"}
+)
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
@@ -139,33 +152,123 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+def _one_line(err: BaseException, limit: int = 200) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def read_json(
+    path: str | Path, kind: str | None = None, *, versioned: bool = True
+) -> dict[str, Any]:
+    """Read a metadata JSON file that must be an object; with ``versioned`` (the default) also
+    check its ``format_version`` and, if given, its ``kind``.
+
+    Raises:
+        InputError: no such file, unreadable JSON, not an object, or another kind.
+        CompatibilityError: no ``format_version``, or one this release does not know.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as err:  # UnicodeDecodeError is a ValueError
+        raise InputError(path, f"unreadable JSON: {_one_line(err)}") from None
+    if not isinstance(data, dict):
+        raise InputError(path, f"is a JSON {type(data).__name__}, expected an object")
+    if versioned:
+        version = data.get("format_version")
+        if version is None:
+            raise CompatibilityError(path, "has no format_version (not an anchortools file?)")
+        if version != FORMAT_VERSION or isinstance(version, bool):
+            raise CompatibilityError(
+                path,
+                f"format_version {version!r} is not known to this anchortools "
+                f"(it reads format_version {FORMAT_VERSION})",
+            )
+    if kind is not None and data.get("kind") != kind:
+        raise InputError(path, f"kind is {data.get('kind')!r}, expected {kind!r}")
+    return data
+
+
 def read_manifest(
     folder: str | Path, kind: str | None = None, name: str = "manifest.json"
 ) -> dict[str, Any]:
     """Read and check a store's ``manifest.json`` (or another metadata file, e.g. a dataset's
-    ``info.json``).
+    ``info.json``): see :func:`read_json`.
 
     Raises:
-        InputError: no such file, unreadable JSON, or a store of another kind.
-        CompatibilityError: a ``format_version`` this release does not know.
+        InputError: no such file, unreadable JSON, not an object, or a store of another kind.
+        CompatibilityError: no ``format_version``, or one this release does not know.
     """
     path = Path(folder) / name
     if not path.is_file():
         raise InputError(folder, f"not an anchortools store (no {name})")
+    data = read_json(path, kind)
+    if data.get("kind") not in STORE_KINDS:
+        raise InputError(path, f"unknown store kind {data.get('kind')!r}")
+    return data
+
+
+def load_npy(path: str | Path) -> np.ndarray:
+    """A finite numeric ``.npy`` array (no pickles).
+
+    Raises:
+        InputError: missing, truncated or not ``.npy``, pickled objects, or NaN/inf values.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such file")
     try:
-        manifest = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise InputError(path, f"unreadable {name}: {err}") from None
-    version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
-        raise CompatibilityError(
-            path,
-            f"format_version {version!r} is not known to this anchortools "
-            f"(it reads format_version {FORMAT_VERSION})",
-        )
-    if kind is not None and manifest.get("kind") != kind:
-        raise InputError(folder, f"is a {manifest.get('kind')!r} store, expected {kind!r}")
-    return manifest
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as err:
+        raise InputError(path, f"unreadable .npy file: {_one_line(err)}") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "iuf":
+        raise InputError(path, "not a numeric .npy array")
+    if not np.isfinite(arr).all():
+        raise InputError(path, "holds NaN or inf values")
+    return arr
+
+
+def parquet_schema(path: str | Path, columns: Iterable[str] = ()) -> pa.Schema:
+    """The schema of a Parquet file, checked to have ``columns``.
+
+    Raises:
+        InputError: an unreadable (truncated, not Parquet) file or a missing column.
+    """
+    try:
+        schema = pq.read_schema(path)
+    except (OSError, pa.ArrowException) as err:
+        raise InputError(path, f"unreadable Parquet file: {_one_line(err)}") from None
+    missing = [c for c in columns if c not in schema.names]
+    if missing:
+        raise InputError(path, f"missing column(s) {', '.join(map(repr, missing))}")
+    return schema
+
+
+def parquet_rows(path: str | Path) -> int:
+    """Row count of a Parquet file from its footer (InputError if unreadable)."""
+    try:
+        return int(pq.ParquetFile(path).metadata.num_rows)
+    except (OSError, pa.ArrowException) as err:
+        raise InputError(path, f"unreadable Parquet file: {_one_line(err)}") from None
+
+
+def read_parquet(
+    path: str | Path, columns: Iterable[str] | None = None, *, required: Iterable[str] = ()
+) -> pa.Table:
+    """Read a Parquet file (``columns``, or all); every name in ``columns`` and ``required``
+    must be there.
+
+    Raises:
+        InputError: an unreadable (truncated, not Parquet) file or a missing column.
+    """
+    cols = list(columns) if columns is not None else None
+    parquet_schema(path, [*(cols or []), *required])
+    try:
+        return pq.read_table(path, columns=cols)
+    except (OSError, pa.ArrowException) as err:
+        raise InputError(path, f"unreadable Parquet file: {_one_line(err)}") from None
 
 
 def write_partition(
@@ -187,5 +290,8 @@ def read_table(
     if not files:
         raise InputError(folder, f"store has no {table_name!r} table")
     cols = list(columns) if columns is not None else None
-    tables = [pq.read_table(f, columns=cols) for f in files]
-    return pa.concat_tables(tables)
+    tables = [read_parquet(f, cols) for f in files]
+    try:
+        return pa.concat_tables(tables)
+    except pa.ArrowException as err:
+        raise InputError(Path(folder) / table_name, f"parts differ: {_one_line(err)}") from None

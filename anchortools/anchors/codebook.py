@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from anchortools.anchors import kmeans as _km
 from anchortools.anchors import labels as _labels
@@ -27,7 +26,15 @@ from anchortools.anchors.io import iter_future_chunks, read_futures, samples_spe
 from anchortools.anchors.soft_targets import nearest_anchor
 from anchortools.errors import InputError
 from anchortools.schema import FORMAT_VERSION
-from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest
+from anchortools.store import (
+    OutputDir,
+    file_sha256,
+    load_npy,
+    parquet_rows,
+    read_json,
+    read_manifest,
+    write_manifest,
+)
 
 __all__ = [
     "AnchorCodebook",
@@ -243,15 +250,9 @@ def load_codebook(path: str | Path) -> Codebook:
     for p in (apath, jpath):
         if not p.is_file():
             raise InputError(p, "missing from the codebook folder")
-    try:
-        info = json.loads(jpath.read_text())
-    except ValueError as err:
-        raise InputError(jpath, f"unreadable JSON: {err}") from None
-    try:
-        anchors = np.load(apath, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise InputError(apath, f"unreadable: {err}") from None
-    spec = info.get("spec") or {}
+    info = read_json(jpath, kind="codebook")
+    anchors = load_npy(apath)
+    spec = info.get("spec") if isinstance(info.get("spec"), dict) else {}
     steps = spec.get("steps")
     if anchors.ndim != 3 or anchors.shape[2] != 2 or anchors.shape[1] != steps:
         raise InputError(apath, f"shape {anchors.shape} does not match spec steps={steps}")
@@ -350,7 +351,7 @@ def build_codebook(
         anchor_id, dist = nearest_anchor(fut.traj, est.anchors_)
     else:
         files = sorted((samples / "samples").rglob("*.parquet"))
-        n = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+        n = sum(parquet_rows(f) for f in files)
         if n < k:
             raise InputError(samples, f"{n} samples for K={k} anchors (need at least K)")
 

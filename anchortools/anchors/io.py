@@ -15,10 +15,9 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from anchortools.errors import InputError
-from anchortools.store import file_sha256, read_manifest
+from anchortools.store import file_sha256, read_manifest, read_parquet
 
 __all__ = [
     "Futures",
@@ -112,10 +111,7 @@ def _future_array(table: pa.Table, path: Path, steps: int) -> np.ndarray:
 
 
 def _read_file(path: Path, steps: int, columns: list[str]) -> pa.Table:
-    try:
-        return pq.read_table(path, columns=columns)
-    except (OSError, pa.ArrowInvalid, KeyError) as err:
-        raise InputError(path, f"unreadable samples file: {' '.join(str(err).split())}") from None
+    return read_parquet(path, columns)
 
 
 def iter_future_chunks(

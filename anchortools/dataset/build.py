@@ -34,8 +34,15 @@ from anchortools.dataset.seeding import sample_keys, uniform
 from anchortools.dataset.split import SPLITS, assign_splits
 from anchortools.dataset.vqa import vqa_pairs
 from anchortools.errors import InputError
-from anchortools.schema import FORMAT_VERSION
-from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest
+from anchortools.schema import AGENTS_SCHEMA, FORMAT_VERSION, FRAMES_SCHEMA
+from anchortools.store import (
+    OutputDir,
+    file_sha256,
+    parquet_rows,
+    read_manifest,
+    read_parquet,
+    write_manifest,
+)
 
 __all__ = [
     "DEFAULT_MIX",
@@ -142,7 +149,7 @@ def _sample_groups(samples_dir: Path) -> dict[str, list[Path]]:
         name = f.parent.name
         log = name.split("=", 1)[1] if name.startswith("log_id=") else None
         if log is None:
-            vals = pq.read_table(f, columns=["log_id"]).column("log_id").unique().to_pylist()
+            vals = read_parquet(f, ["log_id"]).column("log_id").unique().to_pylist()
             if len(vals) != 1:
                 raise InputError(f, "samples file outside log_id=ID/ must hold one log")
             log = str(vals[0])
@@ -161,11 +168,30 @@ def _log_partitions(logs_dir: Path, table: str) -> dict[str, list[Path]]:
     return out
 
 
-def _read(files: list[Path], columns: list[str] | None = None) -> pa.Table:
+#: Columns of the inputs every row is made from (a part lacking one is refused, naming it).
+_SAMPLE_COLUMNS = ("sample_id", "t0_ns", "history", "future", "path", "speed", "accel",
+                   "yaw_rate", "target_point", "target_point_next", "command")
+_AGENT_COLUMNS = tuple(n for n in AGENTS_SCHEMA.names if n != "log_id")
+_FRAME_COLUMNS = tuple(n for n in FRAMES_SCHEMA.names if n != "log_id")
+
+
+def _finite(table: pa.Table, name: str, path: Path) -> np.ndarray:
+    """A numeric column as float64; NaN, inf or nulls (which would reach prompts) refused."""
+    arr = table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)  # null -> NaN
+    bad = int((~np.isfinite(arr)).sum())
+    if bad:
+        raise InputError(path, f"column {name!r} has {bad} NaN, inf or null value(s)")
+    return arr
+
+
+def _read(
+    files: list[Path], columns: list[str] | None = None, required: tuple[str, ...] = ()
+) -> pa.Table:
+    tables = [read_parquet(f, columns, required=required) for f in files]
     try:
-        return pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
-    except (OSError, pa.ArrowInvalid, KeyError) as err:
-        raise InputError(files[0], f"unreadable table: {' '.join(str(err).split())}") from None
+        return pa.concat_tables(tables)
+    except (pa.ArrowInvalid, KeyError) as err:
+        raise InputError(files[0], f"parts differ: {' '.join(str(err).split())}") from None
 
 
 def _vec(table: pa.Table, name: str, width: int, path: Path) -> np.ndarray:
@@ -244,9 +270,9 @@ def _build_log(
     history = _vec(table, "history", 2 * hs, where)
     tp = _vec(table, "target_point", 2, where)
     tpn = _vec(table, "target_point_next", 2, where)
-    speed = table.column("speed").to_numpy().astype(np.float64)
-    accel = table.column("accel").to_numpy().astype(np.float64)
-    yaw_rate = table.column("yaw_rate").to_numpy().astype(np.float64)
+    speed = _finite(table, "speed", where)
+    accel = _finite(table, "accel", where)
+    yaw_rate = _finite(table, "yaw_rate", where)
     command = table.column("command").to_numpy().astype(np.int64)
     t0 = table.column("t0_ns").to_numpy().astype(np.int64)
     sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
@@ -445,7 +471,7 @@ def make_dataset(
     hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
     groups = _sample_groups(samples_dir)
     counts = {
-        log: sum(pq.ParquetFile(f).metadata.num_rows for f in fs) for log, fs in groups.items()
+        log: sum(parquet_rows(f) for f in fs) for log, fs in groups.items()
     }
     assignment, warnings = assign_splits(counts, split, seed)
     logs_path = Path(logs_dir) if logs_dir is not None else None
@@ -463,7 +489,7 @@ def make_dataset(
         },
     }
     if logs_path is not None:
-        read_manifest(logs_path)
+        read_manifest(logs_path, kind="log_store")
         parts = {t: _log_partitions(logs_path, t) for t in ("poses", "agents", "frames")}
         if not parts["poses"]:
             raise InputError(logs_path, "log store has no poses/log_id=ID/ partitions")
@@ -504,14 +530,16 @@ def make_dataset(
         )
         try:
             for log in sorted(groups):
-                table = _read(groups[log])
+                table = _read(groups[log], required=_SAMPLE_COLUMNS)
                 scene_src = None
                 if logs_path is not None and log in parts["poses"]:
                     scene_src = LogScene(
                         log,
                         _read(parts["poses"][log], ["t_ns", "x", "y", "yaw"]),
-                        _read(parts["agents"][log]) if parts["agents"].get(log) else None,
-                        _read(parts["frames"][log]) if parts["frames"].get(log) else None,
+                        _read(parts["agents"][log], required=_AGENT_COLUMNS)
+                        if parts["agents"].get(log) else None,
+                        _read(parts["frames"][log], required=_FRAME_COLUMNS)
+                        if parts["frames"].get(log) else None,
                         logs_path,
                     )
                 limit = (log_speed_limits_kmh or {}).get(log, speed_limit_kmh) / 3.6

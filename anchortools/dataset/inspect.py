@@ -10,7 +10,7 @@ import numpy as np
 from anchortools.dataset.reader import iter_batches, read_info, split_files
 from anchortools.dataset.split import SPLITS
 from anchortools.errors import InputError
-from anchortools.store import read_manifest
+from anchortools.store import parquet_schema, read_manifest
 
 __all__ = ["describe", "format_description"]
 
@@ -32,6 +32,20 @@ def describe(folder: str | Path, rows: int = 5, plot: str | Path | None = None) 
         keep = ("kind", "format_version", "created", "counts", "spec", "K", "warnings")
         return {"path": str(folder), **{k: man[k] for k in keep if k in man}}
     info = read_info(folder)
+    try:
+        return _describe_dataset(folder, info, rows, plot)
+    except (KeyError, TypeError, AttributeError) as err:
+        raise InputError(folder / "info.json", f"malformed dataset info: missing {err}") from None
+
+
+#: What an example row shows.
+_EXAMPLE_COLUMNS = ("sample_id", "kind", "instruction_type", "prompt", "answer", "anchor_id",
+                    "anchor_dist", "agents_mask", "frame_ref", "trajectory")
+
+
+def _describe_dataset(
+    folder: Path, info: dict[str, Any], rows: int, plot: str | Path | None
+) -> dict[str, Any]:
     out: dict[str, Any] = {
         "path": str(folder),
         "kind": "dataset",
@@ -50,6 +64,7 @@ def describe(folder: str | Path, rows: int = 5, plot: str | Path | None = None) 
     split = next((s for s in SPLITS if split_files(folder, s)), None)
     if split is None or (rows <= 0 and plot is None):
         return out
+    parquet_schema(split_files(folder, split)[0], _EXAMPLE_COLUMNS)
     batch = next(iter_batches(folder, split, max(rows, 6)))
     for i in range(min(rows, len(batch["kind"]))):
         out["examples"].append(

@@ -18,19 +18,28 @@ import pyarrow.parquet as pq
 
 from anchortools.dataset.split import SPLITS
 from anchortools.errors import InputError
-from anchortools.store import read_manifest
+from anchortools.store import parquet_schema, read_manifest
 
 __all__ = ["iter_batches", "read_info", "split_files", "table_to_numpy"]
 
 
 def read_info(dataset_dir: str | Path) -> dict[str, Any]:
-    """The checked ``info.json`` of a dataset folder.
+    """The checked ``info.json`` of a dataset folder (its ``manifest.json`` is checked too).
 
     Raises:
-        InputError: no or unreadable ``info.json``, or not a dataset.
+        InputError: no or unreadable ``info.json`` / ``manifest.json``, or not a dataset.
         CompatibilityError: a format version this release does not know.
     """
-    return read_manifest(dataset_dir, kind="dataset", name="info.json")
+    info = read_manifest(dataset_dir, kind="dataset", name="info.json")
+    read_manifest(dataset_dir, kind="dataset")
+    ipath = Path(dataset_dir) / "info.json"
+    for key, typ in (("spec", dict), ("codebook", dict), ("splits", dict),
+                     ("max_agents", int), ("agent_features", list)):
+        if not isinstance(info.get(key), typ):
+            raise InputError(ipath, f"has no {key!r} {typ.__name__}")
+    if not isinstance(info["codebook"].get("sha256"), str):
+        raise InputError(ipath, "has no codebook.sha256")
+    return info
 
 
 def split_files(dataset_dir: str | Path, split: str) -> list[Path]:
@@ -94,6 +103,10 @@ def iter_batches(
     info = read_info(dataset_dir)
     cols = list(columns) if columns is not None else None
     for f in split_files(dataset_dir, split):
-        pf = pq.ParquetFile(f)
-        for rb in pf.iter_batches(batch_size=batch_size, columns=cols):
-            yield table_to_numpy(pa.Table.from_batches([rb]), info)
+        parquet_schema(f, cols or ())
+        try:
+            it = pq.ParquetFile(f).iter_batches(batch_size=batch_size, columns=cols)
+            while (rb := next(it, None)) is not None:
+                yield table_to_numpy(pa.Table.from_batches([rb]), info)
+        except (OSError, pa.ArrowException) as err:
+            raise InputError(f, f"unreadable Parquet file: {' '.join(str(err).split())}") from None

@@ -17,7 +17,13 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA, samples_schema
+from anchortools.schema import (
+    AGENTS_SCHEMA,
+    FORMAT_VERSION,
+    FRAMES_SCHEMA,
+    POSES_SCHEMA,
+    samples_schema,
+)
 from anchortools.store import file_sha256, write_manifest, write_partition
 
 __all__ = ["write_synthetic_codebook", "write_synthetic_stores"]
@@ -228,6 +234,8 @@ def write_synthetic_codebook(
     np.save(folder / "anchors.npy", arr)
     spec = {"steps": steps, "dt": dt}
     meta = {
+        "format_version": FORMAT_VERSION,
+        "kind": "codebook",
         "spec": spec,
         "K": len(arr),
         "labels": ["synthetic"] * len(arr),

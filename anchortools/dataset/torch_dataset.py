@@ -16,10 +16,11 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
 from anchortools.dataset.reader import read_info, split_files, table_to_numpy
+from anchortools.errors import InputError
+from anchortools.store import read_parquet
 
 __all__ = ["AnchorDataset"]
 
@@ -39,6 +40,24 @@ _LONG = ("anchor_id", "topn_ids", "command")
 _TEXT = ("prompt", "answer", "kind", "sample_id", "log_id")
 
 
+def _read_part(path: Path, cols: list[str], info: dict[str, Any]) -> dict[str, Any]:
+    """One part file as numpy arrays; unreadable, mis-shaped or non-finite model inputs are
+    refused naming the file and the column."""
+    table = read_parquet(path, cols)
+    try:
+        data = table_to_numpy(table, info)
+    except (ValueError, TypeError, pa.ArrowException) as err:
+        raise InputError(path, f"malformed dataset part: {' '.join(str(err).split())}") from None
+    for k in _FLOAT:
+        arr = np.asarray(data[k])
+        if arr.dtype.kind not in "iuf":
+            raise InputError(path, f"column {k!r} is not numeric")
+        bad = int((~np.isfinite(arr.reshape(len(arr), -1))).any(axis=1).sum())
+        if bad:
+            raise InputError(path, f"column {k!r} has {bad} row(s) with NaN or inf")
+    return data
+
+
 class AnchorDataset(torch.utils.data.Dataset):
     """Map-style dataset of one split, held in memory as numpy arrays.
 
@@ -52,9 +71,13 @@ class AnchorDataset(torch.utils.data.Dataset):
         files = split_files(dataset_dir, split)
         cols = [*_FLOAT, *_LONG, *_TEXT, "agents_mask", "frame_ref"]
         if files:
-            table = pa.concat_tables([pq.read_table(f, columns=cols) for f in files])
-            self.data = table_to_numpy(table, self.info)
-            self._n = table.num_rows
+            parts = [_read_part(f, cols, self.info) for f in files]
+            self.data = {
+                k: np.concatenate([p[k] for p in parts]) if isinstance(parts[0][k], np.ndarray)
+                else [x for p in parts for x in p[k]]
+                for k in parts[0]
+            }
+            self._n = sum(len(p["anchor_id"]) for p in parts)
         else:
             self.data, self._n = {}, 0
 

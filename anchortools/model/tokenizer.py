@@ -102,5 +102,17 @@ def build_tokenizer(prompts: list[str], num_anchors: int) -> Tokenizer:
 
 def load_tokenizer(path: str | Path) -> Tokenizer:
     """Read what :meth:`Tokenizer.save` wrote (a folder or the ``.json`` file)."""
-    d = json.loads(_file(path).read_text())
-    return Tokenizer(d["vocab"], d["num_anchors"])
+    from anchortools.errors import InputError
+    from anchortools.store import read_json
+
+    f = _file(path)
+    d = read_json(f, versioned=False)
+    vocab, k = d.get("vocab"), d.get("num_anchors")
+    if not isinstance(vocab, list) or not all(isinstance(w, str) for w in vocab):
+        raise InputError(f, "tokenizer has no 'vocab' list of strings")
+    if not isinstance(k, int) or isinstance(k, bool) or k < 1:
+        raise InputError(f, f"tokenizer num_anchors must be a positive integer, got {k!r}")
+    try:
+        return Tokenizer(vocab, k)
+    except (ValueError, KeyError, IndexError) as err:
+        raise InputError(f, f"malformed tokenizer: {err}") from None

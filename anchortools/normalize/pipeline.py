@@ -17,7 +17,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from anchortools.errors import InputError
@@ -26,7 +25,14 @@ from anchortools.normalize.smooth import smooth_xy
 from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
 from anchortools.schema import samples_schema
-from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest, write_partition
+from anchortools.store import (
+    OutputDir,
+    file_sha256,
+    read_manifest,
+    read_parquet,
+    write_manifest,
+    write_partition,
+)
 
 __all__ = ["NAV_COUNTS", "NavFn", "normalize", "normalize_log", "normalize_log_with"]
 
@@ -269,10 +275,7 @@ def _log_partitions(logs_dir: Path, manifest: dict[str, Any]) -> tuple[dict[str,
 
 
 def _run_one(log_id: str, path: str, spec: TrajectorySpec) -> tuple[str, pa.Table, dict[str, Any]]:
-    try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowInvalid) as err:
-        raise InputError(path, f"unreadable poses partition: {err}") from None
+    table = read_parquet(path, required=("t_ns", "x", "y", "yaw"))
     if "log_id" not in table.column_names:  # Hive partition column dropped by the writer
         table = table.append_column("log_id", pa.array([log_id] * table.num_rows, pa.string()))
     ids = set(table.column("log_id").unique().to_pylist())
