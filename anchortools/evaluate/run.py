@@ -134,13 +134,25 @@ def evaluate(
 
     if flow_steps is not None and flow_steps < 1:
         raise InputError(out, f"flow_steps must be >= 1, got {flow_steps}")
+    if batch_size < 1:
+        raise InputError(out, f"batch_size must be >= 1, got {batch_size}")
     dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
     info = read_info(dataset_dir)
     OutputDir(out, overwrite=overwrite)  # refuse an existing report before the work
-    dev = torch.device(device)
+    try:
+        dev = torch.device(device)
+    except RuntimeError as err:
+        raise InputError(out, f"bad device {device!r}: {err}") from None
     trained = load_run(run_dir, dev)
     if info["codebook"]["sha256"] != trained.codebook_sha256:
         raise InputError(dataset_dir, "dataset was built with another codebook than the run's")
+    frame = info.get("frame", "rep103")
+    if frame != trained.frame:
+        raise InputError(
+            dataset_dir / "info.json",
+            f"dataset is in the {frame!r} frame, the run {run_dir} was trained in "
+            f"{trained.frame!r} (make the dataset with --frame {trained.frame})",
+        )
     ds = AnchorDataset(dataset_dir, split)
     if len(ds) == 0:
         raise InputError(dataset_dir, f"split {split!r} is empty")

@@ -14,13 +14,27 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_model, save_model
 
 from anchortools.errors import InputError
+from anchortools.schema import FORMAT_VERSION
+from anchortools.store import read_json, read_manifest
 
-__all__ = ["CHECKPOINT_DIR", "load_checkpoint", "read_state", "save_checkpoint"]
+__all__ = [
+    "CHECKPOINT_DIR",
+    "RUN_CODEBOOK_KIND",
+    "STATE_KIND",
+    "load_checkpoint",
+    "read_state",
+    "save_checkpoint",
+]
 
 CHECKPOINT_DIR = Path("checkpoints") / "last"
+#: ``kind`` of ``state.json``.
+STATE_KIND = "checkpoint_state"
+#: ``kind`` of a run's ``codebook.json`` (written by ``train``, read by ``eval``).
+RUN_CODEBOOK_KIND = "run_codebook"
 
 
 def save_checkpoint(
@@ -37,6 +51,7 @@ def save_checkpoint(
     try:
         save_model(model, str(tmp / "model.safetensors"))
         torch.save(optimizer.state_dict() if optimizer is not None else {}, tmp / "optimizer.pt")
+        state = {"format_version": FORMAT_VERSION, "kind": STATE_KIND, **state}
         (tmp / "state.json").write_text(json.dumps(state, indent=2, default=str) + "\n")
         if final.exists():
             old = final.parent / f".last.old-{uuid.uuid4().hex[:8]}"
@@ -52,18 +67,23 @@ def save_checkpoint(
 
 
 def read_state(run_dir: str | Path) -> dict[str, Any]:
-    """The last checkpoint's ``state.json``.
+    """The last checkpoint's ``state.json`` (format_version and kind checked; the run's
+    ``manifest.json``, where there is one, too).
 
     Raises:
-        InputError: the run has no (readable) checkpoint.
+        InputError: the run has no (readable) checkpoint, or a damaged manifest.
     """
-    path = Path(run_dir) / CHECKPOINT_DIR / "state.json"
+    run_dir = Path(run_dir)
+    if (run_dir / "manifest.json").exists():
+        read_manifest(run_dir, kind="run")
+    path = run_dir / CHECKPOINT_DIR / "state.json"
     if not path.is_file():
         raise InputError(run_dir, f"run has no checkpoint ({CHECKPOINT_DIR / 'state.json'})")
-    try:
-        return json.loads(path.read_text())
-    except ValueError as err:
-        raise InputError(path, f"unreadable checkpoint state: {err}") from None
+    state = read_json(path, kind=STATE_KIND)
+    for key in ("model_config", "epochs_done", "step", "stage"):
+        if key not in state:
+            raise InputError(path, f"checkpoint state has no {key!r}")
+    return state
 
 
 def load_checkpoint(
@@ -76,15 +96,36 @@ def load_checkpoint(
     state dict."""
     state = read_state(run_dir)
     folder = Path(run_dir) / CHECKPOINT_DIR
+    weights = folder / "model.safetensors"
+    if not weights.is_file():
+        raise InputError(weights, "no such file")
     try:
-        missing, unexpected = load_model(model, str(folder / "model.safetensors"), strict=True)
-    except (RuntimeError, OSError) as err:
-        raise InputError(
-            folder / "model.safetensors", f"weights do not fit the model: {err}"
-        ) from None
-    del missing, unexpected
+        load_model(model, str(weights), strict=True)
+    except SafetensorError as err:
+        raise InputError(weights, f"unreadable safetensors file: {_line(err)}") from None
+    except (RuntimeError, OSError, ValueError, KeyError) as err:
+        raise InputError(weights, f"weights do not fit the model: {_line(err)}") from None
     if optimizer is not None:
-        opt_state = torch.load(folder / "optimizer.pt", map_location=map_location)
+        opt_path = folder / "optimizer.pt"
+        if not opt_path.is_file():
+            raise InputError(opt_path, "no such file")
+        try:
+            # weights_only: tensors and plain containers only, never arbitrary pickled code
+            opt_state = torch.load(opt_path, map_location=map_location, weights_only=True)
+        except Exception as err:  # torch raises many kinds on a damaged file
+            raise InputError(opt_path, f"unreadable optimizer state: {_line(err)}") from None
         if opt_state:
-            optimizer.load_state_dict(opt_state)
+            if not isinstance(opt_state, dict):
+                raise InputError(opt_path, "optimizer state is not a state dict")
+            try:
+                optimizer.load_state_dict(opt_state)
+            except (ValueError, KeyError, TypeError, RuntimeError) as err:
+                raise InputError(
+                    opt_path, f"optimizer state does not fit the model: {_line(err)}"
+                ) from None
     return state
+
+
+def _line(err: BaseException, limit: int = 200) -> str:
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."

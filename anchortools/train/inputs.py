@@ -6,7 +6,7 @@ flow scales); the anchors come back in the dataset's export frame (mirrored for 
 
 from __future__ import annotations
 
-import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +17,7 @@ from anchortools.anchors.codebook import load_codebook
 from anchortools.dataset.frames import points_to_frame
 from anchortools.dataset.reader import read_info
 from anchortools.errors import InputError
-from anchortools.store import file_sha256
+from anchortools.store import file_sha256, read_json, read_manifest
 
 __all__ = ["RunInputs", "read_inputs"]
 
@@ -101,14 +101,17 @@ def read_inputs(
         res_path = _residuals_file(Path(residuals))
         if not res_path.is_file():
             raise InputError(residuals, "no residuals.json (a residual-stats output folder)")
-        try:
-            res = json.loads(res_path.read_text())
-        except ValueError as err:
-            raise InputError(res_path, f"unreadable residuals.json: {err}") from None
+        read_manifest(res_path.parent, kind="residuals")
+        res = read_json(res_path, kind="residuals")
         if res.get("codebook_sha256") != cb.sha256:
             raise InputError(res_path, "residual statistics were computed for another codebook")
-        if "residual_std" not in res.get("scales", {}) or "full_std" not in res["scales"]:
-            raise InputError(res_path, "residuals.json has no scales.residual_std / full_std")
+        scales = res.get("scales")
+        if not isinstance(scales, dict) or not all(
+            isinstance(scales.get(k), (int, float)) and math.isfinite(scales[k]) and scales[k] > 0
+            for k in ("residual_std", "full_std")
+        ):
+            raise InputError(res_path, "residuals.json has no positive scales.residual_std / "
+                             "full_std")
     labels = list(info["codebook"].get("labels") or cb.labels)
     return RunInputs(
         dataset_dir=dataset_dir.absolute(),

@@ -29,9 +29,15 @@ from tqdm import tqdm
 
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.errors import InputError
-from anchortools.store import OutputDir, write_manifest
+from anchortools.schema import FORMAT_VERSION
+from anchortools.store import OutputDir, file_sha256, write_manifest
 from anchortools.train import distributed as D
-from anchortools.train.checkpoint import load_checkpoint, read_state, save_checkpoint
+from anchortools.train.checkpoint import (
+    RUN_CODEBOOK_KIND,
+    load_checkpoint,
+    read_state,
+    save_checkpoint,
+)
 from anchortools.train.config import TrainConfig
 from anchortools.train.inputs import RunInputs, read_inputs
 
@@ -218,6 +224,8 @@ def train(
             with OutputDir(run_dir, overwrite=overwrite) as tmp:
                 np.save(tmp / "anchors.npy", inputs.anchors)
                 (tmp / "codebook.json").write_text(json.dumps({
+                    "format_version": FORMAT_VERSION, "kind": RUN_CODEBOOK_KIND,
+                    "anchors_npy_sha256": file_sha256(tmp / "anchors.npy"),
                     "anchors_sha256": inputs.codebook_sha256,
                     "frame": inputs.info.get("frame", "rep103"),
                     "dt": inputs.dt,

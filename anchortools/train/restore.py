@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -11,10 +10,15 @@ import numpy as np
 import torch
 
 from anchortools.errors import InputError
-from anchortools.store import read_manifest
-from anchortools.train.checkpoint import load_checkpoint, read_state
+from anchortools.store import file_sha256, load_npy, read_json, read_manifest
+from anchortools.train.checkpoint import (
+    CHECKPOINT_DIR,
+    RUN_CODEBOOK_KIND,
+    load_checkpoint,
+    read_state,
+)
 
-__all__ = ["TrainedRun", "load_run"]
+__all__ = ["TrainedRun", "load_run", "read_run_anchors"]
 
 
 @dataclass
@@ -29,6 +33,29 @@ class TrainedRun:
     labels: list[str]
     dt: float
     codebook_sha256: str
+    frame: str = "rep103"
+
+
+def read_run_anchors(run_dir: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
+    """A run's ``anchors.npy`` (checked against the sha256 its own ``codebook.json`` records)
+    and that ``codebook.json``.
+
+    Raises:
+        InputError: a missing or damaged file, or anchors that are not the recorded ones.
+    """
+    run_dir = Path(run_dir)
+    apath, cpath = run_dir / "anchors.npy", run_dir / "codebook.json"
+    cb = read_json(cpath, kind=RUN_CODEBOOK_KIND)
+    for key, typ in (("anchors_sha256", str), ("anchors_npy_sha256", str), ("labels", list),
+                     ("dt", (int, float)), ("frame", str)):
+        if not isinstance(cb.get(key), typ):
+            raise InputError(cpath, f"has no {key!r}")
+    anchors = load_npy(apath)
+    if file_sha256(apath) != cb["anchors_npy_sha256"]:
+        raise InputError(apath, "sha256 differs from the anchors_npy_sha256 in codebook.json")
+    if anchors.ndim != 3 or anchors.shape[2] != 2 or len(cb["labels"]) != len(anchors):
+        raise InputError(apath, f"shape {anchors.shape} does not fit {len(cb['labels'])} labels")
+    return anchors.astype(np.float32, copy=False), cb
 
 
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> TrainedRun:
@@ -45,15 +72,11 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
     state = read_state(run_dir)
     try:
         cfg = ModelConfig.from_dict(state["model_config"])
-    except (KeyError, ValueError) as err:
+    except (KeyError, ValueError, TypeError) as err:
         raise InputError(
-            run_dir / "checkpoints", f"bad model config in state.json: {err}"
+            run_dir / CHECKPOINT_DIR / "state.json", f"bad model config in state.json: {err}"
         ) from None
-    apath, cpath = run_dir / "anchors.npy", run_dir / "codebook.json"
-    if not apath.is_file() or not cpath.is_file():
-        raise InputError(run_dir, "run folder has no anchors.npy / codebook.json")
-    anchors = np.load(apath)
-    cb = json.loads(cpath.read_text())
+    anchors, cb = read_run_anchors(run_dir)
     tokenizer, lm = load_tokenizer_and_lm(run_dir, cfg)
     model = build_model(cfg, anchors, tokenizer, lm)
     load_checkpoint(run_dir, model)
@@ -67,4 +90,5 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
         labels=list(cb["labels"]),
         dt=float(cb["dt"]),
         codebook_sha256=str(cb["anchors_sha256"]),
+        frame=str(cb["frame"]),
     )
