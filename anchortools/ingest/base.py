@@ -17,6 +17,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 __all__ = [
+    "INT64_NS_MAX",
     "AgentArrays",
     "Clock",
     "FrameRefs",
@@ -25,6 +26,7 @@ __all__ = [
     "PoseBuilder",
     "RawLog",
     "ReadFn",
+    "seconds_to_ns",
 ]
 
 Clock = Literal["auto", "header", "log"]
@@ -188,3 +190,28 @@ class ReadFn(Protocol):
     """A reader: ``read(path, options) -> iterator of RawLog``; raises ``InputError``."""
 
     def __call__(self, path: Path, options: IngestOptions) -> Iterator[RawLog]: ...
+
+
+#: Largest |time| in nanoseconds an int64 holds (float64 rounding kept on the safe side).
+INT64_NS_MAX = float(2**63 - 1024)
+
+
+def seconds_to_ns(t: Any, path: str | Path, column: str) -> np.ndarray:
+    """Seconds (float) to int64 nanoseconds, refusing NaN/inf and values that would overflow.
+
+    Raises:
+        InputError: naming ``path``, the column and the range of its values.
+    """
+    from anchortools.errors import InputError
+
+    t = np.asarray(t, np.float64)
+    finite = np.isfinite(t)
+    if not finite.all():
+        raise InputError(path, f"{column}: {int((~finite).sum())} NaN or inf time value(s)")
+    if len(t) and float(np.abs(t).max()) * 1e9 > INT64_NS_MAX:
+        raise InputError(
+            path,
+            f"{column} spans {t.min():.6g} .. {t.max():.6g} s, which overflows int64 "
+            "nanoseconds",
+        )
+    return np.rint(t * 1e9).astype(np.int64)

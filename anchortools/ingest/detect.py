@@ -98,12 +98,19 @@ def _is_sidecar(p: Path) -> bool:
     return _is_ros2_bag_dir(parent) or any(_is_comma_segment(a) for a in p.parents[:3])
 
 
-def find_logs(path: str | Path) -> Iterator[tuple[Path, str | None, str | None]]:
+def find_logs(
+    path: str | Path,
+    passed: list[tuple[Path, str]] | None = None,
+    _seen: set[Path] | None = None,
+) -> Iterator[tuple[Path, str | None, str | None]]:
     """Yield ``(log_unit, format, problem)`` for a path: itself if a log, else every log below.
 
     Files found while searching a folder that are not logs are yielded with format ``None`` so
     the caller can list them as ignored; files that cannot even be sniffed (empty, a Git LFS
     pointer) come with the ``problem``. A bag folder or comma2k19 segment is one unit.
+    Hidden entries (names starting with ``.``) and folders already searched (symbolic-link
+    loops such as ``ln -s . again``) are not entered; they are appended to ``passed`` as
+    ``(path, reason)``.
     """
     p = Path(path)
     if not p.exists():
@@ -111,11 +118,24 @@ def find_logs(path: str | Path) -> Iterator[tuple[Path, str | None, str | None]]
     if p.is_file() or _is_ros2_bag_dir(p) or _is_comma_segment(p):
         yield p, sniff_format(p), None
         return
-    for child in sorted(p.iterdir()):
+    seen = _seen if _seen is not None else set()
+    real = p.resolve()
+    if real in seen:
+        if passed is not None:
+            passed.append((p, "folder already searched (a symbolic-link loop?)"))
+        return
+    seen.add(real)
+    try:
+        children = sorted(p.iterdir())
+    except OSError as err:
+        raise InputError(p, f"cannot list the folder: {err.strerror or err}") from None
+    for child in children:
         if child.name.startswith("."):
+            if passed is not None:
+                passed.append((child, "hidden"))
             continue
         if child.is_dir():
-            yield from find_logs(child)
+            yield from find_logs(child, passed, seen)
         elif not _is_sidecar(child):
             try:
                 yield child, sniff_format(child), None

@@ -72,7 +72,8 @@ def discover(
         if not p.exists():
             raise InputError(p, "no such file or folder")
         explicit = p.is_file() or sniff_format(p) is not None
-        for unit, found, problem in find_logs(p):
+        passed: list[tuple[Path, str]] = []
+        for unit, found, problem in find_logs(p, passed):
             if problem is not None:
                 bad.append({"path": str(unit), "reason": problem})
             elif fmt != "auto":
@@ -90,7 +91,24 @@ def discover(
                     ignored.append({"path": str(unit), "reason": "not a log"})
             else:
                 units.append((unit, found))
+        ignored += [{"path": str(q), "reason": why} for q, why in passed]
     return units, bad, ignored
+
+
+def _ignored_summary(ignored: list[dict[str, str]]) -> list[str]:
+    """One warning per kind of entry the folder search passed over (not one per file)."""
+    out = []
+    hidden = [i["path"] for i in ignored if i["reason"] == "hidden"]
+    if hidden:
+        names = ", ".join(Path(h).name for h in hidden[:3]) + (", ..." if len(hidden) > 3 else "")
+        out.append(f"ignored {len(hidden)} hidden file(s) or folder(s) ({names}); "
+                   "listed under 'ignored' in manifest.json")
+    loops = [i["path"] for i in ignored if i["reason"].startswith("folder already searched")]
+    if loops:
+        out.append(f"did not re-enter {len(loops)} folder(s) already searched "
+                   f"(symbolic-link loops?): {', '.join(loops[:3])}" + (", ..." if len(loops) > 3
+                                                                       else ""))
+    return out
 
 
 def _poses_table(log_id: str, result: Any, speed: np.ndarray) -> pa.Table:
@@ -374,6 +392,7 @@ def ingest(
             "frames": sum(r.get("frames", {}).get("rows", 0) for r in logs),
         }
         warnings = [f"{r['log_id']}: {w}" for r in logs for w in r.get("warnings", [])]
+        warnings += _ignored_summary(ignored)
         manifest = write_manifest(
             tmp,
             "log_store",

@@ -11,7 +11,7 @@ import pymap3d as pm
 
 from anchortools.errors import InputError
 from anchortools.geometry import quat_to_rotmat, rotmat_to_yaw, wrap_angle
-from anchortools.ingest.base import IngestOptions, PoseArrays, RawLog
+from anchortools.ingest.base import IngestOptions, PoseArrays, RawLog, seconds_to_ns
 from anchortools.store import safe_id
 
 __all__ = ["KITTI_CAM_TO_GROUND", "kitti_times_file", "read_comma2k19", "read_kitti"]
@@ -68,7 +68,7 @@ def read_kitti(path: Path, options: IngestOptions) -> Iterator[RawLog]:
             raise InputError(
                 times_path, f"has {ts.size} times for {n} poses in {path.name} (expected one each)"
             )
-        t_ns = np.rint(ts[:, 0] * 1e9).astype(np.int64)
+        t_ns = seconds_to_ns(ts[:, 0], times_path, "times")
         time_base = f"times file {times_path.name} (seconds)"
     elif "rate_hz" in mapping:
         try:
@@ -170,7 +170,7 @@ def read_comma2k19(path: Path, options: IngestOptions) -> Iterator[RawLog]:
     yaw = np.arctan2(fn, fe)
     ve, vn, _ = pm.ecef2enuv(v[:, 0], v[:, 1], v[:, 2], lat0, lon0)
     speed = np.linalg.norm(v, axis=1)
-    t_ns = np.rint(t * 1e9).astype(np.int64)
+    t_ns = seconds_to_ns(t, gp / "frame_times", "frame_times")
     warnings: list[str] = []
     info: dict[str, Any] = {
         "pose_source": {

@@ -31,7 +31,7 @@ import pyarrow.feather as pf
 
 from anchortools.errors import InputError
 from anchortools.geometry import quat_to_yaw
-from anchortools.ingest.base import IngestOptions, PoseArrays, RawLog
+from anchortools.ingest.base import INT64_NS_MAX, IngestOptions, PoseArrays, RawLog
 from anchortools.ingest.pose_files import read_comma2k19, read_kitti
 from anchortools.ingest.presets import (
     MAPPING_COLUMN_KEYS,
@@ -184,9 +184,37 @@ def _time_expr(col: str, dtype: pl.DataType, factor: int, path: Path) -> pl.Expr
     raise InputError(path, f"time column {col!r} has type {dtype}, not a number or a datetime")
 
 
+_RAW_T = "__t_raw"
+
+
+def _check_time_range(raw: np.ndarray, cmap: ColumnMap, path: Path) -> None:
+    """Refuse a time column whose values, in nanoseconds, do not fit an int64 (a wrong
+    ``--time-unit``, or nonsense values) instead of letting them wrap."""
+    raw = np.asarray(raw, np.float64)
+    finite = raw[np.isfinite(raw)]
+    if not len(finite):
+        return
+    lo, hi = float(finite.min()), float(finite.max())
+    if max(abs(lo), abs(hi)) * cmap.time_factor > INT64_NS_MAX:
+        raise InputError(
+            path,
+            f"time column {cmap.columns['t_ns']!r} spans {lo:.6g} .. {hi:.6g} {cmap.time_unit}, "
+            f"which overflows int64 nanoseconds (is --time-unit {cmap.time_unit} right?)",
+        )
+    if len(finite) < len(raw):
+        raise InputError(
+            path,
+            f"time column {cmap.columns['t_ns']!r} has {len(raw) - len(finite)} NaN or inf "
+            "value(s)",
+        )
+
+
 def _select(cmap: ColumnMap, schema: pl.Schema, path: Path) -> list[pl.Expr]:
     cols = cmap.columns
     out = [_time_expr(cols["t_ns"], schema[cols["t_ns"]], cmap.time_factor, path).alias("t")]
+    dtype = schema[cols["t_ns"]]
+    if dtype.is_integer() or dtype.is_float() or dtype.is_decimal():  # for the range check
+        out.append(pl.col(cols["t_ns"]).cast(pl.Float64).alias(_RAW_T))
     for role in ("x", "y", "z", "yaw", "qw", "qx", "qy", "qz", "speed", "vx", "vy", "vz"):
         if role in cols:
             out.append(pl.col(cols[role]).cast(pl.Float64, strict=False).alias(role))
@@ -202,6 +230,8 @@ def _to_raw(df: pl.DataFrame, log_id: str, cmap: ColumnMap, path: Path, fmt: str
     def col(name: str) -> np.ndarray:
         return df.get_column(name).to_numpy().astype(np.float64, copy=False)
 
+    if _RAW_T in df.columns:
+        _check_time_range(df.get_column(_RAW_T).to_numpy(), cmap, path)
     if df.get_column("t").null_count():
         raise InputError(path, f"log {log_id}: {df.get_column('t').null_count()} rows have no time")
     t = df.get_column("t").to_numpy()

@@ -275,7 +275,7 @@ def _log_partitions(logs_dir: Path, manifest: dict[str, Any]) -> tuple[dict[str,
 
 
 def _run_one(log_id: str, path: str, spec: TrajectorySpec) -> tuple[str, pa.Table, dict[str, Any]]:
-    table = read_parquet(path, required=("t_ns", "x", "y", "yaw"))
+    table = read_parquet(path, required=("segment", "t_ns", "x", "y", "yaw"))
     if "log_id" not in table.column_names:  # Hive partition column dropped by the writer
         table = table.append_column("log_id", pa.array([log_id] * table.num_rows, pa.string()))
     ids = set(table.column("log_id").unique().to_pylist())

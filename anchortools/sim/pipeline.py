@@ -274,6 +274,10 @@ def _execute(
             pool.shutdown(wait=True, cancel_futures=True)
 
 
+#: Longest episode ``simulate`` accepts (seconds; one day).
+MAX_DURATION_S = 86400.0
+
+
 def simulate(
     out: str | Path,
     scenario: str = "all",
@@ -322,6 +326,10 @@ def simulate(
         raise InputError(out, f"episodes must be at least 1, got {episodes}")
     if not duration > 0:
         raise InputError(out, f"duration must be positive, got {duration}")
+    if not np.isfinite(duration) or duration > MAX_DURATION_S:
+        raise InputError(
+            out, f"duration must be finite and at most {MAX_DURATION_S:g} s, got {duration}"
+        )
     if workers < 1:
         raise InputError(out, f"workers must be at least 1, got {workers}")
     if driver not in DRIVERS:
