@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["AnchortoolsError", "CompatibilityError", "InputError"]
+__all__ = ["AnchortoolsError", "CompatibilityError", "InputError", "one_line"]
 
 
 class AnchortoolsError(Exception):
@@ -34,3 +34,10 @@ class InputError(AnchortoolsError):
 
 class CompatibilityError(InputError):
     """A store or manifest written with a format version this reader does not know."""
+
+
+def one_line(err: BaseException, limit: int = 200) -> str:
+    """A library exception's message on one line, at most ``limit`` characters (for the
+    InputError that names the file it came from)."""
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."

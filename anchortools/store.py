@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from anchortools import __version__
-from anchortools.errors import CompatibilityError, InputError
+from anchortools.errors import CompatibilityError, InputError, one_line
 from anchortools.schema import FORMAT_VERSION
 
 __all__ = [
@@ -152,11 +152,6 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
-def _one_line(err: BaseException, limit: int = 200) -> str:
-    text = " ".join(str(err).split()) or type(err).__name__
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def read_json(
     path: str | Path, kind: str | None = None, *, versioned: bool = True
 ) -> dict[str, Any]:
@@ -173,7 +168,7 @@ def read_json(
     try:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as err:  # UnicodeDecodeError is a ValueError
-        raise InputError(path, f"unreadable JSON: {_one_line(err)}") from None
+        raise InputError(path, f"unreadable JSON: {one_line(err)}") from None
     if not isinstance(data, dict):
         raise InputError(path, f"is a JSON {type(data).__name__}, expected an object")
     if versioned:
@@ -222,7 +217,7 @@ def load_npy(path: str | Path) -> np.ndarray:
     try:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as err:
-        raise InputError(path, f"unreadable .npy file: {_one_line(err)}") from None
+        raise InputError(path, f"unreadable .npy file: {one_line(err)}") from None
     if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "iuf":
         raise InputError(path, "not a numeric .npy array")
     if not np.isfinite(arr).all():
@@ -239,7 +234,7 @@ def parquet_schema(path: str | Path, columns: Iterable[str] = ()) -> pa.Schema:
     try:
         schema = pq.read_schema(path)
     except (OSError, pa.ArrowException) as err:
-        raise InputError(path, f"unreadable Parquet file: {_one_line(err)}") from None
+        raise InputError(path, f"unreadable Parquet file: {one_line(err)}") from None
     missing = [c for c in columns if c not in schema.names]
     if missing:
         raise InputError(path, f"missing column(s) {', '.join(map(repr, missing))}")
@@ -251,7 +246,7 @@ def parquet_rows(path: str | Path) -> int:
     try:
         return int(pq.ParquetFile(path).metadata.num_rows)
     except (OSError, pa.ArrowException) as err:
-        raise InputError(path, f"unreadable Parquet file: {_one_line(err)}") from None
+        raise InputError(path, f"unreadable Parquet file: {one_line(err)}") from None
 
 
 def read_parquet(
@@ -268,7 +263,7 @@ def read_parquet(
     try:
         return pq.read_table(path, columns=cols)
     except (OSError, pa.ArrowException) as err:
-        raise InputError(path, f"unreadable Parquet file: {_one_line(err)}") from None
+        raise InputError(path, f"unreadable Parquet file: {one_line(err)}") from None
 
 
 def write_partition(
@@ -294,4 +289,4 @@ def read_table(
     try:
         return pa.concat_tables(tables)
     except pa.ArrowException as err:
-        raise InputError(Path(folder) / table_name, f"parts differ: {_one_line(err)}") from None
+        raise InputError(Path(folder) / table_name, f"parts differ: {one_line(err)}") from None

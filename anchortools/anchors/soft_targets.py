@@ -320,8 +320,8 @@ def build_soft_targets(
     check_spec_match(spec, samples, cb.spec, codebook)
     if not 1 <= top_n <= cb.k:
         raise InputError(codebook, f"--top-n {top_n} must be between 1 and K={cb.k}")
-    if not gamma > 0:
-        raise InputError(samples, f"--gamma must be > 0 metres, got {gamma}")
+    if not (np.isfinite(gamma) and gamma > 0):
+        raise InputError(samples, f"--gamma must be a finite number of metres > 0, got {gamma}")
     OutputDir(out, overwrite=overwrite)  # refuse an existing output before the work
     fut = read_futures(samples)
     schema = targets_schema(top_n)

@@ -455,6 +455,11 @@ def make_dataset(
         raise InputError(out_dir, f"--mix: {err}") from None
     if max_agents < 0:
         raise InputError(out_dir, f"max_agents must be >= 0, got {max_agents}")
+    if not (np.isfinite(gamma) and gamma > 0):
+        raise InputError(out_dir, f"--gamma must be a finite number of metres > 0, got {gamma}")
+    if not (np.isfinite(speed_limit_kmh) and speed_limit_kmh > 0):
+        raise InputError(out_dir, f"--speed-limit must be finite and > 0 km/h, got "
+                         f"{speed_limit_kmh}")
     spec, s_manifest = samples_spec(samples_dir)
     codebook = load_codebook(codebook_dir)
     anchors, cb_meta = codebook.anchors, codebook.info

@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from anchortools.dataset.split import SPLITS
-from anchortools.errors import InputError
+from anchortools.errors import InputError, one_line
 from anchortools.store import parquet_schema, read_manifest
 
 __all__ = ["iter_batches", "read_info", "split_files", "table_to_numpy"]
@@ -109,4 +109,4 @@ def iter_batches(
             while (rb := next(it, None)) is not None:
                 yield table_to_numpy(pa.Table.from_batches([rb]), info)
         except (OSError, pa.ArrowException) as err:
-            raise InputError(f, f"unreadable Parquet file: {' '.join(str(err).split())}") from None
+            raise InputError(f, f"unreadable Parquet file: {one_line(err)}") from None

@@ -19,7 +19,7 @@ import pyarrow as pa
 import torch
 
 from anchortools.dataset.reader import read_info, split_files, table_to_numpy
-from anchortools.errors import InputError
+from anchortools.errors import InputError, one_line
 from anchortools.store import read_parquet
 
 __all__ = ["AnchorDataset"]
@@ -47,7 +47,7 @@ def _read_part(path: Path, cols: list[str], info: dict[str, Any]) -> dict[str, A
     try:
         data = table_to_numpy(table, info)
     except (ValueError, TypeError, pa.ArrowException) as err:
-        raise InputError(path, f"malformed dataset part: {' '.join(str(err).split())}") from None
+        raise InputError(path, f"malformed dataset part: {one_line(err)}") from None
     for k in _FLOAT:
         arr = np.asarray(data[k])
         if arr.dtype.kind not in "iuf":

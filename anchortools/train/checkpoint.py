@@ -17,7 +17,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_model, save_model
 
-from anchortools.errors import InputError
+from anchortools.errors import InputError, one_line
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import read_json, read_manifest
 
@@ -102,9 +102,9 @@ def load_checkpoint(
     try:
         load_model(model, str(weights), strict=True)
     except SafetensorError as err:
-        raise InputError(weights, f"unreadable safetensors file: {_line(err)}") from None
+        raise InputError(weights, f"unreadable safetensors file: {one_line(err)}") from None
     except (RuntimeError, OSError, ValueError, KeyError) as err:
-        raise InputError(weights, f"weights do not fit the model: {_line(err)}") from None
+        raise InputError(weights, f"weights do not fit the model: {one_line(err)}") from None
     if optimizer is not None:
         opt_path = folder / "optimizer.pt"
         if not opt_path.is_file():
@@ -113,7 +113,7 @@ def load_checkpoint(
             # weights_only: tensors and plain containers only, never arbitrary pickled code
             opt_state = torch.load(opt_path, map_location=map_location, weights_only=True)
         except Exception as err:  # torch raises many kinds on a damaged file
-            raise InputError(opt_path, f"unreadable optimizer state: {_line(err)}") from None
+            raise InputError(opt_path, f"unreadable optimizer state: {one_line(err)}") from None
         if opt_state:
             if not isinstance(opt_state, dict):
                 raise InputError(opt_path, "optimizer state is not a state dict")
@@ -121,11 +121,6 @@ def load_checkpoint(
                 optimizer.load_state_dict(opt_state)
             except (ValueError, KeyError, TypeError, RuntimeError) as err:
                 raise InputError(
-                    opt_path, f"optimizer state does not fit the model: {_line(err)}"
+                    opt_path, f"optimizer state does not fit the model: {one_line(err)}"
                 ) from None
     return state
-
-
-def _line(err: BaseException, limit: int = 200) -> str:
-    text = " ".join(str(err).split()) or type(err).__name__
-    return text if len(text) <= limit else text[: limit - 3] + "..."
