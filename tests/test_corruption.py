@@ -27,6 +27,7 @@ from anchortools.cli.main import app
 TINY = ["--hidden", "32", "--stage1-epochs", "1", "--stage2-epochs", "1", "--batch-size", "64"]
 LOGS = ["robot_localization/test2.bag", "evo/nav2_turtlebot.mcap", "evo/tf_example.bag"]
 LOG = "nav2_turtlebot"  # the log whose part files are damaged
+SIM = "highway_seed0_0000"  # the simulated log (agents, camera frames)
 
 
 def _ok(args: list[str]) -> None:
@@ -41,7 +42,10 @@ def built(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> dict[s
 
     torch.set_num_threads(2)
     r = tmp_path_factory.mktemp("built")
-    _ok(["ingest", *(str(shared_data / p) for p in LOGS), "-o", str(r / "logs")])
+    # one short simulated episode: agents and camera-frame tables in the log store
+    _ok(["simulate", "-o", str(r / "sim"), "--scenario", "highway", "--episodes", "1",
+         "--duration", "12", "--camera"])
+    _ok(["ingest", *(str(shared_data / p) for p in LOGS), str(r / "sim"), "-o", str(r / "logs")])
     _ok(["normalize", str(r / "logs"), "-o", str(r / "samples")])
     _ok(["build-codebook", str(r / "samples"), "-o", str(r / "codebook"), "-k", "8",
          "--n-init", "1"])
@@ -141,6 +145,8 @@ PLAN: dict[str, dict[str, tuple[dict[str, Callable[[Path], None]], list[str]]]] 
         "manifest.json": (META, ["normalize", "make-dataset", "inspect"]),
         f"poses/log_id={LOG}/part-0.parquet": (_parquet("t_ns", "x"),
                                                 ["normalize", "make-dataset"]),
+        f"agents/log_id={SIM}/part-0.parquet": (_parquet("x", "agent_id"), ["make-dataset"]),
+        f"frames/log_id={SIM}/part-0.parquet": (_parquet("offset"), ["make-dataset"]),
     },
     "samples": {
         "manifest.json": (META, [*SAMPLE_READERS, "inspect"]),
