@@ -295,6 +295,31 @@ def test_nan_speed_never_reaches_a_prompt(built: dict[str, Path], tmp_path: Path
     assert prompts and not any("nan" in p.lower().split() for p in prompts)
 
 
+def test_agents_with_nan_positions_are_dropped_and_counted(
+    built: dict[str, Path], tmp_path: Path
+) -> None:
+    import polars as pl
+
+    logs = tmp_path / "logs"
+    shutil.copytree(built["logs"], logs)
+    part = logs / "agents" / f"log_id={SIM}" / "part-0.parquet"
+    t = pq.read_table(part)
+    x = t.column("x").to_numpy().copy()
+    x[::3] = np.nan
+    i = t.schema.get_field_index("x")
+    pq.write_table(t.set_column(i, t.schema.field(i), pa.array(x, pa.float64())), part)
+    out = tmp_path / "ds"
+    res = CliRunner().invoke(app, ["make-dataset", str(built["samples"]), "--codebook",
+                                   str(built["codebook"]), "--logs", str(logs), "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    n_bad = len(x[::3])
+    assert f"log {SIM}: dropped {n_bad} agent row(s) with NaN" in res.stderr
+    rows = pl.read_parquet(out / "*" / "*.parquet")
+    assert np.isfinite(np.asarray(rows["agents"].to_numpy(), np.float64)).all()
+    assert np.asarray(rows.filter(pl.col("log_id") == SIM)["agents_mask"].to_numpy()).any()
+    assert not any("nan" in p.lower().split() for p in rows["prompt"].to_list())
+
+
 def test_nan_in_a_model_input_column_is_refused_by_train(
     built: dict[str, Path], tmp_path: Path
 ) -> None:

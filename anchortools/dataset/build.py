@@ -184,6 +184,19 @@ def _finite(table: pa.Table, name: str, path: Path) -> np.ndarray:
     return arr
 
 
+def _finite_agents(table: pa.Table, log: str, warnings: list[str]) -> pa.Table:
+    """Agent rows with a finite position and heading (the rest dropped and counted: a NaN there
+    would reach the rows' agents and their prompts)."""
+    ok = np.ones(table.num_rows, bool)
+    for name in ("x", "y", "yaw"):
+        ok &= np.isfinite(table.column(name).to_numpy(zero_copy_only=False).astype(np.float64))
+    if ok.all():
+        return table
+    warnings.append(f"log {log}: dropped {int((~ok).sum())} agent row(s) with NaN or inf "
+                    "x, y or yaw")
+    return table.filter(pa.array(ok))
+
+
 def _read(
     files: list[Path], columns: list[str] | None = None, required: tuple[str, ...] = ()
 ) -> pa.Table:
@@ -541,7 +554,8 @@ def make_dataset(
                     scene_src = LogScene(
                         log,
                         _read(parts["poses"][log], ["t_ns", "x", "y", "yaw"]),
-                        _read(parts["agents"][log], required=_AGENT_COLUMNS)
+                        _finite_agents(_read(parts["agents"][log], required=_AGENT_COLUMNS),
+                                       log, warnings)
                         if parts["agents"].get(log) else None,
                         _read(parts["frames"][log], required=_FRAME_COLUMNS)
                         if parts["frames"].get(log) else None,
