@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["AnchortoolsError", "CompatibilityError", "InputError", "Interrupted"]
+__all__ = ["AnchortoolsError", "CompatibilityError", "InputError", "Interrupted", "one_line"]
 
 
 class AnchortoolsError(Exception):
@@ -49,3 +49,10 @@ class Interrupted(KeyboardInterrupt):
         super().__init__(signum, left)
         self.signum = signum
         self.left = left
+
+
+def one_line(err: BaseException, limit: int = 200) -> str:
+    """A library exception's message on one line, at most ``limit`` characters (for the
+    InputError that names the file it came from)."""
+    text = " ".join(str(err).split()) or type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -176,7 +176,8 @@ def drive(
         versions = require_simulator()
     except SimDependencyError as err:
         raise InputError(out, str(err).replace("simulate needs", "drive needs")) from None
-    OutputDir(out, overwrite=overwrite)  # refuse an existing report before any work
+    # refuse a bad -o before any work
+    OutputDir(out, overwrite=overwrite, inputs=list(runs), kind="drive")
     drivers = resolve_drivers(runs, planners, flow_steps, device, out)
     for d in drivers:
         if d.kind == "run":
@@ -193,7 +194,7 @@ def drive(
     from tqdm.auto import tqdm
 
     t_start = time.perf_counter()
-    with OutputDir(out, overwrite=overwrite) as tmp:
+    with OutputDir(out, overwrite=overwrite, inputs=list(runs), kind="drive") as tmp:
         rec_dir = tmp / "episodes" if record else None
         vid_dir = tmp / "videos" if video else None
         for d in (rec_dir, vid_dir):
