@@ -276,13 +276,12 @@ def _build_log(
     safe = np.full(n, None, dtype=object)
     reason = np.full(n, None, dtype=object)
     head = [
-        f"{P.speed_text(v)} {P.nav_text(c, p, u)}"
-        for v, c, p, u in zip(speed, command, tp, use_cmd, strict=True)
+        P.prompt_head(v, c, p, u) for v, c, p, u in zip(speed, command, tp, use_cmd, strict=True)
     ]
     refuse = np.zeros(n, bool)
     m = kinds == "driving"
     for i in np.nonzero(m)[0]:
-        prompt[i] = f"{head[i]} Predict the waypoints."
+        prompt[i] = P.driving_prompt(speed[i], command[i], tp[i], use_cmd[i])
         answer_text[i] = "Waypoints:"
     m = np.nonzero(kinds == "commentary")[0]
     if len(m):

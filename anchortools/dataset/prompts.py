@@ -22,7 +22,9 @@ __all__ = [
     "TARGET_POINT_TOKEN",
     "anchor_suffix",
     "anchor_token",
+    "driving_prompt",
     "nav_text",
+    "prompt_head",
     "special_tokens",
     "speed_text",
 ]
@@ -92,3 +94,13 @@ def nav_text(command: int, target_point: np.ndarray, use_command: bool) -> str:
         return f"Command: {sentence}."
     dist = round(float(np.hypot(target_point[0], target_point[1])))
     return f"Command: {sentence} in {dist} meter."
+
+
+def prompt_head(speed: float, command: int, target_point: np.ndarray, use_command: bool) -> str:
+    """Speed and navigation, the start of every prompt (:func:`speed_text`, :func:`nav_text`)."""
+    return f"{speed_text(speed)} {nav_text(command, target_point, use_command)}"
+
+
+def driving_prompt(speed: float, command: int, target_point: np.ndarray, use_command: bool) -> str:
+    """The prompt of a plain driving row (``make-dataset``'s, and a closed-loop driver's)."""
+    return f"{prompt_head(speed, command, target_point, use_command)} Predict the waypoints."
