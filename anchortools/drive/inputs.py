@@ -35,75 +35,15 @@ from anchortools.dataset.frames import points_to_frame
 from anchortools.dataset.scene import AGENT_FEATURES, LogScene
 from anchortools.geometry import quat_to_yaw
 from anchortools.ingest.messages import _agents_from_msg, pose_from_msg
-from anchortools.normalize.nav import Route, SegmentNav, segment_nav_reference
-from anchortools.normalize.pipeline import NavFn
-from anchortools.normalize.resample import arc_length
+from anchortools.normalize.route_nav import prepare_route, route_nav_batch
 from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.windows import window_states
 from anchortools.schema import AGENTS_SCHEMA, POSES_SCHEMA
 
-__all__ = ["LiveInputs", "PlannedRoute", "Row", "planned_route", "route_nav", "route_nav_fn"]
+__all__ = ["LiveInputs", "Row"]
 
 #: Agent features mirrored by the ``carla`` export frame (y, heading, vy).
 _MIRRORED = np.array([a in ("y", "heading", "vy") for a in AGENT_FEATURES])
-
-
-class PlannedRoute(Route):
-    """A route known in advance (the scenario's lanes), not the driven path.
-
-    :class:`~anchortools.normalize.nav.Route` places the ego on a *driven* path by time; a
-    planned route has no times, so :meth:`position` places the ego by projection on the
-    polyline instead. Everything else (nodes every ``route_spacing_m``, the target-point rule,
-    the command) is normalize's own code.
-    """
-
-    def position(self, t0_ns: int, x0: float, y0: float) -> tuple[int, float]:
-        ax, ay = self.x[:-1], self.y[:-1]
-        dx, dy = np.diff(self.x), np.diff(self.y)
-        len2 = np.maximum(dx * dx + dy * dy, 1e-18)
-        u = np.clip(((x0 - ax) * dx + (y0 - ay) * dy) / len2, 0.0, 1.0)
-        dist = np.hypot(ax + u * dx - x0, ay + u * dy - y0)
-        j = int(np.argmin(dist))
-        s0 = float(self.s[j] + u[j] * math.sqrt(len2[j]))
-        return int(np.searchsorted(self.s, s0, side="right")), s0
-
-
-def planned_route(x: np.ndarray, y: np.ndarray, spec: TrajectorySpec) -> PlannedRoute:
-    """The route polyline ``(x, y)`` (world frame, driving order) with nodes as normalize
-    places them (every ``route_spacing_m`` from the start, plus the end)."""
-    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    keep = np.concatenate([[True], np.hypot(np.diff(x), np.diff(y)) > 1e-9])
-    x, y = x[keep], y[keep]
-    s = arc_length(x, y)
-    node_s = np.arange(0.0, s[-1], spec.route_spacing_m)
-    if len(node_s) == 0 or s[-1] - node_s[-1] > 1e-9:
-        node_s = np.append(node_s, s[-1])
-    return PlannedRoute(np.zeros(len(x), np.int64), x, y, s, np.interp(node_s, s, x),
-                        np.interp(node_s, s, y), node_s)
-
-
-def route_nav(
-    route: PlannedRoute, t0_ns: np.ndarray, x0: np.ndarray, y0: np.ndarray, yaw0: np.ndarray,
-    spec: TrajectorySpec,
-) -> SegmentNav:
-    """Path, target points and command of the ego at ``(x0, y0, yaw0)`` along a planned route.
-
-    The rules of :mod:`anchortools.normalize.nav` (SimLingo's route planner for the target
-    points, the route-shape command), run per window by
-    :func:`~anchortools.normalize.nav.segment_nav_reference` on a :class:`PlannedRoute`.
-    """
-    return segment_nav_reference(route, np.asarray(t0_ns, np.int64), np.asarray(x0, float),
-                                 np.asarray(y0, float), np.asarray(yaw0, float), spec)
-
-
-def route_nav_fn(x: np.ndarray, y: np.ndarray) -> NavFn:
-    """A ``normalize_log_with`` nav step that reads the planned route ``(x, y)`` (world frame)
-    instead of the driven path: offline rows whose nav inputs match the live ones."""
-
-    def nav(_driven: Route, t0_ns, x0, y0, yaw0, spec: TrajectorySpec) -> SegmentNav:
-        return route_nav(planned_route(x, y, spec), t0_ns, x0, y0, yaw0, spec)
-
-    return nav
 
 
 @dataclass
@@ -118,7 +58,6 @@ class Row:
     target_point: np.ndarray  # (2,)
     target_point_next: np.ndarray  # (2,)
     command: int
-    path: np.ndarray  # (P, 2) along the route
     agents: np.ndarray  # (A, F) float32
     agents_mask: np.ndarray  # (A,) bool
     prompt: str
@@ -132,9 +71,8 @@ class Row:
         agents[:, _MIRRORED] *= -1.0
         return Row(self.t0_ns, points_to_frame(self.history, frame), self.speed, self.accel,
                    -self.yaw_rate, points_to_frame(self.target_point, frame),
-                   points_to_frame(self.target_point_next, frame), self.command,
-                   points_to_frame(self.path, frame), agents, self.agents_mask, self.prompt,
-                   self.pose)
+                   points_to_frame(self.target_point_next, frame), self.command, agents,
+                   self.agents_mask, self.prompt, self.pose)
 
 
 class LiveInputs:
@@ -150,7 +88,10 @@ class LiveInputs:
     def __init__(self, spec: TrajectorySpec, route_x: np.ndarray, route_y: np.ndarray,
                  max_agents: int, keep_s: float | None = None) -> None:
         self.spec = spec
-        self.route = planned_route(route_x, route_y, spec)
+        route = prepare_route(route_x, route_y, spec)
+        if route is None:
+            raise ValueError("the episode's route needs at least two distinct points")
+        self.route = route
         self.max_agents = int(max_agents)
         need = spec.deriv_history * spec.dt + 2 * spec.dt
         self.keep_ns = round(max(keep_s or 0.0, need) * 1e9)
@@ -233,13 +174,13 @@ class LiveInputs:
         v_prev = float(np.interp(tb, ts, speed))
         accel = (float(st.speed[0]) - v_prev) / spec.dt
         yaw_rate = (yaw0 - float(np.interp(tb, ts, yaw_u))) / spec.dt
-        nav = route_nav(self.route, np.array([t0]), st.x0, st.y0, st.yaw0, spec)
+        # normalize's route mode (the windows whose nav_source is "route"), on the one window
+        nav = route_nav_batch(self.route, st.x0, st.y0, st.yaw0, spec)
         scene = LogScene("live", poses, agents, None, Path("live"))
         sc = scene.gather(np.array([t0]), spec.steps, spec.dt, max(self.max_agents, 32))
         tp = nav.target_point[0]
         v0 = float(np.float32(st.speed[0]))
-        prompt = (f"{P.speed_text(v0)} {P.nav_text(int(nav.command[0]), tp, False)} "
-                  "Predict the waypoints.")
+        prompt = P.driving_prompt(v0, int(nav.command[0]), tp, False)
         return Row(
             t0_ns=t0,
             history=st.history[0],
@@ -249,7 +190,6 @@ class LiveInputs:
             target_point=tp,
             target_point_next=nav.target_point_next[0],
             command=int(nav.command[0]),
-            path=nav.path[0],
             agents=sc.agents[0, : self.max_agents],
             agents_mask=sc.mask[0, : self.max_agents],
             prompt=prompt,
