@@ -106,44 +106,39 @@ def test_route_completion_of_a_timed_out_route(monkeypatch):
 
 
 def test_live_inputs_equal_the_offline_rows(tmp_path):
-    """Record an episode, build its rows offline (ingest -> normalize -> make-dataset's scene),
-    replay the same episode through the live path: the inputs agree at every offline t0."""
-    from mcap_ros2.reader import read_ros2_messages
-
+    """Record an episode, build its rows offline with the real stages (ingest -> normalize,
+    which reads the log's route -> make-dataset), replay the same episode through the live
+    path: the inputs agree at every offline t0."""
     from anchortools.dataset import prompts as P
-    from anchortools.dataset.scene import LogScene
-    from anchortools.drive.inputs import route_nav_fn
+    from anchortools.dataset.build import make_dataset
+    from anchortools.dataset.synthetic import write_synthetic_codebook
     from anchortools.ingest.pipeline import ingest
-    from anchortools.normalize.pipeline import normalize_log_with
+    from anchortools.normalize.pipeline import normalize
     from anchortools.normalize.spec import TrajectorySpec
 
     spec = TrajectorySpec()
     ep = _episode("roundabout")
     r = drive_episode(Task(DriverSpec("expert", "expert"), ep, record_dir=str(tmp_path),
                            probe_spec=spec, probe_agents=16, time_limit_s=8.0))
-    mcap = tmp_path / r["record"]
-    ingest([mcap], tmp_path / "logs", progress=False)
-    (route,) = list(read_ros2_messages(str(mcap), topics=["/route"]))
-    rx = np.array([p.pose.position.x for p in route.ros_msg.poses])
-    ry = np.array([p.pose.position.y for p in route.ros_msg.poses])
-    part = next((tmp_path / "logs" / "poses").iterdir())
-    log_id = part.name.split("=", 1)[1]
-    poses = pq.read_table(next(part.glob("*.parquet")))
-    if "log_id" not in poses.column_names:
-        poses = poses.append_column("log_id", pa.array([log_id] * poses.num_rows))
-    rows, _ = normalize_log_with(poses, spec, route_nav_fn(rx, ry))
-    agents = pq.read_table(next((tmp_path / "logs" / "agents").rglob("*.parquet")))
-    t0 = rows.column("t0_ns").to_numpy()
-    assert len(t0) >= 8
-    scene = LogScene(log_id, poses, agents, None, tmp_path / "logs").gather(
-        t0, spec.steps, spec.dt, 32)
+    logs, samples, ds = tmp_path / "logs", tmp_path / "samples", tmp_path / "ds"
+    ingest([tmp_path / r["record"]], logs, progress=False)
+    assert list((logs / "routes").glob("log_id=*"))  # the recorded /route reached the store
+    normalize(logs, samples, spec, progress=False)
+    write_synthetic_codebook(tmp_path / "cb", steps=spec.steps, dt=spec.dt, k=16)
+    make_dataset(samples, tmp_path / "cb", ds, logs_dir=logs, mix="driving=1", max_agents=16)
+    sample_rows = pq.read_table(next((samples / "samples").rglob("*.parquet")))
+    rows = pa.concat_tables([pq.read_table(f) for f in sorted(ds.rglob("part-*.parquet"))])
+    assert rows.num_rows == sample_rows.num_rows >= 8
+    assert set(sample_rows.column("nav_source").to_pylist()) == {"route"}
+    assert set(rows.column("nav_source").to_pylist()) == {"route"}
+    assert set(rows.column("kind").to_pylist()) == {"driving"}
     live = {row.t0_ns: row for row in r["rows"]}
 
     def vec(name: str, i: int) -> np.ndarray:
         return np.asarray(rows.column(name)[i].as_py(), np.float64)
 
-    n_agents = 0
-    for i, t in enumerate(t0.tolist()):
+    n_agents = n_commands = 0
+    for i, t in enumerate(rows.column("t0_ns").to_pylist()):
         row = live[t]
         # float32 storage of the offline rows: 1e-5 m is ~100 float32 ulps at 1 km
         assert np.abs(vec("history", i).reshape(-1, 2) - row.history).max() <= 1e-5
@@ -151,19 +146,27 @@ def test_live_inputs_equal_the_offline_rows(tmp_path):
         assert np.abs(vec("target_point_next", i) - row.target_point_next).max() <= 1e-5
         assert rows.column("command")[i].as_py() == row.command
         assert rows.column("speed")[i].as_py() == pytest.approx(row.speed, abs=1e-6)
-        assert (scene.mask[i, :16] == row.agents_mask).all()
+        agents = vec("agents", i).reshape(16, -1)
+        mask = np.asarray(rows.column("agents_mask")[i].as_py())
+        assert (mask == row.agents_mask).all()
         m = row.agents_mask
         n_agents += int(m.sum())
         # position, heading, size, category: equal; velocity: offline central vs live backward
         # differences of 10 Hz detections (within what a 10 Hz step of IDM traffic changes)
         pos = [0, 1, 2, 5, 6, 7]
-        assert np.abs(scene.agents[i, :16][m][:, pos] - row.agents[m][:, pos]).max() <= 1e-5
-        assert np.abs(scene.agents[i, :16][m][:, 3:5] - row.agents[m][:, 3:5]).max() < 2.0
-        prompt = (f"{P.speed_text(rows.column('speed')[i].as_py())} "
-                  f"{P.nav_text(rows.column('command')[i].as_py(), vec('target_point', i), False)}"
-                  " Predict the waypoints.")
-        assert prompt == row.prompt
+        assert np.abs(agents[m][:, pos] - row.agents[m][:, pos]).max() <= 1e-5
+        assert np.abs(agents[m][:, 3:5] - row.agents[m][:, 3:5]).max() < 2.0
+        # make-dataset words half its prompts as a command sentence: the live row's values
+        # give the same prompt in that form too
+        prompt = rows.column("prompt")[i].as_py()
+        use_command = P.TARGET_POINT_TOKEN not in prompt
+        n_commands += use_command
+        if use_command:
+            assert prompt == P.driving_prompt(row.speed, row.command, row.target_point, True)
+        else:
+            assert prompt == row.prompt
     assert n_agents > 0
+    assert 0 < n_commands < rows.num_rows
 
 
 def _strip_timings(m: dict) -> dict:
