@@ -6,11 +6,19 @@ builds the row from them with the offline functions:
 
 * ego history and speed: :func:`anchortools.normalize.windows.window_states` on the poses seen
   so far (the same interpolation at ``t0 - k dt``; the speed is the logged twist speed at t0);
-* target points and command: the scenario's route, through the nav rules of
-  :mod:`anchortools.normalize.nav` (:func:`route_nav`, the one nav function);
+* target points and command: the scenario's route (the one the recorder writes as ``/route``)
+  through normalize's route mode, the code of every window whose ``nav_source`` is ``route``:
+  :func:`anchortools.normalize.route_nav.prepare_route` once, then
+  :func:`~anchortools.normalize.route_nav.route_nav_batch` on the window's pose;
 * agents: :class:`anchortools.dataset.scene.LogScene` over the detections seen so far (nearest
   ``max_agents``, ego frame at t0, as ``make-dataset`` gathers them);
-* the prompt of a plain driving row (``make-dataset``'s wording, target-point form).
+* the prompt of a plain driving row: :func:`anchortools.dataset.prompts.driving_prompt`
+  (``make-dataset``'s, in its target-point form).
+
+The row has no ``path``: offline it is the driven path ahead (the future), and the model does
+not read it. Offline, a window more than ``route_max_offset_m`` from its route falls back to the
+driven path (``nav_source`` ``driven``); live there is no driven future, so the route is used
+at any distance (an episode ends 15 m off its route).
 
 Two inputs cannot be computed offline's way online, because offline uses the pose *after*
 t0: ``accel`` and ``yaw_rate`` (central differences) and the agents' velocities (finite
