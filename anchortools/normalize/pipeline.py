@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from anchortools.errors import InputError
@@ -27,7 +26,14 @@ from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.split import DEFAULT_FRACTIONS, assign_log_splits, split_counts
 from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
 from anchortools.schema import samples_schema
-from anchortools.store import OutputDir, file_sha256, read_manifest, write_manifest, write_partition
+from anchortools.store import (
+    OutputDir,
+    file_sha256,
+    read_manifest,
+    read_parquet,
+    write_manifest,
+    write_partition,
+)
 from anchortools.workers import process_pool
 
 __all__ = [
@@ -378,10 +384,7 @@ def _log_partitions(logs_dir: Path, manifest: dict[str, Any]) -> tuple[dict[str,
 
 
 def _read_part(path: str, log_id: str, what: str) -> pa.Table:
-    try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowInvalid) as err:
-        raise InputError(path, f"unreadable {what} partition: {err}") from None
+    table = read_parquet(path)
     if "log_id" not in table.column_names:  # Hive partition column dropped by the writer
         table = table.append_column("log_id", pa.array([log_id] * table.num_rows, pa.string()))
     ids = set(table.column("log_id").unique().to_pylist())

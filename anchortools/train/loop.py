@@ -29,7 +29,8 @@ from tqdm import tqdm
 
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.errors import InputError, Interrupted
-from anchortools.store import write_manifest
+from anchortools.schema import FORMAT_VERSION
+from anchortools.store import file_sha256, write_manifest
 from anchortools.train import distributed as D
 from anchortools.train.calibrate import (
     calibrate_candidate_temperature,
@@ -37,6 +38,7 @@ from anchortools.train.calibrate import (
     tune_inference,
 )
 from anchortools.train.checkpoint import (
+    RUN_CODEBOOK_KIND,
     load_checkpoint,
     read_state,
     save_checkpoint,
@@ -241,6 +243,8 @@ def train(
             tmp = folder.start()  # the temporary sibling until the first checkpoint
             np.save(tmp / "anchors.npy", inputs.anchors)
             (tmp / "codebook.json").write_text(json.dumps({
+                "format_version": FORMAT_VERSION, "kind": RUN_CODEBOOK_KIND,
+                "anchors_npy_sha256": file_sha256(tmp / "anchors.npy"),
                 "anchors_sha256": inputs.codebook_sha256,
                 "frame": inputs.info.get("frame", "rep103"),
                 "dt": inputs.dt,
