@@ -113,8 +113,11 @@ def test_stage2_matches_the_nearest_anchor_among_the_top_m():
 
 @pytest.mark.parametrize("seed", [4, 5, 6])
 def test_residual_flow_overfits_a_fixed_batch(seed):
+    # the appendix's DARF alone: no generated text, no ego token or anchor offsets (whose
+    # extra inputs carry nothing in this toy)
     model, batch, anchors = _setup("ar", "residual", residual_scale=0.5, seed=seed,
-                                   reason_first=False)  # DARF alone: no generated text
+                                   reason_first=False, darf_ego_token=False,
+                                   darf_anchor_offset=False)
     opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
     gen = torch.Generator().manual_seed(0)
     first = None

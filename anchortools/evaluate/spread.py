@@ -81,20 +81,35 @@ def draw_samples(
     chosen anchor of the main pass), each from its own ``torch.Generator`` (``seed + 1 + s``).
 
     Rows whose anchor is not among a pass's top-M (a decision that is not deterministic) get
-    NaN for that sample.
+    NaN for that sample. The samples start from the flow's own noise, ``eps ~ N(0, I)``,
+    whatever start the run's plans use (``noise_scale``): the spread is the flow's.
     """
     import torch
     from torch.utils.data import DataLoader
-    from tqdm import tqdm
 
-    from anchortools.train.loop import move_batch
 
     dev = torch.device(device)
     gens = [torch.Generator(device=dev).manual_seed(seed + 1 + k) for k in range(samples)]
     ids = np.asarray(anchor_ids, np.int64)
-    out: list[np.ndarray] = []
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     start = 0
+    cfg = trained.model.config
+    noise_scale = getattr(cfg, "noise_scale", 1.0)
+    cfg.noise_scale = 1.0
+    try:
+        return _draw(trained, loader, ids, samples, flow_steps, dev, gens, start, progress)
+    finally:
+        cfg.noise_scale = noise_scale
+
+
+def _draw(trained: Any, loader: Any, ids: np.ndarray, samples: int, flow_steps: int | None,
+          dev: Any, gens: list, start: int, progress: bool | None) -> np.ndarray:
+    import torch
+    from tqdm import tqdm
+
+    from anchortools.train.loop import move_batch
+
+    out: list[np.ndarray] = []
     with torch.no_grad():
         for batch in tqdm(loader, desc="spread", leave=False,
                           disable=None if progress is None else not progress):
