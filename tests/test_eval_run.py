@@ -183,7 +183,9 @@ def test_row_groups_add_up_for_every_method(setup: dict) -> None:
         assert r["expert"]["n"] + r["dream"]["n"] == r["all"]["n"] == n, name
         weighted = r["expert"]["ade"] * r["expert"]["n"] + r["dream"]["ade"] * r["dream"]["n"]
         assert weighted == pytest.approx(r["all"]["ade"] * n)
-        assert "by_nav_source" not in meth  # the synthetic dataset has no nav_source column
+        # make-dataset carries nav_source (the synthetic logs have no route: all "driven")
+        groups = meth["by_nav_source"]
+        assert set(groups) == {"driven"} and groups["driven"]["all"]["n"] == n, name
     assert sum(v["n"] for v in m["by_kind"].values()) == n
 
 
@@ -196,13 +198,14 @@ def test_nav_source_groups_when_the_dataset_has_the_column(setup: dict, tmp_path
     from anchortools.evaluate.run import compute_report, read_nav_source
 
     m, p, anchors = _report(setup)
-    assert read_nav_source(setup["root"] / "ds", "test") is None
+    assert set(read_nav_source(setup["root"] / "ds", "test").tolist()) == {"driven"}
     ds = tmp_path / "ds"
     shutil.copytree(setup["root"] / "ds", ds)
     files = sorted((ds / "test").glob("part-*.parquet"))
     want = []
     for f in files:
         tab = pq.read_table(f)
+        tab = tab.drop_columns(["nav_source"])  # relabel: two sources in one split
         src = ["route" if i % 3 else "driven" for i in range(tab.num_rows)]
         want += src
         pq.write_table(tab.append_column("nav_source", pa.array(src, pa.string())), f)
