@@ -46,6 +46,10 @@ class ExpertParams:
         yield_radius: only road users within this distance are checked.
         creep_speed_ratio: the ego's own path is predicted at no less than this share of its
             target speed, so that from a stop it only moves off when moving off is safe.
+        plan_lookahead: a lane the route requires this far ahead is one the expert moves to
+            (see :class:`ExpertVehicle`'s lane plan).
+        plan_braking_imposed: the hardest braking (m/s², positive) a lane change the route
+            requires may impose on the new follower (MOBIL's safety criterion).
     """
 
     target_speed: float = 28.0
@@ -59,6 +63,8 @@ class ExpertParams:
     yield_horizon: float = 3.0
     yield_radius: float = 60.0
     creep_speed_ratio: float = 0.5
+    plan_lookahead: float = 70.0
+    plan_braking_imposed: float = 2.5
 
 
 def _lateral_decay(t: float) -> float:
@@ -105,7 +111,17 @@ def predict_path(
 
 
 class ExpertVehicle(IDMVehicle):
-    """IDM + MOBIL with predictive yielding (see the module docstring)."""
+    """IDM + MOBIL with predictive yielding (see the module docstring).
+
+    On a straight multi-lane road the expert can follow a **lane plan**, the lanes its route
+    asks for: ``lane_plan`` is a sorted sequence of ``(s, lane_id)``, "from arc length ``s`` of
+    the current road on, be in lane ``lane_id``". Within ``plan_lookahead`` metres before such
+    a point (and up to 150 m after it, if it has not made it yet) the plan is strict: the expert
+    changes one lane at a time towards the planned lane as soon as that is safe for the new
+    follower, and makes no discretionary change away from it. Elsewhere the planned lane is a
+    preference: MOBIL overtakes as usual, and the expert returns to the planned lane once that
+    costs it no acceleration.
+    """
 
     def __init__(self, *args, params: ExpertParams | None = None, reckless: bool = False,
                  **kwargs) -> None:
@@ -113,6 +129,9 @@ class ExpertVehicle(IDMVehicle):
         self.params = params or ExpertParams()
         self.reckless = reckless
         self.yielding_to: int | None = None  # id() of the road user yielded to, for logs
+        self.lane_plan: tuple[tuple[float, int], ...] | None = None
+        self.lane_plan_road: tuple[str, str] | None = None  # the road the plan is on
+        self.plan_blocked_by: Vehicle | None = None  # the car whose gap is too short to enter
         p = self.params
         # IDMVehicle reads these through ``self.``: instance attributes tune this vehicle only.
         self.TIME_WANTED = p.time_wanted
@@ -138,6 +157,12 @@ class ExpertVehicle(IDMVehicle):
         if self.crashed:
             return
         super().act()  # IDM + MOBIL: sets self.action
+        blocker = self.plan_blocked_by
+        if (blocker is not None and self.lane_index == self.target_lane_index
+                and blocker in self.road.vehicles and self.speed > blocker.speed - 2.0
+                and self.lane_distance_to(blocker) > -5.0):
+            # the route needs the next lane and its gap is too short: drop back behind the car
+            self.action["acceleration"] = float(min(self.action["acceleration"], -1.0))
         if self.reckless or self.params.yield_horizon <= 0:
             return
         a_yield = self._yield_acceleration()
@@ -156,6 +181,84 @@ class ExpertVehicle(IDMVehicle):
             self.action["acceleration"] = -self.speed / dt
         super().step(dt)
         self.speed = max(self.speed, 0.0)
+
+    # -- lane plan --------------------------------------------------------------------------
+
+    def planned_lane(self) -> tuple[int | None, bool]:
+        """The lane the plan asks for now (looking ``plan_lookahead`` ahead) and whether the
+        plan is strict here; ``(None, False)`` without a plan."""
+        if not self.lane_plan or self.lane_index is None:
+            return None, False
+        if self.lane_plan_road is not None and self.lane_index[:2] != self.lane_plan_road:
+            return None, False
+        s = float(self.lane.local_coordinates(self.position)[0])
+        ahead = s + self.params.plan_lookahead
+        want, strict = None, False
+        for s_at, lane_id in self.lane_plan:
+            if s_at > ahead:
+                break
+            want, strict = int(lane_id), s - 150.0 < s_at
+        return want, strict
+
+    def change_lane_policy(self) -> None:
+        if self.planned_lane()[0] is None or self.lane_index != self.target_lane_index:
+            super().change_lane_policy()
+            return
+        if not utils.do_every(self.LANE_CHANGE_DELAY, self.timer):
+            return
+        self.timer = 0
+        if abs(self.speed) < 1:
+            return
+        want, strict = self.planned_lane()
+        current = self.lane_index[2]
+        if want is not None and want != current:
+            toward = (*self.lane_index[:2], current + int(np.sign(want - current)))
+            if self._plan_change_ok(toward, strict):
+                self.target_lane_index = toward
+                return
+        else:
+            self.plan_blocked_by = None
+        for lane_index in self.road.network.side_lanes(self.lane_index):
+            if strict and want is not None and abs(lane_index[2] - want) > abs(current - want):
+                continue  # the route needs the other way
+            if want is not None and lane_index[2] == want:
+                continue  # judged above
+            if not self.road.network.get_lane(lane_index).is_reachable_from(self.position):
+                continue
+            if self.mobil(lane_index):
+                self.target_lane_index = lane_index
+                return
+
+    def _plan_change_ok(self, lane_index, strict: bool) -> bool:
+        """A lane change towards the planned lane. Strict: gap acceptance (each gap, bumper to
+        bumper, at least 5 m + 0.5 s of the rear car's speed + the distance to shed a closing
+        speed at 3 m/s²); while the gap ahead is too short the expert drops back
+        (``plan_blocked_by``). Preference: safe for the new follower (MOBIL's criterion) and
+        no loss of acceleration for the ego."""
+        self.plan_blocked_by = None
+        if not self.road.network.get_lane(lane_index).is_reachable_from(self.position):
+            return False
+        new_preceding, new_following = self.road.neighbour_vehicles(self, lane_index)
+        if strict:
+            def enough(rear: Vehicle, front: Vehicle) -> bool:
+                gap = rear.lane_distance_to(front) - 0.5 * (rear.LENGTH + front.LENGTH)
+                closing = max(0.0, rear.speed - front.speed)
+                return gap >= 5.0 + 0.5 * rear.speed + closing ** 2 / 6.0
+
+            if new_following is not None and not enough(new_following, self):
+                return False
+            if new_preceding is not None and not enough(self, new_preceding):
+                self.plan_blocked_by = new_preceding
+                return False
+            return True
+        if new_following is not None:
+            a_follow = self.acceleration(ego_vehicle=new_following, front_vehicle=self)
+            if a_follow < -self.params.plan_braking_imposed:
+                return False
+        a_new = self.acceleration(ego_vehicle=self, front_vehicle=new_preceding)
+        old_preceding, _ = self.road.neighbour_vehicles(self)
+        a_old = self.acceleration(ego_vehicle=self, front_vehicle=old_preceding)
+        return a_new >= a_old - 0.05
 
     # -- yielding ---------------------------------------------------------------------------
 
