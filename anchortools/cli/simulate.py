@@ -9,14 +9,10 @@ from typing import Annotated
 import typer
 
 from anchortools.cli.common import emit, guarded
+from anchortools.sim.catalog import PRESETS, SCENARIOS
 
-
-class ScenarioChoice(str, Enum):
-    highway = "highway"
-    merge = "merge"
-    roundabout = "roundabout"
-    intersection = "intersection"
-    all = "all"
+ScenarioChoice = Enum("ScenarioChoice", {n: n for n in (*SCENARIOS, "all")}, type=str)
+PresetChoice = Enum("PresetChoice", {n: n for n in PRESETS}, type=str)
 
 
 class DriverChoice(str, Enum):
@@ -28,11 +24,21 @@ class DriverChoice(str, Enum):
 def simulate_cmd(
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder of MCAP logs to write.")],
     scenario: Annotated[
-        ScenarioChoice, typer.Option(help="Scenario; all = round robin over the four.")
-    ] = ScenarioChoice.all,
-    episodes: Annotated[int, typer.Option(min=1, help="Episodes to simulate.")] = 4,
+        ScenarioChoice, typer.Option(help="Scenario; all = round robin over every scenario.")
+    ] = "all",
+    episodes: Annotated[
+        int | None, typer.Option(min=1, help="Episodes to simulate [default: the preset's, or 4].")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Run seed (same seed, same bytes).")] = 0,
-    duration: Annotated[float, typer.Option(min=0.1, help="Seconds per episode.")] = 40.0,
+    duration: Annotated[
+        float | None,
+        typer.Option(min=0.1, help="Seconds per episode [default: the preset's, or 40]."),
+    ] = None,
+    preset: Annotated[
+        PresetChoice | None,
+        typer.Option(help="Corpus size: quickstart (48 x 40 s) or ablation (324 x 60 s, "
+                          ">= 20,000 train windows)."),
+    ] = None,
     camera: Annotated[
         bool, typer.Option(help="Also log rendered frames (PNG, 2 Hz) on /camera/front/compressed.")
     ] = False,
@@ -44,15 +50,18 @@ def simulate_cmd(
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the run summary as JSON.")] = False,
 ) -> None:
-    """Simulate expert driving in highway-env (highway, merge, roundabout, intersection) and
-    write one ROS2 MCAP log per episode: /ego/odom (nav_msgs/Odometry), /perception/objects
+    """Simulate expert driving in highway-env (highway, merge, roundabout, intersection,
+    emergency_brake, cut_in, overtaking, merging, give_way) and write one ROS2 MCAP log per
+    episode: /ego/odom (nav_msgs/Odometry), /perception/objects
     (vision_msgs/Detection3DArray), /route (nav_msgs/Path) and, with --camera, rendered frames.
     Episodes where the expert crashes are dropped and listed in manifest.json.
     Needs the optional simulator: pip install 'anchortools\\[sim]'.
 
     Example:
 
-        anchortools simulate -o out/sim --scenario all --episodes 8 --workers 2
+        anchortools simulate -o out/sim --scenario all --episodes 18 --workers 2
+
+        anchortools simulate -o out/ablation --preset ablation --workers 2
 
         anchortools ingest out/sim -o out/logs
     """
@@ -61,12 +70,13 @@ def simulate_cmd(
     summary = guarded(
         lambda: simulate(
             output,
-            scenario=scenario.value,
+            scenario=ScenarioChoice(scenario).value,
             episodes=episodes,
             seed=seed,
             workers=workers,
             camera=camera,
             duration=duration,
+            preset=None if preset is None else PresetChoice(preset).value,
             driver=driver.value,
             overwrite=overwrite,
             progress=not as_json,

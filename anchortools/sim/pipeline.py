@@ -24,23 +24,26 @@ from typing import Any
 import numpy as np
 
 from anchortools.errors import AnchortoolsError, InputError
+from anchortools.sim.catalog import ABILITY, PRESETS, SCENARIOS
 from anchortools.store import OutputDir, write_manifest
 
 __all__ = [
     "DRIVERS",
     "EPOCH_NS",
+    "PRESETS",
     "SCENARIO_CHOICES",
     "EpisodeSpec",
     "SimDependencyError",
+    "episode_seeds",
     "plan_episodes",
     "require_simulator",
     "simulate",
     "simulate_episode",
 ]
 
-#: Scenario names accepted by :func:`simulate` (``all`` = round robin over the four).
-SCENARIO_CHOICES = ("highway", "merge", "roundabout", "intersection", "all")
-_SCENARIOS = SCENARIO_CHOICES[:-1]
+#: Scenario names accepted by :func:`simulate` (``all`` = round robin over every scenario).
+SCENARIO_CHOICES = (*SCENARIOS, "all")
+_SCENARIOS = SCENARIOS
 
 #: Ego drivers (see :mod:`anchortools.sim.expert`).
 DRIVERS = ("expert", "idm", "reckless")
@@ -92,9 +95,12 @@ class EpisodeSpec:
 
     Attributes:
         index: the episode's number in its run (sets its start time).
-        scenario: one of ``highway``, ``merge``, ``roundabout``, ``intersection``.
+        scenario: one of :data:`anchortools.sim.catalog.SCENARIOS`.
         seed: the episode's own seed.
         file: the MCAP file name to write.
+        variant: the scenario's turn / exit / side (``build_scene``'s ``variant``);
+            :func:`plan_episodes` numbers each scenario's episodes 0, 1, 2, ...
+        run_seed: the seed of the run the episode belongs to (recorded, not used).
         duration: seconds to simulate (less if the ego reaches the end of its route).
         camera: also log rendered frames on ``/camera/front/compressed``.
         driver: ``expert``, ``idm`` (highway-env's plain IDMVehicle) or ``reckless``.
@@ -107,6 +113,8 @@ class EpisodeSpec:
     scenario: str
     seed: int
     file: str
+    variant: int = 0
+    run_seed: int | None = None
     duration: float = 40.0
     camera: bool = False
     driver: str = "expert"
@@ -121,14 +129,28 @@ class EpisodeSpec:
 
 
 def plan_episodes(scenario: str, episodes: int, seed: int, **options: Any) -> list[EpisodeSpec]:
-    """The episodes of a run: scenario (round robin for ``all``), seed and file of each."""
+    """The episodes of a run: scenario (round robin for ``all``), seed, variant and file of each.
+
+    Episode ``i``'s seed depends on ``(seed, i)`` only; its variant is the number of earlier
+    episodes of the same scenario in the run, so turns, exits and sides come in equal shares.
+    """
     specs = []
+    seen: dict[str, int] = {}
     for i in range(episodes):
         name = _SCENARIOS[i % len(_SCENARIOS)] if scenario == "all" else scenario
         ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
-        specs.append(EpisodeSpec(index=i, scenario=name, seed=ep_seed,
-                                 file=f"{name}_seed{seed}_{i:04d}.mcap", **options))
+        variant = seen.get(name, 0)
+        seen[name] = variant + 1
+        specs.append(EpisodeSpec(index=i, scenario=name, seed=ep_seed, variant=variant,
+                                 run_seed=seed, file=f"{name}_seed{seed}_{i:04d}.mcap",
+                                 **options))
     return specs
+
+
+def episode_seeds(manifest: dict[str, Any]) -> set[int]:
+    """The episode seeds of a ``sim_logs`` manifest (written and dropped): the seeds a model
+    trained on these logs has seen, which a closed-loop evaluation must not reuse."""
+    return {int(e["seed"]) for e in manifest.get("episodes", [])}
 
 
 def _goal_reached(ego: Any) -> bool:
@@ -156,11 +178,12 @@ def _run(spec: EpisodeSpec) -> tuple[list[Any], dict[str, Any]]:
     require_simulator()
     from anchortools.sim.mcap_writer import Message
     from anchortools.sim.recorder import Recorder
-    from anchortools.sim.scenarios import build_scene, render_frame, route_points
+    from anchortools.sim.scenarios import build_scene, render_frame
 
     if spec.sim_hz % spec.log_hz:
         raise ValueError(f"sim_hz {spec.sim_hz} is not a multiple of log_hz {spec.log_hz}")
-    scene = build_scene(spec.scenario, spec.seed, spec.driver, render=spec.camera)
+    scene = build_scene(spec.scenario, spec.seed, spec.driver, render=spec.camera,
+                        variant=spec.variant)
     road, ego = scene.road, scene.ego
     rec = Recorder(sensor_range=spec.sensor_range)
     step_ns = 1_000_000_000 // spec.sim_hz
@@ -170,8 +193,7 @@ def _run(spec: EpisodeSpec) -> tuple[list[Any], dict[str, Any]]:
     dt = 1.0 / spec.sim_hz
     t0 = spec.t0_ns
 
-    pts, heads = route_points(road, ego.target_lane_index, getattr(ego, "route", None),
-                              length=spec.duration * 40.0)
+    pts, heads = scene.route(spec.duration * 40.0)
     msgs: list[Any] = [Message("/route", t0, rec.path(t0, pts, heads))]
 
     def log(step: int) -> None:
@@ -248,8 +270,11 @@ def simulate_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict[str, Any]:
     if dropped:
         entry.update(status="dropped", reason=dropped, **facts)
         return entry
-    meta = {"scenario": spec.scenario, "seed": spec.seed, "driver": spec.driver,
+    meta = {"scenario": spec.scenario, "seed": spec.seed, "run_seed": spec.run_seed,
+            "episode_index": spec.index, "variant": spec.variant,
+            "ability": ABILITY[spec.scenario], "driver": spec.driver,
             "duration": spec.duration, "destination": facts["destination"],
+            "time_limit_s": facts.get("time_limit_s"), "goal": facts.get("goal"),
             "frame": "map (x, y up = -y_sim, yaw = -heading_sim)", "t0_ns": spec.t0_ns}
     counts = write_mcap(Path(out_dir) / spec.file, msgs, meta)
     entry.update(status="written", messages=counts, **facts)
@@ -277,12 +302,13 @@ def _execute(
 def simulate(
     out: str | Path,
     scenario: str = "all",
-    episodes: int = 4,
+    episodes: int | None = None,
     seed: int = 0,
     *,
     workers: int = 1,
     camera: bool = False,
-    duration: float = 40.0,
+    duration: float | None = None,
+    preset: str | None = None,
     driver: str = "expert",
     overwrite: bool = False,
     progress: bool = True,
@@ -293,12 +319,15 @@ def simulate(
 
     Args:
         out: output folder (written atomically; ``manifest.json`` kind ``sim_logs``).
-        scenario: ``highway``, ``merge``, ``roundabout``, ``intersection`` or ``all``.
-        episodes: episodes to simulate (crashed ones are dropped, not replaced).
+        scenario: one of :data:`SCENARIO_CHOICES` (``all``: round robin over every scenario).
+        episodes: episodes to simulate (crashed ones are dropped, not replaced); default: the
+            preset's, else 4.
         seed: run seed; episode i's seed is derived from (seed, i).
         workers: processes (one episode each at a time).
         camera: log rendered frames (PNG, 2 Hz) on ``/camera/front/compressed``.
-        duration: seconds per episode.
+        duration: seconds per episode; default: the preset's, else 40.
+        preset: a named corpus size from :data:`PRESETS` (``quickstart``, ``ablation``);
+            explicit ``episodes`` / ``duration`` win over it.
         driver: ``expert`` (default), ``idm`` (highway-env's plain IDM ego) or ``reckless``.
         overwrite: replace an existing ``out``.
         progress: tqdm bar on stderr.
@@ -315,6 +344,11 @@ def simulate(
         SimDependencyError: highway-env is not installed.
     """
     out = Path(out)
+    if preset is not None and preset not in PRESETS:
+        raise InputError(out, f"unknown preset {preset!r} (one of {', '.join(PRESETS)})")
+    size = PRESETS.get(preset or "", {})
+    episodes = int(episodes if episodes is not None else size.get("episodes", 4))
+    duration = float(duration if duration is not None else size.get("duration", 40.0))
     if scenario not in SCENARIO_CHOICES:
         choices = ", ".join(SCENARIO_CHOICES)
         raise InputError(out, f"unknown scenario {scenario!r} (one of {choices})")
@@ -350,6 +384,7 @@ def simulate(
         write_manifest(
             tmp, "sim_logs",
             parameters={"scenario": scenario, "episodes": episodes, "seed": seed,
+                        "preset": preset,
                         "workers": workers, "camera": camera, "duration": float(duration),
                         "driver": driver, **{k: v for k, v in asdict(specs[0]).items()
                                              if k in ("log_hz", "sim_hz", "camera_hz",
