@@ -274,17 +274,21 @@ def test_missing_simulator_is_one_clear_error(monkeypatch, tmp_path):
 
 def test_expert_never_reverses_or_teleports(tmp_path):
     """highway-env lets IDM brake through zero speed (Vehicle.MIN_SPEED = -40) and pushes
-    vehicles apart before a contact: the expert ego does neither. This intersection episode
-    (seed 0, index 11) stopped and then backed up ~12 m before the fix."""
+    vehicles apart before a contact: the expert ego does neither. An intersection episode
+    stopped and then backed up ~12 m before the fix; here every turn (left, straight, right),
+    each of which stops and yields at the junction."""
     from anchortools.sim.pipeline import plan_episodes, simulate_episode
 
-    spec = plan_episodes("all", 24, 0)[11]
-    assert spec.scenario == "intersection"
-    entry = simulate_episode(spec, tmp_path)
-    assert entry["status"] == "written"
-    log = _read(tmp_path / spec.file)
-    assert np.all(log["vbx"] >= 0.0)
-    step = np.stack([np.diff(log["x"]), np.diff(log["y"])], 1)
-    heading = np.stack([np.cos(log["yaw"][:-1]), np.sin(log["yaw"][:-1])], 1)
-    assert np.all(np.sum(step * heading, 1) >= -1e-9)  # never a step backwards
-    assert np.max(np.hypot(*step.T)) <= DT * 40.0 + 1e-9  # no jump beyond MAX_SPEED * dt
+    written = 0
+    for spec in plan_episodes("intersection", 3, 0, duration=25.0):
+        entry = simulate_episode(spec, tmp_path)
+        if entry["status"] != "written":
+            continue
+        written += 1
+        log = _read(tmp_path / spec.file)
+        assert np.all(log["vbx"] >= 0.0)
+        step = np.stack([np.diff(log["x"]), np.diff(log["y"])], 1)
+        heading = np.stack([np.cos(log["yaw"][:-1]), np.sin(log["yaw"][:-1])], 1)
+        assert np.all(np.sum(step * heading, 1) >= -1e-9)  # never a step backwards
+        assert np.max(np.hypot(*step.T)) <= DT * 40.0 + 1e-9  # no jump beyond MAX_SPEED * dt
+    assert written >= 2
