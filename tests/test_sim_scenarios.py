@@ -212,3 +212,23 @@ def test_small_corpus_has_every_command_family(tmp_path):
     assert man["lane_change_left"] > 0 and man["lane_change_right"] > 0
     assert man["brake"] > 0
     assert c["scenarios"].keys() <= set(SCENARIOS)
+
+
+def test_an_episode_does_not_depend_on_the_episodes_before_it(tmp_path):
+    """highway-env's intersection changes IDMVehicle's class attributes for every later road in
+    the process; each scene starts from the defaults, so a worker's earlier episodes do not
+    change a log."""
+    import hashlib
+
+    highway = plan_episodes("highway", 1, 2, duration=3.0)[0]
+    crossing = plan_episodes("intersection", 1, 2, duration=1.0)[0]
+    for folder in "abc":
+        (tmp_path / folder).mkdir()
+    simulate_episode(highway, tmp_path / "a")
+    simulate_episode(crossing, tmp_path / "b")
+    simulate_episode(highway, tmp_path / "c")
+
+    def digest(folder: Path) -> str:
+        return hashlib.sha256((folder / highway.file).read_bytes()).hexdigest()
+
+    assert digest(tmp_path / "a") == digest(tmp_path / "c")
