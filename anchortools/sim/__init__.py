@@ -9,9 +9,11 @@ from __future__ import annotations
 
 from anchortools.sim.pipeline import (
     DRIVERS,
+    PRESETS,
     SCENARIO_CHOICES,
     EpisodeSpec,
     SimDependencyError,
+    episode_seeds,
     plan_episodes,
     simulate,
     simulate_episode,
@@ -19,9 +21,11 @@ from anchortools.sim.pipeline import (
 
 __all__ = [
     "DRIVERS",
+    "PRESETS",
     "SCENARIO_CHOICES",
     "EpisodeSpec",
     "SimDependencyError",
+    "episode_seeds",
     "plan_episodes",
     "simulate",
     "simulate_episode",
