@@ -32,6 +32,21 @@ def train_cmd(
     lr: float = typer.Option(None, "--lr", help="AdamW learning rate (default 3e-4)."),
     seed: int = typer.Option(None, "--seed", help="Seed of initialisation, data order and noise "
                              "(default 0)."),
+    reason_first: bool = typer.Option(
+        None, "--reason-first/--no-reason-first",
+        help="The answer text (commentary, reasoning) before the decision, generated at "
+             "inference (the paper; default); --no-reason-first: the no-reasoning variant."),
+    schedule: str = typer.Option(None, "--schedule", help="Learning rate per stage: cosine "
+                                 "(warm-up + decay; default) | constant."),
+    select: str = typer.Option(None, "--select", help="Epoch eval reads: best (lowest val "
+                               "loss per stage; default) | last."),
+    selection: str = typer.Option(None, "--selection", help="Final candidate: confidence (the "
+                                  "paper; default) | joint (confidence x decision)."),
+    flow_supervision: str = typer.Option(None, "--flow-supervision", help="Flow loss on the "
+                                         "matched anchor (the paper; default) | topm (every "
+                                         "candidate)."),
+    noise_scale: float = typer.Option(None, "--noise-scale", help="Flow start z0 = noise_scale "
+                                      "* eps at inference (default 1, the paper)."),
     device: str = typer.Option(None, "--device", help="cpu (default) | cuda."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint: "
                                 "flags not given keep the run's values; a flag that changes "
@@ -57,16 +72,20 @@ def train_cmd(
     from anchortools.train.loop import train
 
     model = {"decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
-             "hf_path": str(hf_path) if hf_path else None}
+             "hf_path": str(hf_path) if hf_path else None, "reason_first": reason_first,
+             "selection": selection, "flow_supervision": flow_supervision,
+             "noise_scale": noise_scale}
     given = {"stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
-             "batch_size": batch_size, "lr": lr, "seed": seed, "device": device}
+             "batch_size": batch_size, "lr": lr, "seed": seed, "device": device,
+             "schedule": schedule, "select": select}
     if resume:
         from anchortools.train.run_dir import resume_config
 
         cfg = guarded(lambda: resume_config(output, given, model))
     else:
         defaults = {"decision": "ar", "flow": "residual", "backbone": "small", "hidden": 128}
-        model = {k: v if v is not None else defaults.get(k) for k, v in model.items()}
+        model = {k: v if v is not None else defaults.get(k) for k, v in model.items()
+                 if v is not None or k in defaults or k == "hf_path"}
         try:
             cfg = TrainConfig(**{k: v for k, v in given.items() if v is not None}, model=model)
         except ValueError as err:

@@ -262,7 +262,7 @@ def evaluate(
         plot_trajectories(tmp / "trajectories.png", preds, trained.anchors, n_plots,
                           trained.dt)
         plot_ade_hist(tmp / "ade_hist.png", ps["ade"])
-        ck = run_dir / "checkpoints" / "last"
+        ck = trained.checkpoint  # the weights eval read (best, else last)
         write_manifest(
             tmp, "eval",
             parameters={"split": split, "flow_steps": flow_steps, "batch_size": batch_size,

@@ -27,6 +27,7 @@ __all__ = [
     "load_checkpoint",
     "read_state",
     "save_checkpoint",
+    "update_state",
 ]
 
 CHECKPOINT_DIR = Path("checkpoints") / "last"
@@ -41,9 +42,12 @@ def save_checkpoint(
     model: torch.nn.Module,
     optimizer: torch.optim.Optimizer | None,
     state: dict[str, Any],
+    name: str = "last",
 ) -> Path:
-    """Write weights (safetensors), optimizer state and ``state.json``; returns the folder."""
-    final = Path(run_dir).absolute() / CHECKPOINT_DIR
+    """Write weights (safetensors), optimizer state and ``state.json`` to
+    ``RUN/checkpoints/NAME`` (``last``: resume; ``best``: the selected epoch); returns the
+    folder."""
+    final = Path(run_dir).absolute() / "checkpoints" / name
     final.parent.mkdir(parents=True, exist_ok=True)
     clean_stale(final)  # a killed save's leftovers (their owner process is gone)
     tmp = sibling_name(final, "tmp")
@@ -66,9 +70,20 @@ def save_checkpoint(
     return final
 
 
-def read_state(run_dir: str | Path) -> dict[str, Any]:
-    """The last checkpoint's ``state.json`` (format_version and kind checked; the run's
-    ``manifest.json``, where there is one, too).
+def update_state(run_dir: str | Path, name: str, **fields: Any) -> Path:
+    """Replace fields of a checkpoint's ``state.json`` (atomically; the weights are untouched)."""
+    path = Path(run_dir) / "checkpoints" / name / "state.json"
+    state = json.loads(path.read_text())
+    state.update(fields)
+    tmp = path.with_name(f".state.json.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(state, indent=2, default=str) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def read_state(run_dir: str | Path, name: str = "last") -> dict[str, Any]:
+    """A checkpoint's ``state.json`` (``RUN/checkpoints/NAME``; format_version and kind
+    checked; the run's ``manifest.json``, where there is one, too).
 
     Raises:
         InputError: the run has no (readable) checkpoint, or a damaged manifest.
@@ -76,9 +91,10 @@ def read_state(run_dir: str | Path) -> dict[str, Any]:
     run_dir = Path(run_dir)
     if (run_dir / "manifest.json").exists():
         read_manifest(run_dir, kind="run")
-    path = run_dir / CHECKPOINT_DIR / "state.json"
+    rel = Path("checkpoints") / name / "state.json"
+    path = run_dir / rel
     if not path.is_file():
-        raise InputError(run_dir, f"run has no checkpoint ({CHECKPOINT_DIR / 'state.json'})")
+        raise InputError(run_dir, f"run has no checkpoint ({rel})")
     state = read_json(path, kind=STATE_KIND)
     for key in ("model_config", "epochs_done", "step", "stage"):
         if key not in state:
@@ -91,11 +107,12 @@ def load_checkpoint(
     model: torch.nn.Module,
     optimizer: torch.optim.Optimizer | None = None,
     map_location: str | torch.device = "cpu",
+    name: str = "last",
 ) -> dict[str, Any]:
-    """Load the last checkpoint's weights (strict) and, if given, optimizer state; returns the
+    """Load a checkpoint's weights (strict) and, if given, optimizer state; returns the
     state dict."""
-    state = read_state(run_dir)
-    folder = Path(run_dir) / CHECKPOINT_DIR
+    state = read_state(run_dir, name)
+    folder = Path(run_dir) / "checkpoints" / name
     weights = folder / "model.safetensors"
     if not weights.is_file():
         raise InputError(weights, "no such file")

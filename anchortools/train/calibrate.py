@@ -1,0 +1,162 @@
+"""What the trainer fits from the data before a stage: the flow's normalisation (from the rows
+DARF trains on) and the stage-2 candidate temperature (train candidates as hard as at test)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
+
+__all__ = [
+    "calibrate_candidate_temperature",
+    "fit_flow_normalisation",
+    "nearest_in_topm_rate",
+    "temperature_for_rate",
+    "tune_inference",
+]
+
+
+def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str
+                           ) -> tuple[list[float], list[float]]:
+    """Per-coordinate centre and scale of what the flow generates, on a split's rows (every
+    kind, dreams included: DARF trains on all of them).
+
+    ``residual`` / ``deterministic``: the residual ``trajectory - anchor(nearest)``; ``full``:
+    the trajectory. Robust to heavy tails (median, winsorised std; :func:`anchortools.model.flow.
+    fit_flow_norm`).
+    """
+    from anchortools.model.flow import fit_flow_norm
+
+    traj = np.asarray(data["trajectory"], np.float64)
+    if flow == "full":
+        return fit_flow_norm(traj)
+    ids = np.asarray(data["anchor_id"], np.int64)
+    return fit_flow_norm(traj - np.asarray(anchors, np.float64)[ids])
+
+
+@torch.no_grad()
+def _logits_and_nearest(model: Any, dataset: Any, rows: int, batch_size: int,
+                        device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    from anchortools.train.loop import move_batch
+
+    idx = list(range(min(rows, len(dataset))))
+    loader = DataLoader(Subset(dataset, idx), batch_size=batch_size, shuffle=False)
+    logits, nearest = [], []
+    was = model.training
+    model.eval()
+    for batch in loader:
+        b = model._batch(move_batch(batch, device))
+        _, _, lg = model._context(b)
+        logits.append(lg.float().cpu())
+        nearest.append(batch["anchor_id"].long())
+    model.train(was)
+    return torch.cat(logits), torch.cat(nearest)
+
+
+def nearest_in_topm_rate(logits: torch.Tensor, nearest: torch.Tensor, m: int,
+                         temperature: float = 0.0, draws: int = 4, seed: int = 0) -> float:
+    """Share of rows whose nearest anchor is among the top-``m`` (drawn with ``temperature``,
+    averaged over ``draws`` fixed-seed draws; the plain top-``m`` for ``temperature == 0``)."""
+    from anchortools.model.planner import gumbel_topm
+
+    if temperature <= 0:
+        draws = 1
+    gen = torch.Generator().manual_seed(seed)
+    hits = 0.0
+    for _ in range(draws):
+        top = gumbel_topm(logits, m, temperature, gen)
+        hits += float((top == nearest[:, None]).any(1).float().mean())
+    return hits / draws
+
+
+def temperature_for_rate(logits: torch.Tensor, nearest: torch.Tensor, m: int,
+                         target: float, iters: int = 14) -> float:
+    """The smallest candidate temperature (bisection on ``log tau`` over [0.05, 50]) at which
+    the nearest anchor is among the Gumbel top-``m`` of ``logits`` at most as often as
+    ``target``; 0 when the plain top-``m`` already is no more often; 50 when no temperature
+    gets there."""
+    if nearest_in_topm_rate(logits, nearest, m) <= target:
+        return 0.0
+    lo, hi = math.log(0.05), math.log(50.0)
+    if nearest_in_topm_rate(logits, nearest, m, math.exp(hi)) > target:
+        return math.exp(hi)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if nearest_in_topm_rate(logits, nearest, m, math.exp(mid)) > target:
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(hi)
+
+
+def calibrate_candidate_temperature(model: Any, train_ds: Any, val_ds: Any, batch_size: int,
+                                    device: torch.device, rows: int = 2048
+                                    ) -> dict[str, float | None]:
+    """The stage-2 candidate temperature (:func:`temperature_for_rate`): train rows' drawn
+    top-M hold the nearest anchor as often as the validation rows' plain top-M does. 0 without
+    validation rows. Returns ``{"temperature", "val_rate", "train_rate_plain",
+    "train_rate"}``."""
+    m = int(model.config.top_m)
+    if len(val_ds) == 0:
+        return {"temperature": 0.0, "val_rate": None, "train_rate_plain": None,
+                "train_rate": None}
+    lv, nv = _logits_and_nearest(model, val_ds, rows, batch_size, device)
+    lt, nt = _logits_and_nearest(model, train_ds, rows, batch_size, device)
+    val_rate = nearest_in_topm_rate(lv, nv, m)
+    tau = temperature_for_rate(lt, nt, m, val_rate)
+    return {"temperature": tau, "val_rate": val_rate,
+            "train_rate_plain": nearest_in_topm_rate(lt, nt, m),
+            "train_rate": nearest_in_topm_rate(lt, nt, m, tau)}
+
+
+#: Inference settings the trainer compares on the validation split: (noise_scale, selection).
+INFERENCE_CHOICES = ((1.0, "confidence"), (0.0, "confidence"), (1.0, "joint"), (0.0, "joint"))
+
+
+@torch.no_grad()
+def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.device,
+                   rows: int = 1024, keep: dict[str, Any] | None = None
+                   ) -> dict[str, Any] | None:
+    """Choose the flow's start (``noise_scale``) and the final selection (``selection``) on the
+    validation split: the setting of :data:`INFERENCE_CHOICES` with the lowest ADE over the
+    first ``rows`` validation rows (the paper's ``(1.0, "confidence")`` on ties), with each
+    setting's ADE on all, expert (not dream) and dream rows. A key of ``keep`` (a setting the
+    user gave) is not tuned. Sets the model's config to the choice; None without validation
+    rows."""
+    from anchortools.train.loop import move_batch
+
+    if len(val_ds) == 0:
+        return None
+    keep = keep or {}
+    cfg = model.config
+    idx = list(range(min(rows, len(val_ds))))
+    loader = DataLoader(Subset(val_ds, idx), batch_size=batch_size, shuffle=False)
+    was = model.training
+    model.eval()
+    table = []
+    for noise, selection in INFERENCE_CHOICES:
+        if ("noise_scale" in keep and noise != keep["noise_scale"]) or (
+                "selection" in keep and selection != keep["selection"]):
+            continue
+        cfg.noise_scale, cfg.selection = noise, selection
+        gen = torch.Generator().manual_seed(0)
+        ade, kinds = [], []
+        for batch in loader:
+            b = move_batch(batch, device)
+            pred = model.predict(b, generator=gen)
+            gt = b["trajectory"].float()
+            ade.append((pred.trajectory - gt).norm(dim=-1).mean(-1).cpu())
+            kinds += list(batch["kind"])
+        a = torch.cat(ade).numpy()
+        dream = np.array([k == "dream" for k in kinds])
+        table.append({"noise_scale": noise, "selection": selection, "ade": float(a.mean()),
+                      "ade_expert": float(a[~dream].mean()) if (~dream).any() else None,
+                      "ade_dream": float(a[dream].mean()) if dream.any() else None})
+    model.train(was)
+    best = min(table, key=lambda r: r["ade"])  # first on ties: the paper's setting leads
+    cfg.noise_scale, cfg.selection = best["noise_scale"], best["selection"]
+    return {"rows": len(idx), "chosen": {"noise_scale": best["noise_scale"],
+                                         "selection": best["selection"]}, "table": table}
