@@ -15,6 +15,9 @@ from nbclient import NotebookClient
 
 REPO = Path(__file__).resolve().parents[1]
 STAGES = ["sim", "logs", "samples", "codebook", "targets", "residuals", "dataset"]
+#: The model stages the quickstart ends with (tiny settings in the test).
+MODEL_STAGES = ["run", "eval", "drive"]
+TINY_TRAIN = {"STAGE1_EPOCHS": "1", "STAGE2_EPOCHS": "1", "HIDDEN": "32", "DRIVE_EPISODES": "2"}
 
 
 def _env(**extra: str) -> dict[str, str]:
@@ -27,7 +30,7 @@ def _env(**extra: str) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def quickstart(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("qs") / "run"
-    env = _env(EPISODES="4", DURATION="12", K="8", WORKERS="2", SEED="1")
+    env = _env(EPISODES="6", DURATION="12", K="8", WORKERS="2", SEED="1", **TINY_TRAIN)
     res = subprocess.run(
         ["bash", str(REPO / "pipelines" / "quickstart.sh"), str(out)],
         env=env,
@@ -42,9 +45,16 @@ def quickstart(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
 
 def test_every_stage_is_complete_and_chained(quickstart: tuple[Path, str]) -> None:
     out, stdout = quickstart
-    for stage in STAGES:
+    for stage in STAGES + MODEL_STAGES:
         assert (out / stage / "manifest.json").is_file(), stage
     assert f"codebook plot:  {out}/codebook/fan.png" in stdout
+    assert f"closed loop: {out}/drive/summary.md" in stdout
+    run = json.loads((out / "run" / "manifest.json").read_text())
+    assert run["complete"] and len(run["epochs"]) == 2
+    ev = json.loads((out / "eval" / "metrics.json").read_text())
+    assert {"model", "constant_velocity", "oracle_anchor"} <= set(ev["methods"])
+    drv = json.loads((out / "drive" / "metrics.json").read_text())
+    assert {"expert", "constant-velocity"} <= set(drv["drivers"]) and len(drv["drivers"]) == 3
     assert (out / "codebook" / "fan.png").is_file()
     sim = json.loads((out / "sim" / "manifest.json").read_text())
     logs = json.loads((out / "logs" / "manifest.json").read_text())
@@ -72,15 +82,20 @@ def test_rerun_skips_complete_stages(quickstart: tuple[Path, str]) -> None:
     before = {s: (out / s / "manifest.json").stat().st_mtime_ns for s in STAGES}
     res = subprocess.run(
         ["bash", str(REPO / "pipelines" / "quickstart.sh"), str(out)],
-        env=_env(EPISODES="4", DURATION="12", K="8"),
+        env=_env(EPISODES="6", DURATION="12", K="8", **TINY_TRAIN),
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=300,
         check=False,
     )
     assert res.returncode == 0, res.stderr[-2000:]
-    assert res.stdout.count("complete, skipped") == len(STAGES)
-    assert before == {s: (out / s / "manifest.json").stat().st_mtime_ns for s in STAGES}
+    # every stage skipped, the finished run resumed with nothing to do
+    assert res.stdout.count("complete, skipped") == len(STAGES) + 2
+    assert "nothing to do" in res.stderr
+    done = [*STAGES, "eval", "drive"]
+    assert {s: (out / s / "manifest.json").stat().st_mtime_ns for s in STAGES} == {
+        s: before[s] for s in STAGES}
+    assert all((out / s / "manifest.json").is_file() for s in done)
 
 
 def test_notebook_runs_on_the_quickstart(quickstart: tuple[Path, str]) -> None:

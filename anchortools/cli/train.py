@@ -24,9 +24,9 @@ def train_cmd(
     hidden: int = typer.Option(None, "--hidden", help="Width of the small backbone and DARF "
                                "(default 128)."),
     stage1_epochs: int = typer.Option(None, "--stage1-epochs", help="Epochs of stage 1 (DAAR; "
-                                      "default 2)."),
+                                      "default 15, the paper)."),
     stage2_epochs: int = typer.Option(None, "--stage2-epochs", help="Epochs of stage 2 (DARF; "
-                                      "default 2)."),
+                                      "default 15, the paper)."),
     batch_size: int = typer.Option(None, "--batch-size", help="Rows per batch (per process; "
                                    "default 32)."),
     lr: float = typer.Option(None, "--lr", help="AdamW learning rate (default 3e-4)."),

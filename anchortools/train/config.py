@@ -31,8 +31,8 @@ class TrainConfig:
     (``confidence`` or ``joint``) by the validation ADE (settings given as flags are kept).
     """
 
-    stage1_epochs: int = 2
-    stage2_epochs: int = 2
+    stage1_epochs: int = 15
+    stage2_epochs: int = 15
     batch_size: int = 32
     lr: float = 3e-4
     stage2_lr: float | None = None
