@@ -60,8 +60,8 @@ def _lone_highway(monkeypatch: pytest.MonkeyPatch, obstacle_ahead: float | None)
     real = S.build_scene
     facts: dict = {}
 
-    def build(name, seed, driver="expert", render=False):
-        scene = real(name, seed, driver, render)
+    def build(name, seed, driver="expert", render=False, **kw):
+        scene = real(name, seed, driver, render, **kw)
         ego, road = scene.ego, scene.road
         road.vehicles = [ego]
         scene.tick = None
@@ -154,8 +154,12 @@ def test_live_inputs_equal_the_offline_rows(tmp_path):
         # position, heading, size, category: equal; velocity: offline central vs live backward
         # differences of 10 Hz detections (within what a 10 Hz step of IDM traffic changes)
         pos = [0, 1, 2, 5, 6, 7]
-        assert np.abs(agents[m][:, pos] - row.agents[m][:, pos]).max() <= 1e-5
-        assert np.abs(agents[m][:, 3:5] - row.agents[m][:, 3:5]).max() < 2.0
+        if m.any():
+            assert np.abs(agents[m][:, pos] - row.agents[m][:, pos]).max() <= 1e-5
+            # an agent's first detection has no backward difference (live: 0); offline has one
+            seen = m & (np.abs(row.agents[:, 3:5]).sum(1) > 0)
+            if seen.any():
+                assert np.abs(agents[seen][:, 3:5] - row.agents[seen][:, 3:5]).max() < 2.0
         # make-dataset words half its prompts as a command sentence: the live row's values
         # give the same prompt in that form too
         prompt = rows.column("prompt")[i].as_py()

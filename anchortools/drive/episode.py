@@ -6,9 +6,11 @@ road.step(dt)``, as ``simulate``); the log stream (odometry, detections) and the
 signals are taken at :data:`LOG_HZ`; a ``run`` driver replans at ``plan_hz`` and its controller
 acts at every simulator step.
 
-Each episode has a route (the scenario's lanes from the ego's start, :data:`ROUTE_M` long,
-through :func:`anchortools.sim.scenarios.route_points`), a goal (the route's end) and a time
-limit (the route at :data:`REF_SPEED` plus :data:`SLACK_S`).
+Each episode drives the scenario's own route, goal and time limit from the catalogue
+(:mod:`anchortools.sim.catalog`): ``scene.route(...)`` of the scene
+:func:`anchortools.sim.scenarios.build_scene` builds, the route ``simulate`` publishes on
+``/route`` (so a run's live target points come from the route its training logs carried). The
+route is scored up to its goal (``GOAL_M`` along it, or its end) within ``TIME_LIMIT_S``.
 """
 
 from __future__ import annotations
@@ -22,13 +24,12 @@ from typing import Any
 import numpy as np
 
 from anchortools.drive.planners import DriverSpec
+from anchortools.sim import catalog
 
 __all__ = [
     "ABILITIES",
-    "FALLBACK_ABILITY",
     "LOG_HZ",
-    "REF_SPEED",
-    "ROUTE_M",
+    "NAV_SPEED",
     "SIM_HZ",
     "Episode",
     "Task",
@@ -39,15 +40,12 @@ __all__ = [
 
 SIM_HZ = 20
 LOG_HZ = 10
-#: Bench2Drive's five abilities (the columns of the multi-ability table).
-ABILITIES = ("Merging", "Overtaking", "Emergency_Brake", "Give_Way", "Traffic_Signs")
-#: Ability of the four base scenarios when ``sim.scenarios`` defines no ``ABILITY`` table.
-FALLBACK_ABILITY = {"highway": "Overtaking", "merge": "Merging", "roundabout": "Give_Way",
-                    "intersection": "Give_Way"}
-#: Route length (m) per scenario (others: 300 m) and the speed (m/s) the time limit assumes.
-ROUTE_M = {"highway": 400.0, "merge": 400.0, "roundabout": 160.0, "intersection": 130.0}
-REF_SPEED = {"highway": 20.0, "merge": 20.0, "roundabout": 6.0, "intersection": 5.0}
-SLACK_S = 20.0
+#: Bench2Drive's five abilities (the columns of the multi-ability table); the catalogue's
+#: ``Normal`` (plain driving) is not one.
+ABILITIES = tuple(a for a in catalog.ABILITIES if a != "Normal")
+#: The published route is ``NAV_SPEED`` x the time limit long, as ``simulate`` publishes
+#: ``duration`` x 40 m: the live target points near the goal see the route beyond it.
+NAV_SPEED = 40.0
 #: Standing still (< 0.5 m/s) this long, away from the goal, is agent-blocked.
 BLOCKED_S = 20.0
 #: Off the road / against the lane's direction this long ends the route.
@@ -56,21 +54,14 @@ EPOCH_NS = 1_700_000_000 * 1_000_000_000
 
 
 def ability_of(scenario: str) -> str:
-    """The Bench2Drive ability a scenario exercises (``sim.scenarios.ABILITY`` if it exists)."""
-    try:
-        from anchortools.sim import scenarios as S
-
-        table = getattr(S, "ABILITY", None)
-    except ImportError:
-        table = None
-    if table and scenario in table:
-        return str(table[scenario])
-    return FALLBACK_ABILITY.get(scenario, "Overtaking")
+    """The Bench2Drive ability a scenario's episodes are scored under (the catalogue's)."""
+    return catalog.ABILITY[scenario]
 
 
 @dataclass(frozen=True)
 class Episode:
-    """One episode every driver drives: scenario, seed, route length and time limit."""
+    """One episode every driver drives: scenario, seed, variant, goal distance and time limit
+    (the catalogue's ``GOAL_M`` and ``TIME_LIMIT_S``)."""
 
     index: int
     scenario: str
@@ -78,23 +69,18 @@ class Episode:
     route_m: float
     time_limit_s: float
     ability: str
+    variant: int = 0
 
     @property
     def t0_ns(self) -> int:
         return EPOCH_NS + self.index * 3600 * 1_000_000_000
 
 
-def _scenario_names() -> tuple[str, ...]:
-    from anchortools.sim.pipeline import SCENARIO_CHOICES
-
-    return tuple(s for s in SCENARIO_CHOICES if s != "all")
-
-
 def plan_drive_episodes(scenario: str, episodes: int, seed: int) -> list[Episode]:
     """Round robin over the selected scenarios (``all``, a scenario name, or an ability name
-    such as ``Give_Way``); episode i's seed is derived from ``(seed, i)`` as ``simulate``
-    derives its own."""
-    names = _scenario_names()
+    such as ``Give_Way``); episode i's seed is derived from ``(seed, i)`` and its variant is
+    the number of earlier episodes of its scenario, as ``simulate`` plans its own."""
+    names = catalog.SCENARIOS
     if scenario == "all":
         chosen = list(names)
     elif scenario in names:
@@ -103,14 +89,16 @@ def plan_drive_episodes(scenario: str, episodes: int, seed: int) -> list[Episode
         chosen = [n for n in names if ability_of(n).lower() == scenario.lower()]
     if not chosen:
         raise ValueError(f"unknown scenario or ability {scenario!r} (scenarios: "
-                         f"{', '.join(names)}; abilities: {', '.join(ABILITIES)})")
+                         f"{', '.join(names)}; abilities: {', '.join(catalog.ABILITIES)})")
     out = []
+    seen: dict[str, int] = {}
     for i in range(episodes):
         name = chosen[i % len(chosen)]
         ep_seed = int(np.random.SeedSequence([seed, i]).generate_state(1)[0])
-        route = ROUTE_M.get(name, 300.0)
-        limit = route / REF_SPEED.get(name, 10.0) + SLACK_S
-        out.append(Episode(i, name, ep_seed, route, round(limit, 1), ability_of(name)))
+        variant = seen.get(name, 0)
+        seen[name] = variant + 1
+        out.append(Episode(i, name, ep_seed, catalog.GOAL_M[name], catalog.TIME_LIMIT_S[name],
+                           ability_of(name), variant))
     return out
 
 
@@ -223,12 +211,15 @@ def drive_episode(task: Task) -> dict[str, Any]:
     ep, drv = task.episode, task.driver
     video = task.video_dir is not None
     scene = build_scene(ep.scenario, ep.seed, "idm" if drv.kind == "idm" else "expert",
-                        render=video)
+                        render=video, variant=ep.variant)
     install_driver(scene, drv.kind)
     road, ego = scene.road, scene.ego
-    pts, heads = _route_ahead(road, ego, ep.route_m)
+    limit = task.time_limit_s if task.time_limit_s is not None else ep.time_limit_s
+    # the published route (live inputs, /route) and its prefix up to the goal (scored)
+    pts, heads = scene.route(max(ep.time_limit_s * NAV_SPEED, ep.route_m))
     route_w = np.stack([pts[:, 0], -pts[:, 1]], 1)
-    progress = RouteProgress(route_w)
+    goal, _ = scene.route(ep.route_m)
+    progress = RouteProgress(route_w[:len(goal)])
     rec = Recorder(sensor_range=100.0)
     planner = load_planner(drv, ep.seed)
     spec = planner.spec if planner is not None else task.probe_spec
@@ -241,7 +232,6 @@ def drive_episode(task: Task) -> dict[str, Any]:
     step_ns = 1_000_000_000 // SIM_HZ
     log_every = SIM_HZ // LOG_HZ
     plan_every = max(1, SIM_HZ // task.plan_hz)
-    limit = task.time_limit_s if task.time_limit_s is not None else ep.time_limit_s
     n_steps = round(limit * SIM_HZ)
     t0 = ep.t0_ns
     record = task.record_dir is not None
@@ -393,24 +383,6 @@ def drive_episode(task: Task) -> dict[str, Any]:
     if task.probe_spec is not None:
         result["rows"] = rows
     return result
-
-
-def _route_ahead(road: Any, ego: Any, length: float) -> tuple[np.ndarray, np.ndarray]:
-    """The route (simulator frame) from the ego's start, ``length`` metres along its lanes."""
-    from anchortools.sim.scenarios import route_points
-
-    lane_index = ego.target_lane_index or ego.lane_index
-    s_ego = float(road.network.get_lane(lane_index).local_coordinates(ego.position)[0])
-    pts, heads = route_points(road, lane_index, getattr(ego, "route", None),
-                              length=length + max(s_ego, 0.0) + 2.0, spacing=1.0)
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
-    keep = (s > s_ego) & (s <= s_ego + length)
-    if keep.sum() < 1:
-        keep[-1] = True
-    # the route starts exactly where the ego does
-    start = np.array([np.interp(s_ego, s, pts[:, 0]), np.interp(s_ego, s, pts[:, 1])])
-    h0 = float(np.interp(s_ego, s, np.unwrap(heads)))
-    return np.vstack([start, pts[keep]]), np.concatenate([[h0], heads[keep]])
 
 
 def _safe(name: str) -> str:
