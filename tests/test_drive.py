@@ -105,6 +105,44 @@ def test_route_completion_of_a_timed_out_route(monkeypatch):
     assert r["comfort"] == 1.0
 
 
+def _route_xy(path: Path) -> np.ndarray:
+    from mcap_ros2.reader import read_ros2_messages
+
+    msg = next(m.ros_msg for m in read_ros2_messages(str(path), topics=["/route"]))
+    return np.array([(p.pose.position.x, p.pose.position.y) for p in msg.poses])
+
+
+def test_episodes_drive_the_route_simulate_publishes(tmp_path):
+    """Episode i of a seed is simulate's episode i (seed, variant) and drives the /route that
+    simulate logs for it; the route is scored up to the catalogue's goal."""
+    from anchortools.sim import catalog
+    from anchortools.sim.pipeline import plan_episodes, simulate_episode
+
+    eps = plan_drive_episodes("all", 12, 1000)
+    specs = plan_episodes("all", 12, 1000, duration=10.0)
+    assert [(e.scenario, e.seed, e.variant) for e in eps] == \
+        [(s.scenario, s.seed, s.variant) for s in specs]
+    ep, spec = eps[11], specs[11]
+    assert ep.scenario == "roundabout" and ep.variant == 1
+    assert (ep.route_m, ep.time_limit_s, ep.ability) == (
+        catalog.GOAL_M["roundabout"], catalog.TIME_LIMIT_S["roundabout"],
+        catalog.ABILITY["roundabout"])
+    (tmp_path / "d").mkdir()
+    (tmp_path / "s").mkdir()
+    r = drive_episode(Task(DriverSpec("expert", "expert"), ep, record_dir=str(tmp_path / "d"),
+                           time_limit_s=1.0))
+    simulate_episode(spec, tmp_path / "s")
+    driven = _route_xy(tmp_path / "d" / r["record"])
+    # 10 s x 40 m: past the roundabout's exit (where the variants differ)
+    logged = _route_xy(tmp_path / "s" / spec.file)
+    assert 10 < len(logged) <= len(driven)
+    assert np.hypot(*np.diff(logged, axis=0).T).sum() > catalog.GOAL_M["roundabout"] - 5.0
+    assert np.abs(driven[:len(logged)] - logged).max() < 1e-9
+    seg = np.hypot(*np.diff(driven, axis=0).T)
+    goal = int(np.searchsorted(np.cumsum(seg), catalog.GOAL_M["roundabout"] + 1e-6)) + 1
+    assert r["route_m"] == pytest.approx(float(seg[:goal - 1].sum()), abs=0.01)
+
+
 def test_live_inputs_equal_the_offline_rows(tmp_path):
     """Record an episode, build its rows offline with the real stages (ingest -> normalize,
     which reads the log's route -> make-dataset), replay the same episode through the live
