@@ -60,8 +60,8 @@ def _lone_highway(monkeypatch: pytest.MonkeyPatch, obstacle_ahead: float | None)
     real = S.build_scene
     facts: dict = {}
 
-    def build(name, seed, driver="expert", render=False):
-        scene = real(name, seed, driver, render)
+    def build(name, seed, driver="expert", render=False, **kw):
+        scene = real(name, seed, driver, render, **kw)
         ego, road = scene.ego, scene.road
         road.vehicles = [ego]
         scene.tick = None
@@ -103,6 +103,44 @@ def test_route_completion_of_a_timed_out_route(monkeypatch):
     assert r["ds"] == pytest.approx(0.7 * r["rc"])
     assert r["efficiency"] is None  # no traffic around: nothing to compare with
     assert r["comfort"] == 1.0
+
+
+def _route_xy(path: Path) -> np.ndarray:
+    from mcap_ros2.reader import read_ros2_messages
+
+    msg = next(m.ros_msg for m in read_ros2_messages(str(path), topics=["/route"]))
+    return np.array([(p.pose.position.x, p.pose.position.y) for p in msg.poses])
+
+
+def test_episodes_drive_the_route_simulate_publishes(tmp_path):
+    """Episode i of a seed is simulate's episode i (seed, variant) and drives the /route that
+    simulate logs for it; the route is scored up to the catalogue's goal."""
+    from anchortools.sim import catalog
+    from anchortools.sim.pipeline import plan_episodes, simulate_episode
+
+    eps = plan_drive_episodes("all", 12, 1000)
+    specs = plan_episodes("all", 12, 1000, duration=10.0)
+    assert [(e.scenario, e.seed, e.variant) for e in eps] == \
+        [(s.scenario, s.seed, s.variant) for s in specs]
+    ep, spec = eps[11], specs[11]
+    assert ep.scenario == "roundabout" and ep.variant == 1
+    assert (ep.route_m, ep.time_limit_s, ep.ability) == (
+        catalog.GOAL_M["roundabout"], catalog.TIME_LIMIT_S["roundabout"],
+        catalog.ABILITY["roundabout"])
+    (tmp_path / "d").mkdir()
+    (tmp_path / "s").mkdir()
+    r = drive_episode(Task(DriverSpec("expert", "expert"), ep, record_dir=str(tmp_path / "d"),
+                           time_limit_s=1.0))
+    simulate_episode(spec, tmp_path / "s")
+    driven = _route_xy(tmp_path / "d" / r["record"])
+    # 10 s x 40 m: past the roundabout's exit (where the variants differ)
+    logged = _route_xy(tmp_path / "s" / spec.file)
+    assert 10 < len(logged) <= len(driven)
+    assert np.hypot(*np.diff(logged, axis=0).T).sum() > catalog.GOAL_M["roundabout"] - 5.0
+    assert np.abs(driven[:len(logged)] - logged).max() < 1e-9
+    seg = np.hypot(*np.diff(driven, axis=0).T)
+    goal = int(np.searchsorted(np.cumsum(seg), catalog.GOAL_M["roundabout"] + 1e-6)) + 1
+    assert r["route_m"] == pytest.approx(float(seg[:goal - 1].sum()), abs=0.01)
 
 
 def test_live_inputs_equal_the_offline_rows(tmp_path):
@@ -154,8 +192,12 @@ def test_live_inputs_equal_the_offline_rows(tmp_path):
         # position, heading, size, category: equal; velocity: offline central vs live backward
         # differences of 10 Hz detections (within what a 10 Hz step of IDM traffic changes)
         pos = [0, 1, 2, 5, 6, 7]
-        assert np.abs(agents[m][:, pos] - row.agents[m][:, pos]).max() <= 1e-5
-        assert np.abs(agents[m][:, 3:5] - row.agents[m][:, 3:5]).max() < 2.0
+        if m.any():
+            assert np.abs(agents[m][:, pos] - row.agents[m][:, pos]).max() <= 1e-5
+            # an agent's first detection has no backward difference (live: 0); offline has one
+            seen = m & (np.abs(row.agents[:, 3:5]).sum(1) > 0)
+            if seen.any():
+                assert np.abs(agents[seen][:, 3:5] - row.agents[seen][:, 3:5]).max() < 2.0
         # make-dataset words half its prompts as a command sentence: the live row's values
         # give the same prompt in that form too
         prompt = rows.column("prompt")[i].as_py()
