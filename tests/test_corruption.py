@@ -182,7 +182,10 @@ PLAN: dict[str, dict[str, tuple[dict[str, Callable[[Path], None]], list[str]]]] 
         "anchors.npy": (BYTES, ["eval"]),
         "tokenizer.json": (JSON, ["eval"]),
         "checkpoints/last/state.json": (META, ["eval", "resume"]),
-        "checkpoints/last/model.safetensors": (BYTES, ["eval", "resume"]),
+        "checkpoints/last/model.safetensors": (BYTES, ["resume"]),
+        # eval reads the selected epoch's weights (checkpoints/best)
+        "checkpoints/best/state.json": (META, ["eval"]),
+        "checkpoints/best/model.safetensors": (BYTES, ["eval"]),
         "checkpoints/last/optimizer.pt": (BYTES, ["resume"]),
     },
 }
