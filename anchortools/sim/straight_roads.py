@@ -171,14 +171,23 @@ def highway(seed: int, driver: str, render: bool, rng: np.random.Generator,
                  route_fn=_lane_route(road, ego, plan))
 
 
-def emergency_brake(seed: int, driver: str, render: bool, rng: np.random.Generator,
-                    variant: int) -> Scene:
+def _multi_lane(seed: int, render: bool, rng: np.random.Generator,
+                density_range: tuple[float, float]) -> tuple[int, float, HighwayEnv, Road]:
+    """A 2- or 3-lane highway of a random traffic density in ``density_range`` whose traffic
+    varies (``(lanes, density, env, road)``; the draws in this order, as the scenarios made
+    them)."""
     lanes = int(rng.choice([2, 3]))
-    density = float(rng.uniform(0.5, 0.9))
+    density = float(rng.uniform(*density_range))
     env = _env(seed, render, lanes, density)
     road = env.road
     for v in road.vehicles[1:]:
         _vary_traffic(v, rng)
+    return lanes, density, env, road
+
+
+def emergency_brake(seed: int, driver: str, render: bool, rng: np.random.Generator,
+                    variant: int) -> Scene:
+    lanes, density, env, road = _multi_lane(seed, render, rng, (0.5, 0.9))
     lane_id = int(rng.integers(lanes))
     template = _place_ego(env, lane_id, 25.0)
     params = ExpertParams(target_speed=float(rng.uniform(25.0, 28.0)),
@@ -214,12 +223,7 @@ def emergency_brake(seed: int, driver: str, render: bool, rng: np.random.Generat
 
 def cut_in(seed: int, driver: str, render: bool, rng: np.random.Generator,
            variant: int) -> Scene:
-    lanes = int(rng.choice([2, 3]))
-    density = float(rng.uniform(0.5, 0.9))
-    env = _env(seed, render, lanes, density)
-    road = env.road
-    for v in road.vehicles[1:]:
-        _vary_traffic(v, rng)
+    lanes, density, env, road = _multi_lane(seed, render, rng, (0.5, 0.9))
     lane_id = int(rng.integers(lanes))
     side = [k for k in (lane_id - 1, lane_id + 1) if 0 <= k < lanes]
     from_lane = int(side[variant % len(side)]) if len(side) > 1 else side[0]
@@ -253,12 +257,7 @@ def cut_in(seed: int, driver: str, render: bool, rng: np.random.Generator,
 
 def overtaking(seed: int, driver: str, render: bool, rng: np.random.Generator,
                variant: int) -> Scene:
-    lanes = int(rng.choice([2, 3]))
-    density = float(rng.uniform(0.4, 0.7))
-    env = _env(seed, render, lanes, density)
-    road = env.road
-    for v in road.vehicles[1:]:
-        _vary_traffic(v, rng)
+    lanes, density, env, road = _multi_lane(seed, render, rng, (0.4, 0.7))
     lane_id = int(rng.integers(1, lanes))  # a lane with one to its left to overtake in
     template = _place_ego(env, lane_id, 25.0)
     params = ExpertParams(target_speed=float(rng.uniform(26.0, 29.0)), time_wanted=1.5,
