@@ -318,6 +318,7 @@ def test_training_seeds_are_refused(tiny_run, tmp_path):
     sim, logs = tmp_path / "sim", tmp_path / "logs"
     sim.mkdir()
     logs.mkdir()
+    (sim / "merge_0001.mcap").write_bytes(b"")
     (sim / "manifest.json").write_text(json.dumps({
         "format_version": 1, "kind": "sim_logs",
         "episodes": [{"file": "merge_0001.mcap", "seed": seed0}, {"file": "x.mcap", "seed": 5}],
@@ -334,3 +335,12 @@ def test_training_seeds_are_refused(tiny_run, tmp_path):
               time_limit_s=1.0, progress=False)
     assert m["held_out"]["runs"]["run"]["overlap"] == [seed0]  # seed 5 is not a drive seed
     assert any("training data" in w for w in m["warnings"])
+    # a log store whose inputs cannot be found from here (paths recorded relative to another
+    # working directory) is not "held out": it is not checked, and the report says so
+    (sim / "merge_0001.mcap").unlink()
+    m = drive([run], tmp_path / "r2", episodes=2, scenario="all", time_limit_s=1.0,
+              progress=False)
+    assert m["held_out"]["status"] == "not checked for every run"
+    assert not m["held_out"]["runs"]["run"]["checked"]
+    assert any("held-out not checked" in w and "not found from here" in w
+               for w in m["warnings"])

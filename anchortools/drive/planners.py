@@ -171,6 +171,10 @@ def training_seeds(run_dir: str | Path) -> tuple[set[int] | None, str]:
         for rec in lm.get("inputs") or []:
             if isinstance(rec, dict) and rec.get("path"):
                 files.add(Path(rec["path"]))
+    missing = sorted(str(f) for f in files if not f.exists())
+    if missing:  # e.g. paths recorded relative to another working directory
+        return None, (f"{len(missing)} of the log store's {len(files)} inputs are not found "
+                      f"from here (e.g. {missing[0]})")
     sim_dirs = {f.parent for f in files} | {f for f in files if f.is_dir()}
     for sd in sim_dirs:
         sm = _read_json(sd / "manifest.json")
