@@ -151,6 +151,10 @@ def test_zero_noise_scale_gives_deterministic_candidates():
     model.config.noise_scale = 1.0
     c = model.predict(batch, generator=torch.Generator().manual_seed(1))
     assert (c.candidates - b.candidates).abs().amax() > 1e-4
+    # the per-call override is the same computation as the config's setting
+    d = model.predict(batch, generator=torch.Generator().manual_seed(1), noise_scale=0.0)
+    torch.testing.assert_close(d.candidates, b.candidates, rtol=0, atol=0)
+    assert model.config.noise_scale == 1.0  # the call leaves the config as it was
 
 
 def test_joint_selection_multiplies_the_two_experts():

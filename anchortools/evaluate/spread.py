@@ -86,30 +86,16 @@ def draw_samples(
     """
     import torch
     from torch.utils.data import DataLoader
-
-
-    dev = torch.device(device)
-    gens = [torch.Generator(device=dev).manual_seed(seed + 1 + k) for k in range(samples)]
-    ids = np.asarray(anchor_ids, np.int64)
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
-    start = 0
-    cfg = trained.model.config
-    noise_scale = getattr(cfg, "noise_scale", 1.0)
-    cfg.noise_scale = 1.0
-    try:
-        return _draw(trained, loader, ids, samples, flow_steps, dev, gens, start, progress)
-    finally:
-        cfg.noise_scale = noise_scale
-
-
-def _draw(trained: Any, loader: Any, ids: np.ndarray, samples: int, flow_steps: int | None,
-          dev: Any, gens: list, start: int, progress: bool | None) -> np.ndarray:
-    import torch
     from tqdm import tqdm
 
     from anchortools.train.loop import move_batch
 
+    dev = torch.device(device)
+    gens = [torch.Generator(device=dev).manual_seed(seed + 1 + k) for k in range(samples)]
+    ids = np.asarray(anchor_ids, np.int64)
     out: list[np.ndarray] = []
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    start = 0
     with torch.no_grad():
         for batch in tqdm(loader, desc="spread", leave=False,
                           disable=None if progress is None else not progress):
@@ -119,7 +105,8 @@ def _draw(trained: Any, loader: Any, ids: np.ndarray, samples: int, flow_steps: 
             start += bs
             chunk = np.full((bs, samples, trained.model_config.steps, 2), np.nan)
             for k, g in enumerate(gens):
-                pred = trained.model.predict(b, flow_steps=flow_steps, generator=g)
+                pred = trained.model.predict(b, flow_steps=flow_steps, generator=g,
+                                             noise_scale=1.0)
                 cand = pred.candidates.detach().float().cpu().numpy()
                 topm = pred.topm_ids.detach().cpu().numpy()
                 hit = topm == want[:, None]

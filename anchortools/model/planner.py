@@ -95,10 +95,17 @@ class _Seq:
 
 
 def _subset(batch: dict, idx: list[int]) -> dict:
+    """The rows ``idx`` of a batch (tensors and per-row lists; anything else as it is)."""
     sel = torch.tensor(idx, dtype=torch.long)
-    return {k: (v[sel.to(v.device)] if torch.is_tensor(v) else [v[i] for i in idx])
-            if (torch.is_tensor(v) or isinstance(v, (list, tuple))) else v
-            for k, v in batch.items()}
+    out = {}
+    for k, v in batch.items():
+        if torch.is_tensor(v):
+            out[k] = v[sel.to(v.device)]
+        elif isinstance(v, (list, tuple)):
+            out[k] = [v[i] for i in idx]
+        else:
+            out[k] = v
+    return out
 
 
 class AnchorVLA(nn.Module):
@@ -388,9 +395,11 @@ class AnchorVLA(nn.Module):
             eps = fm.sample_noise(tuple(r.shape), dev, generator)
             t = fm.sample_time(shape_t, dev, generator)
             z, v_star = fm.interpolate(eps, r, t), fm.target_velocity(eps, r)
-        v = self.darf.velocity(z, t, a, ctx, mask, self.anchor_offset(batch, a))
+        off = self.anchor_offset(batch, cand)  # (B, M, T, 2) or None
+        off_a = off if off is None or c.flow_supervision == "topm" else off[rows, match][:, None]
+        v = self.darf.velocity(z, t, a, ctx, mask, off_a)
         flow_l1 = (v - v_star).abs().mean()
-        conf = self.darf.confidence(cand, ctx, mask, self.anchor_offset(batch, cand))
+        conf = self.darf.confidence(cand, ctx, mask, off)
         conf_ce = F.cross_entropy(conf, match)
         loss = flow_l1 + conf_ce
         nearest = batch["anchor_id"].long()
@@ -466,28 +475,32 @@ class AnchorVLA(nn.Module):
                    lm_pos=empty, lm_labels=empty)
         return hid, mask, seq, answers
 
-    def select(self, conf: torch.Tensor, logits: torch.Tensor, topm: torch.Tensor
-               ) -> torch.Tensor:
+    def select(self, conf: torch.Tensor, logits: torch.Tensor, topm: torch.Tensor,
+               selection: str | None = None) -> torch.Tensor:
         """The chosen candidate per row: argmax confidence (the paper), or with
         ``selection="joint"`` argmax of the confidence's plus the decision's log-probabilities
         over the candidates (a product of the two experts; ``none`` has no decision, so its
-        confidence alone)."""
-        if self.config.selection == "joint" and self.config.decision != "none":
+        confidence alone). ``selection`` overrides the config's."""
+        selection = self.config.selection if selection is None else selection
+        if selection == "joint" and self.config.decision != "none":
             prior = torch.log_softmax(logits.float().gather(1, topm), dim=1)
             return (torch.log_softmax(conf.float(), dim=1) + prior).argmax(1)
         return conf.argmax(1)
 
     @torch.no_grad()
     def predict(self, batch: dict, flow_steps: int | None = None,
-                generator: torch.Generator | None = None) -> Prediction:
-        """Top-M anchors, a candidate per anchor from ``z_0 = eps`` by ``flow_steps`` Euler
-        steps (decoded by :meth:`flow_output`; one regression pass for ``deterministic``), the
-        argmax-confidence candidate. With ``reason_first`` (and an LM loss to have taught it)
-        the answer is generated first and the decision reads the control token after it.
-        Fills :attr:`timings` and ``Prediction.timings`` (seconds in ``backbone`` — generation
-        included —, ``decision``, ``darf``)."""
+                generator: torch.Generator | None = None, noise_scale: float | None = None,
+                selection: str | None = None) -> Prediction:
+        """Top-M anchors, a candidate per anchor from ``z_0 = noise_scale x eps`` by
+        ``flow_steps`` Euler steps (decoded by :meth:`flow_output`; one regression pass for
+        ``deterministic``), the candidate :meth:`select` picks. ``flow_steps``, ``noise_scale``
+        and ``selection`` override the config's for this call. With ``reason_first`` (and an
+        LM loss to have taught it) the answer is generated first and the decision reads the
+        control token after it. Fills :attr:`timings` and ``Prediction.timings`` (seconds in
+        ``backbone`` — generation included —, ``decision``, ``darf``)."""
         c = self.config
         steps = c.flow_steps if flow_steps is None else int(flow_steps)
+        noise = c.noise_scale if noise_scale is None else float(noise_scale)
         batch = self._batch(batch)
         t0 = time.perf_counter()
         texts: list[str] = []
@@ -518,10 +531,10 @@ class AnchorVLA(nn.Module):
         if c.flow == "deterministic":
             z1 = vel(torch.zeros_like(cand_a), torch.zeros(b, m, device=self.device))
         else:
-            z0 = c.noise_scale * fm.sample_noise(tuple(cand_a.shape), self.device, generator)
+            z0 = noise * fm.sample_noise(tuple(cand_a.shape), self.device, generator)
             z1 = fm.euler_integrate(vel, z0, steps, (b, m))
         cands = self.flow_output(z1, cand_a)
-        chosen = self.select(conf, logits, topm)
+        chosen = self.select(conf, logits, topm, selection)
         traj = cands[torch.arange(b, device=self.device), chosen]
         self._sync()
         t3 = time.perf_counter()

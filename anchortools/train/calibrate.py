@@ -131,7 +131,6 @@ def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.devic
     if len(val_ds) == 0:
         return None
     keep = keep or {}
-    cfg = model.config
     idx = list(range(min(rows, len(val_ds))))
     loader = DataLoader(Subset(val_ds, idx), batch_size=batch_size, shuffle=False)
     was = model.training
@@ -141,12 +140,11 @@ def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.devic
         if ("noise_scale" in keep and noise != keep["noise_scale"]) or (
                 "selection" in keep and selection != keep["selection"]):
             continue
-        cfg.noise_scale, cfg.selection = noise, selection
         gen = torch.Generator().manual_seed(0)
         ade, kinds = [], []
         for batch in loader:
             b = move_batch(batch, device)
-            pred = model.predict(b, generator=gen)
+            pred = model.predict(b, generator=gen, noise_scale=noise, selection=selection)
             gt = b["trajectory"].float()
             ade.append((pred.trajectory - gt).norm(dim=-1).mean(-1).cpu())
             kinds += list(batch["kind"])
@@ -157,6 +155,6 @@ def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.devic
                       "ade_dream": float(a[dream].mean()) if dream.any() else None})
     model.train(was)
     best = min(table, key=lambda r: r["ade"])  # first on ties: the paper's setting leads
-    cfg.noise_scale, cfg.selection = best["noise_scale"], best["selection"]
+    model.config.noise_scale, model.config.selection = best["noise_scale"], best["selection"]
     return {"rows": len(idx), "chosen": {"noise_scale": best["noise_scale"],
                                          "selection": best["selection"]}, "table": table}
