@@ -268,10 +268,11 @@ def train(
             stage = cfg.stage_of(epoch)
             if opt_stage != stage:
                 if stage == 2 and opt_state_stage != 2:  # entering stage 2 afresh
+                    if dinfo.enabled and epoch > 0:  # only rank 0 tracks it: read what it saved
+                        best = read_state(folder.path).get("best")
                     if (cfg.select == "best" and best is not None and best["stage"] == 1
                             and best["epoch"] != epoch):
                         load_checkpoint(folder.path, model, name="best")
-                        D.barrier(dinfo)
                     if cfg.calibrate_candidates and model_cfg.decision != "none":
                         calibration = calibrate_candidate_temperature(
                             model, train_ds, val_ds, cfg.batch_size, device)
