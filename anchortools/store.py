@@ -33,6 +33,7 @@ from anchortools.schema import FORMAT_VERSION
 
 __all__ = [
     "KINDS",
+    "LOG_ID_TYPE",
     "STORE_KINDS",
     "OutputDir",
     "OutputLock",
@@ -44,6 +45,7 @@ __all__ = [
     "load_npy",
     "parquet_rows",
     "parquet_schema",
+    "plain_log_id",
     "read_json",
     "read_manifest",
     "read_parquet",
@@ -51,6 +53,7 @@ __all__ = [
     "safe_id",
     "sibling_name",
     "stale_siblings",
+    "with_log_id",
     "write_manifest",
     "write_partition",
 ]
@@ -558,7 +561,7 @@ def read_parquet(
     cols = list(columns) if columns is not None else None
     parquet_schema(path, [*(cols or []), *required])
     try:
-        return pq.read_table(path, columns=cols)
+        return plain_log_id(pq.read_table(path, columns=cols, partitioning=None))
     except (OSError, pa.ArrowException) as err:
         raise InputError(path, f"unreadable Parquet file: {one_line(err)}") from None
 
@@ -570,8 +573,45 @@ def write_partition(
     d = Path(folder) / table_name / f"log_id={log_id}"
     d.mkdir(parents=True, exist_ok=True)
     path = d / f"part-{part}.parquet"
-    pq.write_table(table, path, compression="zstd")
+    pq.write_table(with_log_id(table, log_id), path, compression="zstd")
     return path
+
+
+#: How ``log_id`` is stored inside every partition file: the type a hive reader (pyarrow,
+#: pandas, DuckDB) infers for the ``log_id=ID`` folder, so the file's column and the folder's
+#: key merge instead of clashing (``string vs dictionary``).
+LOG_ID_TYPE = pa.dictionary(pa.int32(), pa.string())
+
+
+def with_log_id(table: pa.Table, log_id: str) -> pa.Table:
+    """``table`` with its ``log_id`` column (added if missing, checked if present) stored as
+    :data:`LOG_ID_TYPE`, first in the schema if it was added."""
+    if "log_id" in table.column_names:
+        col = table.column("log_id")
+        plain = col.cast(pa.string()) if pa.types.is_dictionary(col.type) else col
+        bad = set(plain.unique().to_pylist()) - {log_id}
+        if bad:
+            raise ValueError(f"rows of log_id(s) {sorted(map(str, bad))} in the partition of "
+                             f"{log_id!r}")
+        i = table.column_names.index("log_id")
+        field = table.schema.field(i).with_type(LOG_ID_TYPE)
+        return table.set_column(i, field, plain.cast(LOG_ID_TYPE))
+    ids = pa.DictionaryArray.from_arrays(pa.array([0] * table.num_rows, pa.int32()),
+                                         pa.array([log_id]))
+    return table.add_column(0, pa.field("log_id", LOG_ID_TYPE, nullable=False), ids)
+
+
+def plain_log_id(table: pa.Table) -> pa.Table:
+    """``table`` with a dictionary-encoded ``log_id`` (as partitions store it) as plain
+    strings, the type every stage works with."""
+    if "log_id" not in table.column_names:
+        return table
+    i = table.column_names.index("log_id")
+    field = table.schema.field(i)
+    if not pa.types.is_dictionary(field.type):
+        return table
+    return table.set_column(i, field.with_type(pa.string()),
+                            table.column(i).cast(pa.string()))
 
 
 def read_table(

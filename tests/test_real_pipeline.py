@@ -95,3 +95,51 @@ def test_residuals_are_more_compact_than_trajectories(run: Path) -> None:
     assert scales["residual_std_y"] == pytest.approx(r[..., 1].std(), rel=1e-4)
     assert scales["full_std_x"] == pytest.approx(fut[..., 0].std(), rel=1e-4)
     assert 0 < scales["ratio"] < 0.3  # the paper's argument, on real logs
+
+
+def _partitioned_tables(run: Path) -> list[Path]:
+    """Every partitioned table the stages wrote: the log store's, samples, targets."""
+    tables = [p for p in (run / "logs").iterdir() if p.is_dir() and any(p.glob("log_id=*"))]
+    return [*tables, run / "samples" / "samples", run / "targets" / "targets"]
+
+
+def test_every_store_table_opens_in_the_common_readers(run: Path, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """pandas, pyarrow (hive), polars globs, DuckDB (hive) and Hugging Face ``datasets`` open
+    every table of every store with the same rows and a ``log_id`` equal to the folder's."""
+    import duckdb
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    import datasets
+
+    logs = {r["log_id"] for r in json.loads((run / "logs" / "manifest.json").read_text())["logs"]}
+    tables = _partitioned_tables(run)
+    assert {t.name for t in tables} >= {"poses", "samples", "targets"}
+    for table in tables:
+        files = sorted(table.rglob("*.parquet"))
+        expect: dict[str, int] = {}
+        for f in files:  # the independent count: each file's footer, keyed by its folder
+            lid = f.parent.name.split("=", 1)[1]
+            expect[lid] = expect.get(lid, 0) + pq.ParquetFile(f).metadata.num_rows
+        assert set(expect) <= logs and sum(expect.values()) > 0, table
+        glob = str(table / "**" / "*.parquet")
+        got = {
+            "pandas": pd.read_parquet(table)["log_id"].astype(str).value_counts().to_dict(),
+            "pyarrow": pd.Series(pq.read_table(table).column("log_id").to_pylist())
+            .value_counts().to_dict(),
+            "polars": dict(pl.read_parquet(glob, hive_partitioning=True)
+                           .group_by("log_id").len().iter_rows()),
+            "duckdb": dict(duckdb.sql(f"SELECT log_id, count(*) FROM read_parquet('{glob}', "
+                                      "hive_partitioning=true) GROUP BY log_id").fetchall()),
+        }
+        hf = datasets.load_dataset("parquet", data_files=glob, split="train",
+                                   cache_dir=str(tmp_path / "hf"))
+        got["datasets"] = pd.Series(hf["log_id"]).value_counts().to_dict()
+        for reader, counts in got.items():
+            assert {str(k): int(v) for k, v in counts.items()} == expect, (reader, table)
+        # every row's log_id inside the file equals the folder it sits in
+        for f in files[:3]:
+            inside = set(pq.read_table(f, partitioning=None).column("log_id").to_pylist())
+            assert inside == {f.parent.name.split("=", 1)[1]}, f
