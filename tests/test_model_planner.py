@@ -89,7 +89,7 @@ def test_prediction_shapes_and_selection(decision, flow):
 
 
 def test_stage2_matches_the_nearest_anchor_among_the_top_m():
-    model, batch, anchors = _setup("ar", "deterministic")
+    model, batch, anchors = _setup("ar", "deterministic", flow_supervision="matched")
     model.eval()  # the plain top-M (training draws candidates with candidate_temperature)
     gt = batch["trajectory"]
     # stage 2 reads the teacher-forced sequence (the logged answer before the control token)
@@ -109,6 +109,24 @@ def test_stage2_matches_the_nearest_anchor_among_the_top_m():
     ref = (v[:, 0] - (gt - a)).abs().mean().detach()
     _, logs = model.stage2_loss(batch)
     assert logs["flow_l1"] == pytest.approx(float(ref), rel=1e-5)
+
+
+def test_topm_supervision_targets_every_candidates_residual():
+    """``flow_supervision="topm"`` (the default): the L1 target is ``tau - a_k`` for every
+    top-M candidate; the untrained deterministic head outputs exactly zero (zero-initialised
+    head, skip ``-z`` at ``z = 0``), so the loss is the mean |residual| over all candidates."""
+    model, batch, anchors = _setup("ar", "deterministic")
+    assert model.config.flow_supervision == "topm"
+    model.eval()
+    gt = batch["trajectory"]
+    with torch.no_grad():
+        _, _, logits = model._context(model._batch(batch))
+    cand = anchors[logits.topk(model.config.top_m, dim=1).indices]  # (B, M, T, 2)
+    ref = (gt[:, None] - cand).abs().mean()
+    _, logs = model.stage2_loss(batch)
+    assert logs["flow_l1"] == pytest.approx(float(ref), rel=1e-5)
+    matched = (gt - cand[torch.arange(8), paper_distance(gt, cand).argmin(1)]).abs().mean()
+    assert float(ref) > float(matched)  # a different target from the matched one
 
 
 @pytest.mark.parametrize("seed", [4, 5, 6])
@@ -162,7 +180,8 @@ def _bimodal_model(flow, d=1.5, b=32, k0=1):
     batch["trajectory"] = traj
     tok = build_tokenizer(batch["prompt"] + batch["answer"], k)
     cfg = ModelConfig(num_anchors=k, steps=T, history_steps=H, max_agents=A, agent_features=8,
-                      hidden=32, heads=4, top_m=2, decision="none", flow=flow, residual_scale=d)
+                      hidden=32, heads=4, top_m=2, decision="none", flow=flow, residual_scale=d,
+                      flow_supervision="matched")
     model = AnchorVLA(cfg, anchors, tok)
     opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
     gen = torch.Generator().manual_seed(0)

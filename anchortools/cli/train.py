@@ -29,7 +29,7 @@ def train_cmd(
                                       "default 15, the paper)."),
     batch_size: int = typer.Option(None, "--batch-size", help="Rows per batch (per process; "
                                    "default 32)."),
-    lr: float = typer.Option(None, "--lr", help="AdamW learning rate (default 3e-4)."),
+    lr: float = typer.Option(None, "--lr", help="AdamW learning rate (default 1e-3)."),
     seed: int = typer.Option(None, "--seed", help="Seed of initialisation, data order and noise "
                              "(default 0)."),
     reason_first: bool = typer.Option(
@@ -43,8 +43,8 @@ def train_cmd(
     selection: str = typer.Option(None, "--selection", help="Final candidate: confidence (the "
                                   "paper; default) | joint (confidence x decision)."),
     flow_supervision: str = typer.Option(None, "--flow-supervision", help="Flow loss on the "
-                                         "matched anchor (the paper; default) | topm (every "
-                                         "candidate)."),
+                                         "matched anchor (the paper) | topm (every top-M "
+                                         "candidate's residual; default)."),
     noise_scale: float = typer.Option(None, "--noise-scale", help="Flow start z0 = noise_scale "
                                       "* eps at inference (default 1, the paper)."),
     device: str = typer.Option(None, "--device", help="cpu (default) | cuda."),

@@ -58,6 +58,12 @@ class ModelConfig:
             history, target points), beside the backbone's hidden states.
         darf_anchor_offset: DARF's velocity and confidence branches also read each candidate
             anchor's offset from the ego's constant-velocity rollout (the present speed only).
+        darf_anchor_state: the velocity branch's initial state also carries the candidate's
+            anchor feature (and its offset), not only the query bias: the residual ``tau - a_k``
+            depends on ``a_k`` itself, which a bias on the attention's query alone passes on
+            only through the attention weights.
+        darf_ego_film: the ego token's MLP joins the time feature in every FiLM of the velocity
+            branch (DiT-style conditioning), a direct path from the ego state to the residual.
         dt: seconds between waypoints (from the dataset's spec).
         flow_supervision: ``matched`` (the paper: the flow loss on the matched anchor only) or
             ``topm`` (on every top-M candidate's residual, so that DARF refines whichever
@@ -95,8 +101,10 @@ class ModelConfig:
     candidate_temperature: float = 0.0
     darf_ego_token: bool = True
     darf_anchor_offset: bool = True
+    darf_anchor_state: bool = True
+    darf_ego_film: bool = True
     dt: float = 0.25
-    flow_supervision: str = "matched"
+    flow_supervision: str = "topm"
     selection: str = "confidence"
     noise_scale: float = 1.0
 
@@ -146,6 +154,8 @@ class ModelConfig:
         need(isinstance(self.darf_anchor_offset, bool), "darf_anchor_offset",
              "must be true or false")
         need(isinstance(self.dt, (int, float)) and self.dt > 0, "dt", "must be > 0")
+        for name in ("darf_anchor_state", "darf_ego_film"):
+            need(isinstance(getattr(self, name), bool), name, "must be true or false")
         need(isinstance(self.darf_ego_token, bool), "darf_ego_token", "must be true or false")
         need(isinstance(self.noise_scale, (int, float)) and 0 <= self.noise_scale <= 10,
              "noise_scale", "must be in [0, 10]")

@@ -119,10 +119,14 @@ class DARF(nn.Module):
     """
 
     def __init__(self, ctx_dim: int, steps: int, hidden: int, heads: int, layers: int,
-                 num_feats: int = 16, ego_features: int = 0, anchor_offset: bool = False
-                 ) -> None:
+                 num_feats: int = 16, ego_features: int = 0, anchor_offset: bool = False,
+                 anchor_state: bool = False, ego_film: bool = False) -> None:
         super().__init__()
         self.steps = steps
+        self.anchor_state = anchor_state
+        # the ego state joins the time feature that modulates every velocity layer
+        self.ego_film = (mlp(ego_features, hidden, hidden) if ego_film and ego_features
+                         else None)
         self.num_feats = num_feats
         d_in = steps * 4 * num_feats
         self.ctx_proj = nn.Sequential(nn.Linear(ctx_dim, hidden), nn.LayerNorm(hidden))
@@ -174,7 +178,8 @@ class DARF(nn.Module):
 
     def velocity(self, z: torch.Tensor, t: torch.Tensor, anchors: torch.Tensor,
                  ctx: torch.Tensor, ctx_mask: torch.Tensor,
-                 offset: torch.Tensor | None = None) -> torch.Tensor:
+                 offset: torch.Tensor | None = None,
+                 ego: torch.Tensor | None = None) -> torch.Tensor:
         """Velocity ``(B, M, T, 2)`` of noisy states ``z (B, M, T, 2)`` at ``t (B, M)`` for
         candidate anchors ``(B, M, T, 2)`` (metres); ``ctx`` from :meth:`context`, ``ctx_mask``
         ``(B, L)`` True for real tokens; ``offset (B, M, T, 2)`` (unit-scale anchor offsets
@@ -183,7 +188,11 @@ class DARF(nn.Module):
         h_pos = self.a_pos_mlp(self._traj(anchors))
         if self.off_pos_mlp is not None and offset is not None:
             h_pos = h_pos + self.off_pos_mlp(offset.float().flatten(-2))
+        if self.anchor_state:
+            h = h + h_pos
         h_t = self.t_mlp(time_embed(t, self.hidden))
+        if self.ego_film is not None and ego is not None:
+            h_t = h_t + self.ego_film(ego.float())[:, None]
         pad = ~ctx_mask.bool()
         for mod, layer in zip(self.mods, self.vel_layers, strict=True):
             h = layer(h, mod(h_t), h_pos, ctx, pad)

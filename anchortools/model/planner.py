@@ -155,7 +155,8 @@ class AnchorVLA(nn.Module):
         self.ar_head = ARHead(tokenizer.anchor_ids)
         self.darf = DARF(dim, c.steps, c.hidden, c.heads, c.darf_layers,
                          ego_features=1 + 2 * c.history_steps + 4 if c.darf_ego_token else 0,
-                         anchor_offset=c.darf_anchor_offset)
+                         anchor_offset=c.darf_anchor_offset,
+                         anchor_state=c.darf_anchor_state, ego_film=c.darf_ego_film)
         self.flow_norm = self._flow_norm(c)
         self._tp_id = tokenizer.token_id(TARGET_POINT_TOKEN)
         self.timings: dict[str, float] = {}
@@ -379,7 +380,8 @@ class AnchorVLA(nn.Module):
                 topm = gumbel_topm(logits.detach(), c.top_m, c.candidate_temperature, generator)
             else:
                 topm = self._topm(logits, b)
-        ctx, mask = self.darf.context(hidden, mask, self.ego_state(batch))
+        ego = self.ego_state(batch)
+        ctx, mask = self.darf.context(hidden, mask, ego)
         cand = self.anchors[topm]  # (B, M, T, 2)
         gt = batch["trajectory"].float()
         match = paper_distance(gt, cand).argmin(1)  # (B,) index into M
@@ -397,7 +399,7 @@ class AnchorVLA(nn.Module):
             z, v_star = fm.interpolate(eps, r, t), fm.target_velocity(eps, r)
         off = self.anchor_offset(batch, cand)  # (B, M, T, 2) or None
         off_a = off if off is None or c.flow_supervision == "topm" else off[rows, match][:, None]
-        v = self.darf.velocity(z, t, a, ctx, mask, off_a)
+        v = self.darf.velocity(z, t, a, ctx, mask, off_a, ego)
         flow_l1 = (v - v_star).abs().mean()
         conf = self.darf.confidence(cand, ctx, mask, off)
         conf_ce = F.cross_entropy(conf, match)
@@ -519,14 +521,15 @@ class AnchorVLA(nn.Module):
             logits = torch.zeros(b, c.num_anchors, device=self.device)
         self._sync()
         t2 = time.perf_counter()
-        ctx, mask = self.darf.context(hidden, mask, self.ego_state(batch))
+        ego = self.ego_state(batch)
+        ctx, mask = self.darf.context(hidden, mask, ego)
         cand_a = self.anchors[topm]  # (B, M, T, 2)
         m = topm.shape[1]
         offset = self.anchor_offset(batch, cand_a)
         conf = self.darf.confidence(cand_a, ctx, mask, offset)
 
         def vel(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            return self.darf.velocity(z, t, cand_a, ctx, mask, offset)
+            return self.darf.velocity(z, t, cand_a, ctx, mask, offset, ego)
 
         if c.flow == "deterministic":
             z1 = vel(torch.zeros_like(cand_a), torch.zeros(b, m, device=self.device))

@@ -34,7 +34,7 @@ class TrainConfig:
     stage1_epochs: int = 15
     stage2_epochs: int = 15
     batch_size: int = 32
-    lr: float = 3e-4
+    lr: float = 1e-3
     stage2_lr: float | None = None
     weight_decay: float = 0.01
     grad_clip: float = 1.0
