@@ -24,6 +24,7 @@ COMMANDS: tuple[str, ...] = (
     "train",
     "eval",
     "drive",
+    "compare",
 )
 
 app = typer.Typer(
@@ -31,7 +32,8 @@ app = typer.Typer(
     help=(
         "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
         "Pipeline: (simulate ->) ingest -> normalize -> build-codebook -> soft-targets -> "
-        "residual-stats -> make-dataset -> train -> eval -> drive; inspect shows any store. "
+        "residual-stats -> make-dataset -> train -> eval -> drive (-> compare); inspect shows "
+        "any store. "
         "Every command: "
         "`anchortools CMD INPUT -o OUTPUT`, with an example in its --help."
     ),

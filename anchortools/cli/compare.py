@@ -1,0 +1,53 @@
+"""``anchortools compare``: variants over seeds, from eval and drive reports, in one table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from anchortools.cli.common import emit, guarded
+
+
+def compare_cmd(
+    reports: list[Path] = typer.Argument(..., help="eval and/or drive report folders."),
+    output: Path = typer.Option(..., "-o", "--output", help="Comparison folder to write."),
+    order: str = typer.Option(None, "--order", help="Variants in table order, comma-separated "
+                              "(as the table names them; default: as first seen). Adjacent "
+                              "variants are tested against each other."),
+    bootstrap: int = typer.Option(2000, "--bootstrap", help="Bootstrap resamples."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing comparison."),
+    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+) -> None:
+    """Group reports by their run's variant (decision, flow and every non-default setting but
+    the seed) and write OUT/metrics.json, summary.md and variants.png: mean ± std over seeds of
+    the open-loop metrics (expert and dream rows) and the closed-loop scores, the baselines of
+    the same rows and episodes, and paired bootstrap tests between adjacent variants and of
+    each variant against constant velocity.
+
+    Example:
+
+        anchortools compare runs/*.eval runs/*.drive -o out/compare
+    """
+    from anchortools.evaluate.compare import compare
+
+    names = [v.strip() for v in order.split(",") if v.strip()] if order else None
+    metrics = guarded(lambda: compare(reports, output, order=names, bootstrap=bootstrap,
+                                      overwrite=overwrite))
+    lines = [f"compare: {len(metrics['variants'])} variant(s) from {len(reports)} report(s) "
+             f"-> {output}"]
+    for v, e in metrics["variants"].items():
+        ol = e.get("open_loop", {}).get("model", {}).get("expert", {}).get("ade")
+        cl = (e.get("closed_loop") or {}).get("ds")
+        part = f"  {v}: seeds {e['seeds']}"
+        if ol and ol["n"]:
+            part += f", expert ADE {ol['mean']:.3f} ± {ol['std']:.3f}"
+        if cl and cl["n"]:
+            part += f", DS {cl['mean']:.1f} ± {cl['std']:.1f}"
+        lines.append(part)
+    emit({"output": str(output), **metrics}, as_json, "\n".join(lines))
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``compare`` to the root app."""
+    app.command("compare")(compare_cmd)

@@ -1,0 +1,172 @@
+"""``compare``: variants grouped over seeds from real eval reports of tiny runs (and drive
+reports written here with known scores); every figure against an independent computation."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from anchortools.cli.main import app
+from anchortools.dataset.build import make_dataset
+from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+from anchortools.evaluate.compare import compare, paired_bootstrap, variant_of
+from anchortools.store import write_manifest
+from anchortools.train.config import TrainConfig
+from anchortools.train.loop import train
+
+SCHEMA = Path(__file__).resolve().parents[1] / "schemas" / "compare_metrics.schema.json"
+TINY = {"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1, "top_m": 4,
+        "max_prompt_tokens": 48}
+RUNS = (("res", 0, "residual"), ("res", 1, "residual"), ("det", 0, "deterministic"))
+
+
+def _drive_report(path: Path, run: Path, ds: list[float], success: list[bool]) -> None:
+    """A drive report of one run: metrics.json with its aggregate, episodes.parquet."""
+    path.mkdir()
+    n = len(ds)
+    write_manifest(path, "drive", inputs={"runs": {"run": str(run)}})
+    runs = {"run": {"episodes": n, "ds": {"mean": float(np.mean(ds))},
+                    "sr": {"rate": float(np.mean(success))},
+                    "efficiency": {"mean": 100.0}, "comfort": {"mean": 0.9},
+                    "abilities": {"Merging": {"rate": float(np.mean(success))}}},
+            "expert": {"episodes": n, "ds": {"mean": 1.0}, "sr": {"rate": 1.0},
+                       "efficiency": {"mean": 95.0}, "comfort": {"mean": 0.8},
+                       "abilities": {"Merging": {"rate": 1.0}}}}
+    (path / "metrics.json").write_text(json.dumps({"format_version": 1, "drivers": runs}))
+    rows = [{"driver": d, "index": i, "seed": 1000 + i, "ds": v if d == "run" else 1.0,
+             "success": s if d == "run" else True, "efficiency": 100.0, "comfort": 0.9,
+             "ability": "Merging"} for d in ("run", "expert")
+            for i, (v, s) in enumerate(zip(ds, success, strict=True))]
+    pq.write_table(pa.Table.from_pylist(rows), path / "episodes.parquet")
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    torch.set_num_threads(2)
+    root = tmp_path_factory.mktemp("compare")
+    write_synthetic_stores(root, n_logs=5, duration_s=14.0, sample_every=4, seed=2)
+    write_synthetic_codebook(root / "cb", k=48)
+    make_dataset(root / "samples", root / "cb", root / "ds", logs_dir=root / "logs", seed=0)
+    reports = []
+    for name, seed, flow in RUNS:
+        run = root / f"{name}_s{seed}"
+        cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=16, lr=3e-3, seed=seed,
+                          model={**TINY, "flow": flow})
+        train(root / "ds", root / "cb", run, cfg, progress=False)
+        res = CliRunner().invoke(app, ["eval", str(run), "--dataset", str(root / "ds"),
+                                       "-o", str(run) + ".eval", "--threads", "1",
+                                       "--spread-samples", "0", "--latency-frames", "2"])
+        assert res.exit_code == 0, res.output
+        reports.append(Path(str(run) + ".eval"))
+    drive = {"res_s0": [0.2, 0.6, 1.0, 0.4], "res_s1": [0.4, 0.8, 1.0, 0.2],
+             "det_s0": [0.1, 0.5, 0.5, 0.1]}
+    for name, ds in drive.items():
+        _drive_report(root / f"{name}.drive", root / name, ds, [v == 1.0 for v in ds])
+        reports.append(root / f"{name}.drive")
+    out = root / "cmp"
+    res = CliRunner().invoke(app, ["compare", *map(str, reports), "-o", str(out), "--json",
+                                   "--order", "ar / residual,ar / deterministic"])
+    assert res.exit_code == 0, res.output
+    return {"root": root, "out": out, "drive": drive,
+            "metrics": json.loads((out / "metrics.json").read_text())}
+
+
+def test_variants_are_grouped_over_seeds_with_their_means(grid: dict) -> None:
+    m = grid["metrics"]
+    jsonschema.validate(m, json.loads(SCHEMA.read_text()))
+    assert list(m["variants"]) == ["ar / residual", "ar / deterministic"]
+    res = m["variants"]["ar / residual"]
+    assert res["seeds"] == [0, 1] and m["variants"]["ar / deterministic"]["seeds"] == [0]
+    root = grid["root"]
+    ades = [json.loads((root / f"res_s{s}.eval" / "metrics.json").read_text())
+            ["methods"]["model"]["rows"]["expert"]["ade"] for s in (0, 1)]
+    got = res["open_loop"]["model"]["expert"]["ade"]
+    assert got["mean"] == pytest.approx(np.mean(ades))
+    assert got["std"] == pytest.approx(np.std(ades, ddof=1))
+    assert ades[0] != ades[1]  # two seeds really are two runs
+
+
+def test_model_minus_cv_is_a_paired_per_row_difference(grid: dict) -> None:
+    """Recomputed from predictions.npz: the seed-averaged model ADE per expert row minus the
+    constant-velocity ADE, whose mean equals eval's own constant-velocity baseline."""
+    root = grid["root"]
+    per_seed, cv = [], None
+    for s in (0, 1):
+        z = np.load(root / f"res_s{s}.eval" / "predictions.npz")
+        ex = np.asarray(z["kind"]).astype(str) != "dream"
+        order = np.argsort(np.asarray(z["sample_id"]).astype(str)[ex])
+        gt = z["gt"].astype(np.float64)[ex][order]
+        per_seed.append(np.linalg.norm(z["trajectory"].astype(np.float64)[ex][order] - gt,
+                                       axis=-1).mean(-1))
+        t = np.arange(1, gt.shape[1] + 1) * 0.25
+        line = np.stack([z["speed"].astype(np.float64)[ex][order][:, None] * t,
+                         np.zeros((len(gt), gt.shape[1]))], -1)
+        cv = np.linalg.norm(line - gt, axis=-1).mean(-1)
+    ev = json.loads((root / "res_s0.eval" / "metrics.json").read_text())
+    assert cv.mean() == pytest.approx(ev["methods"]["constant_velocity"]["rows"]["expert"]["ade"],
+                                      rel=1e-5)
+    t = grid["metrics"]["variants"]["ar / residual"]["model_minus_cv_expert_ade"]
+    assert t["n"] == len(cv)
+    assert t["mean"] == pytest.approx(float((np.mean(per_seed, 0) - cv).mean()), rel=1e-6)
+    assert t["lo"] <= t["mean"] <= t["hi"]
+
+
+def test_closed_loop_and_the_paired_episode_test(grid: dict) -> None:
+    m, drive = grid["metrics"], grid["drive"]
+    cl = m["variants"]["ar / residual"]["closed_loop"]
+    means = [100 * np.mean(drive[k]) for k in ("res_s0", "res_s1")]
+    assert cl["ds"]["mean"] == pytest.approx(np.mean(means))
+    assert cl["ds"]["std"] == pytest.approx(np.std(means, ddof=1))
+    assert m["baselines"]["expert"]["closed_loop"]["ds"]["mean"] == pytest.approx(100.0)
+    (t,) = m["paired_tests"]
+    assert (t["a"], t["b"]) == ("ar / residual", "ar / deterministic")
+    res = (np.asarray(drive["res_s0"]) + np.asarray(drive["res_s1"])) / 2
+    assert t["ds"]["n"] == 4
+    assert t["ds"]["mean"] == pytest.approx(100 * float((res - drive["det_s0"]).mean()))
+    assert "expert_ade" in t and t["expert_ade"]["n"] > 0
+    summary = (grid["out"] / "summary.md").read_text()
+    assert "constant velocity" in summary and "ar / deterministic" in summary
+    assert (grid["out"] / "variants.png").stat().st_size > 5_000
+
+
+def test_paired_bootstrap_properties() -> None:
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=400)
+    shift = paired_bootstrap(a + 0.5, a)  # a constant difference: no spread at all
+    assert shift["mean"] == pytest.approx(0.5) and shift["lo"] == pytest.approx(0.5)
+    assert shift["hi"] == pytest.approx(0.5) and shift["p"] == 0.0
+    noise = paired_bootstrap(a, rng.normal(size=400))
+    assert noise["lo"] < 0 < noise["hi"] and noise["p"] > 0.05
+    # the interval's half-width is about 1.96 standard errors
+    d = a - rng.normal(size=400)
+    t = paired_bootstrap(d, np.zeros(400), n=4000)
+    assert (t["hi"] - t["lo"]) / 2 == pytest.approx(1.96 * d.std() / np.sqrt(400), rel=0.1)
+
+
+def test_variant_names_ignore_the_seed_and_name_what_differs() -> None:
+    base = TrainConfig(seed=3, model={"decision": "query", "flow": "full"}).to_dict()
+    assert variant_of(base) == "query / full"
+    assert variant_of(base, [{**base, "seed": 9}]) == "query / full"
+    other = {**base, "lr": 5e-4}
+    assert variant_of(other, [base, other]) == "query / full (lr=0.0005)"
+    assert variant_of(base, [base, other]) == "query / full (lr=0.001)"
+
+
+def test_bad_reports_are_one_line_errors(grid: dict, tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["compare", str(grid["root"] / "ds"), "-o",
+                                   str(tmp_path / "c")])
+    assert res.exit_code == 2 and "expected eval or drive" in res.output
+    assert not (tmp_path / "c").exists()
+    res = CliRunner().invoke(app, ["compare", str(grid["root"] / "res_s0.eval"), "-o",
+                                   str(tmp_path / "c"), "--order", "nope"])
+    assert res.exit_code == 2 and "unknown variant" in res.output
+    with pytest.raises(Exception, match="no reports"):
+        compare([], tmp_path / "d")
