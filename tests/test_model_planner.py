@@ -60,6 +60,23 @@ def test_stage_gradients_stay_in_their_groups(decision):
     assert logs["loss"] == pytest.approx(logs["flow_l1"] + logs["conf_ce"], rel=1e-5)
 
 
+@pytest.mark.parametrize("supervision", ["matched", "topm"])
+@pytest.mark.parametrize("flow", ["residual", "full", "deterministic"])
+def test_stage2_targets_of_every_flow_and_supervision(flow, supervision):
+    """The flow's target per supervised candidate: ``tau - a_k`` (residual, deterministic) or
+    ``tau`` itself (full), one per row (matched) or one per top-M candidate (topm)."""
+    model, batch, anchors = _setup("query", flow, flow_supervision=supervision)
+    gt = batch["trajectory"]
+    a = anchors[:3][None].expand(8, 3, T, 2)
+    r = model.flow_target(gt[:, None], a)
+    assert r.shape == (8, 3, T, 2)
+    want = gt[:, None].expand(8, 3, T, 2) if flow == "full" else gt[:, None] - a
+    torch.testing.assert_close(model.flow_norm.decode(r), want.float(), rtol=1e-5, atol=1e-5)
+    loss, logs = model.stage2_loss(batch)
+    loss.backward()  # every combination trains
+    assert torch.isfinite(loss) and logs["flow_l1"] > 0
+
+
 @pytest.mark.parametrize("flow", ["residual", "full", "deterministic"])
 @pytest.mark.parametrize("decision", ["ar", "query", "none"])
 def test_prediction_shapes_and_selection(decision, flow):

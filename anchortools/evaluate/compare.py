@@ -38,11 +38,12 @@ class Report:
 
     path: Path
     kind: str  # "eval" | "drive"
-    run: Path
+    run: Path | None  # None: a drive report of the reference drivers only
     variant: str
     seed: int
     metrics: dict[str, Any]
     params: dict[str, Any] = field(default_factory=dict)  # the run's training parameters
+    driver: str = "run"  # drive: the run's driver name in metrics.json and episodes.parquet
     rows: dict[str, np.ndarray] = field(default_factory=dict)  # eval: per-row arrays
     episodes: list[dict[str, Any]] = field(default_factory=list)  # drive: the run's episodes
 
@@ -68,12 +69,20 @@ def variant_of(train_params: dict[str, Any], others: Sequence[dict[str, Any]] = 
     return name + (f" ({', '.join(extra)})" if extra else "")
 
 
-def _run_of(path: Path, manifest: dict[str, Any], kind: str) -> Path:
+def _driver_of(manifest: dict[str, Any]) -> str:
+    """The name a drive report gives its one run's driver (the key of ``inputs.runs``)."""
+    runs = (manifest.get("inputs") or {}).get("runs") or {}
+    return next(iter(runs), "run")
+
+
+def _run_of(path: Path, manifest: dict[str, Any], kind: str) -> Path | None:
     inputs = manifest.get("inputs") or {}
     if kind == "eval":
         run = (inputs.get("run") or {}).get("path")
     else:
         runs = inputs.get("runs") or {}
+        if not runs:
+            return None  # the reference drivers only: a source of baselines
         run = next(iter(runs.values()), None) if len(runs) == 1 else None
     if not run:
         raise InputError(path / "manifest.json", "names no single trained run")
@@ -95,14 +104,16 @@ def load_report(path: str | Path) -> Report:
     if kind not in ("eval", "drive"):
         raise InputError(path / "manifest.json", f"kind is {kind!r}, expected eval or drive")
     run = _run_of(path, manifest, kind)
-    params = read_json(run / "manifest.json", "run").get("parameters", {}).get("train", {})
+    params = ({} if run is None else
+              read_json(run / "manifest.json", "run").get("parameters", {}).get("train", {}))
     metrics = read_json(path / "metrics.json", versioned=True)
     rep = Report(path=path, kind=kind, run=run, variant=variant_of(params),
                  seed=int(params.get("seed", 0)), metrics=metrics, params=params)
     if kind == "eval":
         rep.rows = _eval_rows(path, float(metrics["dt"]))
-    else:
-        rep.episodes = _drive_episodes(path)
+    elif run is not None:
+        rep.driver = _driver_of(manifest)
+        rep.episodes = _drive_episodes(path, rep.driver)
     return rep
 
 
@@ -129,7 +140,7 @@ def _eval_rows(path: Path, dt: float) -> dict[str, np.ndarray]:
     }
 
 
-def _drive_episodes(path: Path) -> list[dict[str, Any]]:
+def _drive_episodes(path: Path, driver: str) -> list[dict[str, Any]]:
     import pyarrow.parquet as pq
 
     f = path / "episodes.parquet"
@@ -138,7 +149,7 @@ def _drive_episodes(path: Path) -> list[dict[str, Any]]:
                                           "efficiency", "comfort", "ability"]).to_pylist()
     except (OSError, ValueError) as err:
         raise InputError(f, f"unreadable episodes: {err}") from None
-    return [r for r in rows if r["driver"] == "run"]
+    return [r for r in rows if r["driver"] == driver]
 
 
 def paired_bootstrap(a: np.ndarray, b: np.ndarray, n: int = 2000, seed: int = 0
@@ -181,19 +192,24 @@ def _open_loop(reps: list[Report], method: str) -> dict[str, Any]:
     return out
 
 
-def _closed_loop(reps: list[Report], driver: str = "run") -> dict[str, Any]:
-    runs = [r.metrics["drivers"][driver] for r in reps
-            if driver in r.metrics.get("drivers", {})]
+def _pct(v: float | None) -> float | None:
+    return None if v is None else 100.0 * float(v)
+
+
+def _closed_loop(reps: list[Report], driver: str | None = None) -> dict[str, Any]:
+    """Closed-loop scores over ``reps`` of ``driver`` (None: each report's own run)."""
+    runs = [r.metrics["drivers"][driver or r.driver] for r in reps
+            if (driver or r.driver) in r.metrics.get("drivers", {})]
     if not runs:
         return {}
     abilities = sorted({a for x in runs for a in x.get("abilities", {})})
     return {
         "episodes": runs[0]["episodes"],
-        "ds": _ms([100 * x["ds"]["mean"] for x in runs]),
-        "sr": _ms([100 * x["sr"]["rate"] for x in runs]),
+        "ds": _ms([_pct(x["ds"]["mean"]) for x in runs]),
+        "sr": _ms([_pct(x["sr"]["rate"]) for x in runs]),
         "efficiency": _ms([x["efficiency"]["mean"] for x in runs]),
-        "comfort": _ms([100 * x["comfort"]["mean"] for x in runs]),
-        "abilities": {a: _ms([100 * x["abilities"][a]["rate"] for x in runs
+        "comfort": _ms([_pct(x["comfort"]["mean"]) for x in runs]),
+        "abilities": {a: _ms([_pct(x["abilities"][a]["rate"]) for x in runs
                               if a in x.get("abilities", {})]) for a in abilities},
     }
 
@@ -238,7 +254,8 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
     paths = [Path(p) for p in reports]
     if not paths:
         raise InputError(output, "no reports to compare")
-    reps = [load_report(p) for p in paths]
+    loaded = [load_report(p) for p in paths]
+    reps = [r for r in loaded if r.run is not None]
     for r in reps:  # name each by what sets it apart from the others compared
         r.variant = variant_of(r.params, [o.params for o in reps])
     seen: list[str] = []
@@ -268,7 +285,7 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
             entry["closed_loop"] = _closed_loop(dr)
         variants[v] = entry
     all_ev = [r for r in reps if r.kind == "eval"]
-    all_dr = [r for r in reps if r.kind == "drive"]
+    all_dr = [r for r in loaded if r.kind == "drive"]
     baselines: dict[str, Any] = {}
     if all_ev:
         baselines["constant_velocity"] = {"open_loop": _open_loop(all_ev[:1],
@@ -277,7 +294,8 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
                                       "upper_bound": True}
     if all_dr:
         for d in ("expert", "constant-velocity", "idm"):
-            cl = _closed_loop(all_dr[:1], d)
+            has = [r for r in all_dr if d in r.metrics.get("drivers", {})]
+            cl = _closed_loop(has[:1], d)
             if cl:
                 baselines.setdefault(d.replace("-", "_"), {})["closed_loop"] = cl
     tests = []

@@ -355,7 +355,7 @@ class AnchorVLA(nn.Module):
     def flow_target(self, gt: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
         """What the flow generates, in its unit space: the residual ``gt - a`` (``residual``,
         ``deterministic``) or the trajectory (``full``), through :attr:`flow_norm`."""
-        x = gt if self.config.flow == "full" else gt - anchor
+        x = gt.expand(anchor.shape) if self.config.flow == "full" else gt - anchor
         return self.flow_norm.encode(x)
 
     def flow_output(self, z: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,93 @@
+#!/usr/bin/env bash
+# The paper's ablation grid (Tables 3 and 4) on simulated data, open loop and closed loop:
+#   corpus (every scenario) -> one split, codebook, dataset -> for every seed, five variants:
+#   decision none | query | ar (flow residual) and flow full | deterministic (decision ar)
+#   -> eval (test split) and drive (held-out episodes) per run -> one table (compare).
+# Usage: pipelines/ablations.sh OUT [--size small|full] [--seeds N] [--device cpu|cuda]
+#                               [--workers N]
+#   --size small: a few minutes end to end (tiny corpus and model; what the tests run);
+#   --size full: the ablation corpus (324 episodes of 60 s) and the default model.
+#   --workers N: runs trained side by side (each gets cores / N threads).
+#   env: STAGE1_EPOCHS, STAGE2_EPOCHS, HIDDEN, DRIVE_EPISODES, VARIANTS (decision:flow list).
+# Re-running resumes: complete stages, runs and reports are skipped, a partial run resumes.
+set -euo pipefail
+HERE=$(cd "$(dirname "$0")" && pwd)
+OUT=${1:?usage: pipelines/ablations.sh OUT [--size small|full] [--seeds N] [--device cpu|cuda] [--workers N]}
+shift
+SIZE=small SEEDS=3 DEVICE=cpu LANES=1
+while [ $# -gt 0 ]; do
+  case $1 in
+    --size) SIZE=$2; shift 2 ;;
+    --seeds) SEEDS=$2; shift 2 ;;
+    --device) DEVICE=$2; shift 2 ;;
+    --workers) LANES=$2; shift 2 ;;
+    *) echo "error: unknown option $1" >&2; exit 2 ;;
+  esac
+done
+case $SIZE in
+  small) SIM=(--episodes 9 --duration 20); K=${K:-16}
+         E1=${STAGE1_EPOCHS:-1}; E2=${STAGE2_EPOCHS:-1}; HID=${HIDDEN:-32}
+         DRIVE=${DRIVE_EPISODES:-2}; DRIVE_LIMIT=(--time-limit 20) ;;
+  full)  SIM=(--preset ablation); K=${K:-100}
+         E1=${STAGE1_EPOCHS:-5}; E2=${STAGE2_EPOCHS:-5}; HID=${HIDDEN:-128}
+         DRIVE=${DRIVE_EPISODES:-18}; DRIVE_LIMIT=() ;;
+  *) echo "error: --size must be small or full, got $SIZE" >&2; exit 2 ;;
+esac
+VARIANTS=${VARIANTS:-"none:residual query:residual ar:residual ar:full ar:deterministic"}
+WORKERS=${WORKERS:-2}
+CORES=$(nproc 2>/dev/null || echo 2)
+THREADS=$(( CORES / LANES > 0 ? CORES / LANES : 1 ))
+export SDL_VIDEODRIVER=${SDL_VIDEODRIVER:-dummy} MPLBACKEND=${MPLBACKEND:-Agg}
+# shellcheck source=pipelines/_stages.sh
+. "$HERE/_stages.sh"
+
+mkdir -p "$OUT/runs"
+start=$(date +%s)
+stage "$OUT/sim" anchortools simulate -o "$OUT/sim" --scenario all "${SIM[@]}" --seed 0 \
+  --workers "$WORKERS" --no-camera
+stage "$OUT/logs" anchortools ingest "$OUT/sim" -o "$OUT/logs" --workers "$WORKERS"
+run_from_logs "$OUT/logs"
+# the reference drivers once, on the episodes every run drives
+stage "$OUT/runs/reference.drive" anchortools drive -o "$OUT/runs/reference.drive" \
+  --planner expert --planner constant-velocity --episodes "$DRIVE" --workers "$WORKERS" \
+  "${DRIVE_LIMIT[@]}"
+
+one_run() {  # decision flow seed
+  local name="$1_$2_s$3" run="$OUT/runs/$1_$2_s$3"
+  export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
+  if [ -f "$run/manifest.json" ] && grep -q '"complete": true' "$run/manifest.json"; then
+    echo "== $name: complete, skipped"
+  elif [ -d "$run" ]; then
+    echo "== $name: resume"
+    anchortools train "$OUT/dataset" --codebook "$OUT/codebook" -o "$run" --resume
+  else
+    echo "== $name: train"
+    anchortools train "$OUT/dataset" --codebook "$OUT/codebook" -o "$run" --decision "$1" \
+      --flow "$2" --seed "$3" --stage1-epochs "$E1" --stage2-epochs "$E2" --hidden "$HID" \
+      --device "$DEVICE"
+  fi
+  stage "$run.eval" anchortools eval "$run" --dataset "$OUT/dataset" --split test -o "$run.eval" \
+    --device "$DEVICE" --threads "$THREADS"
+  stage "$run.drive" anchortools drive "$run" -o "$run.drive" --planner run --episodes "$DRIVE" \
+    --workers 1 --device "$DEVICE" "${DRIVE_LIMIT[@]}"
+}
+
+fail=0
+for seed in $(seq 0 $((SEEDS - 1))); do
+  for v in $VARIANTS; do
+    one_run "${v%%:*}" "${v##*:}" "$seed" > "$OUT/runs/${v%%:*}_${v##*:}_s$seed.log" 2>&1 &
+    while [ "$(jobs -rp | wc -l)" -ge "$LANES" ]; do wait -n || fail=1; done
+  done
+done
+while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || fail=1; done
+if [ "$fail" != 0 ]; then
+  echo "error: a run failed; see $OUT/runs/*.log (re-running resumes)" >&2
+  exit 1
+fi
+
+ORDER=$(for v in $VARIANTS; do printf '%s / %s,' "${v%%:*}" "${v##*:}"; done)
+anchortools compare "$OUT"/runs/*.eval "$OUT"/runs/*.drive -o "$OUT/compare" --order "$ORDER" \
+  --overwrite
+echo "wall: $(( $(date +%s) - start )) s on $CORES cores ($SIZE, $SEEDS seed(s), $DEVICE)" \
+  | tee "$OUT/compare/wall.txt"
+echo "table: $OUT/compare/summary.md"

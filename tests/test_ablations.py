@@ -1,0 +1,65 @@
+"""``pipelines/ablations.sh --size small``: the whole grid end to end, its table against the
+per-run reports, and a re-run that resumes instead of redoing."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from itertools import pairwise
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+VARIANTS = ["none / residual", "query / residual", "ar / residual", "ar / full",
+            "ar / deterministic"]
+
+
+def _run(out: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ)
+    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
+    env.update(SDL_VIDEODRIVER="dummy", MPLBACKEND="Agg", WORKERS="2")
+    return subprocess.run(["bash", str(REPO / "pipelines" / "ablations.sh"), str(out),
+                           "--size", "small", "--seeds", "1", "--workers", "2"],
+                          env=env, capture_output=True, text=True, timeout=900, check=False)
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("abl") / "grid"
+    res = _run(out)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return out
+
+
+def test_the_table_holds_every_variant_from_its_own_reports(grid: Path) -> None:
+    m = json.loads((grid / "compare" / "metrics.json").read_text())
+    assert list(m["variants"]) == VARIANTS
+    for name, v in m["variants"].items():
+        decision, flow = (s.strip() for s in name.split("/"))
+        run = grid / "runs" / f"{decision}_{flow}_s0"
+        ev = json.loads((Path(f"{run}.eval") / "metrics.json").read_text())
+        assert v["open_loop"]["model"]["expert"]["ade"]["mean"] == pytest.approx(
+            ev["methods"]["model"]["rows"]["expert"]["ade"])
+        dr = json.loads((Path(f"{run}.drive") / "metrics.json").read_text())
+        assert v["closed_loop"]["ds"]["mean"] == pytest.approx(
+            100 * dr["drivers"][run.name]["ds"]["mean"])
+        manifest = json.loads((run / "manifest.json").read_text())
+        assert manifest["parameters"]["model"]["decision"] == decision
+        assert manifest["parameters"]["model"]["flow"] == flow
+    assert {"constant_velocity", "expert"} <= set(m["baselines"])
+    assert [(t["a"], t["b"]) for t in m["paired_tests"]] == list(pairwise(VARIANTS))
+    assert (grid / "compare" / "wall.txt").read_text().startswith("wall:")
+
+
+def test_a_rerun_resumes_and_redoes_nothing(grid: Path) -> None:
+    before = {p: p.stat().st_mtime_ns for p in (grid / "runs").glob("*/manifest.json")}
+    res = _run(grid)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "== sim: complete, skipped" in res.stdout
+    after = {p: p.stat().st_mtime_ns for p in (grid / "runs").glob("*/manifest.json")}
+    assert before == after and len(before) == len(VARIANTS)
+    logs = "".join(p.read_text() for p in (grid / "runs").glob("*_s0.log"))
+    assert logs.count("complete, skipped") >= 3 * len(VARIANTS)  # run, eval, drive each
