@@ -61,3 +61,17 @@ def test_tokenizer_is_deterministic_and_round_trips(tmp_path):
     loaded = load_tokenizer(tok.save(tmp_path / "tok"))
     assert loaded.vocab == tok.vocab and loaded.num_anchors == 12
     assert load_tokenizer(tok.save(tmp_path / "t.json")).encode(texts[1]) == tok.encode(texts[1])
+
+
+def test_a_config_saved_before_the_darf_switches_loads_as_it_was_trained() -> None:
+    """Configs written before ``darf_anchor_state`` / ``darf_ego_film`` existed were trained
+    without them: loading one keeps them off, while a new config has them on."""
+    from anchortools.model.config import ModelConfig
+
+    new = ModelConfig(num_anchors=8, steps=4, history_steps=2, max_agents=2, agent_features=8)
+    assert new.darf_anchor_state and new.darf_ego_film
+    old = new.to_dict()
+    del old["darf_anchor_state"], old["darf_ego_film"]
+    back = ModelConfig.from_dict(old)
+    assert not back.darf_anchor_state and not back.darf_ego_film
+    assert ModelConfig.from_dict(new.to_dict()) == new

@@ -15,6 +15,10 @@ FLOWS = ("residual", "full", "deterministic")
 BACKBONES = ("small", "hf")
 
 
+#: What a saved config without these (later) fields was trained with.
+_ABSENT_MEANS: dict[str, Any] = {"darf_anchor_state": False, "darf_ego_film": False}
+
+
 @dataclass
 class ModelConfig:
     """Every knob of :class:`anchortools.model.planner.AnchorVLA`.
@@ -178,6 +182,8 @@ class ModelConfig:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"ModelConfig: unknown field(s) {unknown}")
+        # a config saved before a field existed keeps the behaviour it was trained with
+        d = {**{k: v for k, v in _ABSENT_MEANS.items() if k not in d}, **d}
         try:
             return cls(**d)
         except TypeError as err:
