@@ -424,3 +424,31 @@ def test_carla_frame_export_mirrors_y_and_nothing_else(built: dict, tmp_path: Pa
             "agents_mask",
         ):
             assert r[col] == a[col], col
+
+
+def test_the_dataset_carries_its_codebook(built: dict, tmp_path: Path) -> None:
+    """``DATASET/codebook/`` is the codebook the rows were labelled with, so training reads
+    nothing else; a dataset without it asks for ``--codebook``."""
+    import shutil
+
+    from anchortools.anchors.codebook import load_codebook
+    from anchortools.errors import InputError
+    from anchortools.train.inputs import read_inputs
+
+    ds = built["root"] / "ds"
+    own = load_codebook(ds / "codebook")
+    info = json.loads((ds / "info.json").read_text())
+    assert own.sha256 == info["codebook"]["sha256"]
+    mine, given = read_inputs(ds), read_inputs(ds, built["root"] / "cb")
+    np.testing.assert_array_equal(mine.anchors, given.anchors)
+    assert mine.codebook_dir == (ds / "codebook").absolute()
+    bare = tmp_path / "ds"
+    shutil.copytree(ds, bare)
+    shutil.rmtree(bare / "codebook")
+    with pytest.raises(InputError, match="--codebook"):
+        read_inputs(bare)
+    np.save(bare / "anchors.npy", own.anchors)  # (a stray file does not count)
+    shutil.copytree(ds / "codebook", bare / "codebook")
+    (bare / "codebook" / "anchors.npy").write_bytes(b"damaged")
+    with pytest.raises(InputError, match=r"anchors\.npy"):
+        read_inputs(bare)

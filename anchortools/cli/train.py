@@ -11,7 +11,8 @@ from anchortools.cli.common import emit, fail, guarded
 
 def train_cmd(
     dataset: Path = typer.Argument(..., help="Dataset folder (make-dataset's output)."),
-    codebook: Path = typer.Option(..., "--codebook", help="Codebook folder the dataset used."),
+    codebook: Path | None = typer.Option(None, "--codebook", help="Codebook folder the dataset "
+                                         "used (default: the copy the dataset carries)."),
     output: Path = typer.Option(..., "-o", "--output", help="Run folder to write."),
     residuals: Path | None = typer.Option(
         None, "--residuals", help="residual-stats folder (flow scales); default scales 1."),
@@ -62,11 +63,10 @@ def train_cmd(
 
     Example:
 
-        anchortools train out/dataset --codebook out/codebook --residuals out/residuals \\
-            -o out/run --stage1-epochs 2 --stage2-epochs 2
+        anchortools train out/dataset -o out/run --stage1-epochs 2 --stage2-epochs 2
 
         torchrun --nproc_per_node 4 "$(which anchortools)" train out/dataset \\
-            --codebook out/codebook -o out/run --device cuda
+            -o out/run --device cuda
     """
     from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train

@@ -421,6 +421,20 @@ def _subset_facts(facts: Any, idx: np.ndarray) -> Any:
     return type(facts)(**{k: v[idx] for k, v in vars(facts).items()})
 
 
+#: The codebook files a dataset carries (``DATASET/codebook/``), so that training needs no
+#: other folder.
+CODEBOOK_FILES = ("manifest.json", "codebook.json", "anchors.npy")
+
+
+def _embed_codebook(codebook_dir: Path, dest: Path) -> None:
+    """Copy the codebook the rows were labelled with into the dataset."""
+    import shutil
+
+    dest.mkdir()
+    for name in CODEBOOK_FILES:
+        shutil.copy2(codebook_dir / name, dest / name)
+
+
 def make_dataset(
     samples_dir: str | Path,
     codebook_dir: str | Path,
@@ -643,6 +657,7 @@ def make_dataset(
             "warnings": warnings,
         }
         (tmp / "info.json").write_text(json.dumps(info, indent=2) + "\n")
+        _embed_codebook(codebook_dir, tmp / "codebook")
         write_manifest(
             tmp,
             "dataset",

@@ -73,17 +73,25 @@ def _residuals_file(path: Path) -> Path:
 
 
 def read_inputs(
-    dataset_dir: str | Path, codebook_dir: str | Path, residuals: str | Path | None = None
+    dataset_dir: str | Path, codebook_dir: str | Path | None = None,
+    residuals: str | Path | None = None
 ) -> RunInputs:
-    """Read the dataset info, the codebook and (optionally) ``residuals.json``, and check that
-    they belong together (same codebook, same steps and dt).
+    """Read the dataset info, the codebook (by default the copy the dataset carries,
+    ``DATASET/codebook/``) and (optionally) ``residuals.json``, and check that they belong
+    together (same codebook, same steps and dt).
 
     Raises:
         InputError: a missing or unreadable input, or inputs built from different codebooks
             or specs.
     """
-    dataset_dir, codebook_dir = Path(dataset_dir), Path(codebook_dir)
+    dataset_dir = Path(dataset_dir)
     info = read_info(dataset_dir)
+    if codebook_dir is None:
+        codebook_dir = dataset_dir / "codebook"
+        if not codebook_dir.is_dir():
+            raise InputError(dataset_dir, "carries no codebook/ (a dataset made before datasets "
+                             "carried their codebook): pass --codebook")
+    codebook_dir = Path(codebook_dir)
     info_sha = file_sha256(dataset_dir / "info.json")
     cb = load_codebook(codebook_dir)
     if info["codebook"]["sha256"] != cb.sha256:

@@ -160,7 +160,7 @@ def _check_resume(state: dict[str, Any], inputs: RunInputs, run_dir: Path) -> li
 
 def train(
     dataset_dir: str | Path,
-    codebook_dir: str | Path,
+    codebook_dir: str | Path | None,
     run_dir: str | Path,
     cfg: TrainConfig,
     residuals: str | Path | None = None,
@@ -173,7 +173,8 @@ def train(
 
     Args:
         dataset_dir: a ``make-dataset`` folder (train and val splits).
-        codebook_dir: the codebook the dataset was built with.
+        codebook_dir: the codebook the dataset was built with (None: the dataset's own copy,
+            ``DATASET/codebook/``).
         run_dir: the run folder (``checkpoints/last``, ``tokenizer.json``, ``manifest.json``).
         cfg: optimisation parameters and ModelConfig overrides.
         residuals: a ``residual-stats`` folder (or its ``residuals.json``) for the flow scales.
