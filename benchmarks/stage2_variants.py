@@ -42,6 +42,8 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--split", default="test")
+    ap.add_argument("--refit-norm", action="store_true",
+                    help="refit the flow normalisation for the (overridden) supervision")
     args = ap.parse_args()
 
     tr = load_run(args.run)
@@ -50,6 +52,15 @@ def main() -> None:
         key, _, val = item.partition("=")
         setattr(model.config, key, _value(val))
     c = model.config
+    train = AnchorDataset(args.dataset, "train")
+    if args.refit_norm:  # the trainer's rule for this config's supervision
+        from anchortools.model.flow import FlowNorm
+        from anchortools.train.calibrate import fit_flow_normalisation
+
+        center, scale = fit_flow_normalisation(train.data, tr.anchors, c.flow,
+                                               c.flow_supervision, c.num_candidates)
+        model.flow_norm = FlowNorm(torch.tensor(center).reshape(c.steps, 2),
+                                   torch.tensor(scale).reshape(c.steps, 2))
     torch.manual_seed(args.seed)
     model.darf = DARF(model.backbone.hidden_size, c.steps, c.hidden, c.heads, c.darf_layers,
                       ego_features=1 + 2 * c.history_steps + 4 if c.darf_ego_token else 0,
@@ -59,7 +70,6 @@ def main() -> None:
         p.requires_grad_(False)
     for p in model.darf.parameters():
         p.requires_grad_(True)
-    train = AnchorDataset(args.dataset, "train")
     loader = DataLoader(train, batch_size=args.batch_size, shuffle=True,
                         generator=torch.Generator().manual_seed(args.seed))
     opt = torch.optim.AdamW(model.darf.parameters(), args.lr, weight_decay=0.01)
@@ -87,6 +97,7 @@ def main() -> None:
     for noise, selection in ((1.0, "confidence"), (0.0, "confidence"), (0.0, "joint")):
         out: dict[str, list[torch.Tensor]] = {k: [] for k in
                                               ("model", "top1", "cv", "oracle")}
+        plans: list[np.ndarray] = []
         kinds: list[str] = []
         with torch.no_grad():
             for b in DataLoader(rows, batch_size=128):
@@ -100,11 +111,16 @@ def main() -> None:
                                 ("cv", cv), ("oracle", anchors[b["anchor_id"]])):
                     out[name].append((x - gt).norm(dim=-1).mean(-1))
                 kinds += list(b["kind"])
+                plans.append(p.trajectory.numpy())
         k = np.asarray(kinds)
+        from anchortools.evaluate.comfort import comfort_pass
+
+        ok = comfort_pass(np.concatenate(plans), tr.dt)["all"]
         r = {name: torch.cat(v).numpy() for name, v in out.items()}
         for group, sel in (("expert", k != "dream"), ("dream", k == "dream")):
             print(f"noise {noise} {selection:<10} {group:<6} n {int(sel.sum()):>5} "
-                  + " ".join(f"{name} {v[sel].mean():.3f}" for name, v in r.items()))
+                  + " ".join(f"{name} {v[sel].mean():.3f}" for name, v in r.items())
+                  + f" comfort(unfiltered) {ok[sel].mean():.3f}")
 
 
 if __name__ == "__main__":

@@ -163,3 +163,27 @@ def test_noisy_state_features_suit_unit_scale():
     assert feats.shape == (2, 3, T * 2 + T * 16)
     torch.testing.assert_close(feats[..., : T * 2], z.flatten(-2))
     torch.testing.assert_close(feats[..., T * 2:], sincos_embed(z, 4, 64.0, 0.5).flatten(-2))
+
+
+def test_topm_flow_normalisation_is_fitted_on_the_m_nearest_residuals() -> None:
+    """With top-M supervision the scale comes from every row's residuals to its M nearest
+    anchors (an independent argsort here), wider than the nearest anchor's alone."""
+    import numpy as np
+
+    from anchortools.model.flow import fit_flow_norm
+    from anchortools.train.calibrate import fit_flow_normalisation
+
+    rng = np.random.default_rng(0)
+    anchors = rng.normal(size=(12, 5, 2)) * 3
+    traj = rng.normal(size=(300, 5, 2)) * 3
+    d = np.linalg.norm(traj[:, None] - anchors[None], axis=-1).mean(-1)
+    order = np.argsort(d, axis=1)
+    data = {"trajectory": traj, "anchor_id": order[:, 0]}
+    near = fit_flow_normalisation(data, anchors, "residual")
+    assert near == fit_flow_norm(traj - anchors[order[:, 0]])
+    res = np.concatenate([traj - anchors[order[:, j]] for j in range(4)])
+    center, scale = fit_flow_normalisation(data, anchors, "residual", "topm", 4)
+    want_c, want_s = fit_flow_norm(res)
+    np.testing.assert_allclose(center, want_c, atol=1e-12)  # the same multiset of residuals
+    np.testing.assert_allclose(scale, want_s, rtol=1e-12)
+    assert np.mean(scale) > np.mean(near[1])

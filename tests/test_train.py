@@ -208,3 +208,27 @@ def test_inference_settings_are_chosen_on_validation(run: dict, data: dict[str, 
           progress=False)
     inf2 = json.loads((kept / "manifest.json").read_text())["inference"]
     assert {r["noise_scale"] for r in inf2["table"]} == {1.0} and len(inf2["table"]) == 2
+
+
+def test_metrics_jsonl_logs_steps_and_epochs(tmp_path: Path) -> None:
+    """``RUN/metrics.jsonl``: a step line every ``log_every`` steps and one line per epoch whose
+    figures equal the manifest's epoch records."""
+    import polars as pl
+
+    write_synthetic_stores(tmp_path, n_logs=3, duration_s=12.0, sample_every=4, seed=5)
+    write_synthetic_codebook(tmp_path / "cb", k=16)
+    make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "ds", seed=0)
+    cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=8, log_every=2,
+                      model={"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1,
+                             "top_m": 4, "max_prompt_tokens": 48})
+    train(tmp_path / "ds", None, tmp_path / "run", cfg, progress=False)
+    lines = pl.read_ndjson(tmp_path / "run" / "metrics.jsonl")
+    epochs = lines.filter(pl.col("type") == "epoch")
+    steps = lines.filter(pl.col("type") == "step")
+    manifest = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert epochs["epoch"].to_list() == [1, 2] == [e["epoch"] for e in manifest["epochs"]]
+    assert epochs["train_loss"].to_list() == pytest.approx(
+        [e["train_loss"] for e in manifest["epochs"]])
+    total = manifest["epochs"][-1]["step"]
+    assert steps["step"].to_list() == list(range(2, total + 1, 2))
+    assert set(steps["stage"].to_list()) == {1, 2} and steps["lr"].min() > 0

@@ -19,13 +19,18 @@ __all__ = [
 ]
 
 
-def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str
+def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str,
+                           supervision: str = "matched", top_m: int = 1
                            ) -> tuple[list[float], list[float]]:
     """Per-coordinate centre and scale of what the flow generates, on a split's rows (every
     kind, dreams included: DARF trains on all of them).
 
-    ``residual`` / ``deterministic``: the residual ``trajectory - anchor(nearest)``; ``full``:
-    the trajectory. Robust to heavy tails (median, winsorised std; :func:`anchortools.model.flow.
+    ``residual`` / ``deterministic``: the residual ``trajectory - anchor`` of the anchors the
+    flow is supervised on — the nearest one (``matched``), or with ``supervision="topm"`` the
+    ``top_m`` nearest ones (the decision's top-M holds the nearest anchors of a well-trained
+    head; their residuals are metres where the nearest one's are centimetres, and a scale
+    fitted on the nearest alone makes the others tens of noise units); ``full``: the
+    trajectory. Robust to heavy tails (median, winsorised std; :func:`anchortools.model.flow.
     fit_flow_norm`).
     """
     from anchortools.model.flow import fit_flow_norm
@@ -33,8 +38,18 @@ def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str
     traj = np.asarray(data["trajectory"], np.float64)
     if flow == "full":
         return fit_flow_norm(traj)
-    ids = np.asarray(data["anchor_id"], np.int64)
-    return fit_flow_norm(traj - np.asarray(anchors, np.float64)[ids])
+    a = np.asarray(anchors, np.float64)
+    if supervision != "topm" or top_m <= 1:
+        ids = np.asarray(data["anchor_id"], np.int64)
+        return fit_flow_norm(traj - a[ids])
+    m = min(int(top_m), len(a))
+    parts = []
+    for lo in range(0, len(traj), 4096):  # (rows, K) distances a chunk at a time
+        t = traj[lo:lo + 4096]
+        d = np.linalg.norm(t[:, None] - a[None], axis=-1).mean(-1)
+        near = np.argpartition(d, m - 1, axis=1)[:, :m]
+        parts.append((t[:, None] - a[near]).reshape(-1, *t.shape[1:]))
+    return fit_flow_norm(np.concatenate(parts))
 
 
 @torch.no_grad()

@@ -29,6 +29,8 @@ class TrainConfig:
     top-M as often as among the validation rows' plain top-M. ``tune_inference``: after the
     last epoch, choose the flow's start (``noise_scale`` 1 or 0) and the final selection
     (``confidence`` or ``joint``) by the validation ADE (settings given as flags are kept).
+    ``log_every``: steps between the step lines of ``RUN/metrics.jsonl`` (every epoch gets a
+    line too).
     """
 
     stage1_epochs: int = 15
@@ -45,12 +47,15 @@ class TrainConfig:
     select: str = "best"
     calibrate_candidates: bool = True
     tune_inference: bool = True
+    log_every: int = 50
     model: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("stage1_epochs", "stage2_epochs"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if int(self.log_every) < 1:
+            raise ValueError(f"log_every must be >= 1, got {self.log_every}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not self.lr > 0:

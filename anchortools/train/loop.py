@@ -46,6 +46,7 @@ from anchortools.train.checkpoint import (
 )
 from anchortools.train.config import TrainConfig
 from anchortools.train.inputs import RunInputs, read_inputs
+from anchortools.train.metrics_log import MetricsLog, ProgressLines
 from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
 
 __all__ = ["build_model", "epoch_seed", "move_batch", "train"]
@@ -219,8 +220,9 @@ def train(
             try:
                 model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
                 if model_cfg.flow_scale is None:
-                    center, scale = fit_flow_normalisation(train_ds.data, inputs.anchors,
-                                                           model_cfg.flow)
+                    center, scale = fit_flow_normalisation(
+                        train_ds.data, inputs.anchors, model_cfg.flow,
+                        model_cfg.flow_supervision, model_cfg.num_candidates)
                     model_cfg = ModelConfig(**{**model_cfg.to_dict(), "flow_center": center,
                                                "flow_scale": scale})
             except (TypeError, ValueError) as err:
@@ -265,6 +267,9 @@ def train(
         best: dict[str, Any] | None = state.get("best") if state is not None else None
         inference: dict[str, Any] | None = state.get("inference") if state is not None else None
         calibration = state.get("calibration") if state is not None else None
+        metrics_log = MetricsLog(lambda: folder.path)
+        # progress lines where there is no bar: not a terminal, or the bar switched off
+        lines = ProgressLines(enabled=dinfo.is_main and progress is not False)
         for epoch in range(start_epoch, cfg.total_epochs):
             stage = cfg.stage_of(epoch)
             if opt_stage != stage:
@@ -319,6 +324,7 @@ def train(
                 disable=(None if progress is None else not progress) if dinfo.is_main else True,
                 leave=False,
             )
+            lines.start(f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}", per_epoch)
             for i_batch, batch in enumerate(bar):
                 factor = cfg.lr_factor((epoch - stage_first) * per_epoch + i_batch,
                                        stage_epochs * per_epoch)
@@ -342,6 +348,12 @@ def train(
                 for k, v in logs.items():
                     logs_sum[k] = logs_sum.get(k, 0.0) + float(v) * bs
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+                if dinfo.is_main:
+                    lines.update(i_batch + 1, float(loss.detach()))
+                    if step % cfg.log_every == 0:
+                        metrics_log.write("step", {"step": step, "epoch": epoch + 1,
+                                                   "stage": stage, "loss": float(loss.detach()),
+                                                   "lr": base_lr * factor, **logs})
             bar.close()
             rec: dict[str, Any] = {
                 "epoch": epoch + 1,
@@ -361,6 +373,7 @@ def train(
                 if stage == 2 and calibration is not None:
                     rec["candidate_temperature"] = model_cfg.candidate_temperature
                 history.append(rec)
+                metrics_log.write("epoch", {k: v for k, v in rec.items() if k != "config"})
                 improved = rec["val_loss"] is not None and (
                     best is None or best["stage"] != stage or rec["val_loss"] < best["val_loss"])
                 if cfg.select == "best" and improved:
