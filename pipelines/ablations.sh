@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The paper's ablation grid (Tables 3 and 4) on simulated data, open loop and closed loop:
 #   corpus (every scenario) -> one split, codebook, dataset -> for every seed, five variants:
-#   decision none | query | ar (flow residual) and flow full | deterministic (decision ar)
-#   -> eval (test split) and drive (held-out episodes) per run -> one table (compare).
+#   decision none | query | ar (flow residual) and flow full | deterministic (decision ar,
+#   sharing ar/residual's stage 1) -> eval (test split) and drive (held-out episodes) per run
+#   -> one table (compare).
 # Usage: pipelines/ablations.sh OUT [--size small|full] [--seeds N] [--device cpu|cuda]
 #                               [--workers N]
 #   --size small: a few minutes end to end (tiny corpus and model; what the tests run);
@@ -52,8 +53,9 @@ stage "$OUT/runs/reference.drive" anchortools drive -o "$OUT/runs/reference.driv
   --planner expert --planner constant-velocity --episodes "$DRIVE" --workers "$WORKERS" \
   "${DRIVE_LIMIT[@]}"
 
-one_run() {  # decision flow seed
-  local name="$1_$2_s$3" run="$OUT/runs/$1_$2_s$3"
+one_run() {  # decision flow seed [run whose stage 1 this one shares]
+  local name="$1_$2_s$3" run="$OUT/runs/$1_$2_s$3" share=()
+  [ -n "${4:-}" ] && share=(--stage1-from "$4")
   export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
   if [ -f "$run/manifest.json" ] && grep -q '"complete": true' "$run/manifest.json"; then
     echo "== $name: complete, skipped"
@@ -64,7 +66,7 @@ one_run() {  # decision flow seed
     echo "== $name: train"
     anchortools train "$OUT/dataset" --codebook "$OUT/codebook" -o "$run" --decision "$1" \
       --flow "$2" --seed "$3" --stage1-epochs "$E1" --stage2-epochs "$E2" --hidden "$HID" \
-      --device "$DEVICE"
+      --device "$DEVICE" "${share[@]}"
   fi
   stage "$run.eval" anchortools eval "$run" --dataset "$OUT/dataset" --split test -o "$run.eval" \
     --device "$DEVICE" --threads "$THREADS"
@@ -72,12 +74,26 @@ one_run() {  # decision flow seed
     --workers 1 --device "$DEVICE" "${DRIVE_LIMIT[@]}"
 }
 
+# the flow variants of decision ar share ar/residual's stage 1 (as in the paper, stage 2
+# freezes what stage 1 trained), so they start once that run is done
+FIRST="" SHARED=""
+for v in $VARIANTS; do
+  case $v in
+    ar:full|ar:deterministic) [[ " $VARIANTS " == *" ar:residual "* ]] && SHARED+=" $v" || FIRST+=" $v" ;;
+    *) FIRST+=" $v" ;;
+  esac
+done
 fail=0
+launch() {  # decision flow seed [source]
+  one_run "$@" > "$OUT/runs/$1_$2_s$3.log" 2>&1 &
+  while [ "$(jobs -rp | wc -l)" -ge "$LANES" ]; do wait -n || fail=1; done
+}
 for seed in $(seq 0 $((SEEDS - 1))); do
-  for v in $VARIANTS; do
-    one_run "${v%%:*}" "${v##*:}" "$seed" > "$OUT/runs/${v%%:*}_${v##*:}_s$seed.log" 2>&1 &
-    while [ "$(jobs -rp | wc -l)" -ge "$LANES" ]; do wait -n || fail=1; done
-  done
+  for v in $FIRST; do launch "${v%%:*}" "${v##*:}" "$seed"; done
+done
+while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || fail=1; done
+for seed in $(seq 0 $((SEEDS - 1))); do
+  for v in $SHARED; do launch "${v%%:*}" "${v##*:}" "$seed" "$OUT/runs/ar_residual_s$seed"; done
 done
 while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || fail=1; done
 if [ "$fail" != 0 ]; then

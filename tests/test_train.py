@@ -232,3 +232,42 @@ def test_metrics_jsonl_logs_steps_and_epochs(tmp_path: Path) -> None:
     total = manifest["epochs"][-1]["step"]
     assert steps["step"].to_list() == list(range(2, total + 1, 2))
     assert set(steps["stage"].to_list()) == {1, 2} and steps["lr"].min() > 0
+
+
+def test_stage1_from_shares_the_backbone_and_trains_darf_only(tmp_path: Path) -> None:
+    """A flow variant started from another run's stage 1 holds exactly that run's backbone and
+    decision weights, trains stage 2 only, records where stage 1 came from, and a run that
+    differs in a stage-1 setting is refused naming it."""
+    write_synthetic_stores(tmp_path, n_logs=3, duration_s=12.0, sample_every=4, seed=5)
+    write_synthetic_codebook(tmp_path / "cb", k=16)
+    make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "ds", seed=0)
+    tiny = {"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1, "top_m": 4,
+            "max_prompt_tokens": 48}
+    src = tmp_path / "res"
+    train(tmp_path / "ds", None, src, TrainConfig(stage1_epochs=2, stage2_epochs=1,
+                                                   batch_size=8, model=tiny), progress=False)
+    det = tmp_path / "det"
+    epochs: list[dict] = []
+    cfg = TrainConfig(stage1_epochs=2, stage2_epochs=1, batch_size=8, stage1_from=str(src),
+                      model={**tiny, "flow": "deterministic"})
+    train(tmp_path / "ds", None, det, cfg, progress=False, on_epoch=epochs.append)
+    assert [e["stage"] for e in epochs] == [2]  # only stage 2 ran
+    a = load_file(str(src / "checkpoints" / "last" / "model.safetensors"))
+    b = load_file(str(det / "checkpoints" / "last" / "model.safetensors"))
+    shared = [k for k in a if not k.startswith("darf.")]
+    assert shared and all(torch.equal(a[k], b[k]) for k in shared)
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("darf.") and k in b)
+    manifest = json.loads((det / "manifest.json").read_text())
+    assert [e["stage"] for e in manifest["epochs"]] == [1, 1, 2]
+    assert manifest["epochs"][0]["from_run"] == str(src)
+    state = json.loads((det / "checkpoints" / "last" / "state.json").read_text())
+    assert state["stage1_from"]["path"] == str(src)
+    with pytest.raises(InputError, match="hidden"):
+        train(tmp_path / "ds", None, tmp_path / "bad",
+              TrainConfig(stage1_epochs=2, stage2_epochs=1, stage1_from=str(src),
+                          model={**tiny, "hidden": 64}), progress=False)
+    with pytest.raises(InputError, match="--stage1-epochs"):
+        train(tmp_path / "ds", None, tmp_path / "bad2",
+              TrainConfig(stage1_epochs=3, stage2_epochs=1, stage1_from=str(src), model=tiny),
+              progress=False)
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "bad2").exists()

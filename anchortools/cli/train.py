@@ -49,6 +49,9 @@ def train_cmd(
     noise_scale: float = typer.Option(None, "--noise-scale", help="Flow start z0 = noise_scale "
                                       "* eps at inference (default 1, the paper)."),
     device: str = typer.Option(None, "--device", help="cpu (default) | cuda."),
+    stage1_from: Path | None = typer.Option(
+        None, "--stage1-from", help="Start at stage 2 from this run's backbone and decision "
+        "(same dataset, codebook and stage-1 settings; e.g. the flow variants)."),
     resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint: "
                                 "flags not given keep the run's values; a flag that changes "
                                 "the model or the data order is an error; epoch counts may "
@@ -77,7 +80,8 @@ def train_cmd(
              "noise_scale": noise_scale}
     given = {"stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
              "batch_size": batch_size, "lr": lr, "seed": seed, "device": device,
-             "schedule": schedule, "select": select}
+             "schedule": schedule, "select": select,
+             "stage1_from": str(stage1_from.absolute()) if stage1_from else None}
     if resume:
         from anchortools.train.run_dir import resume_config
 

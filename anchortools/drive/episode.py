@@ -276,6 +276,12 @@ def drive_episode(task: Task) -> dict[str, Any]:
             tp0 = time.perf_counter()
             row = live.row()
             out = planner.plan(row)
+            if not np.isfinite(np.asarray(out["trajectory"], np.float64)).all():
+                # a planner failure ends the route (scored as such), not the whole command
+                infractions.append(Infraction("invalid_plan", t, "the planner returned a "
+                                              "non-finite trajectory"))
+                end = "invalid_plan"
+                break
             planner_s.append(time.perf_counter() - tp0)
             model_s.append(out["model_s"])
             plan = {"t": t, "pose": row.pose, "traj": out["trajectory"], "out": out}
@@ -309,6 +315,11 @@ def drive_episode(task: Task) -> dict[str, Any]:
         road.step(dt)
         t = (step + 1) * dt
         wx, wy, _ = _world(ego)
+        if not (np.isfinite(wx) and np.isfinite(wy) and np.isfinite(float(ego.speed))):
+            infractions.append(Infraction("invalid_plan", t, "the ego's state became "
+                                          "non-finite under the planner's commands"))
+            end = "invalid_plan"
+            break
         rc, dist = progress.update((wx, wy))
         max_dist = max(max_dist, dist)
         if ego.crashed:

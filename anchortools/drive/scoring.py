@@ -59,7 +59,8 @@ PENALTIES: dict[str, float] = {
     "yield_emergency_vehicle": 0.7,
 }
 #: Infractions that end the route without a coefficient (RC stops where they happen).
-ENDS_ROUTE: tuple[str, ...] = ("route_deviation", "off_road", "wrong_way", "agent_blocked")
+ENDS_ROUTE: tuple[str, ...] = ("route_deviation", "off_road", "wrong_way", "agent_blocked",
+                                "invalid_plan")
 #: RC at or above which the route counts as completed.
 COMPLETE_RC = 0.99
 #: Distance from the route polyline (m) beyond which the ego has deviated from its route.

@@ -29,7 +29,7 @@ from anchortools.store import OutputDir, read_json, write_manifest
 __all__ = ["Report", "compare", "load_report", "paired_bootstrap", "variant_of"]
 
 #: Training settings that do not make a different variant.
-_NOT_VARIANT = {"seed", "device", "stage1_epochs", "stage2_epochs"}
+_NOT_VARIANT = {"seed", "device", "stage1_epochs", "stage2_epochs", "stage1_from", "log_every"}
 
 
 @dataclass

@@ -29,6 +29,8 @@ class TrainConfig:
     top-M as often as among the validation rows' plain top-M. ``tune_inference``: after the
     last epoch, choose the flow's start (``noise_scale`` 1 or 0) and the final selection
     (``confidence`` or ``joint``) by the validation ADE (settings given as flags are kept).
+    ``stage1_from``: a run whose backbone and decision this one starts from, at stage 2
+    (:mod:`anchortools.train.share`; the paper's flow variants share stage 1).
     ``log_every``: steps between the step lines of ``RUN/metrics.jsonl`` (every epoch gets a
     line too).
     """
@@ -48,6 +50,7 @@ class TrainConfig:
     calibrate_candidates: bool = True
     tune_inference: bool = True
     log_every: int = 50
+    stage1_from: str | None = None
     model: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

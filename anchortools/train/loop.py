@@ -48,6 +48,7 @@ from anchortools.train.config import TrainConfig
 from anchortools.train.inputs import RunInputs, read_inputs
 from anchortools.train.metrics_log import MetricsLog, ProgressLines
 from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
+from anchortools.train.share import read_stage1_source
 
 __all__ = ["build_model", "epoch_seed", "move_batch", "train"]
 
@@ -207,6 +208,7 @@ def train(
         val_ds = AnchorDataset(inputs.dataset_dir, "val")
         if len(train_ds) == 0:
             raise InputError(inputs.dataset_dir, "train split is empty")
+        source = None
         if resume:
             state = read_state(run_dir)
             warnings += _check_resume(state, inputs, run_dir)
@@ -217,6 +219,8 @@ def train(
         else:
             state = None
             lm = None
+            if cfg.stage1_from:
+                source = read_stage1_source(cfg.stage1_from)
             try:
                 model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
                 if model_cfg.flow_scale is None:
@@ -227,7 +231,11 @@ def train(
                                                "flow_scale": scale})
             except (TypeError, ValueError) as err:
                 raise InputError(inputs.dataset_dir, f"bad model configuration: {err}") from None
-            if model_cfg.backbone == "hf":
+            if source is not None:
+                source.check(model_cfg.to_dict(), cfg.stage1_epochs, inputs.codebook_sha256,
+                             inputs.info_sha256)
+                tokenizer, lm = load_tokenizer_and_lm(source.run, model_cfg)
+            elif model_cfg.backbone == "hf":
                 tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
             else:
                 texts = [str(t) for t in train_ds.data["prompt"]] + [
@@ -238,6 +246,11 @@ def train(
         model = build_model(model_cfg, inputs.anchors, tokenizer, lm).to(device)
         start_epoch, step = 0, 0
         opt_state_stage = None
+        stage1_record: dict[str, str] | None = state.get("stage1_from") if state else None
+        if state is None and source is not None:  # stage 1 is the source's: start at stage 2
+            stage1_record = source.load_into(model)
+            start_epoch, step = cfg.stage1_epochs, source.steps()
+            history = source.history()
         if state is not None:
             load_checkpoint(run_dir, model)
             start_epoch, step = int(state["epochs_done"]), int(state["step"])
@@ -393,6 +406,7 @@ def train(
                     "calibration": calibration,
                     "inference": inference,
                     "world_size": dinfo.world_size,
+                    "stage1_from": stage1_record,
                 }
                 save_checkpoint(folder.path, model, opt, new_state)
                 if cfg.select == "best" and improved:
