@@ -267,3 +267,21 @@ def test_wrong_anchor_shape_is_rejected():
     model, _batch, anchors = _setup()
     with pytest.raises(ValueError, match="anchors"):
         AnchorVLA(model.config, anchors[:, :-1], model.tokenizer)
+
+
+@pytest.mark.parametrize("flow", ["residual", "deterministic"])
+def test_samples_share_the_backbone_pass_and_equal_separate_predictions(flow):
+    """``sample_generators``: each draw equals a whole ``predict`` with that generator and
+    noise scale 1 (the spread no longer generates the answer once per sample)."""
+    model, batch, _ = _setup("ar", flow)
+    model.eval()
+    gens = tuple(torch.Generator().manual_seed(10 + k) for k in range(3))
+    pred = model.predict(batch, noise_scale=0.0, sample_generators=gens)
+    assert pred.samples is not None and pred.samples.shape == (3, *pred.candidates.shape)
+    for k in range(3):
+        alone = model.predict(batch, generator=torch.Generator().manual_seed(10 + k),
+                              noise_scale=1.0)
+        torch.testing.assert_close(pred.samples[k], alone.candidates, rtol=1e-5, atol=1e-5)
+    if flow == "residual":
+        assert (pred.samples[0] - pred.samples[1]).abs().max() > 1e-4
+    assert model.predict(batch).samples is None

@@ -104,13 +104,14 @@ def draw_samples(
             want = ids[start:start + bs]
             start += bs
             chunk = np.full((bs, samples, trained.model_config.steps, 2), np.nan)
-            for k, g in enumerate(gens):
-                pred = trained.model.predict(b, flow_steps=flow_steps, generator=g,
-                                             noise_scale=1.0)
-                cand = pred.candidates.detach().float().cpu().numpy()
-                topm = pred.topm_ids.detach().cpu().numpy()
-                hit = topm == want[:, None]
-                rows = np.nonzero(hit.any(1))[0]
-                chunk[rows, k] = cand[rows, hit[rows].argmax(1)]
+            # one backbone pass (the answer generated once), S flow draws on it
+            pred = trained.model.predict(b, flow_steps=flow_steps, sample_generators=tuple(gens))
+            topm = pred.topm_ids.detach().cpu().numpy()
+            hit = topm == want[:, None]
+            rows = np.nonzero(hit.any(1))[0]
+            assert pred.samples is not None
+            draws = pred.samples.detach().float().cpu().numpy()  # (S, B, M, T, 2)
+            for k in range(len(gens)):
+                chunk[rows, k] = draws[k][rows, hit[rows].argmax(1)]
             out.append(chunk)
     return np.concatenate(out) if out else np.zeros((0, samples, 0, 2))

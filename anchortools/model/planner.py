@@ -57,6 +57,9 @@ class Prediction:
     trajectory: torch.Tensor  # (B, T, 2) = candidates[b, chosen[b]]
     chosen: torch.Tensor  # (B,) index into topm_ids
     answers: list[str] = field(default_factory=list)  # generated text (reason_first), per row
+    # (S, B, M, T, 2): candidates from the flow's own noise (eps, noise scale 1), one per
+    # generator passed as ``sample_generators``; the backbone and decision pass is shared
+    samples: torch.Tensor | None = None
     timings: dict[str, float] = field(default_factory=dict)  # seconds per part, whole batch
 
     def cpu(self) -> Prediction:
@@ -492,14 +495,18 @@ class AnchorVLA(nn.Module):
     @torch.no_grad()
     def predict(self, batch: dict, flow_steps: int | None = None,
                 generator: torch.Generator | None = None, noise_scale: float | None = None,
-                selection: str | None = None) -> Prediction:
+                selection: str | None = None,
+                sample_generators: tuple[torch.Generator, ...] = ()) -> Prediction:
         """Top-M anchors, a candidate per anchor from ``z_0 = noise_scale x eps`` by
         ``flow_steps`` Euler steps (decoded by :meth:`flow_output`; one regression pass for
-        ``deterministic``), the candidate :meth:`select` picks. ``flow_steps``, ``noise_scale``
-        and ``selection`` override the config's for this call. With ``reason_first`` (and an
-        LM loss to have taught it) the answer is generated first and the decision reads the
-        control token after it. Fills :attr:`timings` and ``Prediction.timings`` (seconds in
-        ``backbone`` — generation included —, ``decision``, ``darf``)."""
+        ``deterministic``), the candidate :meth:`select` picks. Each of ``sample_generators``
+        adds one more set of candidates from ``z_0 = eps`` (``Prediction.samples``) on the
+        same backbone pass (DARF's sample spread without generating the answer again).
+        ``flow_steps``, ``noise_scale`` and ``selection`` override the config's for this call.
+        With ``reason_first`` (and an LM loss to have taught it) the answer is generated first
+        and the decision reads the control token after it. Fills :attr:`timings` and
+        ``Prediction.timings`` (seconds in ``backbone`` — generation included —, ``decision``,
+        ``darf``)."""
         c = self.config
         steps = c.flow_steps if flow_steps is None else int(flow_steps)
         noise = c.noise_scale if noise_scale is None else float(noise_scale)
@@ -537,6 +544,17 @@ class AnchorVLA(nn.Module):
             z0 = noise * fm.sample_noise(tuple(cand_a.shape), self.device, generator)
             z1 = fm.euler_integrate(vel, z0, steps, (b, m))
         cands = self.flow_output(z1, cand_a)
+        samples = None
+        if sample_generators:
+            draws = []
+            for g in sample_generators:
+                if c.flow == "deterministic":
+                    draws.append(cands)
+                    continue
+                zs = fm.sample_noise(tuple(cand_a.shape), self.device, g)
+                draws.append(self.flow_output(fm.euler_integrate(vel, zs, steps, (b, m)),
+                                              cand_a))
+            samples = torch.stack(draws)
         chosen = self.select(conf, logits, topm, selection)
         traj = cands[torch.arange(b, device=self.device), chosen]
         self._sync()
@@ -544,4 +562,4 @@ class AnchorVLA(nn.Module):
         self.timings = {"backbone": t1 - t0, "decision": t2 - t1, "darf": t3 - t2}
         return Prediction(anchor_logits=logits, topm_ids=topm, candidates=cands,
                           confidence=conf, trajectory=traj, chosen=chosen, answers=texts,
-                          timings=dict(self.timings))
+                          timings=dict(self.timings), samples=samples)
