@@ -452,3 +452,29 @@ def test_the_dataset_carries_its_codebook(built: dict, tmp_path: Path) -> None:
     (bare / "codebook" / "anchors.npy").write_bytes(b"damaged")
     with pytest.raises(InputError, match=r"anchors\.npy"):
         read_inputs(bare)
+
+
+def test_the_dataset_opens_in_hugging_face_datasets(built: dict, tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every column loads in ``datasets``; nulls only in NULLABLE_COLUMNS; the documented
+    MODEL_COLUMNS recipe batches with PyTorch's default collate, equal to the Parquet rows."""
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    import datasets
+    from torch.utils.data import DataLoader
+
+    from anchortools.dataset.build import MODEL_COLUMNS, NULLABLE_COLUMNS
+
+    files = str(built["root"] / "ds" / "train" / "*.parquet")
+    ds = datasets.load_dataset("parquet", data_files={"train": files}, split="train",
+                               cache_dir=str(tmp_path / "hf"))
+    rows = built["rows"]["train"]
+    assert len(ds) == len(rows) and set(ds.column_names) == set(rows[0])
+    with_null = {k for r in rows for k, v in r.items() if v is None}
+    assert with_null and with_null <= set(NULLABLE_COLUMNS)
+    assert not with_null & set(MODEL_COLUMNS)
+    loader = DataLoader(ds.select_columns(list(MODEL_COLUMNS)).with_format("torch"),
+                        batch_size=16)
+    batch = next(iter(loader))
+    np.testing.assert_allclose(batch["trajectory"].numpy(),
+                               np.asarray([r["trajectory"] for r in rows[:16]], np.float32))
+    assert batch["agents_mask"].dtype.is_floating_point is False

@@ -421,6 +421,14 @@ def _subset_facts(facts: Any, idx: np.ndarray) -> Any:
     return type(facts)(**{k: v[idx] for k, v in vars(facts).items()})
 
 
+#: Dataset columns that are null where they do not apply (outside dream rows; no camera).
+NULLABLE_COLUMNS = ("dream_trajectory", "dream_mode", "instruction_type", "safe",
+                    "unsafe_reason", "frame_ref")
+#: The numeric columns the model reads; never null, so PyTorch's default collate batches them.
+MODEL_COLUMNS = ("trajectory", "anchor_id", "topn_ids", "topn_weights", "target_point",
+                 "target_point_next", "command", "speed", "history", "agents", "agents_mask")
+
+
 #: The codebook files a dataset carries (``DATASET/codebook/``), so that training needs no
 #: other folder.
 CODEBOOK_FILES = ("manifest.json", "codebook.json", "anchors.npy")
