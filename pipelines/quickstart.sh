@@ -14,7 +14,7 @@ HERE=$(cd "$(dirname "$0")" && pwd)
 OUT=${1:-out/quickstart}
 PRESET=${PRESET:-}
 if [ -z "$PRESET" ]; then
-  EPISODES=${EPISODES:-48}
+  EPISODES=${EPISODES:-96}
   DURATION=${DURATION:-40}
 fi
 SIZE=()

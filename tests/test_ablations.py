@@ -60,6 +60,8 @@ def test_a_rerun_resumes_and_redoes_nothing(grid: Path) -> None:
     assert res.returncode == 0, res.stderr[-2000:]
     assert "== sim: complete, skipped" in res.stdout
     after = {p: p.stat().st_mtime_ns for p in (grid / "runs").glob("*/manifest.json")}
-    assert before == after and len(before) == len(VARIANTS)
+    assert before == after  # no run, eval or drive report was written again
+    runs = [p for p in before if p.parent.name.endswith("_s0")]
+    assert len(runs) == len(VARIANTS) and len(before) == 3 * len(VARIANTS) + 1  # + reference
     logs = "".join(p.read_text() for p in (grid / "runs").glob("*_s0.log"))
     assert logs.count("complete, skipped") >= 3 * len(VARIANTS)  # run, eval, drive each
