@@ -170,3 +170,11 @@ def test_bad_reports_are_one_line_errors(grid: dict, tmp_path: Path) -> None:
     assert res.exit_code == 2 and "unknown variant" in res.output
     with pytest.raises(Exception, match="no reports"):
         compare([], tmp_path / "d")
+    import shutil
+
+    bad = tmp_path / "bad.eval"
+    shutil.copytree(grid["root"] / "res_s0.eval", bad)
+    (bad / "predictions.npz").write_bytes(b"garbage")
+    res = CliRunner().invoke(app, ["compare", str(bad), "-o", str(tmp_path / "e")])
+    assert res.exit_code == 2 and "predictions.npz: not an .npz archive" in res.output
+    assert not (tmp_path / "e").exists()

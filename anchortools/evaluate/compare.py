@@ -119,6 +119,10 @@ def load_report(path: str | Path) -> Report:
 
 def _eval_rows(path: Path, dt: float) -> dict[str, np.ndarray]:
     f = path / "predictions.npz"
+    import zipfile
+
+    if not zipfile.is_zipfile(f):
+        raise InputError(f, "not an .npz archive (damaged or missing predictions)")
     try:
         with np.load(f, allow_pickle=False) as z:
             traj, gt = np.asarray(z["trajectory"], np.float64), np.asarray(z["gt"], np.float64)
