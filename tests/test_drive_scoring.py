@@ -150,3 +150,16 @@ def test_controller_tracks_a_lane_and_a_speed():
     # a stopping plan brakes, never beyond the braking limit
     a = ctl.acceleration(0.0, 10.0)
     assert -Gains().brake_max <= a < 0
+
+
+def test_an_invalid_plan_ends_the_route_without_a_coefficient() -> None:
+    """A planner that returns a non-finite plan ends its route where it failed: DS is the route
+    completion so far (no coefficient, like off-road), and the episode is no success."""
+    from anchortools.drive.scoring import ENDS_ROUTE, Infraction, driving_score
+
+    assert "invalid_plan" in ENDS_ROUTE
+    inf = Infraction("invalid_plan", 3.0, "the planner returned a non-finite trajectory")
+    assert inf.penalty == 1.0
+    got = driving_score(0.4, [inf])
+    assert got["ds"] == pytest.approx(0.4) and not got["success"]
+    assert not driving_score(1.0, [inf])["success"]
