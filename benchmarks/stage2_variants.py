@@ -13,14 +13,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
 from anchortools.dataset.torch_dataset import AnchorDataset
+from anchortools.evaluate.baselines import constant_velocity
 from anchortools.model.darf import DARF
+from anchortools.train.config import TrainConfig
 from anchortools.train.restore import load_run
 
 
@@ -74,16 +75,14 @@ def main() -> None:
                         generator=torch.Generator().manual_seed(args.seed))
     opt = torch.optim.AdamW(model.darf.parameters(), args.lr, weight_decay=0.01)
     total, step = args.epochs * len(loader), 0
+    schedule = TrainConfig()
     gen = torch.Generator().manual_seed(args.seed)
     for epoch in range(args.epochs):
         model.train()
         flow_l1 = 0.0
-        for batch in loader:  # the trainer's schedule: 5 % warm-up, cosine to 10 %
-            warm = max(1, round(0.05 * total))
-            f = ((step + 1) / warm if step < warm else
-                 0.1 + 0.45 * (1 + math.cos(math.pi * (step - warm) / max(1, total - warm))))
-            for g in opt.param_groups:
-                g["lr"] = args.lr * f
+        for batch in loader:
+            for g in opt.param_groups:  # the trainer's schedule: warm-up, cosine to 10 %
+                g["lr"] = args.lr * schedule.lr_factor(step, total)
             loss, logs = model.stage2_loss(batch, generator=gen)
             opt.zero_grad()
             loss.backward()
@@ -104,9 +103,8 @@ def main() -> None:
                 p = model.predict(b, generator=torch.Generator().manual_seed(0),
                                   noise_scale=noise, selection=selection)
                 gt = b["trajectory"].float()
-                t = torch.arange(1, gt.shape[1] + 1) * tr.dt
-                cv = torch.zeros_like(gt)
-                cv[..., 0] = b["speed"].float()[:, None] * t
+                cv = torch.as_tensor(constant_velocity(b["speed"].numpy(), gt.shape[1], tr.dt),
+                                     dtype=torch.float32)
                 for name, x in (("model", p.trajectory), ("top1", anchors[p.topm_ids[:, 0]]),
                                 ("cv", cv), ("oracle", anchors[b["anchor_id"]])):
                     out[name].append((x - gt).norm(dim=-1).mean(-1))

@@ -10,6 +10,7 @@ import pytest
 
 from anchortools.drive.controller import Gains, PlanController, aim_point, plan_speed
 from anchortools.drive.scoring import (
+    ENDS_ROUTE,
     PENALTIES,
     CollisionCounter,
     Infraction,
@@ -155,8 +156,6 @@ def test_controller_tracks_a_lane_and_a_speed():
 def test_an_invalid_plan_ends_the_route_without_a_coefficient() -> None:
     """A planner that returns a non-finite plan ends its route where it failed: DS is the route
     completion so far (no coefficient, like off-road), and the episode is no success."""
-    from anchortools.drive.scoring import ENDS_ROUTE, Infraction, driving_score
-
     assert "invalid_plan" in ENDS_ROUTE
     inf = Infraction("invalid_plan", 3.0, "the planner returned a non-finite trajectory")
     assert inf.penalty == 1.0

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from anchortools.errors import InputError
+from anchortools.evaluate.baselines import constant_velocity
 from anchortools.store import OutputDir, read_json, write_manifest
 
 __all__ = ["Report", "compare", "load_report", "paired_bootstrap", "variant_of"]
@@ -131,9 +132,7 @@ def _eval_rows(path: Path, dt: float) -> dict[str, np.ndarray]:
             sample_id = np.asarray(z["sample_id"]).astype(str)
     except (OSError, ValueError, KeyError) as err:
         raise InputError(f, f"unreadable predictions: {err}") from None
-    steps = gt.shape[1]
-    cv = np.zeros_like(gt)
-    cv[..., 0] = speed[:, None] * dt * np.arange(1, steps + 1)
+    cv = constant_velocity(speed, gt.shape[1], dt)  # eval's own baseline, per row
     ade = np.linalg.norm(traj - gt, axis=-1).mean(-1)
     return {
         "sample_id": sample_id,
@@ -218,21 +217,23 @@ def _closed_loop(reps: list[Report], driver: str | None = None) -> dict[str, Any
     }
 
 
-def _per_row(reps: list[Report], key: str, expert: bool) -> dict[Any, float]:
-    """Per-row ``key`` averaged over a variant's seeds, on the rows every seed has."""
-    tables = [dict(zip(r.rows["sample_id"][r.rows["expert"] == expert].tolist(),
-                       r.rows[key][r.rows["expert"] == expert].tolist(), strict=True))
-              for r in reps]
+def _seed_mean(tables: list[dict[Any, float]]) -> dict[Any, float]:
+    """Each unit's value averaged over a variant's seeds, on the units every seed has."""
     ids = set.intersection(*(set(t) for t in tables)) if tables else set()
     return {i: float(np.mean([t[i] for t in tables])) for i in sorted(ids)}
+
+
+def _per_row(reps: list[Report], key: str, expert: bool) -> dict[Any, float]:
+    """Per-row ``key`` (rows by ``sample_id``) averaged over a variant's seeds."""
+    return _seed_mean([dict(zip(r.rows["sample_id"][r.rows["expert"] == expert].tolist(),
+                                r.rows[key][r.rows["expert"] == expert].tolist(), strict=True))
+                       for r in reps])
 
 
 def _per_episode(reps: list[Report], key: str) -> dict[Any, float]:
-    """Per-episode ``key`` averaged over a variant's seeds, on the episodes every seed has."""
-    tables = [{(int(e["index"]), int(e["seed"])): float(e[key]) for e in r.episodes}
-              for r in reps]
-    ids = set.intersection(*(set(t) for t in tables)) if tables else set()
-    return {i: float(np.mean([t[i] for t in tables])) for i in sorted(ids)}
+    """Per-episode ``key`` (episodes by index and seed) averaged over a variant's seeds."""
+    return _seed_mean([{(int(e["index"]), int(e["seed"])): float(e[key]) for e in r.episodes}
+                       for r in reps])
 
 
 def _paired(a: dict[Any, float], b: dict[Any, float], n: int, scale: float = 1.0
@@ -249,7 +250,7 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
     ``summary.md`` and ``variants.png``; returns the metrics.
 
     ``order``: the variants' order in the table and in the adjacent-pair tests (default: as
-    first seen). Every variant must have the same seeds in its eval and drive reports.
+    first seen). Paired tests use the units (rows, episodes) every seed of both variants has.
 
     Raises:
         InputError: a report that is not one, no reports, or an ``order`` naming an unknown

@@ -33,6 +33,7 @@ def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str,
     trajectory. Robust to heavy tails (median, winsorised std; :func:`anchortools.model.flow.
     fit_flow_norm`).
     """
+    from anchortools.anchors.soft_targets import paper_distance
     from anchortools.model.flow import fit_flow_norm
 
     traj = np.asarray(data["trajectory"], np.float64)
@@ -43,13 +44,8 @@ def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str,
         ids = np.asarray(data["anchor_id"], np.int64)
         return fit_flow_norm(traj - a[ids])
     m = min(int(top_m), len(a))
-    parts = []
-    for lo in range(0, len(traj), 4096):  # (rows, K) distances a chunk at a time
-        t = traj[lo:lo + 4096]
-        d = np.linalg.norm(t[:, None] - a[None], axis=-1).mean(-1)
-        near = np.argpartition(d, m - 1, axis=1)[:, :m]
-        parts.append((t[:, None] - a[near]).reshape(-1, *t.shape[1:]))
-    return fit_flow_norm(np.concatenate(parts))
+    near = np.argpartition(paper_distance(traj, a), m - 1, axis=1)[:, :m]  # (N, M)
+    return fit_flow_norm((traj[:, None] - a[near]).reshape(-1, *traj.shape[1:]))
 
 
 @torch.no_grad()

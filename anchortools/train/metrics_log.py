@@ -49,14 +49,11 @@ class ProgressLines:
         self.stream = stream or sys.stderr
         self.every_s = every_s
         self.enabled = enabled and not getattr(self.stream, "isatty", lambda: False)()
-        self._last = time.monotonic()
-        self._t0 = self._last
-        self._n0 = 0
+        self._last = self._t0 = time.monotonic()
 
     def start(self, what: str, total: int) -> None:
         self.what, self.total = what, total
         self._t0 = self._last = time.monotonic()
-        self._n0 = 0
 
     def update(self, done: int, loss: float) -> None:
         if not self.enabled:
