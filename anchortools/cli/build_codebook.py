@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from tqdm import tqdm
 
 from anchortools.cli.common import emit, guarded
+from anchortools.progress import progress_bar
 
 
 def build_codebook_cmd(
@@ -40,7 +40,7 @@ def build_codebook_cmd(
     """
     from anchortools.anchors.codebook import build_codebook
 
-    with tqdm(desc="k-means iterations", unit="it", disable=None, leave=False) as bar:
+    with progress_bar(desc="k-means", unit="iterations") as bar:
         summary = guarded(
             lambda: build_codebook(
                 samples, output, k=k, seed=seed, n_init=n_init, max_iter=max_iter,

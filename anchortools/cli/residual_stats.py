@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from tqdm import tqdm
 
 from anchortools.cli.common import emit, guarded
+from anchortools.progress import progress_bar
 
 
 def residual_stats_cmd(
@@ -30,7 +30,7 @@ def residual_stats_cmd(
     """
     from anchortools.anchors.residuals import build_residual_stats
 
-    with tqdm(desc="residuals", unit="sample", disable=None, leave=False) as bar:
+    with progress_bar(desc="residuals", unit="sample") as bar:
         summary = guarded(
             lambda: build_residual_stats(samples, codebook, output, min_count=min_count,
                                          overwrite=overwrite, progress=bar.update,

@@ -5,10 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from tqdm import tqdm
 
 from anchortools.cli.common import emit, guarded
 from anchortools.defaults import DEFAULT_GAMMA, DEFAULT_TOP_N
+from anchortools.progress import progress_bar
 
 
 def soft_targets_cmd(
@@ -32,7 +32,7 @@ def soft_targets_cmd(
     """
     from anchortools.anchors.soft_targets import build_soft_targets
 
-    with tqdm(desc="soft targets", unit="sample", disable=None, leave=False) as bar:
+    with progress_bar(desc="soft targets", unit="sample") as bar:
         summary = guarded(
             lambda: build_soft_targets(samples, codebook, output, top_n=top_n, gamma=gamma,
                                        overwrite=overwrite, progress=bar.update)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from collections import Counter
 from collections.abc import Mapping
 from pathlib import Path
@@ -18,7 +17,6 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from tqdm import tqdm
 
 from anchortools.anchors.codebook import load_codebook
 from anchortools.anchors.io import check_spec_match, samples_spec
@@ -34,6 +32,7 @@ from anchortools.dataset.seeding import sample_keys, uniform
 from anchortools.dataset.split import SPLITS, sample_store_split
 from anchortools.dataset.vqa import vqa_pairs
 from anchortools.errors import InputError
+from anchortools.progress import progress_bar
 from anchortools.schema import AGENTS_SCHEMA, FORMAT_VERSION, FRAMES_SCHEMA
 from anchortools.store import (
     OutputDir,
@@ -477,7 +476,8 @@ def make_dataset(
         frame: export frame of the rows' ego-frame geometry: ``rep103`` (x forward, y left,
             the toolkit's own) or ``carla`` (y to the right, as SimLingo and CARLA); see
             :mod:`anchortools.dataset.frames`.
-        progress: show a tqdm bar on stderr (samples done; hidden when stderr is no TTY).
+        progress: show progress on stderr (samples done; a bar on a terminal, else a line every
+            few seconds: :mod:`anchortools.progress`).
 
     Raises:
         InputError: bad stores, mismatched trajectory specs, bad options.
@@ -568,13 +568,8 @@ def make_dataset(
     n_scene = n_frames = 0
     with OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset") as tmp:
         writer = _SplitWriter(tmp, schema, rows_per_part)
-        bar = tqdm(
-            total=sum(counts.values()),
-            unit="sample",
-            desc="make-dataset",
-            disable=None if progress else True,
-            file=sys.stderr,
-        )
+        bar = progress_bar(total=sum(counts.values()), unit="sample", desc="make-dataset",
+                           enabled=progress)
         try:
             for log in sorted(groups):
                 table = _read(groups[log], required=_SAMPLE_COLUMNS)

@@ -148,7 +148,7 @@ def drive(
         device: torch device of the runs.
         overwrite: replace an existing report folder.
         allow_train_seeds: drive episodes whose seeds a run was trained on.
-        progress: tqdm bar on stderr.
+        progress: a progress bar on stderr (lines off a terminal, :mod:`anchortools.progress`).
         executor: run the tasks on this executor (e.g. Dask's ``Client.get_executor()``).
         time_limit_s: override every episode's time limit (short test episodes).
 
@@ -191,7 +191,7 @@ def drive(
         raise InputError(out, str(err)) from None
     seeds = [e.seed for e in eps]
     held, warnings = _held_out(drivers, seeds, allow_train_seeds, out)
-    from tqdm.auto import tqdm
+    from anchortools.progress import progress_bar
 
     t_start = time.perf_counter()
     with OutputDir(out, overwrite=overwrite, inputs=list(runs), kind="drive") as tmp:
@@ -204,8 +204,7 @@ def drive(
                       str(vid_dir) if vid_dir and ep.index < video else None,
                       time_limit_s=time_limit_s)
                  for drv in drivers for ep in eps]
-        bar = tqdm(total=len(tasks), desc="drive", unit="episode",
-                   disable=None if progress else True)
+        bar = progress_bar(total=len(tasks), desc="drive", unit="episode", enabled=progress)
         results = []
         for r in _execute(tasks, workers, executor):
             results.append(r)

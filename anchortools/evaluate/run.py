@@ -37,8 +37,8 @@ def predict_split(
     each batch's predict call) and ``batch_rows`` (its rows) for the throughput."""
     import torch
     from torch.utils.data import DataLoader
-    from tqdm import tqdm
 
+    from anchortools.progress import progress_bar
     from anchortools.train.loop import move_batch
 
     keys = ("trajectory", "candidates", "confidence", "anchor_logits", "topm_ids", "chosen")
@@ -50,8 +50,7 @@ def predict_split(
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     model = trained.model
     with torch.no_grad():
-        for batch in tqdm(loader, desc="eval", disable=None if progress is None else not progress,
-                          leave=False):
+        for batch in progress_bar(loader, desc="eval", unit="batch", enabled=progress):
             b = move_batch(batch, device)
             _sync(device)
             t0 = time.perf_counter()

@@ -86,8 +86,8 @@ def draw_samples(
     """
     import torch
     from torch.utils.data import DataLoader
-    from tqdm import tqdm
 
+    from anchortools.progress import progress_bar
     from anchortools.train.loop import move_batch
 
     dev = torch.device(device)
@@ -97,8 +97,7 @@ def draw_samples(
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     start = 0
     with torch.no_grad():
-        for batch in tqdm(loader, desc="spread", leave=False,
-                          disable=None if progress is None else not progress):
+        for batch in progress_bar(loader, desc="spread", unit="batch", enabled=progress):
             b = move_batch(batch, dev)
             bs = len(batch["anchor_id"])
             want = ids[start:start + bs]

@@ -19,13 +19,13 @@ from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
-from tqdm.auto import tqdm
 
 from anchortools.errors import InputError
 from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.clean import CleanOptions, clean_agents, clean_poses
 from anchortools.ingest.detect import FORMATS, find_logs, sniff_format
 from anchortools.ingest.registry import reader_for
+from anchortools.progress import progress_bar
 from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA, ROUTES_SCHEMA
 from anchortools.store import OutputDir, file_digest, safe_id, write_manifest, write_partition
 from anchortools.workers import process_pool
@@ -354,7 +354,7 @@ def ingest(
 
     with OutputDir(out, overwrite=overwrite, inputs=inputs, kind="log_store") as tmp:
         results: dict[int, tuple[list[LogTables], dict[str, Any]]] = {}
-        bar = tqdm(total=len(units), desc="ingest", unit="log", disable=None if progress else True)
+        bar = progress_bar(total=len(units), desc="ingest", unit="log", enabled=progress)
 
         def handle(i: int, fut_result: Any) -> None:
             results[i] = fut_result

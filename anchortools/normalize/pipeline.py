@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from tqdm.auto import tqdm
 
 from anchortools.errors import InputError
 from anchortools.normalize.nav import Route, SegmentNav, build_route, segment_nav
@@ -25,6 +24,7 @@ from anchortools.normalize.smooth import smooth_xy
 from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.split import DEFAULT_FRACTIONS, assign_log_splits, split_counts
 from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
+from anchortools.progress import progress_bar
 from anchortools.schema import samples_schema
 from anchortools.store import (
     OutputDir,
@@ -496,7 +496,7 @@ def normalize(
         return lid, str(parts[lid]), spec, None if rp is None else str(rp), assignment[lid]
 
     results: dict[str, tuple[pa.Table, dict[str, Any]]] = {}
-    bar = tqdm(total=len(parts), desc="normalize", unit="log", disable=None if progress else True)
+    bar = progress_bar(total=len(parts), desc="normalize", unit="log", enabled=progress)
     try:
         if executor is None and (workers == 1 or len(parts) == 1):
             for lid in parts:

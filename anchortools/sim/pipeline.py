@@ -335,7 +335,7 @@ def simulate(
             explicit ``episodes`` / ``duration`` win over it.
         driver: ``expert`` (default), ``idm`` (highway-env's plain IDM ego) or ``reckless``.
         overwrite: replace an existing ``out``.
-        progress: tqdm bar on stderr.
+        progress: a progress bar on stderr (lines off a terminal, :mod:`anchortools.progress`).
         executor: run the episodes on this ``concurrent.futures.Executor`` instead of a local
             process pool (e.g. a Dask cluster's ``Client.get_executor()``; the workers must
             see ``out``'s parent folder, as on a shared file system).
@@ -372,13 +372,12 @@ def simulate(
     versions = require_simulator()
     specs = plan_episodes(scenario, episodes, seed, duration=float(duration), camera=camera,
                           driver=driver, **spec_options)
-    from tqdm.auto import tqdm
+    from anchortools.progress import progress_bar
 
     t_start = time.perf_counter()
     results: list[dict[str, Any]] = []
     with OutputDir(out, overwrite=overwrite, kind="sim_logs") as tmp:
-        bar = tqdm(total=len(specs), desc="simulate", unit="episode",
-                   disable=None if progress else True)
+        bar = progress_bar(total=len(specs), desc="simulate", unit="episode", enabled=progress)
         for entry in _execute(specs, tmp, workers, executor):
             results.append(entry)
             bar.update(1)

@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.errors import InputError, Interrupted
+from anchortools.progress import progress_bar
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import file_sha256, write_manifest
 from anchortools.train import distributed as D
@@ -46,7 +46,7 @@ from anchortools.train.checkpoint import (
 )
 from anchortools.train.config import TrainConfig
 from anchortools.train.inputs import RunInputs, read_inputs
-from anchortools.train.metrics_log import MetricsLog, ProgressLines
+from anchortools.train.metrics_log import MetricsLog
 from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
 from anchortools.train.share import read_stage1_source
 
@@ -182,7 +182,8 @@ def train(
         residuals: a ``residual-stats`` folder (or its ``residuals.json``) for the flow scales.
         resume: continue from ``run_dir``'s last checkpoint (epochs already done are skipped).
         overwrite: replace an existing run folder.
-        progress: tqdm bar (None: only on a terminal).
+        progress: a bar on a terminal, a line every few seconds elsewhere (None or True; False:
+            nothing; :mod:`anchortools.progress`).
         on_epoch: called with each epoch's record (tests).
 
     Raises:
@@ -281,8 +282,6 @@ def train(
         inference: dict[str, Any] | None = state.get("inference") if state is not None else None
         calibration = state.get("calibration") if state is not None else None
         metrics_log = MetricsLog(lambda: folder.path)
-        # progress lines where there is no bar: not a terminal, or the bar switched off
-        lines = ProgressLines(enabled=dinfo.is_main and progress is not False)
         for epoch in range(start_epoch, cfg.total_epochs):
             stage = cfg.stage_of(epoch)
             if opt_stage != stage:
@@ -331,13 +330,8 @@ def train(
             t0 = time.perf_counter()
             tot, n = 0.0, 0
             logs_sum: dict[str, float] = {}
-            bar = tqdm(
-                loader,
-                desc=f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}",
-                disable=(None if progress is None else not progress) if dinfo.is_main else True,
-                leave=False,
-            )
-            lines.start(f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}", per_epoch)
+            bar = progress_bar(loader, desc=f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}",
+                               unit="steps", enabled=progress if dinfo.is_main else False)
             for i_batch, batch in enumerate(bar):
                 factor = cfg.lr_factor((epoch - stage_first) * per_epoch + i_batch,
                                        stage_epochs * per_epoch)
@@ -361,12 +355,10 @@ def train(
                 for k, v in logs.items():
                     logs_sum[k] = logs_sum.get(k, 0.0) + float(v) * bs
                 bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
-                if dinfo.is_main:
-                    lines.update(i_batch + 1, float(loss.detach()))
-                    if step % cfg.log_every == 0:
-                        metrics_log.write("step", {"step": step, "epoch": epoch + 1,
-                                                   "stage": stage, "loss": float(loss.detach()),
-                                                   "lr": base_lr * factor, **logs})
+                if dinfo.is_main and step % cfg.log_every == 0:
+                    metrics_log.write("step", {"step": step, "epoch": epoch + 1,
+                                               "stage": stage, "loss": float(loss.detach()),
+                                               "lr": base_lr * factor, **logs})
             bar.close()
             rec: dict[str, Any] = {
                 "epoch": epoch + 1,
