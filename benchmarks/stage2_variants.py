@@ -55,13 +55,14 @@ def main() -> None:
     c = model.config
     train = AnchorDataset(args.dataset, "train")
     if args.refit_norm:  # the trainer's rule for this config's supervision
-        from anchortools.model.flow import FlowNorm
         from anchortools.train.calibrate import fit_flow_normalisation
 
-        center, scale = fit_flow_normalisation(train.data, tr.anchors, c.flow,
-                                               c.flow_supervision, c.num_candidates)
-        model.flow_norm = FlowNorm(torch.tensor(center).reshape(c.steps, 2),
-                                   torch.tensor(scale).reshape(c.steps, 2))
+        fitted = fit_flow_normalisation(train.data, tr.anchors, c.flow, c.flow_supervision,
+                                        c.num_candidates, c.flow_space, c.flow_variance)
+        c.flow_basis = None
+        for key, val in fitted.items():
+            setattr(c, key, val)
+        model.flow_norm = model._flow_norm(c)
     torch.manual_seed(args.seed)
     model.darf = DARF(model.backbone.hidden_size, c.steps, c.hidden, c.heads, c.darf_layers,
                       ego_features=1 + 2 * c.history_steps + 4 if c.darf_ego_token else 0,

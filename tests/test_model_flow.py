@@ -179,11 +179,16 @@ def test_topm_flow_normalisation_is_fitted_on_the_m_nearest_residuals() -> None:
     d = np.linalg.norm(traj[:, None] - anchors[None], axis=-1).mean(-1)
     order = np.argsort(d, axis=1)
     data = {"trajectory": traj, "anchor_id": order[:, 0]}
-    near = fit_flow_normalisation(data, anchors, "residual")
-    assert near == fit_flow_norm(traj - anchors[order[:, 0]])
+    coord = {"space": "coordinate"}
+    near = fit_flow_normalisation(data, anchors, "residual", **coord)
+    assert (near["flow_center"], near["flow_scale"]) == fit_flow_norm(
+        traj - anchors[order[:, 0]])
     res = np.concatenate([traj - anchors[order[:, j]] for j in range(4)])
-    center, scale = fit_flow_normalisation(data, anchors, "residual", "topm", 4)
+    got = fit_flow_normalisation(data, anchors, "residual", "topm", 4, **coord)
     want_c, want_s = fit_flow_norm(res)
-    np.testing.assert_allclose(center, want_c, atol=1e-12)  # the same multiset of residuals
-    np.testing.assert_allclose(scale, want_s, rtol=1e-12)
-    assert np.mean(scale) > np.mean(near[1])
+    np.testing.assert_allclose(got["flow_center"], want_c, atol=1e-12)  # the same residuals
+    np.testing.assert_allclose(got["flow_scale"], want_s, rtol=1e-12)
+    assert np.mean(got["flow_scale"]) > np.mean(near["flow_scale"])
+    principal = fit_flow_normalisation(data, anchors, "residual", "topm", 4)
+    assert set(principal) == {"flow_center", "flow_scale", "flow_basis"}
+    np.testing.assert_allclose(principal["flow_scale"], want_s, rtol=1e-12)

@@ -205,3 +205,56 @@ def test_anchor_offset_is_from_the_present_speed_only():
     assert (c0 - c1).abs().amax() > 1e-4
     off_model, _, _ = _setup(reason_first=False, darf_anchor_offset=False)
     assert off_model.anchor_offset(batch, cand) is None and off_model.darf.off_pos_mlp is None
+
+
+def test_principal_flow_space_keeps_the_shapes_that_vary_and_drops_the_wiggle():
+    """Targets built from three smooth shapes plus a millimetre per-waypoint wiggle: the fitted
+    basis is three orthonormal rows spanning those shapes (checked against the shapes
+    themselves); encode/decode is the projection onto them (idempotent, the wiggle gone) and
+    whatever the flow outputs decodes into their span."""
+    from anchortools.model.flow import fit_flow_basis
+
+    rng = np.random.default_rng(1)
+    t = np.linspace(0.1, 1.0, T)
+    shapes = np.stack([np.stack([t, 0 * t], -1), np.stack([0 * t, t ** 2], -1),
+                       np.stack([t ** 2, 0 * t], -1)])  # (3, T, 2)
+    coef = rng.normal(size=(5000, 3)) * [2.0, 1.0, 0.5]
+    wiggle = rng.normal(size=(5000, T, 2)) * 1e-3
+    x = np.einsum("nk,ktc->ntc", coef, shapes) + 0.3 + wiggle
+    center, basis = fit_flow_basis(x, variance=0.999)
+    b = np.reshape(basis, (-1, 2 * T))
+    assert len(b) == 3
+    np.testing.assert_allclose(b @ b.T, np.eye(3), atol=1e-9)
+    flat = shapes.reshape(3, -1)
+    assert np.linalg.norm(flat - (flat @ b.T) @ b) < 0.02 * np.linalg.norm(flat)
+    np.testing.assert_allclose(center, np.median(x, 0).reshape(-1), atol=1e-12)
+    _, scale = fit_flow_norm(x)
+    norm = FlowNorm(torch.tensor(center).reshape(T, 2), torch.tensor(scale).reshape(T, 2),
+                    torch.tensor(b).reshape(3, T, 2))
+    y = torch.tensor(x[:50], dtype=torch.float32)
+    p = norm.decode(norm.encode(y))
+    assert float((p - y).abs().max()) < 0.01  # only the millimetre wiggle is lost
+    torch.testing.assert_close(norm.decode(norm.encode(p)), p, rtol=1e-4, atol=1e-4)
+    out = norm.decode(torch.randn(200, T, 2)).numpy().reshape(200, -1) - np.asarray(center)
+    np.testing.assert_allclose(out, (out @ b.T) @ b, atol=1e-4)  # in the span, whatever z
+    with pytest.raises(ValueError):
+        fit_flow_basis(np.ones((10, T, 2)))
+    with pytest.raises(ValueError):  # not orthonormal
+        FlowNorm(torch.zeros(T, 2), torch.ones(T, 2), torch.ones(2, T, 2))
+
+
+def test_model_in_the_principal_space_decodes_what_it_encodes():
+    from anchortools.model.flow import fit_flow_basis
+
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(500, T, 2))
+    center, basis = fit_flow_basis(x, variance=1.0)
+    assert len(basis) == 4 * T * T  # full rank on white noise: the projection is the identity
+    _, scale = fit_flow_norm(x)
+    model, batch, anchors = _setup(flow="residual", flow_center=center, flow_scale=scale,
+                                   flow_basis=basis)
+    assert model.flow_norm.rank == 2 * T
+    gt = batch["trajectory"].float()
+    a = anchors[:8]
+    r = model.flow_target(gt, a)
+    torch.testing.assert_close(model.flow_output(r, a), gt, rtol=1e-4, atol=1e-4)

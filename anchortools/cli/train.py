@@ -46,6 +46,9 @@ def train_cmd(
     flow_supervision: str = typer.Option(None, "--flow-supervision", help="Flow loss on the "
                                          "matched anchor (the paper) | topm (every top-M "
                                          "candidate's residual; default)."),
+    flow_space: str = typer.Option(None, "--flow-space", help="The flow's unit space: "
+                                   "principal (the target's principal shapes; default) | "
+                                   "coordinate (each waypoint coordinate scaled alone)."),
     noise_scale: float = typer.Option(None, "--noise-scale", help="Flow start z0 = noise_scale "
                                       "* eps at inference (default 1, the paper)."),
     device: str = typer.Option(None, "--device", help="cpu (default) | cuda."),
@@ -77,7 +80,7 @@ def train_cmd(
     model = {"decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
              "hf_path": str(hf_path) if hf_path else None, "reason_first": reason_first,
              "selection": selection, "flow_supervision": flow_supervision,
-             "noise_scale": noise_scale}
+             "flow_space": flow_space, "noise_scale": noise_scale}
     given = {"stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
              "batch_size": batch_size, "lr": lr, "seed": seed, "device": device,
              "schedule": schedule, "select": select,

@@ -5,18 +5,21 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["BACKBONES", "DECISIONS", "FLOWS", "ModelConfig"]
+__all__ = ["BACKBONES", "DECISIONS", "FLOWS", "FLOW_SPACES", "ModelConfig"]
 
 #: DAAR decision heads: autoregressive anchor tokens, a learnable query, or none (all K anchors).
 DECISIONS = ("ar", "query", "none")
 #: DARF formulations: residual flow (the paper), full-trajectory flow, deterministic regression.
 FLOWS = ("residual", "full", "deterministic")
+#: The flow's unit space: principal shapes of its target, or each waypoint coordinate alone.
+FLOW_SPACES = ("principal", "coordinate")
 #: Backbones behind one interface.
 BACKBONES = ("small", "hf")
 
 
 #: What a saved config without these (later) fields was trained with.
-_ABSENT_MEANS: dict[str, Any] = {"darf_anchor_state": False, "darf_ego_film": False}
+_ABSENT_MEANS: dict[str, Any] = {"darf_anchor_state": False, "darf_ego_film": False,
+                                  "flow_space": "coordinate"}
 
 
 @dataclass
@@ -48,6 +51,13 @@ class ModelConfig:
             (the residual, or the trajectory for ``flow="full"``), ``T * 2`` values each, fitted
             by the trainer on the rows DARF trains on (:func:`anchortools.model.flow.
             fit_flow_norm`); they replace the scalar scales when set.
+        flow_basis: with ``flow_center`` / ``flow_scale``: ``k * T * 2`` values, the ``k``
+            orthonormal principal shapes of the flow's target (:func:`anchortools.model.flow.
+            fit_flow_basis`); the flow is trained on and generates only their span.
+        flow_space: what the trainer fits: ``"principal"`` (``flow_scale`` and ``flow_basis``,
+            the default) or ``"coordinate"`` (``flow_scale`` alone, every waypoint coordinate
+            generated on its own; configs saved without this field were trained so).
+        flow_variance: share of the target's variance the principal shapes hold (picks ``k``).
         lm_loss_weight: weight of the next-token loss on language answers in stage 1.
         reason_first: the language answer (commentary, reasoning) comes before the decision
             position, as in the paper: the model generates it at inference, then the anchor is
@@ -100,6 +110,9 @@ class ModelConfig:
     lm_loss_weight: float = 1.0
     flow_center: list[float] | None = None
     flow_scale: list[float] | None = None
+    flow_basis: list[float] | None = None
+    flow_space: str = "principal"
+    flow_variance: float = 0.995
     reason_first: bool = True
     max_answer_tokens: int = 48
     candidate_temperature: float = 0.0
@@ -141,6 +154,17 @@ class ModelConfig:
              "lm_loss_weight", "must be >= 0")
         need((self.flow_center is None) == (self.flow_scale is None), "flow_scale",
              "flow_center and flow_scale are set together")
+        need(self.flow_basis is None or self.flow_scale is not None, "flow_basis",
+             "needs flow_center and flow_scale")
+        need(self.flow_basis is None or (
+            0 < len(self.flow_basis) <= 4 * self.steps ** 2
+            and len(self.flow_basis) % (2 * self.steps) == 0
+            and all(isinstance(x, (int, float)) and x == x for x in self.flow_basis)),
+             "flow_basis", f"must be k * {2 * self.steps} finite numbers, 1 <= k <= "
+             f"{2 * self.steps}")
+        need(self.flow_space in FLOW_SPACES, "flow_space", f"must be one of {FLOW_SPACES}")
+        need(isinstance(self.flow_variance, (int, float)) and 0 < self.flow_variance <= 1,
+             "flow_variance", "must be in (0, 1]")
         for name in ("flow_center", "flow_scale"):
             v = getattr(self, name)
             need(v is None or (len(v) == 2 * self.steps

@@ -169,6 +169,9 @@ class AnchorVLA(nn.Module):
         if c.flow_scale is not None and c.flow_center is not None:
             center = torch.tensor(c.flow_center, dtype=torch.float32).reshape(c.steps, 2)
             scale = torch.tensor(c.flow_scale, dtype=torch.float32).reshape(c.steps, 2)
+            basis = (None if c.flow_basis is None else
+                     torch.tensor(c.flow_basis, dtype=torch.float64).reshape(-1, c.steps, 2))
+            return fm.FlowNorm(center, scale, basis)
         else:
             s = c.full_scale if c.flow == "full" else c.residual_scale
             center = torch.zeros(c.steps, 2)

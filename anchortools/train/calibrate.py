@@ -13,39 +13,56 @@ from torch.utils.data import DataLoader, Subset
 __all__ = [
     "calibrate_candidate_temperature",
     "fit_flow_normalisation",
+    "flow_targets",
     "nearest_in_topm_rate",
     "temperature_for_rate",
     "tune_inference",
 ]
 
 
-def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str,
-                           supervision: str = "matched", top_m: int = 1
-                           ) -> tuple[list[float], list[float]]:
-    """Per-coordinate centre and scale of what the flow generates, on a split's rows (every
-    kind, dreams included: DARF trains on all of them).
+def flow_targets(data: dict[str, Any], anchors: np.ndarray, flow: str,
+                 supervision: str = "matched", top_m: int = 1) -> np.ndarray:
+    """What the flow is trained to generate on a split's rows (every kind, dreams included:
+    DARF trains on all of them), ``(N', T, 2)`` metres.
 
     ``residual`` / ``deterministic``: the residual ``trajectory - anchor`` of the anchors the
     flow is supervised on — the nearest one (``matched``), or with ``supervision="topm"`` the
     ``top_m`` nearest ones (the decision's top-M holds the nearest anchors of a well-trained
-    head; their residuals are metres where the nearest one's are centimetres, and a scale
-    fitted on the nearest alone makes the others tens of noise units); ``full``: the
-    trajectory. Robust to heavy tails (median, winsorised std; :func:`anchortools.model.flow.
-    fit_flow_norm`).
+    head; their residuals are metres where the nearest one's are centimetres); ``full``: the
+    trajectory.
     """
     from anchortools.anchors.soft_targets import paper_distance
-    from anchortools.model.flow import fit_flow_norm
 
     traj = np.asarray(data["trajectory"], np.float64)
     if flow == "full":
-        return fit_flow_norm(traj)
+        return traj
     a = np.asarray(anchors, np.float64)
     if supervision != "topm" or top_m <= 1:
-        ids = np.asarray(data["anchor_id"], np.int64)
-        return fit_flow_norm(traj - a[ids])
+        return traj - a[np.asarray(data["anchor_id"], np.int64)]
     m = min(int(top_m), len(a))
     near = np.argpartition(paper_distance(traj, a), m - 1, axis=1)[:, :m]  # (N, M)
-    return fit_flow_norm((traj[:, None] - a[near]).reshape(-1, *traj.shape[1:]))
+    return (traj[:, None] - a[near]).reshape(-1, *traj.shape[1:])
+
+
+def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str,
+                           supervision: str = "matched", top_m: int = 1,
+                           space: str = "principal", variance: float = 0.995
+                           ) -> dict[str, list[float]]:
+    """The flow's unit space fitted on :func:`flow_targets`, as ModelConfig fields: the
+    per-coordinate ``flow_center`` / ``flow_scale`` (:func:`anchortools.model.flow.
+    fit_flow_norm`) and, with ``space="principal"``, the ``flow_basis`` of the shapes holding
+    ``variance`` (:func:`anchortools.model.flow.fit_flow_basis`). Both robust to heavy tails
+    (median, winsorised moments)."""
+    from anchortools.model.flow import fit_flow_basis, fit_flow_norm
+
+    if space not in ("principal", "coordinate"):
+        raise ValueError(f"unknown flow space {space!r} (known: principal, coordinate)")
+    x = flow_targets(data, anchors, flow, supervision, top_m)
+    center, scale = fit_flow_norm(x)
+    out = {"flow_center": center, "flow_scale": scale}
+    if space == "principal":
+        out["flow_basis"] = fit_flow_basis(x, variance)[1]
+    return out
 
 
 @torch.no_grad()

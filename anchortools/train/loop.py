@@ -225,11 +225,11 @@ def train(
             try:
                 model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
                 if model_cfg.flow_scale is None:
-                    center, scale = fit_flow_normalisation(
+                    fitted = fit_flow_normalisation(
                         train_ds.data, inputs.anchors, model_cfg.flow,
-                        model_cfg.flow_supervision, model_cfg.num_candidates)
-                    model_cfg = ModelConfig(**{**model_cfg.to_dict(), "flow_center": center,
-                                               "flow_scale": scale})
+                        model_cfg.flow_supervision, model_cfg.num_candidates,
+                        model_cfg.flow_space, model_cfg.flow_variance)
+                    model_cfg = ModelConfig(**{**model_cfg.to_dict(), **fitted})
             except (TypeError, ValueError) as err:
                 raise InputError(inputs.dataset_dir, f"bad model configuration: {err}") from None
             if source is not None:

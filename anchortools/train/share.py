@@ -23,7 +23,8 @@ __all__ = ["STAGE2_FIELDS", "Stage1Source", "read_stage1_source"]
 #: ModelConfig fields stage 1 never reads (DARF and inference): they may differ from the source.
 STAGE2_FIELDS = frozenset({
     "flow", "flow_steps", "top_m", "darf_layers", "residual_scale", "full_scale",
-    "flow_center", "flow_scale", "candidate_temperature", "darf_ego_token",
+    "flow_center", "flow_scale", "flow_basis", "flow_space", "flow_variance",
+    "candidate_temperature", "darf_ego_token",
     "darf_anchor_offset", "darf_anchor_state", "darf_ego_film", "flow_supervision",
     "selection", "noise_scale",
 })
