@@ -271,3 +271,54 @@ def test_stage1_from_shares_the_backbone_and_trains_darf_only(tmp_path: Path) ->
               TrainConfig(stage1_epochs=3, stage2_epochs=1, stage1_from=str(src), model=tiny),
               progress=False)
     assert not (tmp_path / "bad").exists() and not (tmp_path / "bad2").exists()
+
+
+def test_config_file_trains_and_the_saved_config_repeats_the_run(data: dict[str, Path],
+                                                                 tmp_path: Path) -> None:
+    """``--config`` (TOML): its settings reach the run, flags win over it, the run saves its
+    resolved settings as RUN/config.toml, and training again from that file gives the same
+    weights; bad files are one line naming the file, exit 2, nothing written."""
+    cfg_file = tmp_path / "exp.toml"
+    cfg_file.write_text('stage1_epochs = 1\nstage2_epochs = 1\nbatch_size = 16\nseed = 3\n'
+                        'lr = 3e-3\n\n[model]\nhidden = 32\nlayers = 1\nheads = 2\n'
+                        'darf_layers = 1\ntop_m = 4\nmax_prompt_tokens = 48\n'
+                        'decision = "query"\n')
+    base = ["train", str(data["ds"]), "--codebook", str(data["cb"]), "--json"]
+    res = CliRunner().invoke(app, [*base, "-o", str(tmp_path / "a"), "--config", str(cfg_file),
+                                   "--seed", "4"])
+    assert res.exit_code == 0, res.output
+    man = json.loads((tmp_path / "a" / "manifest.json").read_text())["parameters"]["train"]
+    assert man["seed"] == 4 and man["batch_size"] == 16 and man["stage1_epochs"] == 1
+    assert man["model"]["decision"] == "query" and man["model"]["hidden"] == 32
+    saved = tmp_path / "a" / "config.toml"
+    assert saved.is_file() and not (tmp_path / "a" / "config.json").exists()
+    import tomllib
+
+    resolved = tomllib.loads(saved.read_text())
+    assert resolved["seed"] == 4 and resolved["model"]["top_m"] == 4
+    def set_only(d: dict) -> dict:  # TOML holds no nulls: unset settings are left out
+        return {k: set_only(v) if isinstance(v, dict) else v for k, v in d.items()
+                if v is not None}
+
+    assert set_only(TrainConfig(**resolved).to_dict()) == set_only(man)
+    res = CliRunner().invoke(app, [*base, "-o", str(tmp_path / "b"), "--config", str(saved)])
+    assert res.exit_code == 0, res.output
+    wa, wb = _weights(tmp_path / "a"), _weights(tmp_path / "b")
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    for text, why in [("stage1_epoch = 1\n", "unknown setting 'stage1_epoch'"),
+                      ("[model]\nsteps = 4\n", "model.steps is set by the dataset"),
+                      ("[model]\nwidth = 4\n", "model.width is not a model setting"),
+                      ("lr = \n", "not valid TOML"), ("lr = -1.0\n", "lr must be > 0")]:
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text)
+        out = tmp_path / "never"
+        res = CliRunner().invoke(app, [*base[:-1], "-o", str(out), "--config", str(bad)])
+        assert res.exit_code == 2, res.output
+        assert str(bad) in res.stderr and why in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1 and not out.exists()
+    plain = tmp_path / "c"
+    res = CliRunner().invoke(app, [*base, "-o", str(plain), "--hidden", "32",
+                                   "--stage1-epochs", "1", "--stage2-epochs", "0"])
+    assert res.exit_code == 0, res.output
+    saved_json = json.loads((plain / "config.json").read_text())  # no --config: JSON
+    assert saved_json["stage2_epochs"] == 0 and saved_json["model"]["hidden"] == 32

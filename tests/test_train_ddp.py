@@ -56,3 +56,25 @@ def test_ddp_two_processes_gloo(tmp_path: Path) -> None:
     man = json.loads((tmp_path / "run" / "manifest.json").read_text())
     assert man["parameters"]["world_size"] == 2 and man["complete"]
     assert (tmp_path / "run" / "checkpoints" / "last" / "model.safetensors").is_file()
+
+
+@pytest.mark.skipif(not torch.distributed.is_gloo_available(), reason="no gloo backend")
+def test_torchrun_cli_prints_one_json_document(tmp_path: Path) -> None:
+    """``torchrun --nproc_per_node 2 anchortools train ... --json``: one summary on stdout (rank
+    0's), not one per process, and no progress output from rank 1."""
+    import subprocess
+    import sys
+
+    write_synthetic_stores(tmp_path, n_logs=4, duration_s=12.0, sample_every=6, seed=3)
+    write_synthetic_codebook(tmp_path / "cb", k=48)
+    make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "ds",
+                 logs_dir=tmp_path / "logs", seed=0)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+           f"--master_port={_free_port()}", "-m", "anchortools.cli.main", "train",
+           str(tmp_path / "ds"), "-o", str(tmp_path / "run"), "--hidden", "32",
+           "--stage1-epochs", "1", "--stage2-epochs", "1", "--batch-size", "16", "--json"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout)  # exactly one document: a second would not parse
+    assert summary["world_size"] == 2 and summary["epochs"] == 2

@@ -208,8 +208,12 @@ def test_cli_resume_checks_given_flags_and_records_each_epoch(
     assert man["parameters"]["model"]["hidden"] == 32 and man["complete"]
 
 
-def test_sigterm_during_training_says_what_is_on_disk(data: dict[str, Path],
-                                                      tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig, code, word", [(signal.SIGTERM, 143, "terminated"),
+                                             (signal.SIGINT, 130, "interrupted")])
+def test_a_signal_during_training_says_what_is_on_disk_and_resume_accepts_it(
+        data: dict[str, Path], tmp_path: Path, sig: int, code: int, word: str) -> None:
+    """SIGTERM, and Ctrl-C (SIGINT), after the first checkpoint: one line naming what is on
+    disk, and ``--resume`` accepts the folder (it trains on to the end)."""
     run = tmp_path / "run"
     args = ["train", str(data["ds"]), "--codebook", str(data["cb"]), "-o", str(run),
             "--hidden", "32", "--stage1-epochs", "1", "--stage2-epochs", "40",
@@ -222,13 +226,19 @@ def test_sigterm_during_training_says_what_is_on_disk(data: dict[str, Path],
     while time.monotonic() < deadline and p.poll() is None and not state.is_file():
         time.sleep(0.05)
     assert p.poll() is None and state.is_file()
-    p.send_signal(signal.SIGTERM)
+    p.send_signal(sig)
     _, err = p.communicate(timeout=120)
-    assert p.returncode == 143, err
+    assert p.returncode == code, err
     done = json.loads(state.read_text())["epochs_done"]
     assert 1 <= done < 41
     assert err.strip().splitlines() == [
-        f"error: terminated; {run} holds a checkpoint after epoch {done} of 41; "
+        f"error: {word}; {run} holds a checkpoint after epoch {done} of 41; "
         "continue with --resume"]
     assert sorted(p_.name for p_ in tmp_path.iterdir()) == ["run"]
     assert not list((run / "checkpoints").glob(".last.*"))
+    # the folder resumes: a shorter stage 2 is refused by name, the same counts are accepted
+    res = CliRunner().invoke(app, [*args, "--resume", "--stage2-epochs", "1"])
+    assert res.exit_code == 2 and "--stage2-epochs 1 is less than" in res.stderr, res.output
+    res = CliRunner().invoke(app, [*args, "--resume", "--json"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["epochs"] == 41

@@ -65,3 +65,7 @@ for _name in COMMANDS:
 def main() -> None:
     """Console-script entry point."""
     app()
+
+
+if __name__ == "__main__":
+    main()

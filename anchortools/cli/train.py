@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import typer
@@ -14,6 +15,10 @@ def train_cmd(
     codebook: Path | None = typer.Option(None, "--codebook", help="Codebook folder the dataset "
                                          "used (default: the copy the dataset carries)."),
     output: Path = typer.Option(..., "-o", "--output", help="Run folder to write."),
+    config: Path | None = typer.Option(
+        None, "--config", help="Settings file (TOML or JSON: TrainConfig keys, ModelConfig "
+        "keys under [model]); flags win over it. Every run saves its resolved settings as "
+        "RUN/config.toml or RUN/config.json, which repeats it."),
     residuals: Path | None = typer.Option(
         None, "--residuals", help="residual-stats folder (flow scales); default scales 1."),
     decision: str = typer.Option(None, "--decision", help="DAAR head: ar (default) | query | "
@@ -71,6 +76,8 @@ def train_cmd(
 
         anchortools train out/dataset -o out/run --stage1-epochs 2 --stage2-epochs 2
 
+        anchortools train out/dataset -o out/run2 --config out/run/config.json --seed 1
+
         torchrun --nproc_per_node 4 "$(which anchortools)" train out/dataset \\
             -o out/run --device cuda
     """
@@ -85,21 +92,28 @@ def train_cmd(
              "batch_size": batch_size, "lr": lr, "seed": seed, "device": device,
              "schedule": schedule, "select": select,
              "stage1_from": str(stage1_from.absolute()) if stage1_from else None}
+    fmt = "json"
+    if config is not None:
+        from anchortools.train.config_file import read_config_file
+
+        from_file = guarded(lambda: read_config_file(config))
+        fmt = config.suffix.lower().lstrip(".")
+        model = {**from_file.pop("model"), **{k: v for k, v in model.items() if v is not None}}
+        given = {**from_file, **{k: v for k, v in given.items() if v is not None}}
     if resume:
         from anchortools.train.run_dir import resume_config
 
         cfg = guarded(lambda: resume_config(output, given, model))
     else:
         defaults = {"decision": "ar", "flow": "residual", "backbone": "small", "hidden": 128}
-        model = {k: v if v is not None else defaults.get(k) for k, v in model.items()
-                 if v is not None or k in defaults or k == "hf_path"}
+        model = {**defaults, "hf_path": None, **{k: v for k, v in model.items() if v is not None}}
         try:
             cfg = TrainConfig(**{k: v for k, v in given.items() if v is not None}, model=model)
-        except ValueError as err:
-            raise fail(str(err)) from None
+        except (TypeError, ValueError) as err:
+            raise fail(f"{config}: {err}" if config is not None else str(err)) from None
     try:
         summary = guarded(lambda: train(dataset, codebook, output, cfg, residuals=residuals,
-                                        resume=resume, overwrite=overwrite))
+                                        resume=resume, overwrite=overwrite, config_format=fmt))
     except typer.Exit:
         raise
     except RuntimeError as err:  # e.g. --device cuda without CUDA, a non-finite loss
@@ -110,7 +124,15 @@ def train_cmd(
         f"last epoch: stage {last.get('stage')} "
         f"train loss {last.get('train_loss', float('nan')):.4f} val loss {last.get('val_loss')}"
     )
-    emit(summary, as_json, human)
+    if _rank() == 0:  # under torchrun every process returns the summary: one prints it
+        emit(summary, as_json, human)
+
+
+def _rank() -> int:
+    try:
+        return int(os.environ.get("RANK", "0") or 0)
+    except ValueError:
+        return 0
 
 
 def register(app: typer.Typer) -> None:

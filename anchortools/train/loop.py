@@ -45,6 +45,7 @@ from anchortools.train.checkpoint import (
     update_state,
 )
 from anchortools.train.config import TrainConfig
+from anchortools.train.config_file import CONFIG_FORMATS, config_path, write_config_file
 from anchortools.train.inputs import RunInputs, read_inputs
 from anchortools.train.metrics_log import MetricsLog
 from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
@@ -170,6 +171,7 @@ def train(
     overwrite: bool = False,
     progress: bool | None = None,
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
+    config_format: str = "json",
 ) -> dict[str, Any]:
     """Train a run; returns the summary (also written to ``RUN/manifest.json``).
 
@@ -185,6 +187,8 @@ def train(
         progress: a bar on a terminal, a line every few seconds elsewhere (None or True; False:
             nothing; :mod:`anchortools.progress`).
         on_epoch: called with each epoch's record (tests).
+        config_format: ``json`` or ``toml``: the format of ``RUN/config.*``, the resolved
+            settings (:mod:`anchortools.train.config_file`; a resumed run keeps its file's).
 
     Raises:
         InputError: bad inputs, an existing run without ``overwrite``/``resume``, or a resume
@@ -192,6 +196,8 @@ def train(
     """
     from anchortools.model.config import ModelConfig
 
+    if config_format not in CONFIG_FORMATS:
+        raise ValueError(f"config_format must be one of {CONFIG_FORMATS}, got {config_format!r}")
     run_dir = Path(run_dir).absolute()
     inputs = read_inputs(dataset_dir, codebook_dir, residuals)
     dinfo, device = D.setup(cfg.device)
@@ -256,6 +262,9 @@ def train(
             load_checkpoint(run_dir, model)
             start_epoch, step = int(state["epochs_done"]), int(state["step"])
             opt_state_stage = int(state["stage"])
+            if dinfo.is_main:  # the resumed settings (epoch counts may have grown)
+                saved = config_path(run_dir)
+                write_config_file(saved or run_dir / f"config.{config_format}", cfg)
         elif dinfo.is_main:
             tmp = folder.start()  # the temporary sibling until the first checkpoint
             np.save(tmp / "anchors.npy", inputs.anchors)
@@ -267,6 +276,7 @@ def train(
                 "dt": inputs.dt,
                 "labels": inputs.labels,
             }, indent=2) + "\n")
+            write_config_file(tmp / f"config.{config_format}", cfg)
             if model_cfg.backbone != "hf":
                 tokenizer.save(tmp / "tokenizer.json")
             else:
