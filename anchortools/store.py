@@ -61,7 +61,7 @@ __all__ = [
 #: The ``kind`` of every folder anchortools writes.
 STORE_KINDS = frozenset(
     {"sim_logs", "log_store", "samples", "codebook", "targets", "residuals", "dataset", "run",
-     "eval", "drive", "compare"}
+     "eval", "drive", "compare", "hf_export"}
 )
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")

@@ -99,3 +99,56 @@ def test_load_hf_bad_path(tmp_path):
         load_hf(tmp_path / "missing", K)
     with pytest.raises(InputError):
         load_hf(tmp_path, K)
+
+
+def test_hf_run_is_portable_and_exports_a_from_pretrained_folder(tmp_path):
+    """A run trained on a local HF LM keeps the tokenizer (with the anchor tokens) and the LM's
+    config in RUN/hf: with the source folder deleted, load_run rebuilds the same model (same
+    predictions); export_hf writes a folder that transformers' from_pretrained loads with the
+    fine-tuned weights."""
+    import shutil
+
+    import numpy as np
+
+    from anchortools.dataset.build import make_dataset
+    from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+    from anchortools.train.config import TrainConfig
+    from anchortools.train.loop import train
+    from anchortools.train.restore import export_hf, load_run
+
+    write_synthetic_stores(tmp_path, n_logs=3, duration_s=12.0, sample_every=6, seed=2)
+    write_synthetic_codebook(tmp_path / "cb", k=16)
+    make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "ds",
+                 logs_dir=tmp_path / "logs", seed=0)
+    import polars as pl
+
+    rows = pl.read_parquet(tmp_path / "ds" / "train" / "part-0.parquet",
+                           columns=["prompt", "answer"])
+    src = tmp_path / "qwen"
+    _save_tiny_qwen(src, [*rows["prompt"].to_list(), *rows["answer"].to_list()])
+    cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=16,
+                      model={"backbone": "hf", "hf_path": str(src), "hidden": 32, "heads": 4,
+                             "darf_layers": 1, "top_m": 3, "max_prompt_tokens": 48})
+    run = tmp_path / "run"
+    train(tmp_path / "ds", None, run, cfg, progress=False)
+    assert (run / "hf" / "config.json").is_file() and (run / "hf" / "tokenizer.json").is_file()
+    before = load_run(run)
+    from anchortools.dataset.torch_dataset import AnchorDataset
+
+    ds = AnchorDataset(tmp_path / "ds", "val")
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
+    gen = torch.Generator().manual_seed(0)
+    want = before.model.predict(batch, generator=gen).trajectory
+    shutil.rmtree(src)  # the source LM is gone
+    after = load_run(run)
+    gen = torch.Generator().manual_seed(0)
+    torch.testing.assert_close(after.model.predict(batch, generator=gen).trajectory, want)
+    out = export_hf(run, tmp_path / "export")
+    lm = transformers.AutoModelForCausalLM.from_pretrained(str(out), local_files_only=True)
+    tok = transformers.AutoTokenizer.from_pretrained(str(out), local_files_only=True)
+    assert tok.convert_tokens_to_ids(anchor_token(5)) == after.model.tokenizer.anchor_ids[5]
+    ours = after.model.backbone.lm.state_dict()
+    for name, value in lm.state_dict().items():
+        np.testing.assert_array_equal(value.numpy(), ours[name].numpy())
+    with pytest.raises(InputError):  # exists: not replaced without overwrite
+        export_hf(run, out)

@@ -16,7 +16,7 @@ from anchortools.dataset.prompts import ANCHOR_CONTROL_TOKEN, anchor_token, spec
 from anchortools.errors import InputError
 from anchortools.model.backbone import Backbone
 
-__all__ = ["HFBackbone", "HFTokenizer", "load_hf"]
+__all__ = ["HFBackbone", "HFTokenizer", "load_hf", "load_hf_from_config", "save_hf_files"]
 
 
 class HFTokenizer:
@@ -83,6 +83,39 @@ def load_hf(path: str | Path, num_anchors: int) -> tuple[Any, HFTokenizer]:
             tok.pad_token = tok.eos_token
         else:
             tok.add_special_tokens({"pad_token": "<pad>"})
+    if lm.get_input_embeddings().num_embeddings < len(tok):
+        lm.resize_token_embeddings(len(tok))
+    return lm, HFTokenizer(tok, num_anchors)
+
+
+def save_hf_files(folder: str | Path, lm: Any, tokenizer: HFTokenizer) -> Path:
+    """What rebuilds the LM without its source folder: the tokenizer (with the added tokens)
+    and the LM's config, ``save_pretrained`` into ``folder`` (no weights: the run's checkpoint
+    holds them)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tokenizer.save(folder)
+    lm.config.save_pretrained(str(folder))
+    return folder
+
+
+def load_hf_from_config(folder: str | Path, num_anchors: int) -> tuple[Any, HFTokenizer]:
+    """The LM built from :func:`save_hf_files`' config (weights random until a checkpoint is
+    loaded into it) and the saved tokenizer.
+
+    Raises:
+        InputError: ``folder`` holds no loadable tokenizer or config.
+    """
+    from transformers import AutoConfig, AutoModelForCausalLM, AutoTokenizer
+
+    p = Path(folder)
+    try:
+        tok = AutoTokenizer.from_pretrained(str(p), local_files_only=True)
+        config = AutoConfig.from_pretrained(str(p), local_files_only=True)
+    except (OSError, ValueError) as err:
+        raise InputError(p, f"cannot load the run's LM files: {str(err).splitlines()[0]}"
+                         ) from None
+    lm = AutoModelForCausalLM.from_config(config)
     if lm.get_input_embeddings().num_embeddings < len(tok):
         lm.resize_token_embeddings(len(tok))
     return lm, HFTokenizer(tok, num_anchors)

@@ -81,17 +81,28 @@ def make_tokenizer(inputs: RunInputs, model_cfg: Any, train_prompts: list[str]) 
     return build_tokenizer(train_prompts, int(model_cfg.num_anchors))
 
 
-def load_tokenizer_and_lm(run_dir: Path, model_cfg: Any) -> tuple[Any, Any]:
+def load_tokenizer_and_lm(run_dir: Path, model_cfg: Any, from_run: bool = True
+                          ) -> tuple[Any, Any]:
     """The run's tokenizer (``RUN/tokenizer.json``), or for ``backbone="hf"`` the LM and its
-    tokenizer from ``hf_path`` (returned as ``(tokenizer, lm)``; ``lm`` None otherwise)."""
+    tokenizer (returned as ``(tokenizer, lm)``; ``lm`` None otherwise): from the run's own
+    ``RUN/hf/`` (``from_run``, where it exists: the weights come from the checkpoint, so the
+    source folder may be gone), else pretrained from ``hf_path``."""
     if model_cfg.backbone == "hf":
-        from anchortools.model.hf import load_hf
+        from anchortools.model.hf import load_hf, load_hf_from_config
 
-        lm, tok = load_hf(model_cfg.hf_path, int(model_cfg.num_anchors))
+        saved = Path(run_dir) / HF_DIR
+        if from_run and (saved / "config.json").is_file():
+            lm, tok = load_hf_from_config(saved, int(model_cfg.num_anchors))
+        else:
+            lm, tok = load_hf(model_cfg.hf_path, int(model_cfg.num_anchors))
         return tok, lm
     from anchortools.model.tokenizer import load_tokenizer
 
     return load_tokenizer(run_dir / "tokenizer.json"), None
+
+
+#: The run's own Hugging Face files (tokenizer, LM config) for ``backbone="hf"``.
+HF_DIR = "hf"
 
 
 class _StageLoss(torch.nn.Module):
@@ -242,8 +253,8 @@ def train(
                 source.check(model_cfg.to_dict(), cfg.stage1_epochs, inputs.codebook_sha256,
                              inputs.info_sha256)
                 tokenizer, lm = load_tokenizer_and_lm(source.run, model_cfg)
-            elif model_cfg.backbone == "hf":
-                tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
+            elif model_cfg.backbone == "hf":  # pretrained, from hf_path
+                tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg, from_run=False)
             else:
                 texts = [str(t) for t in train_ds.data["prompt"]] + [
                     str(t) for t in train_ds.data["answer"]
@@ -279,10 +290,10 @@ def train(
             write_config_file(tmp / f"config.{config_format}", cfg)
             if model_cfg.backbone != "hf":
                 tokenizer.save(tmp / "tokenizer.json")
-            else:
-                (tmp / "tokenizer.json").write_text(
-                    json.dumps({"hf_path": str(model_cfg.hf_path)}) + "\n"
-                )
+            else:  # the tokenizer with its added tokens and the LM's config: a portable run
+                from anchortools.model.hf import save_hf_files
+
+                save_hf_files(tmp / HF_DIR, model.backbone.lm, tokenizer)
         D.barrier(dinfo)
 
         t_start = time.perf_counter()

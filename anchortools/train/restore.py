@@ -17,7 +17,7 @@ from anchortools.train.checkpoint import (
     read_state,
 )
 
-__all__ = ["TrainedRun", "load_run", "read_run_anchors"]
+__all__ = ["TrainedRun", "export_hf", "load_run", "read_run_anchors"]
 
 
 @dataclass
@@ -101,3 +101,27 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
         checkpoint=run_dir / "checkpoints" / checkpoint,
         frame=str(cb["frame"]),
     )
+
+
+def export_hf(run_dir: str | Path, out: str | Path, overwrite: bool = False) -> Path:
+    """The fine-tuned LM of an ``hf``-backbone run (its selected checkpoint) as a folder that
+    ``AutoModelForCausalLM.from_pretrained`` / ``AutoTokenizer.from_pretrained`` load: weights,
+    config and the tokenizer with the anchor tokens; plus a ``manifest.json`` (kind
+    ``hf_export``) naming the run. Written atomically (``OutputDir``).
+
+    Raises:
+        InputError: not a run, not an ``hf``-backbone run, or ``out`` may not be written.
+    """
+    from anchortools.store import OutputDir, write_manifest
+
+    trained = load_run(run_dir)
+    if trained.model_config.backbone != "hf":
+        raise InputError(Path(run_dir), "only a run with backbone hf has a Hugging Face LM to "
+                                        "export (this one is the small backbone)")
+    with OutputDir(out, overwrite=overwrite, inputs=[run_dir], kind="hf_export") as tmp:
+        trained.model.backbone.lm.save_pretrained(str(tmp))
+        trained.model.tokenizer.save(tmp)
+        write_manifest(tmp, "hf_export", run=str(Path(run_dir).absolute()),
+                       checkpoint=trained.state.get("epochs_done"))
+    return Path(out)
+
