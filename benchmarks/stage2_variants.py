@@ -21,8 +21,8 @@ from torch.utils.data import DataLoader
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.evaluate.baselines import constant_velocity
 from anchortools.model.darf import DARF
+from anchortools.model.run import load_run
 from anchortools.train.config import TrainConfig
-from anchortools.train.restore import load_run
 
 
 def _value(text: str) -> object:

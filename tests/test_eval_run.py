@@ -19,9 +19,9 @@ from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthe
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.evaluate.report import summary_markdown
 from anchortools.evaluate.run import predict_split
+from anchortools.model.run import load_run
 from anchortools.train.config import TrainConfig
 from anchortools.train.loop import train
-from anchortools.train.restore import load_run
 
 SCHEMAS = Path(__file__).resolve().parents[1] / "schemas"
 TINY = {"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1, "top_m": 4,

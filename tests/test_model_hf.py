@@ -112,9 +112,9 @@ def test_hf_run_is_portable_and_exports_a_from_pretrained_folder(tmp_path):
 
     from anchortools.dataset.build import make_dataset
     from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+    from anchortools.model.run import export_hf, load_run
     from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train
-    from anchortools.train.restore import export_hf, load_run
 
     write_synthetic_stores(tmp_path, n_logs=3, duration_s=12.0, sample_every=6, seed=2)
     write_synthetic_codebook(tmp_path / "cb", k=16)

@@ -198,7 +198,7 @@ def test_inference_settings_are_chosen_on_validation(run: dict, data: dict[str, 
         state = json.loads((run["dir"] / "checkpoints" / name / "state.json").read_text())
         assert state["model_config"]["noise_scale"] == best["noise_scale"]
         assert state["model_config"]["selection"] == best["selection"]
-    from anchortools.train.restore import load_run
+    from anchortools.model.run import load_run
 
     cfg = load_run(run["dir"]).model_config
     assert (cfg.noise_scale, cfg.selection) == (best["noise_scale"], best["selection"])

@@ -191,7 +191,7 @@ def training_seeds(run_dir: str | Path) -> tuple[set[int] | None, str]:
 def _load(run_dir: str, device: str) -> tuple[Any, Any, dict[str, Any]]:
     import torch
 
-    from anchortools.train.restore import load_run
+    from anchortools.model.run import load_run
 
     torch.set_num_threads(1)
     trained = load_run(run_dir, torch.device(device))

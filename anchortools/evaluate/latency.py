@@ -23,7 +23,7 @@ def frame_latency(
     import torch
     from torch.utils.data import default_collate
 
-    from anchortools.train.loop import move_batch
+    from anchortools.model.build import move_batch
 
     dev = torch.device(device)
     model = trained.model

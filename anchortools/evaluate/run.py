@@ -38,8 +38,8 @@ def predict_split(
     import torch
     from torch.utils.data import DataLoader
 
+    from anchortools.model.build import move_batch
     from anchortools.progress import progress_bar
-    from anchortools.train.loop import move_batch
 
     keys = ("trajectory", "candidates", "confidence", "anchor_logits", "topm_ids", "chosen")
     out: dict[str, list[np.ndarray]] = {k: [] for k in keys}
@@ -193,7 +193,7 @@ def evaluate(
 
     from anchortools.dataset.reader import read_info
     from anchortools.dataset.torch_dataset import AnchorDataset
-    from anchortools.train.restore import load_run
+    from anchortools.model.run import load_run
 
     if flow_steps is not None and flow_steps < 1:
         raise InputError(out, f"flow_steps must be >= 1, got {flow_steps}")

@@ -87,8 +87,8 @@ def draw_samples(
     import torch
     from torch.utils.data import DataLoader
 
+    from anchortools.model.build import move_batch
     from anchortools.progress import progress_bar
-    from anchortools.train.loop import move_batch
 
     dev = torch.device(device)
     gens = [torch.Generator(device=dev).manual_seed(seed + 1 + k) for k in range(samples)]

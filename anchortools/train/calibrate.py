@@ -68,7 +68,7 @@ def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str,
 @torch.no_grad()
 def _logits_and_nearest(model: Any, dataset: Any, rows: int, batch_size: int,
                         device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    from anchortools.train.loop import move_batch
+    from anchortools.model.build import move_batch
 
     idx = list(range(min(rows, len(dataset))))
     loader = DataLoader(Subset(dataset, idx), batch_size=batch_size, shuffle=False)
@@ -154,7 +154,7 @@ def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.devic
     setting's ADE on all, expert (not dream) and dream rows. A key of ``keep`` (a setting the
     user gave) is not tuned. Sets the model's config to the choice; None without validation
     rows."""
-    from anchortools.train.loop import move_batch
+    from anchortools.model.build import move_batch
 
     if len(val_ds) == 0:
         return None

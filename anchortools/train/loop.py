@@ -28,6 +28,14 @@ from torch.utils.data import DataLoader
 
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.errors import InputError, Interrupted
+from anchortools.model.build import HF_DIR, build_model, load_tokenizer_and_lm, move_batch
+from anchortools.model.checkpoint import (
+    RUN_CODEBOOK_KIND,
+    load_checkpoint,
+    read_state,
+    save_checkpoint,
+    update_state,
+)
 from anchortools.progress import progress_bar
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import file_sha256, write_manifest
@@ -36,13 +44,6 @@ from anchortools.train.calibrate import (
     calibrate_candidate_temperature,
     fit_flow_normalisation,
     tune_inference,
-)
-from anchortools.train.checkpoint import (
-    RUN_CODEBOOK_KIND,
-    load_checkpoint,
-    read_state,
-    save_checkpoint,
-    update_state,
 )
 from anchortools.train.config import TrainConfig
 from anchortools.train.config_file import CONFIG_FORMATS, config_path, write_config_file
@@ -59,50 +60,11 @@ def epoch_seed(seed: int, epoch: int) -> int:
     return int(seed) * 100_003 + int(epoch) * 7_919 + 17
 
 
-def move_batch(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    """Tensors of a collated batch to ``device`` (lists of strings stay as they are)."""
-    return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-
-
-def build_model(model_cfg: Any, anchors: Any, tokenizer: Any, lm: Any = None) -> torch.nn.Module:
-    """``AnchorVLA(config, anchors, tokenizer)`` (imported here: the model package is heavy)."""
-    from anchortools.model.planner import AnchorVLA
-
-    a = torch.as_tensor(anchors, dtype=torch.float32)
-    return AnchorVLA(model_cfg, a, tokenizer, lm=lm) if lm is not None else AnchorVLA(
-        model_cfg, a, tokenizer
-    )
-
-
 def make_tokenizer(inputs: RunInputs, model_cfg: Any, train_prompts: list[str]) -> Any:
     """The small backbone's word-level tokenizer from the train split's prompts and answers."""
     from anchortools.model.tokenizer import build_tokenizer
 
     return build_tokenizer(train_prompts, int(model_cfg.num_anchors))
-
-
-def load_tokenizer_and_lm(run_dir: Path, model_cfg: Any, from_run: bool = True
-                          ) -> tuple[Any, Any]:
-    """The run's tokenizer (``RUN/tokenizer.json``), or for ``backbone="hf"`` the LM and its
-    tokenizer (returned as ``(tokenizer, lm)``; ``lm`` None otherwise): from the run's own
-    ``RUN/hf/`` (``from_run``, where it exists: the weights come from the checkpoint, so the
-    source folder may be gone), else pretrained from ``hf_path``."""
-    if model_cfg.backbone == "hf":
-        from anchortools.model.hf import load_hf, load_hf_from_config
-
-        saved = Path(run_dir) / HF_DIR
-        if from_run and (saved / "config.json").is_file():
-            lm, tok = load_hf_from_config(saved, int(model_cfg.num_anchors))
-        else:
-            lm, tok = load_hf(model_cfg.hf_path, int(model_cfg.num_anchors))
-        return tok, lm
-    from anchortools.model.tokenizer import load_tokenizer
-
-    return load_tokenizer(run_dir / "tokenizer.json"), None
-
-
-#: The run's own Hugging Face files (tokenizer, LM config) for ``backbone="hf"``.
-HF_DIR = "hf"
 
 
 class _StageLoss(torch.nn.Module):

@@ -14,8 +14,8 @@ from pathlib import Path
 from typing import Any
 
 from anchortools.errors import InputError
+from anchortools.model.checkpoint import CHECKPOINT_DIR, read_state
 from anchortools.store import OutputDir, OutputLock, check_not_input, check_output, clean_stale
-from anchortools.train.checkpoint import CHECKPOINT_DIR, read_state
 from anchortools.train.config import TrainConfig
 
 __all__ = ["RunFolder", "check_resume_flags", "epoch_config", "resume_config"]

@@ -15,8 +15,8 @@ from typing import Any
 import torch
 
 from anchortools.errors import InputError
+from anchortools.model.checkpoint import read_state
 from anchortools.store import file_sha256
-from anchortools.train.checkpoint import read_state
 
 __all__ = ["STAGE2_FIELDS", "Stage1Source", "read_stage1_source"]
 

@@ -10,12 +10,12 @@ import numpy as np
 import torch
 
 from anchortools.errors import InputError
-from anchortools.store import file_sha256, load_npy, read_json, read_manifest
-from anchortools.train.checkpoint import (
+from anchortools.model.checkpoint import (
     RUN_CODEBOOK_KIND,
     load_checkpoint,
     read_state,
 )
+from anchortools.store import file_sha256, load_npy, read_json, read_manifest
 
 __all__ = ["TrainedRun", "export_hf", "load_run", "read_run_anchors"]
 
@@ -66,8 +66,8 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
     Raises:
         InputError: not a run folder, or weights that do not fit the saved config.
     """
+    from anchortools.model.build import build_model, load_tokenizer_and_lm
     from anchortools.model.config import ModelConfig
-    from anchortools.train.loop import build_model, load_tokenizer_and_lm
 
     run_dir = Path(run_dir)
     manifest = read_manifest(run_dir, kind="run")

@@ -1,0 +1,50 @@
+"""Building an AnchorVLA from a run's files, shared by the trainer, ``eval`` and ``drive``
+(which must not import the trainer): the model from its config, the tokenizer and LM, batches
+to a device."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+__all__ = ["HF_DIR", "build_model", "load_tokenizer_and_lm", "move_batch"]
+
+#: The run's own Hugging Face files (tokenizer, LM config) for ``backbone="hf"``.
+HF_DIR = "hf"
+
+
+def move_batch(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """Tensors of a collated batch to ``device`` (lists of strings stay as they are)."""
+    return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def build_model(model_cfg: Any, anchors: Any, tokenizer: Any, lm: Any = None) -> torch.nn.Module:
+    """``AnchorVLA(config, anchors, tokenizer)`` (imported here: the model package is heavy)."""
+    from anchortools.model.planner import AnchorVLA
+
+    a = torch.as_tensor(anchors, dtype=torch.float32)
+    return AnchorVLA(model_cfg, a, tokenizer, lm=lm) if lm is not None else AnchorVLA(
+        model_cfg, a, tokenizer
+    )
+
+
+def load_tokenizer_and_lm(run_dir: Path, model_cfg: Any, from_run: bool = True
+                          ) -> tuple[Any, Any]:
+    """The run's tokenizer (``RUN/tokenizer.json``), or for ``backbone="hf"`` the LM and its
+    tokenizer (returned as ``(tokenizer, lm)``; ``lm`` None otherwise): from the run's own
+    ``RUN/hf/`` (``from_run``, where it exists: the weights come from the checkpoint, so the
+    source folder may be gone), else pretrained from ``hf_path``."""
+    if model_cfg.backbone == "hf":
+        from anchortools.model.hf import load_hf, load_hf_from_config
+
+        saved = Path(run_dir) / HF_DIR
+        if from_run and (saved / "config.json").is_file():
+            lm, tok = load_hf_from_config(saved, int(model_cfg.num_anchors))
+        else:
+            lm, tok = load_hf(model_cfg.hf_path, int(model_cfg.num_anchors))
+        return tok, lm
+    from anchortools.model.tokenizer import load_tokenizer
+
+    return load_tokenizer(run_dir / "tokenizer.json"), None
