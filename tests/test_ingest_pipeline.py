@@ -249,3 +249,27 @@ def test_every_bad_input_is_one_line_exit_2_and_nothing_written(
     m = json.loads(res.stdout)
     assert m["counts"]["logs"] == 1
     assert sorted(s["path"] for s in m["skipped"]) == sorted(str(p) for p, _ in bad.values())
+
+
+def test_cli_skip_summary_is_a_line_per_reason_not_per_file(tmp_path: Path,
+                                                             shared_data: Path) -> None:
+    """``ingest ../shared/data --on-error skip``: the 400-odd Git LFS pointers of the conformance
+    suite are one stderr line with their count; a reason with few files lists each; the
+    manifest still lists every skipped input."""
+    from anchortools.cli.ingest import skip_lines
+
+    out = tmp_path / "store"
+    res = CliRunner().invoke(app, ["ingest", str(shared_data), "-o", str(out),
+                                   "--on-error", "skip"])
+    assert res.exit_code == 0, res.output
+    manifest = json.loads((out / "manifest.json").read_text())
+    n = len(manifest["skipped"])
+    assert n > 100
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith("skipped")]
+    assert lines == [f"skipped {n} inputs: {manifest['skipped'][0]['reason']} (e.g. "
+                     f"{manifest['skipped'][0]['path']}; the manifest's 'skipped' lists each)"]
+    few = [{"path": "a.bag", "reason": "truncated"}, {"path": "b.bag", "reason": "truncated"},
+           *({"path": f"{i}.mcap", "reason": "LFS"} for i in range(4))]
+    assert skip_lines(few) == ["skipped: a.bag: truncated", "skipped: b.bag: truncated",
+                               "skipped 4 inputs: LFS (e.g. 0.mcap; the manifest's 'skipped' "
+                               "lists each)"]

@@ -112,9 +112,25 @@ def ingest_cmd(
         f"wrote {output}: {c['logs']} logs, {c['poses']} poses in {c['segments']} segments, "
         f"{c['agent_rows']} agent rows; {c['inputs_skipped']} inputs skipped"
     )
-    for s in manifest["skipped"]:
-        typer.echo(f"skipped: {s['path']}: {s['reason']}", err=True)
+    for line in skip_lines(manifest["skipped"]):
+        typer.echo(line, err=True)
     emit(manifest, as_json, human)
+
+
+def skip_lines(skipped: list[dict[str, str]], each_up_to: int = 3) -> list[str]:
+    """One line per skipped input where a reason has at most ``each_up_to`` of them, else one
+    line for the reason with the count and an example (the manifest lists every one)."""
+    groups: dict[str, list[str]] = {}
+    for s in skipped:
+        groups.setdefault(s["reason"], []).append(s["path"])
+    lines = []
+    for reason, paths in groups.items():
+        if len(paths) <= each_up_to:
+            lines += [f"skipped: {p}: {reason}" for p in paths]
+        else:
+            lines.append(f"skipped {len(paths)} inputs: {reason} (e.g. {paths[0]}; the "
+                         "manifest's 'skipped' lists each)")
+    return lines
 
 
 def register(app: typer.Typer) -> None:

@@ -46,7 +46,8 @@ def register(app: typer.Typer) -> None:
     @app.command("normalize")
     def normalize_cmd(
         logs: Annotated[Path, typer.Argument(help="Log store folder (from `anchortools ingest`).")],
-        out: Annotated[Path, typer.Option("-o", "--out", help="Sample store folder to write.")],
+        out: Annotated[Path, typer.Option("-o", "--output", "--out",
+                                          help="Sample store folder to write.")],
         preset: Annotated[
             Preset, typer.Option(help="Starting spec: 10 x 0.25 s or 8 x 0.5 s.")
         ] = Preset.simlingo,
