@@ -89,11 +89,27 @@ ROUTES_SCHEMA = pa.schema(
 NAV_SOURCES: tuple[str, ...] = ("route", "driven")
 
 
-def samples_schema(history_steps: int, steps: int, path_points: int) -> pa.Schema:
-    """Schema of the sample store for a trajectory spec (fixed-size lists map to numpy)."""
+#: What the ego-frame geometry columns' metadata says their frame is, per export frame.
+FRAME_TEXT: dict[str, str] = {
+    "rep103": "ego at t0, ROS REP-103: x forward, y left",
+    "carla": "ego at t0, CARLA: x forward, y right",
+}
 
-    def vec(n: int) -> pa.DataType:
-        return pa.list_(pa.float32(), n)
+
+def xy_field(name: str, points: int, frame: str = "rep103", nullable: bool = False
+             ) -> pa.Field:
+    """A column of ``points`` ego-frame (x, y) points in metres, stored flat as a fixed-size list
+    of ``points * 2`` float32 (``x0, y0, x1, y1, ...``; numpy reshapes it to ``(points, 2)``
+    without a copy), with field metadata ``unit``, ``frame``, ``shape`` and ``layout``."""
+    meta = {"unit": "m", "frame": FRAME_TEXT[frame], "shape": f"[{points}, 2]",
+            "layout": "x0, y0, x1, y1, ... (points x 2, row-major)"}
+    return pa.field(name, pa.list_(pa.float32(), 2 * points), nullable=nullable,
+                    metadata={k.encode(): v.encode() for k, v in meta.items()})
+
+
+def samples_schema(history_steps: int, steps: int, path_points: int) -> pa.Schema:
+    """Schema of the sample store for a trajectory spec (fixed-size lists map to numpy; the
+    geometry columns carry unit / frame / shape metadata, :func:`xy_field`)."""
 
     return pa.schema(
         [
@@ -101,14 +117,14 @@ def samples_schema(history_steps: int, steps: int, path_points: int) -> pa.Schem
             pa.field("log_id", pa.string(), nullable=False),
             pa.field("segment", pa.int32(), nullable=False),
             pa.field("t0_ns", pa.int64(), nullable=False),
-            pa.field("history", vec(history_steps * 2), nullable=False),
-            pa.field("future", vec(steps * 2), nullable=False),
-            pa.field("path", vec(path_points * 2), nullable=False),
+            xy_field("history", history_steps),
+            xy_field("future", steps),
+            xy_field("path", path_points),
             pa.field("speed", pa.float32(), nullable=False),
             pa.field("accel", pa.float32(), nullable=False),
             pa.field("yaw_rate", pa.float32(), nullable=False),
-            pa.field("target_point", vec(2), nullable=False),
-            pa.field("target_point_next", vec(2), nullable=False),
+            xy_field("target_point", 1),
+            xy_field("target_point_next", 1),
             pa.field("command", pa.int8(), nullable=False),
             pa.field("nav_source", pa.string(), nullable=False),
             pa.field("split", pa.string(), nullable=False),

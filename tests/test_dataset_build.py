@@ -478,3 +478,30 @@ def test_the_dataset_opens_in_hugging_face_datasets(built: dict, tmp_path: Path,
     np.testing.assert_allclose(batch["trajectory"].numpy(),
                                np.asarray([r["trajectory"] for r in rows[:16]], np.float32))
     assert batch["agents_mask"].dtype.is_floating_point is False
+
+
+def test_geometry_columns_say_their_unit_frame_and_shape(built: dict, tmp_path: Path) -> None:
+    """Every ego-frame point column of the sample store and of the dataset carries Parquet
+    field metadata: metres, the frame it is in (REP-103, or CARLA for a --frame carla export)
+    and its (points, 2) shape — checked against the rows' own lengths; the codebook states its
+    frame too."""
+    root = built["root"]
+    ds_schema = pq.read_schema(next((root / "ds" / "train").glob("*.parquet")))
+    samples = pq.read_schema(next((root / "samples").rglob("*.parquet")))
+    row = built["rows"]["train"][0]
+    geometry = ("trajectory", "expert_future", "dream_trajectory", "target_point",
+                "target_point_next", "history", "path")
+    for name in geometry:
+        meta = {k.decode(): v.decode() for k, v in ds_schema.field(name).metadata.items()}
+        assert meta["unit"] == "m" and meta["frame"].startswith("ego at t0, ROS REP-103")
+        points = int(meta["shape"].strip("[]").split(",")[0])
+        if row[name] is not None:
+            assert len(row[name]) == 2 * points
+    for name in ("future", "history", "path", "target_point"):
+        meta = samples.field(name).metadata
+        assert meta[b"unit"] == b"m" and b"REP-103" in meta[b"frame"]
+    make_dataset(root / "samples", root / "cb", tmp_path / "carla", logs_dir=root / "logs",
+                 seed=3, frame="carla")
+    carla = pq.read_schema(next((tmp_path / "carla" / "train").glob("*.parquet")))
+    assert carla.field("trajectory").metadata[b"frame"] == b"ego at t0, CARLA: x forward, y right"
+    assert "agents" not in {f.name for f in ds_schema if f.metadata}  # not a point column

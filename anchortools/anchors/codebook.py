@@ -403,6 +403,8 @@ def build_codebook(
         "format_version": FORMAT_VERSION,
         "kind": "codebook",
         "spec": spec,
+        "frame": "rep103",
+        "units": "m",
         "K": k,
         "algorithm": "k-means (squared flattened distance); " + (
             "k-means++ on a subsample, warm-start Lloyd on a subsample, fused Lloyd on all"

@@ -33,7 +33,7 @@ from anchortools.dataset.split import SPLITS, sample_store_split
 from anchortools.dataset.vqa import vqa_pairs
 from anchortools.errors import InputError
 from anchortools.progress import progress_bar
-from anchortools.schema import AGENTS_SCHEMA, FORMAT_VERSION, FRAMES_SCHEMA
+from anchortools.schema import AGENTS_SCHEMA, FORMAT_VERSION, FRAMES_SCHEMA, xy_field
 from anchortools.store import (
     OutputDir,
     file_sha256,
@@ -90,14 +90,16 @@ def parse_mix(text: str | Mapping[str, float] | None) -> dict[str, float]:
 
 
 def row_schema(
-    steps: int, history_steps: int, path_points: int, max_agents: int, top_n: int
+    steps: int, history_steps: int, path_points: int, max_agents: int, top_n: int,
+    frame: str = "rep103",
 ) -> pa.Schema:
-    """Columns of a dataset row (fixed-size lists map to numpy without copies)."""
+    """Columns of a dataset row (fixed-size lists map to numpy without copies; the geometry
+    columns carry unit / frame / shape metadata in the export ``frame``)."""
 
     def vec(n: int, t: pa.DataType = pa.float32()) -> pa.DataType:
         return pa.list_(t, n)
 
-    frame = pa.struct(
+    frame_ref = pa.struct(
         [
             ("source", pa.string()),
             ("sensor", pa.string()),
@@ -115,23 +117,23 @@ def row_schema(
             pa.field("kind", pa.string(), nullable=False),
             pa.field("prompt", pa.string(), nullable=False),
             pa.field("answer", pa.string(), nullable=False),
-            pa.field("trajectory", vec(2 * steps), nullable=False),
+            xy_field("trajectory", steps, frame),
             pa.field("anchor_id", pa.int16(), nullable=False),
             pa.field("anchor_dist", pa.float32(), nullable=False),
             pa.field("topn_ids", vec(top_n, pa.int16()), nullable=False),
             pa.field("topn_weights", vec(top_n), nullable=False),
-            pa.field("expert_future", vec(2 * steps), nullable=False),
-            pa.field("dream_trajectory", vec(2 * steps), nullable=True),
-            pa.field("target_point", vec(2), nullable=False),
-            pa.field("target_point_next", vec(2), nullable=False),
+            xy_field("expert_future", steps, frame),
+            xy_field("dream_trajectory", steps, frame, nullable=True),
+            xy_field("target_point", 1, frame),
+            xy_field("target_point_next", 1, frame),
             pa.field("command", pa.int8(), nullable=False),
             pa.field("nav_source", pa.string(), nullable=False),
             pa.field("speed", pa.float32(), nullable=False),
-            pa.field("history", vec(2 * history_steps), nullable=False),
-            pa.field("path", vec(2 * path_points), nullable=False),
+            xy_field("history", history_steps, frame),
+            xy_field("path", path_points, frame),
             pa.field("agents", vec(max_agents * f), nullable=False),
             pa.field("agents_mask", vec(max_agents, pa.bool_()), nullable=False),
-            pa.field("frame_ref", frame, nullable=True),
+            pa.field("frame_ref", frame_ref, nullable=True),
             pa.field("dream_mode", pa.string(), nullable=True),
             pa.field("instruction_type", pa.string(), nullable=True),
             pa.field("safe", pa.bool_(), nullable=True),
@@ -553,7 +555,7 @@ def make_dataset(
                 + ", ".join(missing[:5])
                 + (" ..." if len(missing) > 5 else "")
             )
-    schema = row_schema(steps, hs, pp, max_agents, top_n)
+    schema = row_schema(steps, hs, pp, max_agents, top_n, frame)
     limits = Limits()
     stats: dict[str, dict[str, Counter[str]]] = {
         s: {
