@@ -16,7 +16,7 @@ import numpy as np
 
 from anchortools.dataset.build import make_dataset
 from anchortools.dataset.dream import reference_polyline, rollout, rollout_loop
-from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
 
 
 def main() -> None:

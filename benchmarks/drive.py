@@ -20,7 +20,7 @@ import numpy as np
 
 def _tiny_run(root: Path) -> Path:
     from anchortools.dataset.build import make_dataset
-    from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+    from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
     from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train
 

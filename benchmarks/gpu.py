@@ -69,7 +69,7 @@ def main() -> None:
     from anchortools.model.config import ModelConfig
     from anchortools.model.hf import load_hf
     from anchortools.model.planner import AnchorVLA
-    from anchortools.model.synthetic import synthetic_anchors, synthetic_batch
+    from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 
     dev = torch.device(args.device)
     dtype = getattr(torch, args.dtype) if args.dtype else (

@@ -16,9 +16,9 @@ from typer.testing import CliRunner
 
 from anchortools.cli.main import app
 from anchortools.dataset.build import make_dataset
-from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
 from anchortools.evaluate.compare import compare, paired_bootstrap, variant_of
 from anchortools.store import write_manifest
+from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
 from anchortools.train.config import TrainConfig
 from anchortools.train.loop import train
 

@@ -19,8 +19,8 @@ from anchortools.dataset.prompts import ANCHOR_TOKEN_RE, COMMAND_SENTENCES
 from anchortools.dataset.reader import iter_batches
 from anchortools.dataset.safety import REFUSALS
 from anchortools.dataset.scene import EGO_SELF_RADIUS
-from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
 from anchortools.errors import InputError
+from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
 
 SCHEMA = Path(__file__).resolve().parents[1] / "schemas" / "dataset_info.schema.json"
 

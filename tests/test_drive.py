@@ -29,7 +29,7 @@ SCHEMA = Path(__file__).resolve().parents[1] / "schemas" / "drive_metrics.schema
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny run trained for one epoch per stage on synthetic driving rows (SimLingo spec)."""
     from anchortools.dataset.build import make_dataset
-    from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+    from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
     from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train
 
@@ -149,10 +149,10 @@ def test_live_inputs_equal_the_offline_rows(tmp_path):
     path: the inputs agree at every offline t0."""
     from anchortools.dataset import prompts as P
     from anchortools.dataset.build import make_dataset
-    from anchortools.dataset.synthetic import write_synthetic_codebook
     from anchortools.ingest.pipeline import ingest
     from anchortools.normalize.pipeline import normalize
     from anchortools.normalize.spec import TrajectorySpec
+    from anchortools.testing.stores import write_synthetic_codebook
 
     spec = TrajectorySpec()
     ep = _episode("roundabout")

@@ -15,11 +15,11 @@ from typer.testing import CliRunner
 from anchortools.anchors.residuals import build_residual_stats
 from anchortools.cli.main import app
 from anchortools.dataset.build import make_dataset
-from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.evaluate.report import summary_markdown
 from anchortools.evaluate.run import predict_split
 from anchortools.model.run import load_run
+from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
 from anchortools.train.config import TrainConfig
 from anchortools.train.loop import train
 

@@ -9,8 +9,8 @@ import torch
 from anchortools.model.config import ModelConfig
 from anchortools.model.heads import soft_target_ce, soft_targets
 from anchortools.model.planner import AnchorVLA
-from anchortools.model.synthetic import synthetic_anchors, synthetic_batch
 from anchortools.model.tokenizer import build_tokenizer
+from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 
 K, T, H, A = 16, 6, 4, 3
 

@@ -13,8 +13,8 @@ from anchortools.errors import InputError  # noqa: E402
 from anchortools.model.config import ModelConfig  # noqa: E402
 from anchortools.model.hf import load_hf  # noqa: E402
 from anchortools.model.planner import AnchorVLA  # noqa: E402
-from anchortools.model.synthetic import synthetic_anchors, synthetic_batch  # noqa: E402
 from anchortools.model.tokenizer import build_tokenizer  # noqa: E402
+from anchortools.testing.batches import synthetic_anchors, synthetic_batch  # noqa: E402
 
 K, T, H, A = 12, 6, 4, 3
 
@@ -111,8 +111,8 @@ def test_hf_run_is_portable_and_exports_a_from_pretrained_folder(tmp_path):
     import numpy as np
 
     from anchortools.dataset.build import make_dataset
-    from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
     from anchortools.model.run import export_hf, load_run
+    from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
     from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train
 

@@ -14,8 +14,8 @@ import torch
 from anchortools.model.config import ModelConfig
 from anchortools.model.flow import FlowNorm, fit_flow_norm
 from anchortools.model.planner import AnchorVLA, gumbel_topm
-from anchortools.model.synthetic import synthetic_anchors, synthetic_batch
 from anchortools.model.tokenizer import build_tokenizer
+from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 from anchortools.train.calibrate import nearest_in_topm_rate, temperature_for_rate
 from anchortools.train.config import TrainConfig
 

@@ -7,8 +7,8 @@ import torch
 
 from anchortools.model.config import ModelConfig
 from anchortools.model.planner import AnchorVLA, paper_distance
-from anchortools.model.synthetic import synthetic_anchors, synthetic_batch
 from anchortools.model.tokenizer import build_tokenizer
+from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 
 K, T, H, A = 8, 6, 3, 2
 

@@ -14,7 +14,7 @@ import torch.multiprocessing as mp
 
 from anchortools.anchors.residuals import build_residual_stats
 from anchortools.dataset.build import make_dataset
-from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
+from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
 
 TINY = {"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1, "top_m": 4,
         "max_prompt_tokens": 48}

@@ -22,9 +22,9 @@ import anchortools.train.loop as loop
 from anchortools.anchors.residuals import build_residual_stats
 from anchortools.cli.main import app
 from anchortools.dataset.build import make_dataset
-from anchortools.dataset.synthetic import write_synthetic_codebook, write_synthetic_stores
 from anchortools.errors import InputError, Interrupted
 from anchortools.store import OutputLock, file_sha256
+from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
 from anchortools.train.config import TrainConfig
 from anchortools.train.loop import train
 

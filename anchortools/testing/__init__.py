@@ -1,0 +1,2 @@
+"""Factories for tests and benchmarks (not used by the pipeline): synthetic stores and a
+codebook (:mod:`.stores`), synthetic anchors and model batches (:mod:`.batches`)."""
