@@ -45,3 +45,9 @@ def test_the_checker_sees_a_lazy_import(tmp_path: Path) -> None:
     f = tmp_path / "m.py"
     f.write_text("def f():\n    from anchortools.train.loop import train\n")
     assert "anchortools.train.loop" in _imports(f)
+
+
+def test_the_pipeline_never_imports_the_test_factories() -> None:
+    folders = [p.name for p in PKG.iterdir() if p.is_dir() and p.name not in ("testing",
+                                                                              "__pycache__")]
+    assert _offenders(folders, "anchortools.testing") == []
