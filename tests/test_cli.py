@@ -3,6 +3,7 @@ imports no stage's heavy dependencies (each command imports its stage when it ru
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -36,6 +37,17 @@ def test_help_has_an_example(command: str) -> None:
     res = runner.invoke(app, [command, "--help"])
     assert res.exit_code == 0, res.output
     assert "Example" in res.output and f"anchortools {command}" in res.output
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_as_installed_shows_no_type_on_flags(command: str) -> None:
+    """The console script's command (``anchortools.cli.main.cli()``): an on/off flag takes no
+    value, so its help row shows no ``<bool>``; the options that take one keep their type."""
+    res = subprocess.run([sys.executable, "-m", "anchortools.cli.main", command, "--help"],
+                         capture_output=True, text=True, env={**os.environ, "COLUMNS": "100"})
+    assert res.returncode == 0, res.stderr
+    assert "<bool>" not in res.stdout and "--help " in res.stdout
+    assert "<path>" in res.stdout or "<text>" in res.stdout or "<int>" in res.stdout
 
 
 def test_version() -> None:

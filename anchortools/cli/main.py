@@ -6,6 +6,7 @@ Each module in :data:`COMMANDS` defines ``register(app: typer.Typer) -> None``.
 from __future__ import annotations
 
 import importlib
+from typing import Any
 
 import typer
 
@@ -62,9 +63,34 @@ for _name in COMMANDS:
     importlib.import_module(f"anchortools.cli.{_name}").register(app)
 
 
+def cli() -> Any:
+    """The root command as click runs it: flags show no ``<bool>`` type in ``--help`` (an on/off
+    switch takes no value)."""
+    cmd = typer.main.get_command(app)
+    stack = [cmd]
+    while stack:
+        c = stack.pop()
+        stack.extend(getattr(c, "commands", {}).values())
+        for p in c.params:
+            if getattr(p, "param_type_name", "") == "option" and getattr(p, "is_flag", False):
+                p.metavar = ""
+        c.get_help_option = _bare_help(c.get_help_option)
+    return cmd
+
+
+def _bare_help(make: Any) -> Any:
+    def get_help_option(ctx: Any) -> Any:
+        opt = make(ctx)
+        if opt is not None:
+            opt.metavar = ""
+        return opt
+
+    return get_help_option
+
+
 def main() -> None:
     """Console-script entry point."""
-    app()
+    cli()()
 
 
 if __name__ == "__main__":
