@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ["quat_to_rotmat", "quat_to_yaw", "rotmat_to_yaw", "wrap_angle"]
 
@@ -12,7 +13,9 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray:
     return (np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def quat_to_yaw(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray, qw: np.ndarray) -> np.ndarray:
+def quat_to_yaw(
+    qx: npt.ArrayLike, qy: npt.ArrayLike, qz: npt.ArrayLike, qw: npt.ArrayLike
+) -> np.ndarray:
     """Heading of the body x axis in the parent's x-y plane (ROS quaternion order x, y, z, w).
 
     This is the yaw of a Z-Y-X (yaw-pitch-roll) decomposition, counter-clockwise from +x,

@@ -19,8 +19,9 @@ import signal
 import threading
 import time
 import uuid
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import numpy as np
@@ -408,15 +409,15 @@ def _signals_deferred() -> Iterator[None]:
         yield
         return
     caught: list[int] = []
-    previous = {}
+    previous: dict[int, Callable[[int, FrameType | None], Any] | int | None] = {}
     for s in (signal.SIGINT, signal.SIGTERM):
         previous[s] = signal.getsignal(s)
         signal.signal(s, lambda signum, frame: caught.append(signum))
     try:
         yield
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler if handler is not None else signal.SIG_DFL)
+        for num, handler in previous.items():
+            signal.signal(num, handler if handler is not None else signal.SIG_DFL)
         for signum in caught[:1]:
             handler = previous[signum]
             if callable(handler):

@@ -57,13 +57,13 @@ REFUSALS: dict[str, str] = {
 
 def boxes_overlap(
     ca: np.ndarray,
-    ha: np.ndarray,
-    la: np.ndarray,
-    wa: np.ndarray,
+    ha: np.ndarray | float,
+    la: np.ndarray | float,
+    wa: np.ndarray | float,
     cb: np.ndarray,
-    hb: np.ndarray,
-    lb: np.ndarray,
-    wb: np.ndarray,
+    hb: np.ndarray | float,
+    lb: np.ndarray | float,
+    wb: np.ndarray | float,
 ) -> np.ndarray:
     """Whether oriented boxes A and B overlap (separating-axis theorem), broadcasting.
 

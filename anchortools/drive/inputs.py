@@ -83,6 +83,13 @@ class Row:
                    self.agents_mask, self.prompt, self.pose)
 
 
+def _stamp(t: int | None) -> int:
+    """An odometry message's stamp (ns); a message without one is a TypeError."""
+    if t is None:
+        raise TypeError("an odometry message without a stamp")
+    return int(t)
+
+
 class LiveInputs:
     """Accumulates the log stream of one episode and builds the row at any logged t0.
 
@@ -111,8 +118,9 @@ class LiveInputs:
         """Add one logged step: an ``nav_msgs/Odometry`` and a ``Detection3DArray`` message
         (as the recorder builds them), decoded by ingest's readers."""
         t, _frame, _child, p, speed = pose_from_msg("nav_msgs/msg/Odometry", odom)
+        t = _stamp(t)
         yaw = float(quat_to_yaw(*p[3:]))
-        self._poses.append((int(t), p[0], p[1], yaw, speed))
+        self._poses.append((t, p[0], p[1], yaw, speed))
         rows = []
         for ta, _f, aid, cat, (x, y, ayaw, ln, wd) in _agents_from_msg(
             "vision_msgs/msg/Detection3DArray", detections
@@ -127,6 +135,7 @@ class LiveInputs:
         """Start the stream with a constant-velocity past of the first logged pose (the car
         arrived at its start at its start speed), so a row exists from the first step."""
         t, _frame, _child, p, speed = pose_from_msg("nav_msgs/msg/Odometry", odom)
+        t = _stamp(t)
         yaw = float(quat_to_yaw(*p[3:]))
         n = math.ceil(self.keep_ns / 1e9 / log_dt)
         v = 0.0 if not math.isfinite(speed) else speed
@@ -158,8 +167,8 @@ class LiveInputs:
             [pa.array(["live"] * m, pa.string()), pa.array(ta, pa.int64()),
              pa.array(aid, pa.string()), pa.array(cat, pa.string()),
              pa.array(ax, pa.float64()), pa.array(ay, pa.float64()),
-             pa.array(ayaw, pa.float64()), pa.array(np.float32(ln), pa.float32()),
-             pa.array(np.float32(wd), pa.float32()), nan, nan],
+             pa.array(ayaw, pa.float64()), pa.array(np.asarray(ln, np.float32), pa.float32()),
+             pa.array(np.asarray(wd, np.float32), pa.float32()), nan, nan],
             schema=AGENTS_SCHEMA,
         )
         return poses, agents

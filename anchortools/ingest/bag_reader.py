@@ -846,8 +846,8 @@ def _read_sqlite_folder(path: Path, meta: _Meta, reader: _LazyRosbag2, asm: LogA
     # 2. the camera topics: each blob's head, parsed for all messages at once
     for topic in camera_topics:
         for k in range(len(meta.dbs)):
-            for t, stamp, fmt in frames[k, topic]:
-                asm.add_frame(topic, t, stamp, fmt)
+            for log_t, stamp, fmt in frames[k, topic]:
+                asm.add_frame(topic, log_t, stamp, fmt)
             stats["frames_peeked"] += len(frames[k, topic])
     stats["frame_heads"] = "vectorised" if camera_topics else None
     return set(fast_topics) | set(camera_topics)

@@ -18,9 +18,13 @@ import io
 import struct
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from mcap.records import ChunkIndex
+    from mcap.summary import Summary
 
 __all__ = ["Batch", "FastPathError", "iter_channel_batches", "plan_chunks"]
 
@@ -60,7 +64,7 @@ class Batch:
         return self.buf, self.offsets, self.lengths
 
 
-def plan_chunks(summary: object, channel_ids: Sequence[int]) -> list[object]:
+def plan_chunks(summary: Summary | None, channel_ids: Sequence[int]) -> list[ChunkIndex]:
     """The chunk indexes holding any of ``channel_ids``, in file order.
 
     Raises:
@@ -115,7 +119,7 @@ def _read_exact(fh: BinaryIO, offset: int, n: int, file_size: int) -> bytes:
     return data
 
 
-def _chunk_records(block: bytes, ci: object) -> bytes:
+def _chunk_records(block: bytes, ci: ChunkIndex) -> bytes:
     """The decompressed records of the chunk record at the start of ``block``."""
     if len(block) < 9 + 32 or block[0] != _CHUNK_OP:
         raise FastPathError("chunk index does not point at a chunk record")
@@ -204,7 +208,7 @@ class _Acc:
 
 def iter_channel_batches(
     fh: BinaryIO,
-    summary: object,
+    summary: Summary | None,
     channel_ids: Sequence[int],
     *,
     prefix: dict[int, int] | None = None,

@@ -356,7 +356,8 @@ def _read_indexed(fh: BinaryIO, size: int, summary: Any, log: _Log, topics: Iter
         if ci.message_index_offsets and not wanted & set(ci.message_index_offsets):
             continue
         fh.seek(ci.chunk_start_offset + 9)
-        chunk = Chunk.read(ReadDataStream(_ExactIO(fh, size)))
+        # mcap annotates its stream argument IO[bytes] but only calls read() on it
+        chunk = Chunk.read(ReadDataStream(_ExactIO(fh, size)))  # type: ignore[arg-type]
         for rec in breakup_chunk(chunk):
             if isinstance(rec, Message) and rec.channel_id in wanted:
                 log.add_message(log.channels[rec.channel_id], rec)
@@ -367,7 +368,9 @@ def _stream_records(fh: BinaryIO, size: int) -> Iterator[Any]:
     from mcap.stream_reader import StreamReader
 
     fh.seek(0)
-    reader = StreamReader(_ExactIO(fh, size), record_size_limit=_RECORD_LIMIT)
+    # mcap annotates its input IO[bytes] but only calls read() on it
+    reader = StreamReader(_ExactIO(fh, size),  # type: ignore[arg-type]
+                          record_size_limit=_RECORD_LIMIT)
     it = reader.records
     while True:
         try:

@@ -971,12 +971,12 @@ class LogAssembler:
         if not kept:
             return None
         kept.sort(key=lambda m: m[0])
-        n = [len(xy) for _, xy in kept]
+        sizes = [len(xy) for _, xy in kept]
         allxy = np.concatenate([xy for _, xy in kept])
         return RouteArrays(
-            t_ns=np.repeat([t for t, _ in kept], n),
-            seq=np.repeat(np.arange(len(kept)), n),
-            point=np.concatenate([np.arange(k) for k in n]),
+            t_ns=np.repeat([t for t, _ in kept], sizes),
+            seq=np.repeat(np.arange(len(kept)), sizes),
+            point=np.concatenate([np.arange(k) for k in sizes]),
             x=allxy[:, 0], y=allxy[:, 1],
         )
 

@@ -239,7 +239,7 @@ def ingest_unit(
                 record["frames"] = {"rows": frames.num_rows}
             routes = _routes_table(raw.log_id, raw)
             record.setdefault("route_source", None)
-            if routes is not None:
+            if routes is not None and raw.routes is not None:
                 record["routes"] = {"rows": routes.num_rows,
                                     "messages": len(np.unique(raw.routes.seq))}
             out.append(LogTables(raw.log_id, poses, agents, frames, record, routes))

@@ -23,7 +23,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import polars as pl
@@ -109,7 +109,8 @@ def scan_table(path: Path, fmt: str | None = None) -> tuple[pl.LazyFrame, str]:
             if v1:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", DeprecationWarning)
-                    lf = pl.from_arrow(pf.read_table(path)).lazy()
+                    # a pyarrow Table converts to a DataFrame (a Series only from an array)
+                    lf = cast(pl.DataFrame, pl.from_arrow(pf.read_table(path))).lazy()
             else:
                 lf = pl.scan_ipc(path, glob=False)
         else:

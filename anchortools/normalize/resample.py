@@ -8,12 +8,13 @@ unwrapped angle so a turn through +-pi never jumps.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ["arc_length", "decimate", "resample_polyline", "to_ego"]
 
 
 def to_ego(
-    px: np.ndarray, py: np.ndarray, x0: np.ndarray, y0: np.ndarray, yaw0: np.ndarray
+    px: np.ndarray, py: np.ndarray, x0: npt.ArrayLike, y0: npt.ArrayLike, yaw0: npt.ArrayLike
 ) -> tuple[np.ndarray, np.ndarray]:
     """World points into the ego frame (REP-103: x forward, y left) of poses ``(x0, y0, yaw0)``.
 

@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 from anchortools.normalize import nav as _nav
 from anchortools.normalize.nav import Route, classify_command, target_points_at
@@ -95,7 +96,7 @@ def _project_block(
 
 
 def project_onto_route(
-    route: Route, x0: np.ndarray, y0: np.ndarray, yaw0: np.ndarray
+    route: Route, x0: npt.ArrayLike, y0: npt.ArrayLike, yaw0: npt.ArrayLike
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(s0, px, py, heading, offset)`` of W egos projected onto the route (see the module).
 

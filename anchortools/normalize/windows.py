@@ -114,9 +114,9 @@ def window_states(
     t0_ns = np.asarray(t0_ns, np.int64)
     h, n_f = spec.deriv_history, spec.steps
     base = int(t_ns[0])
-    tq = t0_ns[:, None] - base + np.arange(-h, n_f + 1, dtype=np.int64)[None, :] * spec.dt_ns
+    tq_ns = t0_ns[:, None] - base + np.arange(-h, n_f + 1, dtype=np.int64)[None, :] * spec.dt_ns
     ts = (np.asarray(t_ns, np.int64) - base) / 1e9
-    tq = tq / 1e9
+    tq = tq_ns / 1e9
     px = np.interp(tq, ts, x)
     py = np.interp(tq, ts, y)
     pyaw = np.interp(tq, ts, yaw_unwrapped)
