@@ -4,15 +4,21 @@ from __future__ import annotations
 
 from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from anchortools.cli.common import emit, guarded
 from anchortools.sim.catalog import PRESETS, SCENARIOS
 
-ScenarioChoice = Enum("ScenarioChoice", {n: n for n in (*SCENARIOS, "all")}, type=str)
-PresetChoice = Enum("PresetChoice", {n: n for n in PRESETS}, type=str)
+if TYPE_CHECKING:
+    # Built from the catalog below; the type checker sees str enums whose members it cannot list.
+    class ScenarioChoice(str, Enum): ...
+
+    class PresetChoice(str, Enum): ...
+else:
+    ScenarioChoice = Enum("ScenarioChoice", {n: n for n in (*SCENARIOS, "all")}, type=str)
+    PresetChoice = Enum("PresetChoice", {n: n for n in PRESETS}, type=str)
 
 
 class DriverChoice(str, Enum):
@@ -25,7 +31,7 @@ def simulate_cmd(
     output: Annotated[Path, typer.Option("-o", "--output", help="Folder of MCAP logs to write.")],
     scenario: Annotated[
         ScenarioChoice, typer.Option(help="Scenario; all = round robin over every scenario.")
-    ] = "all",
+    ] = ScenarioChoice("all"),
     episodes: Annotated[
         int | None, typer.Option(min=1, help="Episodes to simulate [default: the preset's, or 4].")
     ] = None,

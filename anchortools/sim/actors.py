@@ -18,6 +18,8 @@ __all__ = ["BrakingVehicle", "CutInVehicle"]
 
 
 class _Scripted(IDMVehicle):
+    speed: float  # set by highway-env's Vehicle (untyped); declared for the type checker
+
     def __init__(self, *args, **kwargs) -> None:
         kwargs.setdefault("enable_lane_change", False)
         super().__init__(*args, **kwargs)

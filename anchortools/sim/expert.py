@@ -123,6 +123,11 @@ class ExpertVehicle(IDMVehicle):
     costs it no acceleration.
     """
 
+    # Set by highway-env's vehicle classes (untyped); declared here for the type checker.
+    speed: float
+    timer: float
+    target_lane_index: tuple[str, str, int] | None
+
     def __init__(self, *args, params: ExpertParams | None = None, reckless: bool = False,
                  **kwargs) -> None:
         super().__init__(*args, **kwargs)

@@ -17,6 +17,8 @@ Importing this module imports highway-env (the ``sim`` extra).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from highway_env.envs.intersection_env import IntersectionEnv
 from highway_env.envs.merge_env import MergeEnv
@@ -217,7 +219,7 @@ def _roundabout_scene(name: str, seed: int, driver: str, render: bool,
         v.randomize_behavior()
         road.vehicles.append(v)
 
-    info = {"exit": exit_node, "manoeuvre": turn, "junction": "roundabout"}
+    info: dict[str, Any] = {"exit": exit_node, "manoeuvre": turn, "junction": "roundabout"}
     if conflict:
         info["priority_vehicles"] = n_priority
     return Scene(name, env, road, ego, destination=f"exit {exit_node} ({turn})", tick=tick,
@@ -281,7 +283,7 @@ def _intersection_scene(name: str, seed: int, driver: str, render: bool,
         env._clear_vehicles()
         env._spawn_vehicle(spawn_probability=env.config["spawn_probability"])
 
-    info = {"exit": f"o{exit_id}", "manoeuvre": turn, "junction": "intersection"}
+    info: dict[str, Any] = {"exit": f"o{exit_id}", "manoeuvre": turn, "junction": "intersection"}
     if conflict:
         info["priority_vehicles"] = n_priority
     return Scene(name, env, road, ego, destination=f"o{exit_id} ({turn})", tick=tick, info=info)
