@@ -5,9 +5,12 @@ to a device."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
+
+if TYPE_CHECKING:
+    from anchortools.model.planner import AnchorVLA
 
 __all__ = ["HF_DIR", "build_model", "load_tokenizer_and_lm", "move_batch"]
 
@@ -20,7 +23,7 @@ def move_batch(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
-def build_model(model_cfg: Any, anchors: Any, tokenizer: Any, lm: Any = None) -> torch.nn.Module:
+def build_model(model_cfg: Any, anchors: Any, tokenizer: Any, lm: Any = None) -> AnchorVLA:
     """``AnchorVLA(config, anchors, tokenizer)`` (imported here: the model package is heavy)."""
     from anchortools.model.planner import AnchorVLA
 

@@ -24,6 +24,7 @@ same computation as folding M into the batch without copying the context M times
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import torch
 from torch import nn
@@ -145,8 +146,9 @@ class DARF(nn.Module):
         self.out_norm = nn.LayerNorm(hidden, elementwise_affine=False)
         self.out_mod = _film(hidden)
         self.vel_head = mlp(hidden, hidden, steps * 2)
-        nn.init.zeros_(self.vel_head[2].weight)
-        nn.init.zeros_(self.vel_head[2].bias)
+        vel_out = cast(nn.Linear, self.vel_head[2])  # mlp(): Linear -> GELU -> Linear
+        nn.init.zeros_(vel_out.weight)
+        nn.init.zeros_(vel_out.bias)
         self.z_skip = nn.Linear(steps * 2, steps * 2)
         with torch.no_grad():
             self.z_skip.weight.copy_(-torch.eye(steps * 2))

@@ -135,6 +135,11 @@ class FlowNorm(nn.Module):
     projection, the identity on the span.
     """
 
+    # buffers (``projector`` only with a basis)
+    center: torch.Tensor
+    scale: torch.Tensor
+    projector: torch.Tensor
+
     def __init__(self, center: torch.Tensor, scale: torch.Tensor,
                  basis: torch.Tensor | None = None) -> None:
         super().__init__()

@@ -48,6 +48,8 @@ class QueryHead(nn.Module):
 class ARHead(nn.Module):
     """Anchor-token logits: the LM logits at the control position over the anchor-token ids."""
 
+    anchor_ids: torch.Tensor  # buffer
+
     def __init__(self, anchor_ids: list[int]) -> None:
         super().__init__()
         self.register_buffer("anchor_ids", torch.tensor(anchor_ids, dtype=torch.long),

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -83,7 +83,9 @@ def load_hf(path: str | Path, num_anchors: int) -> tuple[Any, HFTokenizer]:
             tok.pad_token = tok.eos_token
         else:
             tok.add_special_tokens({"pad_token": "<pad>"})
-    if lm.get_input_embeddings().num_embeddings < len(tok):
+    # a causal LM's input embeddings are an nn.Embedding (resize_token_embeddings needs one)
+    embeddings = cast(torch.nn.Embedding, lm.get_input_embeddings())
+    if embeddings.num_embeddings < len(tok):
         lm.resize_token_embeddings(len(tok))
     return lm, HFTokenizer(tok, num_anchors)
 

@@ -65,7 +65,8 @@ class Prediction:
     def cpu(self) -> Prediction:
         """The same prediction on the CPU."""
         out = {f.name: getattr(self, f.name) for f in fields(self)}
-        return Prediction(**{k: v.cpu() if torch.is_tensor(v) else v for k, v in out.items()})
+        moved: dict[str, Any] = {k: v.cpu() if torch.is_tensor(v) else v for k, v in out.items()}
+        return Prediction(**moved)
 
 
 def paper_distance(traj: torch.Tensor, anchors: torch.Tensor) -> torch.Tensor:
@@ -100,7 +101,7 @@ class _Seq:
 def _subset(batch: dict, idx: list[int]) -> dict:
     """The rows ``idx`` of a batch (tensors and per-row lists; anything else as it is)."""
     sel = torch.tensor(idx, dtype=torch.long)
-    out = {}
+    out: dict = {}
     for k, v in batch.items():
         if torch.is_tensor(v):
             out[k] = v[sel.to(v.device)]
@@ -121,6 +122,8 @@ class AnchorVLA(nn.Module):
             :class:`~anchortools.model.hf.HFTokenizer` of :func:`~anchortools.model.hf.load_hf`.
         lm: optional already-loaded causal LM for ``backbone="hf"`` (else ``load_hf(hf_path)``).
     """
+
+    anchors: torch.Tensor  # buffer (K, T, 2)
 
     def __init__(self, config: ModelConfig, anchors: torch.Tensor, tokenizer: Any,
                  lm: Any = None) -> None:
@@ -146,6 +149,8 @@ class AnchorVLA(nn.Module):
             from anchortools.model.hf import HFBackbone, load_hf
 
             if lm is None:
+                if c.hf_path is None:  # ModelConfig already requires it for backbone "hf"
+                    raise ValueError("backbone 'hf' needs hf_path")
                 lm, _ = load_hf(c.hf_path, c.num_anchors)
             self.backbone = HFBackbone(lm)
             if tokenizer.vocab_size > self.backbone.vocab_size:
@@ -209,7 +214,7 @@ class AnchorVLA(nn.Module):
         n = len(batch["prompt"])
         kinds = list(batch.get("kind", ["driving"] * n))
         answers = list(batch.get("answer", [""] * n))
-        out = []
+        out: list[list[int]] = []
         for i in range(n):
             if not c.reason_first and kinds[i] == "driving":
                 out.append([])
@@ -467,8 +472,9 @@ class AnchorVLA(nn.Module):
                     still.append(i)
             active = still
         width = max(int(h.shape[0]) for h in done_h if h is not None)
-        dim = done_h[0].shape[-1] if done_h[0] is not None else 0
-        hid = torch.zeros(n, width, dim, device=self.device, dtype=done_h[0].dtype)
+        h0 = done_h[0]
+        assert h0 is not None  # every row leaves the loop above with its final sequence
+        hid = torch.zeros(n, width, h0.shape[-1], device=self.device, dtype=h0.dtype)
         mask = torch.zeros(n, width, dtype=torch.bool, device=self.device)
         for i in range(n):
             h, m = done_h[i], done_m[i]

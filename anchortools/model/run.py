@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -17,6 +17,9 @@ from anchortools.model.checkpoint import (
 )
 from anchortools.store import file_sha256, load_npy, read_json, read_manifest
 
+if TYPE_CHECKING:
+    from anchortools.model.planner import AnchorVLA
+
 __all__ = ["TrainedRun", "export_hf", "load_run", "read_run_anchors"]
 
 
@@ -24,7 +27,7 @@ __all__ = ["TrainedRun", "export_hf", "load_run", "read_run_anchors"]
 class TrainedRun:
     """A run folder's model (eval mode) and what it was trained with."""
 
-    model: torch.nn.Module
+    model: AnchorVLA
     model_config: Any
     state: dict[str, Any]
     manifest: dict[str, Any]
@@ -112,14 +115,17 @@ def export_hf(run_dir: str | Path, out: str | Path, overwrite: bool = False) -> 
     Raises:
         InputError: not a run, not an ``hf``-backbone run, or ``out`` may not be written.
     """
+    from anchortools.model.hf import HFBackbone
     from anchortools.store import OutputDir, write_manifest
 
     trained = load_run(run_dir)
     if trained.model_config.backbone != "hf":
         raise InputError(Path(run_dir), "only a run with backbone hf has a Hugging Face LM to "
                                         "export (this one is the small backbone)")
+    backbone = trained.model.backbone
+    assert isinstance(backbone, HFBackbone)  # what backbone "hf" builds
     with OutputDir(out, overwrite=overwrite, inputs=[run_dir], kind="hf_export") as tmp:
-        trained.model.backbone.lm.save_pretrained(str(tmp))
+        backbone.lm.save_pretrained(str(tmp))
         trained.model.tokenizer.save(tmp)
         write_manifest(tmp, "hf_export", run=str(Path(run_dir).absolute()),
                        checkpoint=trained.state.get("epochs_done"))

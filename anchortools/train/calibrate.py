@@ -4,7 +4,7 @@ DARF trains on) and the stage-2 candidate temperature (train candidates as hard 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 import torch
@@ -120,9 +120,18 @@ def temperature_for_rate(logits: torch.Tensor, nearest: torch.Tensor, m: int,
     return math.exp(hi)
 
 
+class CandidateCalibration(TypedDict):
+    """What :func:`calibrate_candidate_temperature` returns (rates None without val rows)."""
+
+    temperature: float
+    val_rate: float | None
+    train_rate_plain: float | None
+    train_rate: float | None
+
+
 def calibrate_candidate_temperature(model: Any, train_ds: Any, val_ds: Any, batch_size: int,
                                     device: torch.device, rows: int = 2048
-                                    ) -> dict[str, float | None]:
+                                    ) -> CandidateCalibration:
     """The stage-2 candidate temperature (:func:`temperature_for_rate`): train rows' drawn
     top-M hold the nearest anchor as often as the validation rows' plain top-M does. 0 without
     validation rows. Returns ``{"temperature", "val_rate", "train_rate_plain",
@@ -163,7 +172,7 @@ def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.devic
     loader = DataLoader(Subset(val_ds, idx), batch_size=batch_size, shuffle=False)
     was = model.training
     model.eval()
-    table = []
+    table: list[dict[str, Any]] = []
     for noise, selection in INFERENCE_CHOICES:
         if ("noise_scale" in keep and noise != keep["noise_scale"]) or (
                 "selection" in keep and selection != keep["selection"]):

@@ -20,11 +20,12 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader
+from torch.utils.data.distributed import DistributedSampler
 
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.errors import InputError, Interrupted
@@ -52,6 +53,9 @@ from anchortools.train.metrics_log import MetricsLog
 from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
 from anchortools.train.share import read_stage1_source
 
+if TYPE_CHECKING:
+    from anchortools.model.planner import AnchorVLA
+
 __all__ = ["build_model", "epoch_seed", "move_batch", "train"]
 
 
@@ -70,7 +74,7 @@ def make_tokenizer(inputs: RunInputs, model_cfg: Any, train_prompts: list[str]) 
 class _StageLoss(torch.nn.Module):
     """Wraps the planner so DDP sees the stage loss as ``forward`` (gradient sync hooks)."""
 
-    def __init__(self, model: torch.nn.Module, stage: int) -> None:
+    def __init__(self, model: AnchorVLA, stage: int) -> None:
         super().__init__()
         self.model = model
         self.stage = stage
@@ -99,7 +103,8 @@ def _stage_params(model: Any, stage: int) -> list[torch.nn.Parameter]:
     return out
 
 
-def _optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig, stage: int):
+def _optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig, stage: int
+               ) -> torch.optim.AdamW:
     lr = cfg.lr if stage == 1 or cfg.stage2_lr is None else cfg.stage2_lr
     return torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay)
 
@@ -293,10 +298,11 @@ def train(
                         device_ids=[device.index] if device.type == "cuda" else None,
                         find_unused_parameters=True,
                     )
+            assert opt is not None  # made when this stage began
             seed = epoch_seed(cfg.seed, epoch)
             gen = torch.Generator().manual_seed(seed)
             if dinfo.enabled:
-                sampler = torch.utils.data.distributed.DistributedSampler(
+                sampler: DistributedSampler[int] = DistributedSampler(
                     train_ds, num_replicas=dinfo.world_size, rank=dinfo.rank, shuffle=True,
                     seed=seed,
                 )
