@@ -258,7 +258,8 @@ def load_codebook(path: str | Path) -> Codebook:
             raise InputError(p, "missing from the codebook folder")
     info = read_json(jpath, kind="codebook")
     anchors = load_npy(apath)
-    spec = info.get("spec") if isinstance(info.get("spec"), dict) else {}
+    raw_spec = info.get("spec")
+    spec: dict[str, Any] = raw_spec if isinstance(raw_spec, dict) else {}
     steps = spec.get("steps")
     if anchors.ndim != 3 or anchors.shape[2] != 2 or anchors.shape[1] != steps:
         raise InputError(apath, f"shape {anchors.shape} does not match spec steps={steps}")

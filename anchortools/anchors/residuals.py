@@ -65,14 +65,15 @@ class ResidualStats:
         count: ``(K,)`` samples per anchor (nearest, paper's distance).
         mean: ``(K, T, 2)`` float64 mean residual (0 where count is 0).
         std: ``(K, T, 2)`` float64 population std (0 where count is 0).
-        scales: the global scales and ratios (see the module docstring).
+        scales: the global scales and ratios (see the module docstring); a ratio is None
+            where there is no spread to compare with.
         anchor_id: ``(N,)`` nearest anchor of each sample.
     """
 
     count: np.ndarray
     mean: np.ndarray
     std: np.ndarray
-    scales: dict[str, float]
+    scales: dict[str, float | None]
     anchor_id: np.ndarray
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -63,8 +64,8 @@ def eval_cmd(
         lines.append(f"latency per frame (batch 1) median {lat['median_s'] * 1e3:.2f} ms; "
                      f"throughput {tp['samples_per_s']:.1f} samples/s at batch "
                      f"{tp['batch_size']}")
-    summary = {k: metrics[k] for k in ("overall", "methods", "latency", "throughput",
-                                       "sample_spread") if k in metrics}
+    keys = ("overall", "methods", "latency", "throughput", "sample_spread")
+    summary: dict[str, Any] = {k: metrics[k] for k in keys if k in metrics}
     emit({"output": str(output), **summary}, as_json, "\n".join(lines))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -84,14 +85,16 @@ def train_cmd(
     from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train
 
-    model = {"decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
-             "hf_path": str(hf_path) if hf_path else None, "reason_first": reason_first,
-             "selection": selection, "flow_supervision": flow_supervision,
-             "flow_space": flow_space, "noise_scale": noise_scale}
-    given = {"stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
-             "batch_size": batch_size, "lr": lr, "seed": seed, "device": device,
-             "schedule": schedule, "select": select,
-             "stage1_from": str(stage1_from.absolute()) if stage1_from else None}
+    model: dict[str, Any] = {
+        "decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
+        "hf_path": str(hf_path) if hf_path else None, "reason_first": reason_first,
+        "selection": selection, "flow_supervision": flow_supervision,
+        "flow_space": flow_space, "noise_scale": noise_scale}
+    given: dict[str, Any] = {
+        "stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
+        "batch_size": batch_size, "lr": lr, "seed": seed, "device": device,
+        "schedule": schedule, "select": select,
+        "stage1_from": str(stage1_from.absolute()) if stage1_from else None}
     fmt = "json"
     if config is not None:
         from anchortools.train.config_file import read_config_file

@@ -384,10 +384,10 @@ def drive_episode(task: Task) -> dict[str, Any]:
         "destination": scene.destination,
     }
     name = f"{_safe(drv.name)}_{ep.scenario}_{ep.index:04d}"
-    if record:
+    if task.record_dir is not None:
         result["record"] = f"{name}.mcap"
         _write_record(Path(task.record_dir) / f"{name}.mcap", msgs, ep, drv, result)
-    if video and frames:
+    if task.video_dir is not None and frames:
         from anchortools.drive.video import write_video
 
         result["video"] = write_video(Path(task.video_dir) / name, frames, fps=LOG_HZ / 2)

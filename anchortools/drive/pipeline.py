@@ -88,6 +88,7 @@ def _held_out(drivers: list[DriverSpec], seeds: list[int], allow: bool,
     for d in drivers:
         if d.kind != "run":
             continue
+        assert d.run_dir is not None  # a run driver names its run
         train, how = training_seeds(d.run_dir)
         if train is None:
             warnings.append(f"{d.name}: training seeds unknown ({how}); held-out not checked")
@@ -181,6 +182,7 @@ def drive(
     drivers = resolve_drivers(runs, planners, flow_steps, device, out)
     for d in drivers:
         if d.kind == "run":
+            assert d.run_dir is not None  # a run driver names its run
             check_run_spec(d.run_dir, SIM_HZ)
             from anchortools.drive.planners import _load
 
@@ -197,9 +199,9 @@ def drive(
     with OutputDir(out, overwrite=overwrite, inputs=list(runs), kind="drive") as tmp:
         rec_dir = tmp / "episodes" if record else None
         vid_dir = tmp / "videos" if video else None
-        for d in (rec_dir, vid_dir):
-            if d is not None:
-                d.mkdir()
+        for sub in (rec_dir, vid_dir):
+            if sub is not None:
+                sub.mkdir()
         tasks = [Task(drv, ep, plan_hz, str(rec_dir) if rec_dir else None,
                       str(vid_dir) if vid_dir and ep.index < video else None,
                       time_limit_s=time_limit_s)

@@ -177,11 +177,11 @@ def training_seeds(run_dir: str | Path) -> tuple[set[int] | None, str]:
                       f"from here (e.g. {missing[0]})")
     sim_dirs = {f.parent for f in files} | {f for f in files if f.is_dir()}
     for sd in sim_dirs:
-        sm = _read_json(sd / "manifest.json")
-        if not sm or sm.get("kind") != "sim_logs":
+        sim = _read_json(sd / "manifest.json")
+        if not sim or sim.get("kind") != "sim_logs":
             continue
         names = {f.name for f in files}
-        for ep in sm.get("episodes") or []:
+        for ep in sim.get("episodes") or []:
             if ep.get("file") in names or sd in files:
                 seeds.add(int(ep["seed"]))
     return seeds, f"{len(seeds)} simulated episode seed(s) from {len(files)} ingested input(s)"

@@ -171,7 +171,7 @@ def paired_bootstrap(a: np.ndarray, b: np.ndarray, n: int = 2000, seed: int = 0
             "p": float(min(1.0, 2 * side))}
 
 
-def _ms(values: Sequence[float]) -> dict[str, float]:
+def _ms(values: Sequence[float | None]) -> dict[str, float]:
     v = np.asarray([x for x in values if x is not None], np.float64)
     if v.size == 0:
         return {"mean": float("nan"), "std": float("nan"), "n": 0}

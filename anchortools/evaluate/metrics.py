@@ -223,7 +223,7 @@ def by_label(
 
 def row_groups(
     ps: dict[str, np.ndarray], kinds: Sequence[str], steps: int, dt: float,
-    nav_source: Sequence[str] | None = None,
+    nav_source: Sequence[str] | np.ndarray | None = None,
 ) -> dict[str, Any]:
     """``{"rows": {"all", "expert", "dream"}}`` of :func:`aggregate` blocks, plus
     ``"by_nav_source": {source: {"all", "expert", "dream"}}`` when ``nav_source`` is given.

@@ -256,7 +256,8 @@ def evaluate(
     wall = time.perf_counter() - t0
     with OutputDir(out, overwrite=overwrite, inputs=[run_dir, dataset_dir], kind="eval") as tmp:
         (tmp / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        np.savez_compressed(tmp / "predictions.npz", **preds)
+        # numpy's stub: a ** dict might name the keyword allow_pickle (a bool)
+        np.savez_compressed(tmp / "predictions.npz", **preds)  # type: ignore[arg-type]
         (tmp / "summary.md").write_text(summary_markdown(metrics, run_dir, dataset_dir))
         plot_trajectories(tmp / "trajectories.png", preds, trained.anchors, n_plots,
                           trained.dt)
