@@ -74,7 +74,7 @@ def cli() -> Any:
         for p in c.params:
             if getattr(p, "param_type_name", "") == "option" and getattr(p, "is_flag", False):
                 p.metavar = ""
-        c.get_help_option = _bare_help(c.get_help_option)
+        c.get_help_option = _bare_help(c.get_help_option)  # type: ignore[method-assign]
     return cmd
 
 
