@@ -3,6 +3,7 @@ imports no stage's heavy dependencies (each command imports its stage when it ru
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -63,3 +64,21 @@ def test_starting_the_cli_imports_nothing_heavy() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_an_error_under_json_is_a_json_document_too(tmp_path) -> None:
+    """The console script with --json: bad input is still one line on stderr and exit 2, and
+    stdout holds one JSON document with the message, so a caller parsing stdout sees it."""
+    missing = tmp_path / "no_run"
+    res = subprocess.run([sys.executable, "-m", "anchortools.cli.main", "eval", str(missing),
+                          "--dataset", str(tmp_path), "-o", str(tmp_path / "rep"), "--json"],
+                         capture_output=True, text=True)
+    assert res.returncode == 2
+    line = res.stderr.strip()
+    assert len(line.splitlines()) == 1 and line.startswith(f"error: {tmp_path}")
+    doc = json.loads(res.stdout)
+    assert doc == {"error": {"message": line.removeprefix("error: "), "exit_code": 2}}
+    plain = subprocess.run([sys.executable, "-m", "anchortools.cli.main", "eval", str(missing),
+                            "--dataset", str(tmp_path), "-o", str(tmp_path / "rep")],
+                           capture_output=True, text=True)
+    assert plain.returncode == 2 and plain.stdout == ""  # without --json, stdout stays empty

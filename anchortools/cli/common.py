@@ -23,8 +23,14 @@ T = TypeVar("T")
 
 
 def fail(message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
-    """Print ``error: message`` on one line to stderr and return the Exit to raise."""
-    typer.echo(f"error: {' '.join(message.split())}", err=True)
+    """Print ``error: message`` on one line to stderr and return the Exit to raise; under
+    ``--json`` stdout also gets one document ``{"error": {"message", "exit_code"}}`` so a
+    pipeline reading stdout sees the failure as JSON too."""
+    text = " ".join(message.split())
+    typer.echo(f"error: {text}", err=True)
+    if "--json" in sys.argv[1:]:
+        sys.stdout.write(json.dumps({"error": {"message": text, "exit_code": code}}) + "\n")
+        sys.stdout.flush()
     return typer.Exit(code)
 
 
