@@ -178,3 +178,26 @@ def test_bad_reports_are_one_line_errors(grid: dict, tmp_path: Path) -> None:
     res = CliRunner().invoke(app, ["compare", str(bad), "-o", str(tmp_path / "e")])
     assert res.exit_code == 2 and "predictions.npz: not an .npz archive" in res.output
     assert not (tmp_path / "e").exists()
+
+
+def test_paired_comfort_test_matches_an_independent_count(grid: dict) -> None:
+    """The adjacent-variant comfort test: per expert row, the share of a variant's seeds whose
+    plan passes Bench2Drive's bounds (recomputed here from the predictions), a - b in points."""
+    from anchortools.evaluate.comfort import comfort_pass
+
+    root = grid["root"]
+
+    def per_row(name: str) -> dict[str, float]:
+        z = np.load(root / f"{name}.eval" / "predictions.npz")
+        ex = np.asarray(z["kind"]).astype(str) != "dream"
+        ok = comfort_pass(z["trajectory"].astype(np.float64)[ex], 0.25, "savgol")["all"]
+        ids = np.asarray(z["sample_id"]).astype(str)[ex].tolist()
+        return dict(zip(ids, ok.astype(float), strict=True))
+
+    r0, r1, d0 = per_row("res_s0"), per_row("res_s1"), per_row("det_s0")
+    keys = sorted(set(r0) & set(r1) & set(d0))
+    want = 100 * np.mean([(r0[k] + r1[k]) / 2 - d0[k] for k in keys])
+    (t,) = grid["metrics"]["paired_tests"]
+    assert t["expert_comfort"]["n"] == len(keys)
+    assert t["expert_comfort"]["mean"] == pytest.approx(want, abs=1e-9)
+    assert "expert comfort (points)" in (grid["out"] / "summary.md").read_text()

@@ -134,7 +134,10 @@ def _eval_rows(path: Path, dt: float) -> dict[str, np.ndarray]:
         raise InputError(f, f"unreadable predictions: {err}") from None
     cv = constant_velocity(speed, gt.shape[1], dt)  # eval's own baseline, per row
     ade = np.linalg.norm(traj - gt, axis=-1).mean(-1)
+    from anchortools.evaluate.comfort import comfort_pass
+
     return {
+        "comfort": comfort_pass(traj, dt, "savgol")["all"].astype(np.float64),
         "sample_id": sample_id,
         "expert": kind != "dream",
         "ade": ade,
@@ -311,6 +314,8 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
             for expert, name in ((True, "expert_ade"), (False, "dream_ade")):
                 t[name] = _paired(_per_row(ea, "ade", expert), _per_row(eb, "ade", expert),
                                   bootstrap)
+            t["expert_comfort"] = _paired(_per_row(ea, "comfort", True),
+                                          _per_row(eb, "comfort", True), bootstrap, scale=100.0)
         da, db = by[a]["drive"], by[b]["drive"]
         if da and db:
             for key in ("ds", "success"):
@@ -391,12 +396,12 @@ def summary_markdown(metrics: dict[str, Any]) -> str:
                          + " | ".join(_f(c["abilities"].get(a), 0) for a in abil) + " |")
     if metrics["paired_tests"]:
         lines += ["", "## Adjacent variants, paired (a - b; * = the 95 % interval excludes 0)",
-                  "", "| a | b | expert ADE (m) | dream ADE (m) | DS | SR (points) |",
-                  "|---|---|---|---|---|---|"]
+                  "", "| a | b | expert ADE (m) | dream ADE (m) | expert comfort (points) | DS "
+                  "| SR (points) |", "|---|---|---|---|---|---|---|"]
         for t in metrics["paired_tests"]:
             lines.append(f"| {t['a']} | {t['b']} | {_t(t.get('expert_ade'))} | "
-                         f"{_t(t.get('dream_ade'))} | {_t(t.get('ds'), 1)} | "
-                         f"{_t(t.get('success'), 1)} |")
+                         f"{_t(t.get('dream_ade'))} | {_t(t.get('expert_comfort'), 1)} | "
+                         f"{_t(t.get('ds'), 1)} | {_t(t.get('success'), 1)} |")
     return "\n".join(lines) + "\n"
 
 
