@@ -273,3 +273,16 @@ def test_cli_skip_summary_is_a_line_per_reason_not_per_file(tmp_path: Path,
     assert skip_lines(few) == ["skipped: a.bag: truncated", "skipped: b.bag: truncated",
                                "skipped 4 inputs: LFS (e.g. 0.mcap; the manifest's 'skipped' "
                                "lists each)"]
+
+
+def test_inputs_are_recorded_absolute(tmp_path: Path, shared_data: Path, monkeypatch) -> None:
+    """An input given relative to the working directory is recorded absolute (as every later
+    stage records its inputs), so what follows the chain — drive's held-out check — finds it
+    from any directory."""
+    monkeypatch.chdir(shared_data.parent)
+    rel = Path(shared_data.name) / "evo" / "ROS_example.bag"
+    manifest = ingest([rel], tmp_path / "store", progress=False)
+    (rec,) = manifest["inputs"]
+    assert Path(rec["path"]).is_absolute() and Path(rec["path"]) == (shared_data.parent / rel)
+    monkeypatch.chdir(tmp_path)
+    assert Path(rec["path"]).is_file()

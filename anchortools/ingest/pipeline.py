@@ -11,6 +11,7 @@ over machines (Ray, Dask) and write the results with :func:`write_log_tables`.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import os
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -259,7 +260,7 @@ def ingest_unit(
         else path.stat().st_size
     )
     return out, {
-        "path": str(path),
+        "path": os.path.abspath(path),  # absolute, as the later stages record their inputs
         "format": fmt,
         "bytes": size,
         "content_hash": digest.get("hash"),
