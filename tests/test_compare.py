@@ -201,3 +201,27 @@ def test_paired_comfort_test_matches_an_independent_count(grid: dict) -> None:
     assert t["expert_comfort"]["n"] == len(keys)
     assert t["expert_comfort"]["mean"] == pytest.approx(want, abs=1e-9)
     assert "expert comfort (points)" in (grid["out"] / "summary.md").read_text()
+
+
+def test_runs_of_the_same_flags_from_code_with_other_defaults_are_told_apart(
+        grid: dict, tmp_path: Path) -> None:
+    """Variants come from the resolved model settings, not only the flags given: a run whose
+    resolved config differs in a default (here the flow space) is its own variant, while the
+    fitted values that differ between seeds (scales, temperature) never split one."""
+    import shutil
+
+    root = grid["root"]
+    alt_run, alt_eval = tmp_path / "alt_run", tmp_path / "alt.eval"
+    shutil.copytree(root / "res_s0", alt_run)
+    shutil.copytree(root / "res_s0.eval", alt_eval)
+    man = json.loads((alt_run / "manifest.json").read_text())
+    man["parameters"]["model"]["flow_space"] = "coordinate"
+    man["parameters"]["model"].pop("flow_basis", None)
+    (alt_run / "manifest.json").write_text(json.dumps(man))
+    ev = json.loads((alt_eval / "manifest.json").read_text())
+    ev["inputs"]["run"]["path"] = str(alt_run)
+    (alt_eval / "manifest.json").write_text(json.dumps(ev))
+    m = compare([root / "res_s0.eval", root / "res_s1.eval", alt_eval], tmp_path / "cmp")
+    assert set(m["variants"]) == {"ar / residual (flow_space=coordinate)",
+                                  "ar / residual (flow_space=principal)"}
+    assert m["variants"]["ar / residual (flow_space=principal)"]["seeds"] == [0, 1]

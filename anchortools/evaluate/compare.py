@@ -31,6 +31,26 @@ __all__ = ["Report", "compare", "load_report", "paired_bootstrap", "variant_of"]
 
 #: Training settings that do not make a different variant.
 _NOT_VARIANT = {"seed", "device", "stage1_epochs", "stage2_epochs", "stage1_from", "log_every"}
+#: Resolved model settings that the trainer fits or the data fixes, per run: not a variant.
+_FITTED = {"flow_center", "flow_scale", "flow_basis", "candidate_temperature", "noise_scale",
+           "selection", "num_anchors", "steps", "history_steps", "max_agents",
+           "agent_features", "dt", "residual_scale", "full_scale", "hf_path"}
+
+
+def _with_resolved_model(train: dict[str, Any], resolved: dict[str, Any]) -> dict[str, Any]:
+    """The run's training parameters with its resolved model settings (defaults of the code it
+    was trained with, older configs read as trained) under the overrides it was given, so runs
+    of the same flags made by code with other defaults are told apart."""
+    if not resolved:
+        return train
+    from anchortools.model.config import ModelConfig
+
+    try:
+        full = ModelConfig.from_dict(dict(resolved)).to_dict()
+    except ValueError:
+        full = dict(resolved)
+    model = {k: v for k, v in full.items() if k not in _FITTED}
+    return {**train, "model": {**model, **(train.get("model") or {})}}
 
 
 @dataclass
@@ -105,8 +125,9 @@ def load_report(path: str | Path) -> Report:
     if kind not in ("eval", "drive"):
         raise InputError(path / "manifest.json", f"kind is {kind!r}, expected eval or drive")
     run = _run_of(path, manifest, kind)
-    params = ({} if run is None else
-              read_json(run / "manifest.json", "run").get("parameters", {}).get("train", {}))
+    run_params = ({} if run is None else
+                  read_json(run / "manifest.json", "run").get("parameters", {}))
+    params = _with_resolved_model(run_params.get("train", {}), run_params.get("model") or {})
     metrics = read_json(path / "metrics.json", versioned=True)
     rep = Report(path=path, kind=kind, run=run, variant=variant_of(params),
                  seed=int(params.get("seed", 0)), metrics=metrics, params=params)
