@@ -240,9 +240,6 @@ def train(
             load_checkpoint(run_dir, model)
             start_epoch, step = int(state["epochs_done"]), int(state["step"])
             opt_state_stage = int(state["stage"])
-            if dinfo.is_main:  # the resumed settings (epoch counts may have grown)
-                saved = config_path(run_dir)
-                write_config_file(saved or run_dir / f"config.{config_format}", cfg)
         elif dinfo.is_main:
             tmp = folder.start()  # the temporary sibling until the first checkpoint
             np.save(tmp / "anchors.npy", inputs.anchors)
@@ -396,6 +393,10 @@ def train(
                 if epoch + 1 == cfg.total_epochs and cfg.tune_inference and stage == 2:
                     inference = _tune_inference(folder.path, model, model_cfg, cfg, best,
                                                 epoch, val_ds, device)
+                if resume:  # the resumed settings (epoch counts may have grown), with the
+                    # epoch's checkpoint: a resume refused before it leaves the run as it was
+                    saved = config_path(folder.path)
+                    write_config_file(saved or folder.path / f"config.{config_format}", cfg)
                 _write_run_manifest(folder.path, inputs, model_cfg, cfg, history, warnings,
                                     complete=epoch + 1 == cfg.total_epochs,
                                     wall=time.perf_counter() - t_start,
