@@ -308,7 +308,8 @@ def test_config_file_trains_and_the_saved_config_repeats_the_run(data: dict[str,
     for text, why in [("stage1_epoch = 1\n", "unknown setting 'stage1_epoch'"),
                       ("[model]\nsteps = 4\n", "model.steps is set by the dataset"),
                       ("[model]\nwidth = 4\n", "model.width is not a model setting"),
-                      ("lr = \n", "not valid TOML"), ("lr = -1.0\n", "lr must be > 0")]:
+                      ("lr = \n", "not valid TOML"), ("lr = -1.0\n", "lr must be > 0"),
+                      ('seed = "x"\n', "seed must be an integer, got 'x'")]:
         bad = tmp_path / "bad.toml"
         bad.write_text(text)
         out = tmp_path / "never"

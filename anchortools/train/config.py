@@ -13,6 +13,16 @@ SCHEDULES = ("cosine", "constant")
 SELECTS = ("best", "last")
 
 
+#: Accepted Python types per annotation (``from __future__ import annotations``: strings).
+_KINDS: dict[str, tuple[type, ...]] = {
+    "int": (int,), "float": (int, float), "float | None": (int, float), "str": (str,),
+    "str | None": (str,), "bool": (bool,), "dict[str, Any]": (dict,),
+}
+_KIND_NAMES = {"int": "an integer", "float": "a number", "float | None": "a number",
+               "str": "a string", "str | None": "a string", "bool": "true or false",
+               "dict[str, Any]": "a table"}
+
+
 @dataclass
 class TrainConfig:
     """Optimisation parameters of a two-stage run.
@@ -54,6 +64,13 @@ class TrainConfig:
     model: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for f in fields(self):  # a config file's values arrive untyped: check each kind
+            v = getattr(self, f.name)
+            want = _KINDS.get(str(f.type))
+            if want is None or (v is None and "None" in str(f.type)):
+                continue
+            if (isinstance(v, bool) and bool not in want) or not isinstance(v, want):
+                raise ValueError(f"{f.name} must be {_KIND_NAMES[str(f.type)]}, got {v!r}")
         for name in ("stage1_epochs", "stage2_epochs"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
