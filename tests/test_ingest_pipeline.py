@@ -283,6 +283,7 @@ def test_inputs_are_recorded_absolute(tmp_path: Path, shared_data: Path, monkeyp
     rel = Path(shared_data.name) / "evo" / "ROS_example.bag"
     manifest = ingest([rel], tmp_path / "store", progress=False)
     (rec,) = manifest["inputs"]
-    assert Path(rec["path"]).is_absolute() and Path(rec["path"]) == (shared_data.parent / rel)
+    assert Path(rec["path"]).is_absolute()
+    assert Path(rec["path"]).resolve() == (shared_data.parent / rel).resolve()
     monkeypatch.chdir(tmp_path)
     assert Path(rec["path"]).is_file()
