@@ -97,10 +97,10 @@ def train_cmd(
         "stage1_from": str(stage1_from.absolute()) if stage1_from else None}
     fmt = "json"
     if config is not None:
-        from anchortools.train.config_file import read_config_file
+        from anchortools.train.config_file import config_format, read_config_file
 
         from_file = guarded(lambda: read_config_file(config))
-        fmt = config.suffix.lower().lstrip(".")
+        fmt = config_format(config)
         model = {**from_file.pop("model"), **{k: v for k, v in model.items() if v is not None}}
         given = {**from_file, **{k: v for k, v in given.items() if v is not None}}
     if resume:

@@ -83,11 +83,16 @@ def load_hf(path: str | Path, num_anchors: int) -> tuple[Any, HFTokenizer]:
             tok.pad_token = tok.eos_token
         else:
             tok.add_special_tokens({"pad_token": "<pad>"})
+    _fit_embeddings(lm, tok)
+    return lm, HFTokenizer(tok, num_anchors)
+
+
+def _fit_embeddings(lm: Any, tok: Any) -> None:
+    """Grow the LM's token embeddings to the tokenizer's vocabulary (the added tokens)."""
     # a causal LM's input embeddings are an nn.Embedding (resize_token_embeddings needs one)
     embeddings = cast(torch.nn.Embedding, lm.get_input_embeddings())
     if embeddings.num_embeddings < len(tok):
         lm.resize_token_embeddings(len(tok))
-    return lm, HFTokenizer(tok, num_anchors)
 
 
 def save_hf_files(folder: str | Path, lm: Any, tokenizer: HFTokenizer) -> Path:
@@ -118,8 +123,7 @@ def load_hf_from_config(folder: str | Path, num_anchors: int) -> tuple[Any, HFTo
         raise InputError(p, f"cannot load the run's LM files: {str(err).splitlines()[0]}"
                          ) from None
     lm = AutoModelForCausalLM.from_config(config)
-    if lm.get_input_embeddings().num_embeddings < len(tok):
-        lm.resize_token_embeddings(len(tok))
+    _fit_embeddings(lm, tok)
     return lm, HFTokenizer(tok, num_anchors)
 
 

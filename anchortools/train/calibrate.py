@@ -53,10 +53,11 @@ def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str,
     fit_flow_norm`) and, with ``space="principal"``, the ``flow_basis`` of the shapes holding
     ``variance`` (:func:`anchortools.model.flow.fit_flow_basis`). Both robust to heavy tails
     (median, winsorised moments)."""
+    from anchortools.model.config import FLOW_SPACES
     from anchortools.model.flow import fit_flow_basis, fit_flow_norm
 
-    if space not in ("principal", "coordinate"):
-        raise ValueError(f"unknown flow space {space!r} (known: principal, coordinate)")
+    if space not in FLOW_SPACES:
+        raise ValueError(f"unknown flow space {space!r} (known: {', '.join(FLOW_SPACES)})")
     x = flow_targets(data, anchors, flow, supervision, top_m)
     center, scale = fit_flow_norm(x)
     out = {"flow_center": center, "flow_scale": scale}

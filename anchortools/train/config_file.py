@@ -38,7 +38,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - the same parser, packaged before 3.11
     import tomli as tomllib
 
-__all__ = ["CONFIG_FORMATS", "config_path", "read_config_file", "write_config_file"]
+__all__ = ["CONFIG_FORMATS", "config_format", "config_path", "read_config_file",
+           "write_config_file"]
 
 #: File formats, by suffix.
 CONFIG_FORMATS = ("toml", "json")
@@ -47,7 +48,8 @@ _SHAPE_FIELDS = frozenset({"num_anchors", "steps", "history_steps", "max_agents"
                            "agent_features", "dt"})
 
 
-def _format_of(path: Path) -> str:
+def config_format(path: Path) -> str:
+    """``toml`` or ``json``, by the file's suffix (InputError otherwise)."""
     fmt = path.suffix.lower().lstrip(".")
     if fmt not in CONFIG_FORMATS:
         raise InputError(path, f"a config file ends in .toml or .json, not {path.suffix!r}")
@@ -61,7 +63,7 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         InputError: unreadable, not TOML/JSON, not a table, an unknown key or a model shape key.
     """
     path = Path(path)
-    fmt = _format_of(path)
+    fmt = config_format(path)
     try:
         raw = path.read_bytes()
     except OSError as err:
@@ -109,7 +111,7 @@ def write_config_file(path: str | Path, cfg: TrainConfig) -> Path:
     import tomli_w
 
     path = Path(path)
-    fmt = _format_of(path)
+    fmt = config_format(path)
     d = _drop_none(cfg.to_dict())
     text = (tomli_w.dumps(d) if fmt == "toml"
             else json.dumps(d, indent=2, sort_keys=True) + "\n")

@@ -56,7 +56,7 @@ from anchortools.train.share import read_stage1_source
 if TYPE_CHECKING:
     from anchortools.model.planner import AnchorVLA
 
-__all__ = ["build_model", "epoch_seed", "move_batch", "train"]
+__all__ = ["epoch_seed", "train"]
 
 
 def epoch_seed(seed: int, epoch: int) -> int:
@@ -336,14 +336,15 @@ def train(
                 opt.step()
                 step += 1
                 bs = len(batch["anchor_id"])
-                tot += float(loss.detach()) * bs
+                loss_value = float(loss.detach())  # one device sync per step
+                tot += loss_value * bs
                 n += bs
                 for k, v in logs.items():
                     logs_sum[k] = logs_sum.get(k, 0.0) + float(v) * bs
-                bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
+                bar.set_postfix(loss=f"{loss_value:.4f}")
                 if dinfo.is_main and step % cfg.log_every == 0:
                     metrics_log.write("step", {"step": step, "epoch": epoch + 1,
-                                               "stage": stage, "loss": float(loss.detach()),
+                                               "stage": stage, "loss": loss_value,
                                                "lr": base_lr * factor, **logs})
             bar.close()
             rec: dict[str, Any] = {
