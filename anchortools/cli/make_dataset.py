@@ -8,6 +8,19 @@ from typing import Annotated
 import typer
 
 from anchortools.cli.common import emit, guarded
+from anchortools.dataset.augment import ShiftConfig
+from anchortools.errors import InputError
+
+_SHIFT = ShiftConfig()
+
+
+def _shift_config(kind: str, fraction: float, max_m: float, max_deg: float) -> ShiftConfig:
+    if kind != "shift":
+        raise InputError("--augment", f"unknown augmentation {kind!r} (one of: shift)")
+    try:
+        return ShiftConfig(fraction=fraction, max_lateral_m=max_m, max_yaw_deg=max_deg)
+    except ValueError as err:
+        raise InputError("--augment shift", str(err)) from None
 
 
 def make_dataset_cmd(
@@ -34,6 +47,23 @@ def make_dataset_cmd(
     frame: Annotated[
         str, typer.Option(help="Export frame: rep103 (x forward, y left) or carla (y right).")
     ] = "rep103",
+    augment: Annotated[
+        str | None,
+        typer.Option(
+            help="'shift': add recovery rows to the train split (SimLingo's shift "
+            "augmentation: the ego moved sideways and turned, its label steering back onto the "
+            "expert's path)."
+        ),
+    ] = None,
+    shift_fraction: Annotated[
+        float, typer.Option(min=0.0, max=1.0, help="Share of moving train samples shifted.")
+    ] = _SHIFT.fraction,
+    shift_max_m: Annotated[
+        float, typer.Option(min=0.0, help="Largest lateral shift, metres.")
+    ] = _SHIFT.max_lateral_m,
+    shift_max_deg: Annotated[
+        float, typer.Option(min=0.0, help="Largest rotation, degrees.")
+    ] = _SHIFT.max_yaw_deg,
     overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print info.json as JSON.")] = False,
 ) -> None:
@@ -48,8 +78,15 @@ def make_dataset_cmd(
         anchortools make-dataset out/samples --codebook out/codebook --logs out/logs -o out/dataset
 
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --mix driving=1,dream=1
+
+        anchortools make-dataset out/samples --codebook out/cb -o out/ds --augment shift
     """
     from anchortools.dataset.build import make_dataset
+
+    shift = None
+    if augment is not None:
+        shift = guarded(lambda: _shift_config(augment, shift_fraction, shift_max_m,
+                                              shift_max_deg))
     info = guarded(
         lambda: make_dataset(
             samples,
@@ -65,6 +102,7 @@ def make_dataset_cmd(
             frame=frame,
             overwrite=overwrite,
             progress=not as_json,
+            augment=shift,
         )
     )
     sp = info["splits"]

@@ -7,6 +7,7 @@ a log store (``ingest``) for the scene (agents, camera frames). Writes ``info.js
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from collections import Counter
@@ -22,6 +23,7 @@ from anchortools.anchors.codebook import load_codebook
 from anchortools.anchors.io import check_spec_match, samples_spec
 from anchortools.anchors.soft_targets import DEFAULT_GAMMA, DEFAULT_TOP_N, compute_soft_targets
 from anchortools.dataset import prompts as P
+from anchortools.dataset.augment import ShiftConfig, draw_shifts, shift_agents, shift_window
 from anchortools.dataset.commentary import commentary_texts, driving_facts
 from anchortools.dataset.dream import Limits
 from anchortools.dataset.frames import FRAMES, to_frame
@@ -61,6 +63,9 @@ DEFAULT_MIX: dict[str, float] = {
 }
 #: Draw streams of :func:`~anchortools.dataset.seeding.uniform` (fixed: rows are reproducible).
 _S_KIND, _S_NAV, _S_MODE, _S_COMM, _S_VQA, _S_DREAM = 1, 2, 3, 10, 20, 100
+_S_SHIFT_PICK, _S_SHIFT_LAT, _S_SHIFT_YAW = 200, 201, 202
+#: sample-id suffix of a recovery row (``--augment shift``)
+SHIFT_SUFFIX = "~shift"
 
 
 def parse_mix(text: str | Mapping[str, float] | None) -> dict[str, float]:
@@ -275,7 +280,10 @@ def _build_log(
     speed_limit: float,
     limits: Limits,
     schema: pa.Schema,
+    shift: tuple[np.ndarray, np.ndarray, float | None] | None = None,
 ) -> pa.Table:
+    """The rows of one log's samples; with ``shift`` = ``(d, psi, recover_s)`` per sample,
+    recovery rows instead (:mod:`anchortools.dataset.augment`), all of kind ``driving``."""
     steps, dt = int(spec["steps"]), float(spec["dt"])
     hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
     n = table.num_rows
@@ -290,6 +298,14 @@ def _build_log(
     yaw_rate = _finite(table, "yaw_rate", where)
     command = table.column("command").to_numpy().astype(np.int64)
     t0 = table.column("t0_ns").to_numpy().astype(np.int64)
+    delta = None
+    if shift is not None:
+        sh = shift_window(future, history.reshape(n, hs, 2), tp, tpn, path, shift[0], shift[1],
+                          speed, dt, shift[2])
+        future, path, tp, tpn = sh["future"], sh["path"], sh["target_point"], \
+            sh["target_point_next"]
+        history = sh["history"].reshape(n, 2 * hs).astype(history.dtype)
+        delta = sh["delta"]
     sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
     keys = sample_keys(sids, seed)
     s_cnt = max(max_agents, 32)  # agents considered for safety (the row keeps max_agents)
@@ -299,12 +315,17 @@ def _build_log(
     else:
         scene = empty_scene(n, s_cnt, steps)
         frames = [None] * n
+    if shift is not None and delta is not None:
+        scene = dataclasses.replace(scene, agents=shift_agents(scene.agents, scene.mask, delta,
+                                                               shift[1]))
     # kinds
     probs = np.array([mix[k] for k in KINDS])
     kind_idx = np.minimum(
         np.searchsorted(np.cumsum(probs), uniform(keys, _S_KIND), side="right"), len(KINDS) - 1
     )
     kinds = np.array(KINDS, dtype=object)[kind_idx]
+    if shift is not None:
+        kinds[:] = "driving"
     use_cmd = uniform(keys, _S_NAV) < 0.5
     facts = driving_facts(future, path, speed, command, dt, scene)
     prompt = np.empty(n, dtype=object)
@@ -435,6 +456,49 @@ MODEL_COLUMNS = ("trajectory", "anchor_id", "topn_ids", "topn_weights", "target_
 CODEBOOK_FILES = ("manifest.json", "codebook.json", "anchors.npy")
 
 
+def _shifted_rows(
+    log: str,
+    table: pa.Table,
+    files: list[Path],
+    spec: dict[str, Any],
+    anchors: np.ndarray,
+    scene_src: LogScene | None,
+    mix: dict[str, float],
+    seed: int,
+    max_agents: int,
+    top_n: int,
+    gamma: float,
+    speed_limit: float,
+    limits: Limits,
+    schema: pa.Schema,
+    cfg: ShiftConfig,
+) -> pa.Table | None:
+    """One log's recovery rows (None when no sample is picked)."""
+    sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
+    keys = sample_keys(sids, seed)
+    speed = _finite(table, "speed", files[0])
+    picked, d, psi = draw_shifts(uniform(keys, _S_SHIFT_PICK), uniform(keys, _S_SHIFT_LAT),
+                                 uniform(keys, _S_SHIFT_YAW), speed, cfg)
+    idx = np.nonzero(picked)[0]
+    if not len(idx):
+        return None
+    sub = table.take(pa.array(idx))
+    col = sub.schema.get_field_index("sample_id")
+    sub = sub.set_column(col, sub.schema.field(col),
+                         pa.array([f"{s}{SHIFT_SUFFIX}" for s in sids[idx]], pa.string()))
+    return _build_log(log, sub, files, spec, anchors, scene_src, mix, seed, max_agents, top_n,
+                      gamma, speed_limit, limits, schema, shift=(d[idx], psi[idx], cfg.recover_s))
+
+
+def _augment_info(cfg: ShiftConfig | None, rows: int | None) -> dict[str, Any] | None:
+    if cfg is None:
+        return None
+    out: dict[str, Any] = {"kind": "shift", **dataclasses.asdict(cfg)}
+    if rows is not None:
+        out["rows"] = int(rows)
+    return out
+
+
 def _embed_codebook(codebook_dir: Path, dest: Path) -> None:
     """Copy the codebook the rows were labelled with into the dataset."""
     import shutil
@@ -460,6 +524,7 @@ def make_dataset(
     frame: str = "rep103",
     overwrite: bool = False,
     progress: bool = False,
+    augment: ShiftConfig | None = None,
 ) -> dict[str, Any]:
     """Build a dataset folder; return its ``info.json`` content.
 
@@ -480,6 +545,10 @@ def make_dataset(
             :mod:`anchortools.dataset.frames`.
         progress: show progress on stderr (samples done; a bar on a terminal, else a line every
             few seconds: :mod:`anchortools.progress`).
+        augment: recovery rows (SimLingo's shift augmentation, :mod:`anchortools.dataset.augment`):
+            in the train split only, a share of the moving samples get one extra ``driving`` row
+            whose ego is shifted and turned, its label recovering onto the expert's path. Their
+            sample ids end in :data:`SHIFT_SUFFIX`.
 
     Raises:
         InputError: bad stores, mismatched trajectory specs, bad options.
@@ -567,7 +636,7 @@ def make_dataset(
         }
         for s in SPLITS
     }
-    n_scene = n_frames = 0
+    n_scene = n_frames = n_shifted = 0
     with OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset") as tmp:
         writer = _SplitWriter(tmp, schema, rows_per_part)
         bar = progress_bar(total=sum(counts.values()), unit="sample", desc="make-dataset",
@@ -606,6 +675,16 @@ def make_dataset(
                 )
                 sp = assignment[log]
                 writer.write(sp, to_frame(rows, frame))
+                if augment is not None and sp == "train":
+                    extra = _shifted_rows(log, table, groups[log], spec, anchors, scene_src,
+                                          weights, seed, max_agents, top_n, gamma, limit,
+                                          limits, schema, augment)
+                    if extra is not None:
+                        n_shifted += extra.num_rows
+                        writer.write(sp, to_frame(extra, frame))
+                        stats[sp]["kind"].update(["driving"] * extra.num_rows)
+                        stats[sp]["nav_source"].update(
+                            str(v).lower() for v in extra.column("nav_source").to_pylist())
                 for col in ("kind", "instruction_type", "safe", "dream_mode", "nav_source"):
                     vals = rows.column(col).to_pylist()
                     stats[sp][col].update(str(v).lower() for v in vals if v is not None)
@@ -658,6 +737,7 @@ def make_dataset(
             "speed_limit_kmh": float(speed_limit_kmh),
             "rows_with_scene": int(n_scene),
             "rows_with_frame": int(n_frames),
+            "augment": _augment_info(augment, n_shifted),
             "columns": [f.name for f in schema],
             "warnings": warnings,
         }
@@ -676,6 +756,7 @@ def make_dataset(
                 "speed_limit_kmh": speed_limit_kmh,
                 "log_speed_limits_kmh": dict(log_speed_limits_kmh or {}),
                 "rows_per_part": rows_per_part,
+                "augment": _augment_info(augment, None),
             },
             inputs=inputs,
             counts={"rows": info["rows"], **{s: split_info[s]["rows"] for s in SPLITS}},
