@@ -104,6 +104,7 @@ fi
 ORDER=$(for v in $VARIANTS; do printf '%s / %s,' "${v%%:*}" "${v##*:}"; done)
 anchortools compare "$OUT"/runs/*.eval "$OUT"/runs/*.drive -o "$OUT/compare" --order "$ORDER" \
   --overwrite
+python "$HERE/paper_orders.py" "$OUT/compare/metrics.json" > "$OUT/compare/orders.md"
 echo "wall: $(( $(date +%s) - start )) s on $CORES cores ($SIZE, $SEEDS seed(s), $DEVICE)" \
   | tee "$OUT/compare/wall.txt"
-echo "table: $OUT/compare/summary.md"
+echo "table: $OUT/compare/summary.md; the paper's orders: $OUT/compare/orders.md"

@@ -52,6 +52,8 @@ def test_the_table_holds_every_variant_from_its_own_reports(grid: Path) -> None:
     assert {"constant_velocity", "expert"} <= set(m["baselines"])
     assert [(t["a"], t["b"]) for t in m["paired_tests"]] == list(pairwise(VARIANTS))
     assert (grid / "compare" / "wall.txt").read_text().startswith("wall:")
+    orders = (grid / "compare" / "orders.md").read_text()
+    assert orders.count("| closed-loop SR (%) |") == 2  # both of the paper's tables judged
 
 
 def test_a_rerun_resumes_and_redoes_nothing(grid: Path) -> None:

@@ -1,0 +1,100 @@
+"""Whether the paper's two ablation orders appear in a `compare` of the ablation grid.
+
+Usage: python pipelines/paper_orders.py COMPARE/metrics.json > COMPARE/orders.md
+
+AnchorVLA's Table 3 (the decision) orders `none < query < ar` and its Table 4 (the flow)
+`deterministic < full < residual`, both by Bench2Drive success rate. For each order and each
+measure (closed loop: success rate, driving score; open loop: expert and instruction ADE, lower
+is better) this prints the measured means in the paper's order, whether they follow it, and the
+paired test of each adjacent pair that `compare` ran (`*`: its 95 % interval excludes 0). Every
+number comes from the metrics file; nothing is typed by hand.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+ORDERS = {
+    "Table 3, the decision (paper SR 70.91 < 73.81 < 77.28)":
+        ["none / residual", "query / residual", "ar / residual"],
+    "Table 4, the flow (paper SR 70.45 < 72.73 < 77.28)":
+        ["ar / deterministic", "ar / full", "ar / residual"],
+}
+# (label, how to read it from a variant, higher is better, paired-test key)
+MEASURES: list[tuple[str, Any, bool, str | None]] = [
+    ("closed-loop SR (%)", lambda v: ((v.get("closed_loop") or {}).get("sr") or {}).get("mean"),
+     True, "success"),
+    ("closed-loop DS", lambda v: ((v.get("closed_loop") or {}).get("ds") or {}).get("mean"),
+     True, "ds"),
+    ("expert ADE (m)", lambda v: v["open_loop"]["model"]["expert"]["ade"]["mean"], False,
+     "expert_ade"),
+    ("instruction ADE (m)", lambda v: v["open_loop"]["model"]["dream"]["ade"]["mean"], False,
+     "dream_ade"),
+]
+
+
+def _test(tests: list[dict[str, Any]], a: str, b: str, key: str) -> str:
+    """``better - worse`` as the paper orders them (a is the paper's worse), from either
+    direction compare ran it."""
+    for t in tests:
+        for x, y, sign in ((t["a"], t["b"], 1.0), (t["b"], t["a"], -1.0)):
+            if (x, y) == (b, a) and key in t:
+                r = t[key]
+                lo, hi = sorted((sign * r["lo"], sign * r["hi"]))
+                star = "*" if lo > 0 or hi < 0 else ""
+                return f"{sign * r['mean']:+.3f} [{lo:+.3f}, {hi:+.3f}]{star}"
+    return "not tested"
+
+
+def orders(metrics: dict[str, Any]) -> str:
+    """The Markdown report of :data:`ORDERS` on a compare ``metrics.json``."""
+    variants = metrics["variants"]
+    tests = metrics.get("paired_tests") or []
+    out: list[str] = []
+    for title, chain in ORDERS.items():
+        out += [f"### {title}", ""]
+        missing = [c for c in chain if c not in variants]
+        if missing:
+            out += [f"not measured: no runs of {', '.join(missing)}", ""]
+            continue
+        out += ["| measure | " + " | ".join(chain) + " | paper's order? | "
+                + " | ".join(f"{b} - {a}" for a, b in itertools.pairwise(chain))
+                + " |",
+                "|---" * (len(chain) + 2 + len(chain) - 1) + "|"]
+        for label, get, higher, key in MEASURES:
+            vals = [get(variants[c]) for c in chain]
+            if any(v is None for v in vals):
+                continue
+            steps = [(b > a) if higher else (b < a) for a, b in itertools.pairwise(vals)]
+            verdict = "yes" if all(steps) else ("partly" if any(steps) else "no")
+            cells = [_test(tests, a, b, key) if key else "–"
+                     for a, b in itertools.pairwise(chain)]
+            out.append(f"| {label} | " + " | ".join(f"{v:.3f}" for v in vals)
+                       + f" | {verdict} | " + " | ".join(cells) + " |")
+        out += ["", "Paired columns: the paper's better variant minus its worse one, mean and "
+                "95 % bootstrap interval (closed loop per episode, SR as a 0/1 success; open "
+                "loop per row). For ADE a negative difference favours the paper's order.", ""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) != 1:
+        print("usage: python pipelines/paper_orders.py COMPARE/metrics.json", file=sys.stderr)
+        return 2
+    path = Path(argv[0])
+    try:
+        metrics = json.loads(path.read_text())
+        text = orders(metrics)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        print(f"error: {path}: not a compare metrics.json ({err})", file=sys.stderr)
+        return 2
+    sys.stdout.write(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
