@@ -42,7 +42,7 @@ from anchortools.dataset import prompts as P
 from anchortools.dataset.frames import points_to_frame
 from anchortools.dataset.scene import AGENT_FEATURES, LogScene
 from anchortools.geometry import quat_to_yaw
-from anchortools.ingest.messages import _agents_from_msg, pose_from_msg
+from anchortools.ingest.messages.extract import _agents_from_msg, pose_from_msg
 from anchortools.normalize.route_nav import prepare_route, route_nav_batch
 from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.windows import window_states
