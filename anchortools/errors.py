@@ -8,7 +8,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["AnchortoolsError", "CompatibilityError", "InputError", "Interrupted", "one_line"]
+__all__ = [
+    "AnchortoolsError",
+    "CompatibilityError",
+    "InputError",
+    "Interrupted",
+    "one_line",
+    "squash",
+]
 
 
 class AnchortoolsError(Exception):
@@ -25,7 +32,7 @@ class InputError(AnchortoolsError):
 
     def __init__(self, path: str | Path, message: str) -> None:
         self.path = str(path)
-        self.message = " ".join(str(message).split())  # always one line
+        self.message = squash(message)  # always one line
         super().__init__(f"{self.path}: {self.message}")
 
     def __reduce__(self) -> tuple[type, tuple[str, str]]:  # survives process pools
@@ -51,8 +58,14 @@ class Interrupted(KeyboardInterrupt):
         self.left = left
 
 
-def one_line(err: BaseException, limit: int = 200) -> str:
-    """A library exception's message on one line, at most ``limit`` characters (for the
-    InputError that names the file it came from)."""
-    text = " ".join(str(err).split()) or type(err).__name__
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+def squash(text: object) -> str:
+    """``text`` on one line: every run of whitespace (newlines included) one space."""
+    return " ".join(str(text).split())
+
+
+def one_line(err: BaseException, limit: int | None = 200) -> str:
+    """A library exception's message on one line (its type's name when it has none), at most
+    ``limit`` characters (None: all of it), for the InputError that names the file it came
+    from."""
+    text = squash(err) or type(err).__name__
+    return text if limit is None or len(text) <= limit else text[: limit - 3] + "..."

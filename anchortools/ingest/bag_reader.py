@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from anchortools.errors import InputError
+from anchortools.errors import InputError, one_line
 from anchortools.ingest import cdr_fast, ros1_scan
 from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.messages import LogAssembler, canonical_type
@@ -66,7 +66,7 @@ def _open_reader(src: Path, path: Path, stack: ExitStack, what: str, warnings: l
     except InputError:
         raise
     except Exception as err:  # rosbags raises its own, struct, yaml, sqlite, lz4 ... errors
-        msg = " ".join(str(err).split()) or type(err).__name__
+        msg = one_line(err, limit=None)
         hint = ""
         if "not indexed" in msg:
             if what == "ROS1 bag":  # a recording that never closed: its chunks are all there
@@ -689,7 +689,7 @@ def _read(path: Path, options: IngestOptions, fmt: str, meta: _Meta | None = Non
         except (InputError, _UseRosbags):
             raise
         except Exception as err:
-            msg = " ".join(str(err).split()) or type(err).__name__
+            msg = one_line(err, limit=None)
             raise InputError(path, f"damaged {what}: {msg}") from None
         if meta is not None:
             stats["metadata"] = "metadata.yaml (counts checked against the database)"

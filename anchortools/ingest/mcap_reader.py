@@ -33,7 +33,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from anchortools.errors import InputError
+from anchortools.errors import InputError, one_line
 from anchortools.ingest import cdr_fast
 from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.mcap_fast import FastPathError, iter_channel_batches
@@ -125,14 +125,10 @@ def _summary(fh: BinaryIO, size: int) -> tuple[Any, str]:
         fh.seek(0)
         summary = SeekingReader(fh, record_size_limit=_RECORD_LIMIT).get_summary()
     except Exception as err:  # any damage in the summary section
-        return None, f"summary unreadable ({_one_line(err)})"
+        return None, f"summary unreadable ({one_line(err, limit=None)})"
     if summary is None:
         return None, "no summary section"
     return summary, ""
-
-
-def _one_line(err: BaseException) -> str:
-    return " ".join(str(err).split()) or type(err).__name__
 
 
 # --------------------------------------------------------------------------- decoders
@@ -170,7 +166,7 @@ class _Decoders:
             if dec is None:
                 sname = schema.name if schema is not None else "none"
                 senc = schema.encoding if schema is not None else "none"
-                why = f": {_one_line(err)}" if err is not None else ""
+                why = f": {one_line(err, limit=None)}" if err is not None else ""
                 raise InputError(
                     path,
                     f"topic {channel.topic}: cannot decode message encoding {enc!r} "
@@ -187,7 +183,7 @@ def _decode(path: Path, dec: Callable[[bytes], Any], channel: Any, data: bytes) 
         raise InputError(
             path,
             f"topic {channel.topic}: message ({channel.message_encoding}) does not decode with "
-            f"its schema: {_one_line(err)}",
+            f"its schema: {one_line(err, limit=None)}",
         ) from None
 
 
@@ -380,7 +376,8 @@ def _stream_records(fh: BinaryIO, size: int) -> Iterator[Any]:
         except _Damaged:
             raise
         except Exception as err:  # bad magic, zstd/lz4 error, struct error, bad record ...
-            raise _Damaged(f"unreadable record near byte {fh.tell()}: {_one_line(err)}") from None
+            why = one_line(err, limit=None)
+            raise _Damaged(f"unreadable record near byte {fh.tell()}: {why}") from None
         yield rec
 
 
@@ -532,6 +529,6 @@ def read_mcap(path: Path, options: IngestOptions, *, fast: bool = True) -> Itera
             except InputError:
                 raise
             except Exception as err:  # damage the summary did not show: stream what precedes
-                why = f"indexed read failed: {_one_line(err)}"
+                why = f"indexed read failed: {one_line(err, limit=None)}"
         log, damage, path_used = _read_stream(fh, size, path, options, why)
         yield _finish(log, path, damage, path_used, container)

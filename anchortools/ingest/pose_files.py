@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pymap3d as pm
 
-from anchortools.errors import InputError
+from anchortools.errors import InputError, squash
 from anchortools.geometry import quat_to_rotmat, rotmat_to_yaw, wrap_angle
 from anchortools.ingest.base import IngestOptions, PoseArrays, RawLog, seconds_to_ns
 from anchortools.store import safe_id
@@ -33,7 +33,7 @@ def _load_text(path: Path, what: str) -> np.ndarray:
     try:
         return np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
     except (OSError, ValueError) as err:
-        msg = " ".join(str(err).split())[:200]
+        msg = squash(err)[:200]
         raise InputError(path, f"not a {what} ({msg})") from None
 
 
@@ -211,7 +211,7 @@ def _can_agreement(can: Path, t: np.ndarray, speed: np.ndarray) -> dict[str, Any
         cv = np.asarray(np.load(can / "value", allow_pickle=False), dtype=np.float64)
         cv = cv.reshape(len(ct), -1)[:, 0]
     except (OSError, ValueError) as err:
-        return {"error": " ".join(str(err).split())[:200]}
+        return {"error": squash(err)[:200]}
     inside = (t >= ct.min()) & (t <= ct.max()) & np.isfinite(speed)
     if not inside.any():
         return {"samples": len(ct), "overlap": 0}

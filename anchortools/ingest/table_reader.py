@@ -29,7 +29,7 @@ import numpy as np
 import polars as pl
 import pyarrow.feather as pf
 
-from anchortools.errors import InputError
+from anchortools.errors import InputError, squash
 from anchortools.geometry import quat_to_yaw
 from anchortools.ingest.base import INT64_NS_MAX, IngestOptions, PoseArrays, RawLog
 from anchortools.ingest.pose_files import read_comma2k19, read_kitti
@@ -124,8 +124,7 @@ def scan_table(path: Path, fmt: str | None = None) -> tuple[pl.LazyFrame, str]:
 
 
 def _one_line(err: BaseException) -> str:
-    text = " ".join(str(err).split())
-    return f"{type(err).__name__}: {text[:300]}"
+    return f"{type(err).__name__}: {squash(err)[:300]}"
 
 
 def _mapping_column_map(path: Path, columns: list[str], options: IngestOptions) -> ColumnMap:
