@@ -43,14 +43,13 @@ import numpy as np
 from anchortools.errors import InputError, one_line
 from anchortools.ingest import cdr_fast, ros1_scan
 from anchortools.ingest.base import IngestOptions, RawLog
-from anchortools.ingest.messages import LogAssembler, canonical_type
+from anchortools.ingest.messages import IMAGE_TYPES, LogAssembler, canonical_type
 from anchortools.store import safe_id
 
 __all__ = ["frame_heads", "read_ros1", "read_ros2"]
 
 BATCH = 16384  # message ids per aggregated query (larger ones run slower)
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
-_IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 
 
 def _open_reader(src: Path, path: Path, stack: ExitStack, what: str, warnings: list[str]) -> Any:
@@ -663,7 +662,7 @@ def _read(path: Path, options: IngestOptions, fmt: str, meta: _Meta | None = Non
         try:
             fast_topics = [t for t in asm.decode_topics if asm.fast_type(t)]
             camera_topics = [t for t in asm.decode_topics if t not in fast_topics
-                             and canonical_type(topics[t]) in _IMAGE_TYPES]
+                             and canonical_type(topics[t]) in IMAGE_TYPES]
             if meta is not None:
                 dbs: list[Path] | None = meta.dbs
                 done = _read_sqlite_folder(path, meta, reader, asm, fast_topics, camera_topics,
@@ -678,7 +677,7 @@ def _read(path: Path, options: IngestOptions, fmt: str, meta: _Meta | None = Non
             if rest:
                 for conn, t, raw in reader.messages(connections=rest):
                     ct = ctypes[conn.id]
-                    if ct in _IMAGE_TYPES:
+                    if ct in IMAGE_TYPES:
                         peek = cdr_fast.peek_image(raw, ct, cdr=reader.is2)
                         if peek is not None:
                             asm.add_frame(conn.topic, t, peek[0], peek[1])

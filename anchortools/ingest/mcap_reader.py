@@ -37,14 +37,13 @@ from anchortools.errors import InputError, one_line
 from anchortools.ingest import cdr_fast
 from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.mcap_fast import FastPathError, iter_channel_batches
-from anchortools.ingest.messages import LogAssembler, canonical_type
+from anchortools.ingest.messages import IMAGE_TYPES, LogAssembler, canonical_type
 from anchortools.store import safe_id
 
 __all__ = ["read_mcap"]
 
 MAGIC = b"\x89MCAP0\r\n"
 _FOOTER_LEN = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
-_IMAGE_TYPES = ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image")
 #: Bytes of an image message enough for its header and format (both strings <= 4096 bytes).
 _IMAGE_PREFIX = 4 + 12 + 4096 + 3 + 8 + 4 + 4096 + 8
 _RECORD_LIMIT = 1 << 32
@@ -188,7 +187,7 @@ def _decode(path: Path, dec: Callable[[bytes], Any], channel: Any, data: bytes) 
 
 
 def _is_raw_image(ct: str, enc: str) -> bool:
-    return ct in _IMAGE_TYPES and enc in ("cdr", "ros1")
+    return ct in IMAGE_TYPES and enc in ("cdr", "ros1")
 
 
 # --------------------------------------------------------------------------- the log
