@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["quat_to_rotmat", "quat_to_yaw", "rotmat_to_yaw", "wrap_angle"]
+__all__ = ["quat_to_rotmat", "quat_to_yaw", "rotmat_to_yaw", "to_ego", "to_world", "wrap_angle"]
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray:
@@ -56,3 +56,42 @@ def rotmat_to_yaw(r: np.ndarray, forward: np.ndarray | None = None) -> np.ndarra
     f = np.array([1.0, 0.0, 0.0]) if forward is None else np.asarray(forward, dtype=np.float64)
     d = np.asarray(r) @ f
     return np.arctan2(d[..., 1], d[..., 0])
+
+
+def _pose_axes(
+    px: npt.ArrayLike, x0: npt.ArrayLike, y0: npt.ArrayLike, yaw0: npt.ArrayLike
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses as float64, each array given trailing axes to broadcast against points ``px``."""
+
+    def axes(v: npt.ArrayLike) -> np.ndarray:
+        a = np.asarray(v, np.float64)
+        return a[(slice(None),) + (None,) * (np.ndim(px) - a.ndim)] if a.ndim else a
+
+    return axes(x0), axes(y0), axes(yaw0)
+
+
+def to_ego(
+    px: npt.ArrayLike, py: npt.ArrayLike, x0: npt.ArrayLike, y0: npt.ArrayLike,
+    yaw0: npt.ArrayLike,
+) -> tuple[np.ndarray, np.ndarray]:
+    """World points into the ego frame (REP-103: x forward, y left) of poses ``(x0, y0, yaw0)``.
+
+    ``px, py`` have shape ``(W, ...)`` and the pose arrays shape ``(W,)`` (or scalars, or the
+    points' own shape). A vector (no translation) is rotated with ``x0 = y0 = 0``.
+    """
+    x0, y0, yaw0 = _pose_axes(px, x0, y0, yaw0)
+    dx, dy = np.asarray(px, np.float64) - x0, np.asarray(py, np.float64) - y0
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def to_world(
+    px: npt.ArrayLike, py: npt.ArrayLike, x0: npt.ArrayLike, y0: npt.ArrayLike,
+    yaw0: npt.ArrayLike,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ego-frame points of poses ``(x0, y0, yaw0)`` into the world frame: :func:`to_ego`
+    undone (shapes as there)."""
+    x0, y0, yaw0 = _pose_axes(px, x0, y0, yaw0)
+    px, py = np.asarray(px, np.float64), np.asarray(py, np.float64)
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    return x0 + c * px - s * py, y0 + s * px + c * py

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from anchortools.geometry import to_ego
+
 __all__ = [
     "STOP_REF",
     "Limits",
@@ -255,11 +257,8 @@ def rollout(
         pos = np.minimum(idx + ld, length - 1.0)
         j0 = np.minimum(np.floor(pos).astype(np.int64), length - 2)
         w = pos - j0
-        lx = ref[rows, j0, 0] * (1 - w) + ref[rows, j0 + 1, 0] * w - x
-        ly = ref[rows, j0, 1] * (1 - w) + ref[rows, j0 + 1, 1] * w - y
-        c, s = np.cos(yaw), np.sin(yaw)
-        fx = c * lx + s * ly
-        fy = -s * lx + c * ly
+        fx, fy = to_ego(ref[rows, j0, 0] * (1 - w) + ref[rows, j0 + 1, 0] * w,
+                        ref[rows, j0, 1] * (1 - w) + ref[rows, j0 + 1, 1] * w, x, y, yaw)
         dist2 = np.maximum(fx * fx + fy * fy, 1e-6)
         kappa = 2.0 * fy / dist2
         # speed: P control, comfort and jerk bounds

@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from anchortools.geometry import to_world
+
 __all__ = ["plot_rows"]
 
 
@@ -50,16 +52,12 @@ def plot_rows(
         ag, mask = rows["agents"][i], rows["agents_mask"][i]
         for a in ag[mask]:
             x, y, h, _, _, length, width = (float(v) for v in a[:7])
-            c, s = np.cos(h), np.sin(h)
             corners = (
                 np.array([[length, width], [length, -width], [-length, -width], [-length, width]])
                 * 0.5
             )
             world = np.stack(
-                [
-                    x + c * corners[:, 0] - s * corners[:, 1],
-                    y + s * corners[:, 0] + c * corners[:, 1],
-                ],
+                to_world(corners[:, 0], corners[:, 1], x, y, h),
                 axis=1,
             )
             ax.add_patch(

@@ -16,7 +16,7 @@ import numpy as np
 import pyarrow as pa
 
 from anchortools.errors import InputError
-from anchortools.geometry import wrap_angle
+from anchortools.geometry import to_ego, wrap_angle
 
 __all__ = [
     "AGENT_FEATURES",
@@ -267,11 +267,6 @@ class LogScene:
         if not self.has_agents or n == 0:
             return scene
         ex, ey, eyaw = self.ego_pose(t0)
-        c, s = np.cos(eyaw), np.sin(eyaw)
-
-        def to_ego(wx: np.ndarray, wy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            dx, dy = wx - ex[:, None], wy - ey[:, None]
-            return c[:, None] * dx + s[:, None] * dy, -s[:, None] * dx + c[:, None] * dy
 
         f0, ok0 = _nearest_index(self.frame_t, t0, self.agent_tol_ns)
         rows = self.frame_start[f0][:, None] + np.arange(self.a_max)[None, :]
@@ -280,7 +275,7 @@ class LogScene:
         lag = (t0 - self.frame_t[f0]).astype(np.float64)[:, None] * 1e-9  # frame -> t0
         wx = self.ax[rows] + self.avx[rows] * lag
         wy = self.ay[rows] + self.avy[rows] * lag
-        px, py = to_ego(wx, wy)
+        px, py = to_ego(wx, wy, ex, ey, eyaw)
         dist = np.hypot(px, py)
         valid &= dist >= EGO_SELF_RADIUS
         scene.n_within_20[:] = (valid & (dist <= 20.0)).sum(axis=1)
@@ -294,8 +289,7 @@ class LogScene:
         feats[..., 1] = np.take_along_axis(py, take, axis=1)
         feats[..., 2] = wrap_angle(self.ayaw[sel_rows] - eyaw[:, None])
         vx, vy = self.avx[sel_rows], self.avy[sel_rows]
-        feats[..., 3] = c[:, None] * vx + s[:, None] * vy
-        feats[..., 4] = -s[:, None] * vx + c[:, None] * vy
+        feats[..., 3], feats[..., 4] = to_ego(vx, vy, 0.0, 0.0, eyaw)
         feats[..., 5] = self.alen[sel_rows]
         feats[..., 6] = self.awid[sel_rows]
         feats[..., 7] = self.cat[sel_rows]
@@ -312,7 +306,8 @@ class LogScene:
             found = (self.key[pos] == key) & okk[:, None] & sel_valid
             lagk = (tk - self.frame_t[fk]).astype(np.float64)[:, None] * 1e-9
             fx, fy = to_ego(
-                self.ax[pos] + self.avx[pos] * lagk, self.ay[pos] + self.avy[pos] * lagk
+                self.ax[pos] + self.avx[pos] * lagk, self.ay[pos] + self.avy[pos] * lagk,
+                ex, ey, eyaw,
             )
             scene.future[:, :m, k - 1, 0] = np.where(found, fx, np.nan)
             scene.future[:, :m, k - 1, 1] = np.where(found, fy, np.nan)

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from anchortools.drive.planners import DriverSpec
+from anchortools.geometry import to_ego, to_world
 from anchortools.sim import catalog
 
 __all__ = [
@@ -132,17 +133,12 @@ def _world(ego: Any) -> tuple[float, float, float]:
 
 
 def _to_world(pts: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
-    x0, y0, yaw0 = pose
-    c, s = math.cos(yaw0), math.sin(yaw0)
     p = np.asarray(pts, np.float64)
-    return np.stack([x0 + c * p[..., 0] - s * p[..., 1], y0 + s * p[..., 0] + c * p[..., 1]], -1)
+    return np.stack(to_world(p[..., 0], p[..., 1], *pose), -1)
 
 
 def _to_ego(pts: np.ndarray, pose: tuple[float, float, float]) -> np.ndarray:
-    x0, y0, yaw0 = pose
-    c, s = math.cos(yaw0), math.sin(yaw0)
-    dx, dy = pts[..., 0] - x0, pts[..., 1] - y0
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], -1)
+    return np.stack(to_ego(pts[..., 0], pts[..., 1], *pose), -1)
 
 
 def _collision(ego: Any, road: Any) -> tuple[str, str]:

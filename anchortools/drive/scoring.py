@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from anchortools.geometry import to_ego
+
 __all__ = [
     "COMFORT",
     "COMFORT_DT",
@@ -196,9 +198,7 @@ def comfort_signals(x: np.ndarray, y: np.ndarray, yaw: np.ndarray,
 
     yaw_u = np.unwrap(np.asarray(yaw, np.float64))
     ax, ay = d(np.asarray(x, np.float64), 2), d(np.asarray(y, np.float64), 2)
-    c, s = np.cos(yaw_u), np.sin(yaw_u)
-    lon = ax * c + ay * s
-    lat = -ax * s + ay * c
+    lon, lat = to_ego(ax, ay, 0.0, 0.0, yaw_u)  # the acceleration in the ego frame
     jx, jy = d(ax), d(ay)
     yaw_rate = d(yaw_u)
     return {

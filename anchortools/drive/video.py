@@ -8,20 +8,18 @@ GIF (Pillow), or an MP4 where ``imageio-ffmpeg`` is installed.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from anchortools.geometry import to_world
+
 __all__ = ["draw_frame", "write_video"]
 
 
 def _world_to_sim_pix(scene: Any, pts: np.ndarray, pose: tuple[float, float, float]) -> list:
-    x0, y0, yaw0 = pose
-    c, s = math.cos(yaw0), math.sin(yaw0)
-    wx = x0 + c * pts[:, 0] - s * pts[:, 1]
-    wy = y0 + s * pts[:, 0] + c * pts[:, 1]
+    wx, wy = to_world(pts[:, 0], pts[:, 1], *pose)
     surf = scene.env.viewer.sim_surface
     return [surf.pos2pix(float(a), float(-b)) for a, b in zip(wx, wy, strict=True)]
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from anchortools.evaluate.comfort import kinematics
+from anchortools.geometry import to_world
 
 __all__ = ["EGO_LENGTH", "EGO_WIDTH", "box_corners", "boxes_overlap", "collisions"]
 
@@ -22,14 +23,11 @@ def box_corners(cx, cy, heading, length, width) -> np.ndarray:
     """Corners ``(..., 4, 2)`` of oriented boxes (arrays broadcast together)."""
     cx, cy, h, ln, wd = np.broadcast_arrays(*(np.asarray(a, np.float64) for a in
                                               (cx, cy, heading, length, width)))
-    c, s = np.cos(h), np.sin(h)
     sx = np.array([0.5, 0.5, -0.5, -0.5])
     sy = np.array([0.5, -0.5, -0.5, 0.5])
     lx = ln[..., None] * sx
     ly = wd[..., None] * sy
-    x = cx[..., None] + c[..., None] * lx - s[..., None] * ly
-    y = cy[..., None] + s[..., None] * lx + c[..., None] * ly
-    return np.stack([x, y], -1)
+    return np.stack(to_world(lx, ly, cx[..., None], cy[..., None], h[..., None]), -1)
 
 
 def boxes_overlap(a: np.ndarray, ha: np.ndarray, b: np.ndarray, hb: np.ndarray) -> np.ndarray:

@@ -8,25 +8,10 @@ unwrapped angle so a turn through +-pi never jumps.
 from __future__ import annotations
 
 import numpy as np
-import numpy.typing as npt
+
+from anchortools.geometry import to_ego
 
 __all__ = ["arc_length", "decimate", "resample_polyline", "to_ego"]
-
-
-def to_ego(
-    px: np.ndarray, py: np.ndarray, x0: npt.ArrayLike, y0: npt.ArrayLike, yaw0: npt.ArrayLike
-) -> tuple[np.ndarray, np.ndarray]:
-    """World points into the ego frame (REP-103: x forward, y left) of poses ``(x0, y0, yaw0)``.
-
-    ``px, py`` have shape ``(W, ...)`` and the pose arrays shape ``(W,)`` (or scalars).
-    """
-    x0, y0, yaw0 = (np.asarray(v, np.float64) for v in (x0, y0, yaw0))
-    extra = (slice(None),) + (None,) * (np.ndim(px) - np.ndim(x0))
-    if np.ndim(x0):
-        x0, y0, yaw0 = x0[extra], y0[extra], yaw0[extra]
-    dx, dy = np.asarray(px, np.float64) - x0, np.asarray(py, np.float64) - y0
-    c, s = np.cos(yaw0), np.sin(yaw0)
-    return c * dx + s * dy, -s * dx + c * dy
 
 
 def arc_length(x: np.ndarray, y: np.ndarray) -> np.ndarray:

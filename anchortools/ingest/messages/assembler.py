@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections import Counter, defaultdict
 from collections.abc import Mapping
 from pathlib import Path
@@ -11,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from anchortools.errors import InputError
-from anchortools.geometry import quat_to_yaw, wrap_angle
+from anchortools.geometry import quat_to_yaw, to_world, wrap_angle
 from anchortools.ingest.base import (
     AgentArrays,
     FrameRefs,
@@ -312,9 +311,7 @@ class LogAssembler:
                 ex = float(np.interp(t, pt, poses.x[order]))
                 ey = float(np.interp(t, pt, poses.y[order]))
                 eyaw = float(np.interp(t, pt, np.unwrap(poses.yaw[order])))
-                c, s_ = math.cos(eyaw), math.sin(eyaw)
-                kept.append((t, np.stack([ex + c * xy[:, 0] - s_ * xy[:, 1],
-                                          ey + s_ * xy[:, 0] + c * xy[:, 1]], axis=1)))
+                kept.append((t, np.stack(to_world(xy[:, 0], xy[:, 1], ex, ey, eyaw), axis=1)))
             else:
                 skipped[f"frame {frame!r} is neither {world!r} nor {base!r}"] += 1
         for why, n in sorted(skipped.items()):
@@ -432,10 +429,7 @@ class LogAssembler:
             ex = np.interp(tb, pt, poses.x[order])
             ey = np.interp(tb, pt, poses.y[order])
             eyaw = np.interp(tb, pt, np.unwrap(poses.yaw[order]))
-            c, s = np.cos(eyaw), np.sin(eyaw)
-            bx, by = x[in_base], y[in_base]
-            x[in_base] = ex + c * bx - s * by
-            y[in_base] = ey + s * bx + c * by
+            x[in_base], y[in_base] = to_world(x[in_base], y[in_base], ex, ey, eyaw)
             yaw[in_base] = yaw[in_base] + eyaw
             sub = keep[in_base]
             sub &= inside
