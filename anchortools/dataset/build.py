@@ -3,6 +3,10 @@
 Reads a sample store (``normalize``'s output), a codebook (``build-codebook``) and, optionally,
 a log store (``ingest``) for the scene (agents, camera frames). Writes ``info.json``,
 ``manifest.json`` and ``{train,val,test}/part-N.parquet`` (:func:`row_schema`).
+
+This module builds the rows; its neighbours hold the other jobs: :mod:`.row_schema` (the
+columns), :mod:`.inputs` (the sample and log parts read and checked) and :mod:`.writer` (the
+split part files).
 """
 
 from __future__ import annotations
@@ -16,7 +20,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from anchortools.anchors.codebook import load_codebook
 from anchortools.anchors.io import check_spec_match, samples_spec
@@ -25,27 +28,41 @@ from anchortools.dataset import prompts as P
 from anchortools.dataset.commentary import commentary_texts, driving_facts
 from anchortools.dataset.dream import Limits
 from anchortools.dataset.frames import FRAMES, to_frame
+from anchortools.dataset.inputs import (
+    AGENT_COLUMNS,
+    FRAME_COLUMNS,
+    SAMPLE_COLUMNS,
+    finite_agents,
+    finite_column,
+    log_partitions,
+    read_parts,
+    sample_groups,
+    vector_column,
+)
 from anchortools.dataset.instructions import make_dreams
+from anchortools.dataset.row_schema import MODEL_COLUMNS, NULLABLE_COLUMNS, row_schema
 from anchortools.dataset.safety import DEFAULT_SPEED_LIMIT_KMH, REFUSALS
 from anchortools.dataset.scene import AGENT_FEATURES, CATEGORIES, LogScene, empty_scene
 from anchortools.dataset.seeding import sample_keys, uniform
 from anchortools.dataset.split import SPLITS, sample_store_split
 from anchortools.dataset.vqa import vqa_pairs
+from anchortools.dataset.writer import SplitWriter, fixed_list_array
 from anchortools.errors import InputError
 from anchortools.progress import progress_bar
-from anchortools.schema import AGENTS_SCHEMA, FORMAT_VERSION, FRAMES_SCHEMA, xy_field
+from anchortools.schema import FORMAT_VERSION
 from anchortools.store import (
     OutputDir,
     file_sha256,
     parquet_rows,
     read_manifest,
-    read_parquet,
     write_manifest,
 )
 
 __all__ = [
     "DEFAULT_MIX",
     "KINDS",
+    "MODEL_COLUMNS",
+    "NULLABLE_COLUMNS",
     "make_dataset",
     "parse_mix",
     "row_schema",
@@ -89,177 +106,6 @@ def parse_mix(text: str | Mapping[str, float] | None) -> dict[str, float]:
     return {k: items.get(k, 0.0) / total for k in KINDS}
 
 
-def row_schema(
-    steps: int, history_steps: int, path_points: int, max_agents: int, top_n: int,
-    frame: str = "rep103",
-) -> pa.Schema:
-    """Columns of a dataset row (fixed-size lists map to numpy without copies; the geometry
-    columns carry unit / frame / shape metadata in the export ``frame``)."""
-
-    def vec(n: int, t: pa.DataType = pa.float32()) -> pa.DataType:
-        return pa.list_(t, n)
-
-    frame_ref = pa.struct(
-        [
-            ("source", pa.string()),
-            ("sensor", pa.string()),
-            ("t_ns", pa.int64()),
-            ("format", pa.string()),
-            ("offset", pa.int64()),
-        ]
-    )
-    f = len(AGENT_FEATURES)
-    return pa.schema(
-        [
-            pa.field("sample_id", pa.string(), nullable=False),
-            pa.field("log_id", pa.string(), nullable=False),
-            pa.field("t0_ns", pa.int64(), nullable=False),
-            pa.field("kind", pa.string(), nullable=False),
-            pa.field("prompt", pa.string(), nullable=False),
-            pa.field("answer", pa.string(), nullable=False),
-            xy_field("trajectory", steps, frame),
-            pa.field("anchor_id", pa.int16(), nullable=False),
-            pa.field("anchor_dist", pa.float32(), nullable=False),
-            pa.field("topn_ids", vec(top_n, pa.int16()), nullable=False),
-            pa.field("topn_weights", vec(top_n), nullable=False),
-            xy_field("expert_future", steps, frame),
-            xy_field("dream_trajectory", steps, frame, nullable=True),
-            xy_field("target_point", 1, frame),
-            xy_field("target_point_next", 1, frame),
-            pa.field("command", pa.int8(), nullable=False),
-            pa.field("nav_source", pa.string(), nullable=False),
-            pa.field("speed", pa.float32(), nullable=False),
-            xy_field("history", history_steps, frame),
-            xy_field("path", path_points, frame),
-            pa.field("agents", vec(max_agents * f), nullable=False),
-            pa.field("agents_mask", vec(max_agents, pa.bool_()), nullable=False),
-            pa.field("frame_ref", frame_ref, nullable=True),
-            pa.field("dream_mode", pa.string(), nullable=True),
-            pa.field("instruction_type", pa.string(), nullable=True),
-            pa.field("safe", pa.bool_(), nullable=True),
-            pa.field("unsafe_reason", pa.string(), nullable=True),
-        ]
-    )
-
-
-def _sample_groups(samples_dir: Path) -> dict[str, list[Path]]:
-    files = sorted((samples_dir / "samples").rglob("*.parquet"))
-    if not files:
-        raise InputError(samples_dir, "sample store has no samples/**/*.parquet files")
-    groups: dict[str, list[Path]] = {}
-    for f in files:
-        name = f.parent.name
-        log = name.split("=", 1)[1] if name.startswith("log_id=") else None
-        if log is None:
-            vals = read_parquet(f, ["log_id"]).column("log_id").unique().to_pylist()
-            if len(vals) != 1:
-                raise InputError(f, "samples file outside log_id=ID/ must hold one log")
-            log = str(vals[0])
-        groups.setdefault(log, []).append(f)
-    return groups
-
-
-def _log_partitions(logs_dir: Path, table: str) -> dict[str, list[Path]]:
-    out: dict[str, list[Path]] = {}
-    root = logs_dir / table
-    if not root.is_dir():
-        return out
-    for d in sorted(root.iterdir()):
-        if d.is_dir() and d.name.startswith("log_id="):
-            out[d.name.split("=", 1)[1]] = sorted(d.rglob("*.parquet"))
-    return out
-
-
-#: Columns of the inputs every row is made from (a part lacking one is refused, naming it).
-_SAMPLE_COLUMNS = ("sample_id", "t0_ns", "history", "future", "path", "speed", "accel",
-                   "yaw_rate", "target_point", "target_point_next", "command")
-_AGENT_COLUMNS = tuple(n for n in AGENTS_SCHEMA.names if n != "log_id")
-_FRAME_COLUMNS = tuple(n for n in FRAMES_SCHEMA.names if n != "log_id")
-
-
-def _finite(table: pa.Table, name: str, path: Path) -> np.ndarray:
-    """A numeric column as float64; NaN, inf or nulls (which would reach prompts) refused."""
-    arr = table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)  # null -> NaN
-    bad = int((~np.isfinite(arr)).sum())
-    if bad:
-        raise InputError(path, f"column {name!r} has {bad} NaN, inf or null value(s)")
-    return arr
-
-
-def _finite_agents(table: pa.Table, log: str, warnings: list[str]) -> pa.Table:
-    """Agent rows with a finite position and heading (the rest dropped and counted: a NaN there
-    would reach the rows' agents and their prompts)."""
-    ok = np.ones(table.num_rows, bool)
-    for name in ("x", "y", "yaw"):
-        ok &= np.isfinite(table.column(name).to_numpy(zero_copy_only=False).astype(np.float64))
-    if ok.all():
-        return table
-    warnings.append(f"log {log}: dropped {int((~ok).sum())} agent row(s) with NaN or inf "
-                    "x, y or yaw")
-    return table.filter(pa.array(ok))
-
-
-def _read(
-    files: list[Path], columns: list[str] | None = None, required: tuple[str, ...] = ()
-) -> pa.Table:
-    tables = [read_parquet(f, columns, required=required) for f in files]
-    try:
-        return pa.concat_tables(tables)
-    except (pa.ArrowInvalid, KeyError) as err:
-        raise InputError(files[0], f"parts differ: {' '.join(str(err).split())}") from None
-
-
-def _vec(table: pa.Table, name: str, width: int, path: Path) -> np.ndarray:
-    col = table.column(name).combine_chunks()
-    if not pa.types.is_fixed_size_list(col.type) or col.type.list_size != width:
-        raise InputError(path, f"column {name!r} is {col.type}, expected fixed_size_list[{width}]")
-    arr = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(table), width)
-    if not np.isfinite(arr).all():
-        raise InputError(path, f"column {name!r} has NaN or inf")
-    return arr
-
-
-class _SplitWriter:
-    """Rolling ``SPLIT/part-N.parquet`` writers."""
-
-    def __init__(self, root: Path, schema: pa.Schema, rows_per_part: int) -> None:
-        self.root, self.schema, self.rows_per_part = root, schema, rows_per_part
-        self.writers: dict[str, pq.ParquetWriter] = {}
-        self.rows: Counter[str] = Counter()
-        self.parts: Counter[str] = Counter()
-        self.in_part: Counter[str] = Counter()
-
-    def write(self, split: str, table: pa.Table) -> None:
-        start = 0
-        while start < table.num_rows:
-            if split not in self.writers or self.in_part[split] >= self.rows_per_part:
-                if split in self.writers:
-                    self.writers[split].close()
-                d = self.root / split
-                d.mkdir(parents=True, exist_ok=True)
-                path = d / f"part-{self.parts[split]}.parquet"
-                self.writers[split] = pq.ParquetWriter(path, self.schema, compression="zstd")
-                self.parts[split] += 1
-                self.in_part[split] = 0
-            take = min(table.num_rows - start, self.rows_per_part - self.in_part[split])
-            self.writers[split].write_table(table.slice(start, take))
-            self.in_part[split] += take
-            self.rows[split] += take
-            start += take
-
-    def close(self) -> None:
-        for w in self.writers.values():
-            w.close()
-
-
-def _fixed(arr: np.ndarray, t: pa.DataType = pa.float32()) -> pa.Array:
-    arr = np.ascontiguousarray(arr)
-    n = arr.shape[0]
-    width = int(np.prod(arr.shape[1:])) if arr.ndim > 1 else 1
-    flat = pa.array(arr.reshape(-1).astype(t.to_pandas_dtype()), type=t)
-    return pa.FixedSizeListArray.from_arrays(flat, width) if n or width else flat
-
-
 def _build_log(
     log: str,
     table: pa.Table,
@@ -280,14 +126,14 @@ def _build_log(
     hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
     n = table.num_rows
     where = files[0]
-    future = _vec(table, "future", 2 * steps, where).reshape(n, steps, 2)
-    path = _vec(table, "path", 2 * pp, where).reshape(n, pp, 2)
-    history = _vec(table, "history", 2 * hs, where)
-    tp = _vec(table, "target_point", 2, where)
-    tpn = _vec(table, "target_point_next", 2, where)
-    speed = _finite(table, "speed", where)
-    accel = _finite(table, "accel", where)
-    yaw_rate = _finite(table, "yaw_rate", where)
+    future = vector_column(table, "future", 2 * steps, where).reshape(n, steps, 2)
+    path = vector_column(table, "path", 2 * pp, where).reshape(n, pp, 2)
+    history = vector_column(table, "history", 2 * hs, where)
+    tp = vector_column(table, "target_point", 2, where)
+    tpn = vector_column(table, "target_point_next", 2, where)
+    speed = finite_column(table, "speed", where)
+    accel = finite_column(table, "accel", where)
+    yaw_rate = finite_column(table, "yaw_rate", where)
     command = table.column("command").to_numpy().astype(np.int64)
     t0 = table.column("t0_ns").to_numpy().astype(np.int64)
     sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
@@ -383,28 +229,28 @@ def _build_log(
         "kind": pa.array(kinds.tolist(), pa.string()),
         "prompt": pa.array(prompt.tolist(), pa.string()),
         "answer": pa.array(answers, pa.string()),
-        "trajectory": _fixed(traj.reshape(n, -1)),
+        "trajectory": fixed_list_array(traj.reshape(n, -1)),
         "anchor_id": pa.array(st.anchor_id, pa.int16()),
         "anchor_dist": pa.array(st.anchor_dist, pa.float32()),
-        "topn_ids": _fixed(st.topn_ids, pa.int16()),
-        "topn_weights": _fixed(st.topn_weights),
-        "expert_future": _fixed(future.reshape(n, -1)),
+        "topn_ids": fixed_list_array(st.topn_ids, pa.int16()),
+        "topn_weights": fixed_list_array(st.topn_weights),
+        "expert_future": fixed_list_array(future.reshape(n, -1)),
         "dream_trajectory": pa.FixedSizeListArray.from_arrays(
             pa.array(np.nan_to_num(dream_traj).reshape(-1).astype(np.float32)),
             2 * steps,
             mask=pa.array(~is_dream),
         ),
-        "target_point": _fixed(tp),
-        "target_point_next": _fixed(tpn),
+        "target_point": fixed_list_array(tp),
+        "target_point_next": fixed_list_array(tpn),
         "command": pa.array(command.astype(np.int8), pa.int8()),
         "nav_source": (table.column("nav_source").combine_chunks().cast(pa.string())
                        if "nav_source" in table.column_names
                        else pa.array(["driven"] * n, pa.string())),
         "speed": pa.array(speed.astype(np.float32), pa.float32()),
-        "history": _fixed(history),
-        "path": _fixed(path.reshape(n, -1)),
-        "agents": _fixed(agents.reshape(n, -1)),
-        "agents_mask": _fixed(mask, pa.bool_()),
+        "history": fixed_list_array(history),
+        "path": fixed_list_array(path.reshape(n, -1)),
+        "agents": fixed_list_array(agents.reshape(n, -1)),
+        "agents_mask": fixed_list_array(mask, pa.bool_()),
         "frame_ref": pa.array(frames, type=schema.field("frame_ref").type),
         "dream_mode": pa.array(dream_mode.tolist(), pa.string()),
         "instruction_type": pa.array(itype.tolist(), pa.string()),
@@ -420,14 +266,6 @@ def _subset_scene(scene: Any, idx: np.ndarray) -> Any:
 
 def _subset_facts(facts: Any, idx: np.ndarray) -> Any:
     return type(facts)(**{k: v[idx] for k, v in vars(facts).items()})
-
-
-#: Dataset columns that are null where they do not apply (outside dream rows; no camera).
-NULLABLE_COLUMNS = ("dream_trajectory", "dream_mode", "instruction_type", "safe",
-                    "unsafe_reason", "frame_ref")
-#: The numeric columns the model reads; never null, so PyTorch's default collate batches them.
-MODEL_COLUMNS = ("trajectory", "anchor_id", "topn_ids", "topn_weights", "target_point",
-                 "target_point_next", "command", "speed", "history", "agents", "agents_mask")
 
 
 #: The codebook files a dataset carries (``DATASET/codebook/``), so that training needs no
@@ -515,7 +353,7 @@ def make_dataset(
         raise InputError(codebook_dir, f"top_n={top_n} is outside [1, K={anchors.shape[0]}]")
     steps = int(spec["steps"])
     hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
-    groups = _sample_groups(samples_dir)
+    groups = sample_groups(samples_dir)
     counts = {
         log: sum(parquet_rows(f) for f in fs) for log, fs in groups.items()
     }
@@ -538,7 +376,7 @@ def make_dataset(
     }
     if logs_path is not None:
         read_manifest(logs_path, kind="log_store")
-        parts = {t: _log_partitions(logs_path, t) for t in ("poses", "agents", "frames")}
+        parts = {t: log_partitions(logs_path, t) for t in ("poses", "agents", "frames")}
         if not parts["poses"]:
             raise InputError(logs_path, "log store has no poses/log_id=ID/ partitions")
         inputs["logs"] = {
@@ -569,21 +407,21 @@ def make_dataset(
     }
     n_scene = n_frames = 0
     with OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset") as tmp:
-        writer = _SplitWriter(tmp, schema, rows_per_part)
+        writer = SplitWriter(tmp, schema, rows_per_part)
         bar = progress_bar(total=sum(counts.values()), unit="sample", desc="make-dataset",
                            enabled=progress)
         try:
             for log in sorted(groups):
-                table = _read(groups[log], required=_SAMPLE_COLUMNS)
+                table = read_parts(groups[log], required=SAMPLE_COLUMNS)
                 scene_src = None
                 if logs_path is not None and log in parts["poses"]:
                     scene_src = LogScene(
                         log,
-                        _read(parts["poses"][log], ["t_ns", "x", "y", "yaw"]),
-                        _finite_agents(_read(parts["agents"][log], required=_AGENT_COLUMNS),
-                                       log, warnings)
+                        read_parts(parts["poses"][log], ["t_ns", "x", "y", "yaw"]),
+                        finite_agents(read_parts(parts["agents"][log], required=AGENT_COLUMNS),
+                                      log, warnings)
                         if parts["agents"].get(log) else None,
-                        _read(parts["frames"][log], required=_FRAME_COLUMNS)
+                        read_parts(parts["frames"][log], required=FRAME_COLUMNS)
                         if parts["frames"].get(log) else None,
                         logs_path,
                     )

@@ -1,0 +1,108 @@
+"""What a dataset is made from, read and checked: sample parts grouped by log, log-store
+partitions, and the finite numeric columns the rows need (a bad one refused, naming its file)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from anchortools.errors import InputError, squash
+from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA
+from anchortools.store import read_parquet
+
+__all__ = [
+    "AGENT_COLUMNS",
+    "FRAME_COLUMNS",
+    "SAMPLE_COLUMNS",
+    "finite_agents",
+    "finite_column",
+    "log_partitions",
+    "read_parts",
+    "sample_groups",
+    "vector_column",
+]
+
+
+def sample_groups(samples_dir: Path) -> dict[str, list[Path]]:
+    """``{log_id: [parquet part, ...]}`` of a sample store (a part outside ``log_id=ID/`` must
+    hold one log)."""
+    files = sorted((samples_dir / "samples").rglob("*.parquet"))
+    if not files:
+        raise InputError(samples_dir, "sample store has no samples/**/*.parquet files")
+    groups: dict[str, list[Path]] = {}
+    for f in files:
+        name = f.parent.name
+        log = name.split("=", 1)[1] if name.startswith("log_id=") else None
+        if log is None:
+            vals = read_parquet(f, ["log_id"]).column("log_id").unique().to_pylist()
+            if len(vals) != 1:
+                raise InputError(f, "samples file outside log_id=ID/ must hold one log")
+            log = str(vals[0])
+        groups.setdefault(log, []).append(f)
+    return groups
+
+
+def log_partitions(logs_dir: Path, table: str) -> dict[str, list[Path]]:
+    """``{log_id: [parquet part, ...]}`` of one table of a log store (empty if it has none)."""
+    out: dict[str, list[Path]] = {}
+    root = logs_dir / table
+    if not root.is_dir():
+        return out
+    for d in sorted(root.iterdir()):
+        if d.is_dir() and d.name.startswith("log_id="):
+            out[d.name.split("=", 1)[1]] = sorted(d.rglob("*.parquet"))
+    return out
+
+
+#: Columns of the inputs every row is made from (a part lacking one is refused, naming it).
+SAMPLE_COLUMNS = ("sample_id", "t0_ns", "history", "future", "path", "speed", "accel",
+                   "yaw_rate", "target_point", "target_point_next", "command")
+AGENT_COLUMNS = tuple(n for n in AGENTS_SCHEMA.names if n != "log_id")
+FRAME_COLUMNS = tuple(n for n in FRAMES_SCHEMA.names if n != "log_id")
+
+
+def finite_column(table: pa.Table, name: str, path: Path) -> np.ndarray:
+    """A numeric column as float64; NaN, inf or nulls (which would reach prompts) refused."""
+    arr = table.column(name).to_numpy(zero_copy_only=False).astype(np.float64)  # null -> NaN
+    bad = int((~np.isfinite(arr)).sum())
+    if bad:
+        raise InputError(path, f"column {name!r} has {bad} NaN, inf or null value(s)")
+    return arr
+
+
+def finite_agents(table: pa.Table, log: str, warnings: list[str]) -> pa.Table:
+    """Agent rows with a finite position and heading (the rest dropped and counted: a NaN there
+    would reach the rows' agents and their prompts)."""
+    ok = np.ones(table.num_rows, bool)
+    for name in ("x", "y", "yaw"):
+        ok &= np.isfinite(table.column(name).to_numpy(zero_copy_only=False).astype(np.float64))
+    if ok.all():
+        return table
+    warnings.append(f"log {log}: dropped {int((~ok).sum())} agent row(s) with NaN or inf "
+                    "x, y or yaw")
+    return table.filter(pa.array(ok))
+
+
+def read_parts(
+    files: list[Path], columns: list[str] | None = None, required: tuple[str, ...] = ()
+) -> pa.Table:
+    """The parts as one table (parts whose columns differ refused, naming the first)."""
+    tables = [read_parquet(f, columns, required=required) for f in files]
+    try:
+        return pa.concat_tables(tables)
+    except (pa.ArrowInvalid, KeyError) as err:
+        raise InputError(files[0], f"parts differ: {squash(err)}") from None
+
+
+def vector_column(table: pa.Table, name: str, width: int, path: Path) -> np.ndarray:
+    """A ``fixed_size_list[width]`` column as float64 ``(rows, width)``; another type, NaN or
+    inf refused."""
+    col = table.column(name).combine_chunks()
+    if not pa.types.is_fixed_size_list(col.type) or col.type.list_size != width:
+        raise InputError(path, f"column {name!r} is {col.type}, expected fixed_size_list[{width}]")
+    arr = col.flatten().to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(table), width)
+    if not np.isfinite(arr).all():
+        raise InputError(path, f"column {name!r} has NaN or inf")
+    return arr
