@@ -314,7 +314,7 @@ def _shifted_rows(
     """One log's recovery rows (None when no sample is picked)."""
     sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
     keys = sample_keys(sids, seed)
-    speed = _finite(table, "speed", files[0])
+    speed = finite_column(table, "speed", files[0])
     picked, d, psi = draw_shifts(uniform(keys, _S_SHIFT_PICK), uniform(keys, _S_SHIFT_LAT),
                                  uniform(keys, _S_SHIFT_YAW), speed, cfg)
     idx = np.nonzero(picked)[0]
