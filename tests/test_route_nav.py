@@ -375,3 +375,21 @@ def test_pruned_projection_equals_the_search_over_every_segment(monkeypatch) -> 
         monkeypatch.undo()
         for a, b in zip(fast, full, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def test_projection_when_a_box_distance_rounds_above_the_point_distance(monkeypatch) -> None:
+    """A nearly vertical segment (dx = -2e-16, from a drive episode) whose bounding box's
+    distance rounds one ulp above the distance of its nearest point: the pruned search used
+    to keep no segment at all and crash. It must give the full search's answer."""
+    from anchortools.normalize import route_nav as rn
+
+    route = prepare_route(np.array([1.9999999999999798, 1.9999999999999796]),
+                          np.array([109.60273978615606, 111.60273978615606]), SPEC)
+    assert route is not None
+    pose = ([0.4252490538742856], [111.45724285967948], [1.600041305655618])
+    fast = rn.project_onto_route(route, *pose)
+    monkeypatch.setattr(rn, "_LOCAL_M", -1.0)
+    full = rn.project_onto_route(route, *pose)
+    for a, b in zip(fast, full, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert fast[4][0] == pytest.approx(2.0 - 0.4252490538742856, abs=1e-9)

@@ -126,7 +126,11 @@ def project_onto_route(
             k, u, dist, has = _project_block(ax[idx], ay[idx], dx[idx], dy[idx], l2[idx],
                                              bx, by, byaw)
             if has.all():
-                idx = np.flatnonzero(gap <= dist.max())  # a superset of every nearer segment
+                # every segment that could be nearer: its box is within the farthest local
+                # answer (with a rounding margin: a box's distance can round above the exact
+                # distance of a point on it), and the local answers themselves
+                near = np.flatnonzero(gap <= dist.max() * (1.0 + 1e-12) + 1e-9)
+                idx = np.union1d(near, idx[k])
                 done = True
         if not done:
             idx = np.arange(len(ax))
