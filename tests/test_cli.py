@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from typer.main import get_command
@@ -82,3 +83,30 @@ def test_an_error_under_json_is_a_json_document_too(tmp_path) -> None:
                             "--dataset", str(tmp_path), "-o", str(tmp_path / "rep")],
                            capture_output=True, text=True)
     assert plain.returncode == 2 and plain.stdout == ""  # without --json, stdout stays empty
+
+
+def _bad_inputs(tmp: Path) -> dict[str, list[str]]:
+    missing = str(tmp / "missing")
+    return {
+        "eval": ["eval", missing, "--dataset", str(tmp), "-o", str(tmp / "rep")],
+        "ingest": ["ingest", str(tmp), "-o", str(tmp / "logs"), "--map", "no-pairs"],
+        "normalize": ["normalize", missing, "-o", str(tmp / "samples")],
+        "build-codebook": ["build-codebook", missing, "-o", str(tmp / "cb")],
+        "train": ["train", missing, "-o", str(tmp / "run"), "--config", missing],
+    }
+
+
+@pytest.mark.parametrize("command", ["eval", "ingest", "normalize", "build-codebook", "train"])
+def test_an_error_under_json_in_process_is_one_json_document(command: str, tmp_path: Path) -> None:
+    """In-process callers (CliRunner, a program importing the app) get the same contract as the
+    console script: under --json, bad input is exit 2, one line on stderr and one JSON document
+    on stdout; without --json, stdout stays empty."""
+    args = _bad_inputs(tmp_path)[command]
+    res = runner.invoke(app, [*args, "--json"])
+    assert res.exit_code == 2, res.output
+    line = res.stderr.strip()
+    assert len(line.splitlines()) == 1 and line.startswith("error: ")
+    assert json.loads(res.stdout) == {"error": {"message": line.removeprefix("error: "),
+                                                "exit_code": 2}}
+    plain = runner.invoke(app, args)
+    assert plain.exit_code == 2 and plain.stdout == ""

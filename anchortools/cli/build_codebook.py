@@ -46,7 +46,8 @@ def build_codebook_cmd(
                 samples, output, k=k, seed=seed, n_init=n_init, max_iter=max_iter,
                 method=method, init_from=init_from, overwrite=overwrite, progress=bar.update,
                 fit_split=fit_split,
-            )
+            ),
+            as_json=as_json,
         )
     cov = summary["coverage"]
     human = (

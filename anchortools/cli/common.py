@@ -22,13 +22,14 @@ EXIT_BAD_INPUT = 2
 T = TypeVar("T")
 
 
-def fail(message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
-    """Print ``error: message`` on one line to stderr and return the Exit to raise; under
-    ``--json`` stdout also gets one document ``{"error": {"message", "exit_code"}}`` so a
-    pipeline reading stdout sees the failure as JSON too."""
+def fail(message: str, code: int = EXIT_BAD_INPUT, *, as_json: bool = False) -> typer.Exit:
+    """Print ``error: message`` on one line to stderr and return the Exit to raise; with
+    ``as_json`` (the command's ``--json``) stdout also gets one document
+    ``{"error": {"message", "exit_code"}}`` so a pipeline reading stdout sees the failure as
+    JSON too."""
     text = " ".join(message.split())
     typer.echo(f"error: {text}", err=True)
-    if "--json" in sys.argv[1:]:
+    if as_json:
         sys.stdout.write(json.dumps({"error": {"message": text, "exit_code": code}}) + "\n")
         sys.stdout.flush()
     return typer.Exit(code)
@@ -64,22 +65,24 @@ def _written_since(t0: float) -> str | None:
     return f"{', '.join(done)} was written before the interrupt" if done else None
 
 
-def guarded(fn: Callable[[], T]) -> T:
+def guarded(fn: Callable[[], T], *, as_json: bool = False) -> T:
     """Run a library call; bad input becomes one line on stderr and exit code 2; SIGINT and
-    SIGTERM become one line saying what was left on disk, exit code 130 / 143."""
+    SIGTERM become one line saying what was left on disk, exit code 130 / 143. ``as_json``:
+    the command's ``--json``, under which the error is a JSON document on stdout too
+    (:func:`fail`)."""
     t0 = time.monotonic()
     try:
         with terminate_as_interrupt():
             return fn()
     except InputError as err:
-        raise fail(str(err)) from None
+        raise fail(str(err), as_json=as_json) from None
     except AnchortoolsError as err:
-        raise fail(str(err), code=1) from None
+        raise fail(str(err), code=1, as_json=as_json) from None
     except KeyboardInterrupt as err:
         signum = int(getattr(err, "signum", signal.SIGINT))
         left = getattr(err, "left", None) or _written_since(t0) or "nothing was written"
         what = "terminated" if signum == signal.SIGTERM else "interrupted"
-        raise fail(f"{what}; {left}", code=128 + signum) from None
+        raise fail(f"{what}; {left}", code=128 + signum, as_json=as_json) from None
 
 
 def emit(summary: dict[str, Any], as_json: bool, human: str) -> None:

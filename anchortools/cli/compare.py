@@ -33,7 +33,8 @@ def compare_cmd(
 
     names = [v.strip() for v in order.split(",") if v.strip()] if order else None
     metrics = guarded(lambda: compare(reports, output, order=names, bootstrap=bootstrap,
-                                      overwrite=overwrite))
+                                      overwrite=overwrite),
+                      as_json=as_json)
     lines = [f"compare: {len(metrics['variants'])} variant(s) from {len(reports)} report(s) "
              f"-> {output}"]
     for v, e in metrics["variants"].items():

@@ -55,7 +55,7 @@ def drive_cmd(
         planners=list(planner) if planner else None, plan_hz=plan_hz, flow_steps=flow_steps,
         workers=workers, record=record, video=video, device=device, overwrite=overwrite,
         allow_train_seeds=allow_train_seeds, progress=not as_json, time_limit_s=time_limit,
-    ))
+    ), as_json=as_json)
     lines = [f"drive: {metrics['episodes']} episodes per driver -> {output}"]
     for name, d in metrics["drivers"].items():
         ds, sr = d["ds"]["mean"], d["sr"]["rate"]

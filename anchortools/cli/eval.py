@@ -44,7 +44,8 @@ def eval_cmd(
                                        batch_size=batch_size, device=device,
                                        overwrite=overwrite, spread_samples=spread_samples,
                                        latency_frames=latency_frames,
-                                       threads=threads or None))
+                                       threads=threads or None),
+                      as_json=as_json)
     o = metrics["overall"]
     l2 = ", ".join(f"{h} {v:.3f}" for h, v in o["l2_per_step"].items())
     lines = [

@@ -22,13 +22,14 @@ class ClockChoice(str, Enum):
     log = "log"
 
 
-def _parse_mapping(text: str | None) -> dict[str, str] | None:
+def _parse_mapping(text: str | None, as_json: bool) -> dict[str, str] | None:
     if not text:
         return None
     out: dict[str, str] = {}
     for item in text.split(","):
         if "=" not in item:
-            raise fail(f"--map: expected FIELD=COLUMN pairs separated by commas, got {item!r}")
+            raise fail(f"--map: expected FIELD=COLUMN pairs separated by commas, got {item!r}",
+                       as_json=as_json)
         k, v = item.split("=", 1)
         out[k.strip()] = v.strip()
     return out
@@ -90,7 +91,7 @@ def ingest_cmd(
         topic=topic,
         route_topic=route_topic,
         clock=clock.value,  # type: ignore[arg-type]
-        mapping=_parse_mapping(mapping),
+        mapping=_parse_mapping(mapping, as_json),
         time_unit=time_unit,
         preset=preset,
     )
@@ -105,7 +106,8 @@ def ingest_cmd(
             on_error=on_error.value,  # type: ignore[arg-type]
             overwrite=overwrite,
             progress=not as_json,
-        )
+        ),
+        as_json=as_json,
     )
     c = manifest["counts"]
     human = (

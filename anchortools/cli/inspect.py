@@ -27,7 +27,7 @@ def inspect_cmd(
     """
     from anchortools.dataset.inspect import describe, format_description
 
-    desc = guarded(lambda: describe(store, rows=rows, plot=plot))
+    desc = guarded(lambda: describe(store, rows=rows, plot=plot), as_json=as_json)
     emit(desc, as_json, format_description(desc))
 
 

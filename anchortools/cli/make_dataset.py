@@ -65,7 +65,8 @@ def make_dataset_cmd(
             frame=frame,
             overwrite=overwrite,
             progress=not as_json,
-        )
+        ),
+        as_json=as_json,
     )
     sp = info["splits"]
     human = (

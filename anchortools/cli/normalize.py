@@ -133,15 +133,16 @@ def register(app: typer.Typer) -> None:
                 max_accel=max_accel,
             )
         except ValueError as err:
-            raise fail(f"invalid trajectory spec: {err}") from None
+            raise fail(f"invalid trajectory spec: {err}", as_json=as_json) from None
         from anchortools.normalize.split import parse_split
 
         try:
             fractions = parse_split(split)
         except ValueError as err:
-            raise fail(f"--split: {err}") from None
+            raise fail(f"--split: {err}", as_json=as_json) from None
         manifest = guarded(lambda: normalize(logs, out, spec, workers=workers, overwrite=overwrite,
-                                             split=fractions, split_seed=split_seed))
+                                             split=fractions, split_seed=split_seed),
+                           as_json=as_json)
         summary = {
             "out": str(out),
             "spec": manifest["spec"],

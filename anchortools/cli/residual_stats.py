@@ -34,7 +34,8 @@ def residual_stats_cmd(
         summary = guarded(
             lambda: build_residual_stats(samples, codebook, output, min_count=min_count,
                                          overwrite=overwrite, progress=bar.update,
-                                         fit_split=fit_split)
+                                         fit_split=fit_split),
+            as_json=as_json,
         )
     ratio = "n/a" if summary["ratio"] is None else f"{summary['ratio']:.3f}"
     human = (

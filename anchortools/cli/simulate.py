@@ -86,7 +86,8 @@ def simulate_cmd(
             driver=driver.value,
             overwrite=overwrite,
             progress=not as_json,
-        )
+        ),
+        as_json=as_json,
     )
     c = summary["counts"]
     human = (

@@ -35,7 +35,8 @@ def soft_targets_cmd(
     with progress_bar(desc="soft targets", unit="sample") as bar:
         summary = guarded(
             lambda: build_soft_targets(samples, codebook, output, top_n=top_n, gamma=gamma,
-                                       overwrite=overwrite, progress=bar.update)
+                                       overwrite=overwrite, progress=bar.update),
+            as_json=as_json,
         )
     human = (
         f"targets: {summary['n_samples']:,} samples in {summary['logs']} logs, top-{top_n}, "

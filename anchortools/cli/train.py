@@ -99,28 +99,30 @@ def train_cmd(
     if config is not None:
         from anchortools.train.config_file import config_format, read_config_file
 
-        from_file = guarded(lambda: read_config_file(config))
+        from_file = guarded(lambda: read_config_file(config), as_json=as_json)
         fmt = config_format(config)
         model = {**from_file.pop("model"), **{k: v for k, v in model.items() if v is not None}}
         given = {**from_file, **{k: v for k, v in given.items() if v is not None}}
     if resume:
         from anchortools.train.run_dir import resume_config
 
-        cfg = guarded(lambda: resume_config(output, given, model))
+        cfg = guarded(lambda: resume_config(output, given, model), as_json=as_json)
     else:
         defaults = {"decision": "ar", "flow": "residual", "backbone": "small", "hidden": 128}
         model = {**defaults, "hf_path": None, **{k: v for k, v in model.items() if v is not None}}
         try:
             cfg = TrainConfig(**{k: v for k, v in given.items() if v is not None}, model=model)
         except (TypeError, ValueError) as err:
-            raise fail(f"{config}: {err}" if config is not None else str(err)) from None
+            raise fail(f"{config}: {err}" if config is not None else str(err),
+                       as_json=as_json) from None
     try:
         summary = guarded(lambda: train(dataset, codebook, output, cfg, residuals=residuals,
-                                        resume=resume, overwrite=overwrite, config_format=fmt))
+                                        resume=resume, overwrite=overwrite, config_format=fmt),
+                          as_json=as_json)
     except typer.Exit:
         raise
     except RuntimeError as err:  # e.g. --device cuda without CUDA, a non-finite loss
-        raise fail(str(err), code=1) from None
+        raise fail(str(err), code=1, as_json=as_json) from None
     last = summary["history"][-1] if summary["history"] else {}
     human = (
         f"run: {summary['epochs']} epochs, {summary['step']} steps -> {summary['run']}\n"
