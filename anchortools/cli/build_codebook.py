@@ -2,32 +2,64 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.defaults import (
+    CODEBOOK_METHODS,
+    DEFAULT_CODEBOOK_METHOD,
+    DEFAULT_FIT_SPLIT,
+    DEFAULT_N_INIT,
+    FIT_SPLITS,
+)
 from anchortools.progress import progress_bar
+
+if TYPE_CHECKING:
+    class Method(str, Enum): ...
+
+    class FitSplit(str, Enum): ...
+else:
+    Method = choices("Method", CODEBOOK_METHODS)
+    FitSplit = choices("FitSplit", FIT_SPLITS)
 
 
 def build_codebook_cmd(
-    samples: Path = typer.Argument(..., help="Sample store folder (normalize's output)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Codebook folder to write."),
-    k: int = typer.Option(None, "-k", "--k", help="Number of anchors K (default 100, or "
-                          "the --init-from codebook's K)."),
-    seed: int = typer.Option(0, "--seed", help="Random seed (same seed, same codebook)."),
-    n_init: int = typer.Option(12, "--n-init", help="k-means++ + warm-start runs; best kept."),
-    max_iter: int = typer.Option(None, "--max-iter", help="Lloyd iterations at most "
-                                 "(default 300); minibatch: passes over the data (default 5)."),
-    method: str = typer.Option("lloyd", "--method", help="lloyd (in memory) or minibatch "
-                               "(streams the parquet files)."),
-    init_from: Path = typer.Option(None, "--init-from", help="Refit from an existing "
-                                   "codebook's anchors (T must match)."),
-    fit_split: str = typer.Option("train", "--fit-split", help="train: fit on the sample "
-                                  "store's train logs only (the split normalize decided); all: "
-                                  "every log (recorded in the manifest)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
-    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+    samples: Annotated[Path, typer.Argument(help="Sample store folder (normalize's output).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Codebook folder to write.")],
+    k: Annotated[
+        int | None,
+        typer.Option("-k", "--k", help="Number of anchors K (default 100, or the "
+                                              "--init-from codebook's K)."),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Random seed (same seed, same codebook).")] = 0,
+    n_init: Annotated[
+        int, typer.Option(help="k-means++ + warm-start runs; best kept.")
+    ] = DEFAULT_N_INIT,
+    max_iter: Annotated[
+        int | None,
+        typer.Option(help="Lloyd iterations at most (default 300); minibatch: passes "
+                                 "over the data (default 5)."),
+    ] = None,
+    method: Annotated[
+        Method, typer.Option(help="lloyd (in memory) or minibatch (streams the parquet files).")
+    ] = Method(DEFAULT_CODEBOOK_METHOD),
+    init_from: Annotated[
+        Path | None,
+        typer.Option(help="Refit from an existing codebook's anchors (T must match)."),
+    ] = None,
+    fit_split: Annotated[
+        FitSplit,
+        typer.Option(help="train: fit on the sample store's train logs only (the split "
+                          "normalize decided); all: every log (recorded in the manifest)."),
+    ] = FitSplit(DEFAULT_FIT_SPLIT),
+    overwrite: Overwrite = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
+    ] = False,
 ) -> None:
     """Cluster the samples' futures into K anchors (k-means) and label them.
 
@@ -44,8 +76,8 @@ def build_codebook_cmd(
         summary = guarded(
             lambda: build_codebook(
                 samples, output, k=k, seed=seed, n_init=n_init, max_iter=max_iter,
-                method=method, init_from=init_from, overwrite=overwrite, progress=bar.update,
-                fit_split=fit_split,
+                method=method.value, init_from=init_from, overwrite=overwrite, progress=bar.update,
+                fit_split=fit_split.value,
             ),
             as_json=as_json,
         )

@@ -8,18 +8,39 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterable, Iterator
+from enum import Enum
+from typing import Annotated, Any, TypeVar
 
 import typer
 
 from anchortools.errors import AnchortoolsError, InputError, Interrupted
 
-__all__ = ["EXIT_BAD_INPUT", "emit", "fail", "guarded", "terminate_as_interrupt"]
+__all__ = [
+    "EXIT_BAD_INPUT",
+    "Overwrite",
+    "choices",
+    "emit",
+    "fail",
+    "guarded",
+    "terminate_as_interrupt",
+]
 
 EXIT_BAD_INPUT = 2
 
 T = TypeVar("T")
+
+#: ``--overwrite``, the same for every command that writes a folder.
+Overwrite = Annotated[
+    bool, typer.Option("--overwrite", help="Replace an existing output folder.")
+]
+
+
+def choices(name: str, values: Iterable[str]) -> Any:
+    """A ``str`` Enum of ``values`` (each member named as its value) for an option that takes
+    one of a fixed set: ``--help`` lists the set and the parser refuses anything else (exit
+    2). Modules declare the name as an empty ``str`` Enum for the type checker."""
+    return Enum(name, {v: v for v in values}, type=str)
 
 
 def fail(message: str, code: int = EXIT_BAD_INPUT, *, as_json: bool = False) -> typer.Exit:

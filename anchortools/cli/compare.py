@@ -3,21 +3,28 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, emit, guarded
+from anchortools.defaults import DEFAULT_BOOTSTRAP
 
 
 def compare_cmd(
-    reports: list[Path] = typer.Argument(..., help="eval and/or drive report folders."),
-    output: Path = typer.Option(..., "-o", "--output", help="Comparison folder to write."),
-    order: str = typer.Option(None, "--order", help="Variants in table order, comma-separated "
-                              "(as the table names them; default: as first seen). Adjacent "
-                              "variants are tested against each other."),
-    bootstrap: int = typer.Option(2000, "--bootstrap", help="Bootstrap resamples."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing comparison."),
-    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+    reports: Annotated[list[Path], typer.Argument(help="eval and/or drive report folders.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Comparison folder to write.")],
+    order: Annotated[
+        str | None,
+        typer.Option(help="Variants in table order, comma-separated (as the table names them; "
+                          "default: as first seen). Adjacent variants are tested against each "
+                          "other."),
+    ] = None,
+    bootstrap: Annotated[int, typer.Option(help="Bootstrap resamples.")] = DEFAULT_BOOTSTRAP,
+    overwrite: Overwrite = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
+    ] = False,
 ) -> None:
     """Group reports by their run's variant (decision, flow and every non-default setting but
     the seed) and write OUT/metrics.json, summary.md and variants.png: mean ± std over seeds of

@@ -2,41 +2,82 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.defaults import (
+    DEFAULT_DEVICE,
+    DEFAULT_DRIVE_EPISODES,
+    DEFAULT_DRIVE_SEED,
+    DEFAULT_FLOW_STEPS,
+    DEFAULT_PLAN_HZ,
+    DRIVE_PLANNERS,
+)
+from anchortools.sim.catalog import ABILITIES, ABILITY, SCENARIOS
+from anchortools.train.config import DEVICES
+
+if TYPE_CHECKING:
+    class Scenario(str, Enum): ...
+
+    class Planner(str, Enum): ...
+
+    class Device(str, Enum): ...
+else:
+    #: ``all``, a scenario, or an ability some scenario is scored under.
+    Scenario = choices("Scenario", ("all", *SCENARIOS,
+                                    *(a for a in ABILITIES if a in ABILITY.values())))
+    Planner = choices("Planner", DRIVE_PLANNERS)
+    Device = choices("Device", DEVICES)
 
 
 def drive_cmd(
-    runs: list[Path] = typer.Argument(None, help="Run folders (train's output); none: only "
-                                                 "the reference drivers."),
-    output: Path = typer.Option(..., "-o", "--output", help="Report folder to write."),
-    scenario: str = typer.Option("all", "--scenario",
-                                 help="all | a scenario (highway, merge, roundabout, "
-                                      "intersection, ...) | an ability (e.g. Give_Way)."),
-    episodes: int = typer.Option(16, "--episodes", min=1, help="Episodes per driver."),
-    seed: int = typer.Option(1000, "--seed", help="Episode seed (held out from training)."),
-    planner: list[str] = typer.Option(None, "--planner",
-                                      help="run | expert | idm | constant-velocity "
-                                           "(repeatable; expert and constant-velocity are "
-                                           "always driven)."),
-    plan_hz: int = typer.Option(10, "--plan-hz", help="Replanning rate of a run (Hz)."),
-    flow_steps: int = typer.Option(2, "--flow-steps", help="Euler steps of DARF."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Parallel processes."),
-    record: bool = typer.Option(False, "--record",
-                                help="Write each episode as a ROS2 MCAP (with /plan)."),
-    video: int = typer.Option(0, "--video", min=0,
-                              help="Render the first N episodes of each driver (GIF/MP4)."),
-    device: str = typer.Option("cpu", "--device", help="cpu | cuda."),
-    time_limit: float = typer.Option(None, "--time-limit", min=0.5,
-                                     help="Seconds per episode instead of each route's own "
-                                          "limit (quick smoke runs; short routes time out)."),
-    allow_train_seeds: bool = typer.Option(False, "--allow-train-seeds",
-                                           help="Allow episodes a run was trained on."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing report."),
-    as_json: bool = typer.Option(False, "--json", help="Print metrics.json on stdout."),
+    output: Annotated[Path, typer.Option("-o", "--output", help="Report folder to write.")],
+    runs: Annotated[
+        list[Path] | None,
+        typer.Argument(help="Run folders (train's output); none: only the reference drivers."),
+    ] = None,
+    scenario: Annotated[
+        Scenario,
+        typer.Option(help="all, a scenario, or an ability (every scenario scored under it)."),
+    ] = Scenario("all"),
+    episodes: Annotated[
+        int, typer.Option(min=1, help="Episodes per driver.")
+    ] = DEFAULT_DRIVE_EPISODES,
+    seed: Annotated[
+        int, typer.Option(help="Episode seed (held out from training).")
+    ] = DEFAULT_DRIVE_SEED,
+    planner: Annotated[
+        list[Planner] | None,
+        typer.Option(help="Drivers (repeatable; expert and constant-velocity are always "
+                          "driven; default: run and the references)."),
+    ] = None,
+    plan_hz: Annotated[
+        int, typer.Option(help="Replanning rate of a run (Hz).")
+    ] = DEFAULT_PLAN_HZ,
+    flow_steps: Annotated[int, typer.Option(help="Euler steps of DARF.")] = DEFAULT_FLOW_STEPS,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 1,
+    record: Annotated[
+        bool, typer.Option("--record", help="Write each episode as a ROS2 MCAP (with /plan).")
+    ] = False,
+    video: Annotated[
+        int, typer.Option(min=0, help="Render the first N episodes of each driver (GIF/MP4).")
+    ] = 0,
+    device: Annotated[Device, typer.Option(help="Where a run's model runs.")] = Device(
+        DEFAULT_DEVICE),
+    time_limit: Annotated[
+        float | None,
+        typer.Option(min=0.5, help="Seconds per episode instead of each route's own limit "
+                                   "(quick smoke runs; short routes time out)."),
+    ] = None,
+    allow_train_seeds: Annotated[
+        bool, typer.Option("--allow-train-seeds", help="Allow episodes a run was trained on.")
+    ] = False,
+    overwrite: Overwrite = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print metrics.json on stdout.")] = False,
 ) -> None:
     """Drive trained runs and reference drivers (expert, idm, constant-velocity) on the same
     highway-env episodes and score them the Bench2Drive way: route completion, infractions,
@@ -51,9 +92,10 @@ def drive_cmd(
     from anchortools.drive.pipeline import drive
 
     metrics = guarded(lambda: drive(
-        list(runs or []), output, scenario=scenario, episodes=episodes, seed=seed,
-        planners=list(planner) if planner else None, plan_hz=plan_hz, flow_steps=flow_steps,
-        workers=workers, record=record, video=video, device=device, overwrite=overwrite,
+        list(runs or []), output, scenario=scenario.value, episodes=episodes, seed=seed,
+        planners=[p.value for p in planner] if planner else None, plan_hz=plan_hz,
+        flow_steps=flow_steps,
+        workers=workers, record=record, video=video, device=device.value, overwrite=overwrite,
         allow_train_seeds=allow_train_seeds, progress=not as_json, time_limit_s=time_limit,
     ), as_json=as_json)
     lines = [f"drive: {metrics['episodes']} episodes per driver -> {output}"]

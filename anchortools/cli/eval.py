@@ -2,30 +2,61 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.defaults import (
+    DEFAULT_DEVICE,
+    DEFAULT_EVAL_BATCH_SIZE,
+    DEFAULT_EVAL_SPLIT,
+    DEFAULT_FLOW_STEPS,
+    DEFAULT_LATENCY_FRAMES,
+    DEFAULT_SPREAD_SAMPLES,
+    SPLITS,
+)
+from anchortools.train.config import DEVICES
+
+if TYPE_CHECKING:
+    class Split(str, Enum): ...
+
+    class Device(str, Enum): ...
+else:
+    Split = choices("Split", SPLITS)
+    Device = choices("Device", DEVICES)
 
 
 def eval_cmd(
-    run: Path = typer.Argument(..., help="Run folder (train's output)."),
-    dataset: Path = typer.Option(..., "--dataset", help="Dataset folder (make-dataset)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Report folder to write."),
-    split: str = typer.Option("test", "--split", help="train | val | test."),
-    flow_steps: int = typer.Option(2, "--flow-steps", help="Euler steps of DARF."),
-    batch_size: int = typer.Option(64, "--batch-size", help="Rows per batch."),
-    device: str = typer.Option("cpu", "--device", help="cpu | cuda."),
-    spread_samples: int = typer.Option(
-        8, "--spread-samples", help="Flow samples per row for DARF's sample spread (0: skip)."),
-    latency_frames: int = typer.Option(
-        32, "--latency-frames", help="Rows predicted one at a time for the latency per frame."),
-    threads: int = typer.Option(
-        0, "--threads", help="torch CPU threads (0: torch's default); latency is per frame."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing report."),
-    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+    run: Annotated[Path, typer.Argument(help="Run folder (train's output).")],
+    dataset: Annotated[Path, typer.Option(help="Dataset folder (make-dataset).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Report folder to write.")],
+    split: Annotated[Split, typer.Option(help="The dataset split to predict.")] = Split(
+        DEFAULT_EVAL_SPLIT),
+    flow_steps: Annotated[
+        int, typer.Option(help="Euler steps of DARF.")
+    ] = DEFAULT_FLOW_STEPS,
+    batch_size: Annotated[
+        int, typer.Option(help="Rows per batch.")
+    ] = DEFAULT_EVAL_BATCH_SIZE,
+    device: Annotated[Device, typer.Option(help="Where the model runs.")] = Device(
+        DEFAULT_DEVICE),
+    spread_samples: Annotated[
+        int, typer.Option(help="Flow samples per row for DARF's sample spread (0: skip).")
+    ] = DEFAULT_SPREAD_SAMPLES,
+    latency_frames: Annotated[
+        int, typer.Option(help="Rows predicted one at a time for the latency per frame.")
+    ] = DEFAULT_LATENCY_FRAMES,
+    threads: Annotated[
+        int,
+        typer.Option(help="torch CPU threads (0: torch's default); latency is per frame."),
+    ] = 0,
+    overwrite: Overwrite = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
+    ] = False,
 ) -> None:
     """Predict a split with the run's last checkpoint and write REPORT/metrics.json (ADE, FDE,
     L2 per-step and cumulative, minADE, miss rate, anchor accuracy, collisions, comfort; for
@@ -40,8 +71,9 @@ def eval_cmd(
     """
     from anchortools.evaluate.run import evaluate
 
-    metrics = guarded(lambda: evaluate(run, dataset, output, split=split, flow_steps=flow_steps,
-                                       batch_size=batch_size, device=device,
+    metrics = guarded(lambda: evaluate(run, dataset, output, split=split.value,
+                                       flow_steps=flow_steps,
+                                       batch_size=batch_size, device=device.value,
                                        overwrite=overwrite, spread_samples=spread_samples,
                                        latency_frames=latency_frames,
                                        threads=threads or None),

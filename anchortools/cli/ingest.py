@@ -4,11 +4,23 @@ from __future__ import annotations
 
 from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import emit, fail, guarded
+from anchortools.cli.common import Overwrite, choices, emit, fail, guarded
+from anchortools.defaults import DEFAULT_MAX_GAP_S, LOG_FORMATS, TABLE_PRESETS, TIME_UNITS
+
+if TYPE_CHECKING:
+    class Format(str, Enum): ...
+
+    class TablePreset(str, Enum): ...
+
+    class TimeUnit(str, Enum): ...
+else:
+    Format = choices("Format", ("auto", *LOG_FORMATS))
+    TablePreset = choices("TablePreset", TABLE_PRESETS)
+    TimeUnit = choices("TimeUnit", TIME_UNITS)
 
 
 class OnError(str, Enum):
@@ -39,12 +51,8 @@ def ingest_cmd(
     inputs: Annotated[list[Path], typer.Argument(help="Log files or folders (searched).")],
     output: Annotated[Path, typer.Option("-o", "--output", help="Log store folder to write.")],
     fmt: Annotated[
-        str,
-        typer.Option(
-            "--format",
-            help="auto (by content), or mcap|ros1|ros2|parquet|csv|feather|kitti|comma2k19.",
-        ),
-    ] = "auto",
+        Format, typer.Option("--format", help="auto (by content), or the logs' format.")
+    ] = Format("auto"),
     topic: Annotated[str | None, typer.Option(help="Pose topic (default: the best one).")] = None,
     route_topic: Annotated[
         str | None,
@@ -54,24 +62,23 @@ def ingest_cmd(
         ClockChoice, typer.Option(help="Stamps: header, log (receive) time, or auto.")
     ] = ClockChoice.auto,
     preset: Annotated[
-        str | None,
-        typer.Option(help="Table preset: av2-scenario, av2-city-se3, interaction, euroc, ..."),
+        TablePreset | None, typer.Option(help="Column preset of tables (default: by columns).")
     ] = None,
     mapping: Annotated[
         str | None,
         typer.Option("--map", help="Table columns, e.g. 't_ns=timestamp,x=px,y=py,yaw=heading'."),
     ] = None,
     time_unit: Annotated[
-        str, typer.Option(help="Unit of a mapped time column: ns|us|ms|s.")
-    ] = "ns",
+        TimeUnit, typer.Option(help="Unit of a mapped time column.")
+    ] = TimeUnit("ns"),
     max_gap: Annotated[
         float, typer.Option(help="Split a log where a step exceeds max(this, 5x median step), s.")
-    ] = 0.5,
+    ] = DEFAULT_MAX_GAP_S,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes (one log each).")] = 1,
     on_error: Annotated[
         OnError, typer.Option(help="fail: stop at bad input; skip: record it and go on.")
     ] = OnError.fail,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+    overwrite: Overwrite = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the manifest as JSON.")] = False,
 ) -> None:
     """Read driving logs (MCAP, ROS1/ROS2 bags, Parquet/CSV/Feather, KITTI, comma2k19) into a
@@ -92,14 +99,14 @@ def ingest_cmd(
         route_topic=route_topic,
         clock=clock.value,  # type: ignore[arg-type]
         mapping=_parse_mapping(mapping, as_json),
-        time_unit=time_unit,
-        preset=preset,
+        time_unit=time_unit.value,
+        preset=None if preset is None else preset.value,
     )
     manifest = guarded(
         lambda: ingest(
             inputs,
             output,
-            fmt=fmt,
+            fmt=fmt.value,
             options=options,
             clean=CleanOptions(max_gap_s=max_gap),
             workers=workers,

@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.defaults import (
+    DEFAULT_FRAME,
+    DEFAULT_GAMMA,
+    DEFAULT_MAX_AGENTS,
+    DEFAULT_SPEED_LIMIT_KMH,
+    DEFAULT_TOP_N,
+    EXPORT_FRAMES,
+)
+
+if TYPE_CHECKING:
+    class Frame(str, Enum): ...
+else:
+    Frame = choices("Frame", EXPORT_FRAMES)
 
 
 def make_dataset_cmd(
@@ -25,16 +39,20 @@ def make_dataset_cmd(
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of every per-row choice.")] = 0,
-    max_agents: Annotated[int, typer.Option(min=0, help="Nearest agents kept per row.")] = 16,
-    top_n: Annotated[int, typer.Option(min=1, help="Anchors sharing the soft target.")] = 8,
-    gamma: Annotated[float, typer.Option(help="Soft-target temperature, metres.")] = 0.5,
+    max_agents: Annotated[
+        int, typer.Option(min=0, help="Nearest agents kept per row.")
+    ] = DEFAULT_MAX_AGENTS,
+    top_n: Annotated[
+        int, typer.Option(min=1, help="Anchors sharing the soft target.")
+    ] = DEFAULT_TOP_N,
+    gamma: Annotated[float, typer.Option(help="Soft-target temperature, metres.")] = DEFAULT_GAMMA,
     speed_limit: Annotated[
         float, typer.Option(help="A dream faster than this (km/h) is unsafe.")
-    ] = 130.0,
+    ] = DEFAULT_SPEED_LIMIT_KMH,
     frame: Annotated[
-        str, typer.Option(help="Export frame: rep103 (x forward, y left) or carla (y right).")
-    ] = "rep103",
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+        Frame, typer.Option(help="Export frame: rep103 (x forward, y left) or carla (y right).")
+    ] = Frame(DEFAULT_FRAME),
+    overwrite: Overwrite = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print info.json as JSON.")] = False,
 ) -> None:
     """Build SimLingo-style training rows (driving, commentary, VQA, dream) with anchor targets,
@@ -62,7 +80,7 @@ def make_dataset_cmd(
             top_n=top_n,
             gamma=gamma,
             speed_limit_kmh=speed_limit,
-            frame=frame,
+            frame=frame.value,
             overwrite=overwrite,
             progress=not as_json,
         ),

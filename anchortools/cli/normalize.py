@@ -8,7 +8,8 @@ from typing import Annotated, Any
 
 import typer
 
-from anchortools.cli.common import emit, fail, guarded
+from anchortools.cli.common import Overwrite, emit, fail, guarded
+from anchortools.defaults import DEFAULT_SPLIT
 
 
 class Preset(str, Enum):
@@ -96,10 +97,10 @@ def register(app: typer.Typer) -> None:
             str,
             typer.Option(help="Fractions of logs for train,val,test (by log, stratified by "
                               "scenario; every later fit uses the train logs)."),
-        ] = "0.8,0.1,0.1",
+        ] = ",".join(f"{f:g}" for f in DEFAULT_SPLIT),
         split_seed: Annotated[int, typer.Option(help="Seed of the split's log hash.")] = 0,
         workers: Annotated[int, typer.Option(help="Processes (one log per task).")] = 1,
-        overwrite: Annotated[bool, typer.Option(help="Replace an existing output.")] = False,
+        overwrite: Overwrite = False,
         as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
     ) -> None:
         """Cut ego-frame history/future windows with SimLingo-style nav inputs.

@@ -2,24 +2,38 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.defaults import DEFAULT_FIT_SPLIT, DEFAULT_MIN_COUNT, FIT_SPLITS
 from anchortools.progress import progress_bar
+
+if TYPE_CHECKING:
+    class FitSplit(str, Enum): ...
+else:
+    FitSplit = choices("FitSplit", FIT_SPLITS)
 
 
 def residual_stats_cmd(
-    samples: Path = typer.Argument(..., help="Sample store folder (normalize's output)."),
-    codebook: Path = typer.Option(..., "--codebook", help="Codebook folder (build-codebook)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Residuals folder to write."),
-    min_count: int = typer.Option(10, "--min-count", help="Anchors with fewer samples are "
-                                  "listed as thin."),
-    fit_split: str = typer.Option("train", "--fit-split", help="train: statistics of the "
-                                  "sample store's train logs only; all: every log (recorded)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
-    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+    samples: Annotated[Path, typer.Argument(help="Sample store folder (normalize's output).")],
+    codebook: Annotated[Path, typer.Option(help="Codebook folder (build-codebook).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Residuals folder to write.")],
+    min_count: Annotated[
+        int, typer.Option(help="Anchors with fewer samples are listed as thin.")
+    ] = DEFAULT_MIN_COUNT,
+    fit_split: Annotated[
+        FitSplit,
+        typer.Option(help="train: statistics of the sample store's train logs only; all: "
+                          "every log (recorded)."),
+    ] = FitSplit(DEFAULT_FIT_SPLIT),
+    overwrite: Overwrite = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
+    ] = False,
 ) -> None:
     """Residuals tau - a_k against each sample's nearest anchor: per anchor and step count,
     mean and std; the global residual std and the full-trajectory std.
@@ -34,7 +48,7 @@ def residual_stats_cmd(
         summary = guarded(
             lambda: build_residual_stats(samples, codebook, output, min_count=min_count,
                                          overwrite=overwrite, progress=bar.update,
-                                         fit_split=fit_split),
+                                         fit_split=fit_split.value),
             as_json=as_json,
         )
     ratio = "n/a" if summary["ratio"] is None else f"{summary['ratio']:.3f}"

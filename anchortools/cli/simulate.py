@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, emit, guarded
 from anchortools.sim.catalog import PRESETS, SCENARIOS
 
 if TYPE_CHECKING:
@@ -53,7 +53,7 @@ def simulate_cmd(
         typer.Option(help="Ego: expert (IDM+MOBIL+yielding), idm (highway-env's), reckless."),
     ] = DriverChoice.expert,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes (one episode each).")] = 1,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+    overwrite: Overwrite = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the run summary as JSON.")] = False,
 ) -> None:
     """Simulate expert driving in highway-env (highway, merge, roundabout, intersection,

@@ -3,24 +3,30 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, emit, guarded
 from anchortools.defaults import DEFAULT_GAMMA, DEFAULT_TOP_N
 from anchortools.progress import progress_bar
 
 
 def soft_targets_cmd(
-    samples: Path = typer.Argument(..., help="Sample store folder (normalize's output)."),
-    codebook: Path = typer.Option(..., "--codebook", help="Codebook folder (build-codebook)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Targets store to write."),
-    top_n: int = typer.Option(DEFAULT_TOP_N, "--top-n", help="Nearest anchors sharing the "
-                              "target (the paper's N)."),
-    gamma: float = typer.Option(DEFAULT_GAMMA, "--gamma", help="Temperature in metres: "
-                                "weights exp(-d/gamma) over the top-N."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output."),
-    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+    samples: Annotated[Path, typer.Argument(help="Sample store folder (normalize's output).")],
+    codebook: Annotated[Path, typer.Option(help="Codebook folder (build-codebook).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Targets store to write.")],
+    top_n: Annotated[
+        int, typer.Option(help="Nearest anchors sharing the target (the paper's N).")
+    ] = DEFAULT_TOP_N,
+    gamma: Annotated[
+        float,
+        typer.Option(help="Temperature in metres: weights exp(-d/gamma) over the top-N."),
+    ] = DEFAULT_GAMMA,
+    overwrite: Overwrite = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
+    ] = False,
 ) -> None:
     """Nearest anchor and top-N soft weights exp(-d/gamma) of every sample.
 

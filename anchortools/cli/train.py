@@ -3,70 +3,172 @@
 from __future__ import annotations
 
 import os
+from enum import Enum
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from anchortools.cli.common import emit, fail, guarded
+from anchortools.cli.common import Overwrite, choices, emit, fail, guarded
+from anchortools.defaults import (
+    BACKBONES,
+    DECISIONS,
+    DEFAULT_BACKBONE,
+    DEFAULT_DECISION,
+    DEFAULT_FLOW,
+    DEFAULT_FLOW_SPACE,
+    DEFAULT_FLOW_SUPERVISION,
+    DEFAULT_HIDDEN,
+    DEFAULT_NOISE_SCALE,
+    DEFAULT_SELECTION,
+    FLOW_SPACES,
+    FLOW_SUPERVISIONS,
+    FLOWS,
+    SELECTIONS,
+)
+from anchortools.train.config import DEVICES, SCHEDULES, SELECTS, TrainConfig
+
+if TYPE_CHECKING:
+    class Decision(str, Enum): ...
+
+    class Flow(str, Enum): ...
+
+    class Backbone(str, Enum): ...
+
+    class Schedule(str, Enum): ...
+
+    class Select(str, Enum): ...
+
+    class Selection(str, Enum): ...
+
+    class FlowSupervision(str, Enum): ...
+
+    class FlowSpace(str, Enum): ...
+
+    class Device(str, Enum): ...
+else:
+    Decision = choices("Decision", DECISIONS)
+    Flow = choices("Flow", FLOWS)
+    Backbone = choices("Backbone", BACKBONES)
+    Schedule = choices("Schedule", SCHEDULES)
+    Select = choices("Select", SELECTS)
+    Selection = choices("Selection", SELECTIONS)
+    FlowSupervision = choices("FlowSupervision", FLOW_SUPERVISIONS)
+    FlowSpace = choices("FlowSpace", FLOW_SPACES)
+    Device = choices("Device", DEVICES)
+
+_T = TrainConfig  # the defaults of the flags below are TrainConfig's and ModelConfig's
 
 
 def train_cmd(
-    dataset: Path = typer.Argument(..., help="Dataset folder (make-dataset's output)."),
-    codebook: Path | None = typer.Option(None, "--codebook", help="Codebook folder the dataset "
-                                         "used (default: the copy the dataset carries)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Run folder to write."),
-    config: Path | None = typer.Option(
-        None, "--config", help="Settings file (TOML or JSON: TrainConfig keys, ModelConfig "
-        "keys under [model]); flags win over it. Every run saves its resolved settings as "
-        "RUN/config.toml or RUN/config.json, which repeats it."),
-    residuals: Path | None = typer.Option(
-        None, "--residuals", help="residual-stats folder (flow scales); default scales 1."),
-    decision: str = typer.Option(None, "--decision", help="DAAR head: ar (default) | query | "
-                                 "none."),
-    flow: str = typer.Option(None, "--flow", help="DARF: residual (default) | full | "
-                             "deterministic."),
-    backbone: str = typer.Option(None, "--backbone", help="small (default) | hf."),
-    hf_path: Path | None = typer.Option(None, "--hf-path", help="Local Hugging Face model."),
-    hidden: int = typer.Option(None, "--hidden", help="Width of the small backbone and DARF "
-                               "(default 128)."),
-    stage1_epochs: int = typer.Option(None, "--stage1-epochs", help="Epochs of stage 1 (DAAR; "
-                                      "default 15, the paper)."),
-    stage2_epochs: int = typer.Option(None, "--stage2-epochs", help="Epochs of stage 2 (DARF; "
-                                      "default 15, the paper)."),
-    batch_size: int = typer.Option(None, "--batch-size", help="Rows per batch (per process; "
-                                   "default 32)."),
-    lr: float = typer.Option(None, "--lr", help="AdamW learning rate (default 1e-3)."),
-    seed: int = typer.Option(None, "--seed", help="Seed of initialisation, data order and noise "
-                             "(default 0)."),
-    reason_first: bool = typer.Option(
-        None, "--reason-first/--no-reason-first",
-        help="The answer text (commentary, reasoning) before the decision, generated at "
-             "inference (the paper; default); --no-reason-first: the no-reasoning variant."),
-    schedule: str = typer.Option(None, "--schedule", help="Learning rate per stage: cosine "
-                                 "(warm-up + decay; default) | constant."),
-    select: str = typer.Option(None, "--select", help="Epoch eval reads: best (lowest val "
-                               "loss per stage; default) | last."),
-    selection: str = typer.Option(None, "--selection", help="Final candidate: confidence (the "
-                                  "paper; default) | joint (confidence x decision)."),
-    flow_supervision: str = typer.Option(None, "--flow-supervision", help="Flow loss on the "
-                                         "matched anchor (the paper) | topm (every top-M "
-                                         "candidate's residual; default)."),
-    flow_space: str = typer.Option(None, "--flow-space", help="The flow's unit space: "
-                                   "principal (the target's principal shapes; default) | "
-                                   "coordinate (each waypoint coordinate scaled alone)."),
-    noise_scale: float = typer.Option(None, "--noise-scale", help="Flow start z0 = noise_scale "
-                                      "* eps at inference (default 1, the paper)."),
-    device: str = typer.Option(None, "--device", help="cpu (default) | cuda."),
-    stage1_from: Path | None = typer.Option(
-        None, "--stage1-from", help="Start at stage 2 from this run's backbone and decision "
-        "(same dataset, codebook and stage-1 settings; e.g. the flow variants)."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from the run's checkpoint: "
-                                "flags not given keep the run's values; a flag that changes "
-                                "the model or the data order is an error; epoch counts may "
-                                "grow."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing run."),
-    as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
+    dataset: Annotated[Path, typer.Argument(help="Dataset folder (make-dataset's output).")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="Run folder to write.")],
+    codebook: Annotated[
+        Path | None,
+        typer.Option(help="Codebook folder the dataset used (default: the copy the dataset "
+                          "carries)."),
+    ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(help="Settings file (TOML or JSON: TrainConfig keys, ModelConfig keys "
+                          "under [model]); flags win over it. Every run saves its resolved "
+                          "settings as RUN/config.toml or RUN/config.json, which repeats it."),
+    ] = None,
+    residuals: Annotated[
+        Path | None,
+        typer.Option(help="residual-stats folder (flow scales); default scales 1."),
+    ] = None,
+    decision: Annotated[
+        Decision | None, typer.Option(help=f"DAAR head (default {DEFAULT_DECISION}).")
+    ] = None,
+    flow: Annotated[
+        Flow | None, typer.Option(help=f"DARF's formulation (default {DEFAULT_FLOW}).")
+    ] = None,
+    backbone: Annotated[
+        Backbone | None, typer.Option(help=f"Backbone (default {DEFAULT_BACKBONE}).")
+    ] = None,
+    hf_path: Annotated[
+        Path | None, typer.Option(help="Local Hugging Face model (--backbone hf).")
+    ] = None,
+    hidden: Annotated[
+        int | None,
+        typer.Option(help=f"Width of the small backbone and DARF (default {DEFAULT_HIDDEN})."),
+    ] = None,
+    stage1_epochs: Annotated[
+        int | None,
+        typer.Option(help=f"Epochs of stage 1 (DAAR; default {_T.stage1_epochs}, the paper)."),
+    ] = None,
+    stage2_epochs: Annotated[
+        int | None,
+        typer.Option(help=f"Epochs of stage 2 (DARF; default {_T.stage2_epochs}, the paper)."),
+    ] = None,
+    batch_size: Annotated[
+        int | None,
+        typer.Option(help=f"Rows per batch (per process; default {_T.batch_size})."),
+    ] = None,
+    lr: Annotated[
+        float | None, typer.Option(help=f"AdamW learning rate (default {_T.lr:g}).")
+    ] = None,
+    seed: Annotated[
+        int | None,
+        typer.Option(help=f"Seed of initialisation, data order and noise (default {_T.seed})."),
+    ] = None,
+    reason_first: Annotated[
+        bool | None,
+        typer.Option("--reason-first/--no-reason-first",
+                     help="The answer text (commentary, reasoning) before the decision, "
+                          "generated at inference (the paper; default); --no-reason-first: "
+                          "the no-reasoning variant."),
+    ] = None,
+    schedule: Annotated[
+        Schedule | None,
+        typer.Option(help=f"Learning rate per stage: cosine (warm-up + decay) or constant "
+                          f"(default {_T.schedule})."),
+    ] = None,
+    select: Annotated[
+        Select | None,
+        typer.Option(help=f"Epoch eval reads: best (lowest val loss per stage) or last "
+                          f"(default {_T.select})."),
+    ] = None,
+    selection: Annotated[
+        Selection | None,
+        typer.Option(help=f"Final candidate: confidence (the paper) or joint (confidence x "
+                          f"decision; default {DEFAULT_SELECTION})."),
+    ] = None,
+    flow_supervision: Annotated[
+        FlowSupervision | None,
+        typer.Option(help=f"Flow loss on the matched anchor (the paper) or topm (every top-M "
+                          f"candidate's residual); default {DEFAULT_FLOW_SUPERVISION}."),
+    ] = None,
+    flow_space: Annotated[
+        FlowSpace | None,
+        typer.Option(help=f"The flow's unit space: principal (the target's principal shapes) "
+                          f"or coordinate (each waypoint coordinate scaled alone); default "
+                          f"{DEFAULT_FLOW_SPACE}."),
+    ] = None,
+    noise_scale: Annotated[
+        float | None,
+        typer.Option(help=f"Flow start z0 = noise_scale * eps at inference (default "
+                          f"{DEFAULT_NOISE_SCALE:g}, the paper)."),
+    ] = None,
+    device: Annotated[
+        Device | None, typer.Option(help=f"Where training runs (default {_T.device}).")
+    ] = None,
+    stage1_from: Annotated[
+        Path | None,
+        typer.Option(help="Start at stage 2 from this run's backbone and decision (same "
+                          "dataset, codebook and stage-1 settings; e.g. the flow variants)."),
+    ] = None,
+    resume: Annotated[
+        bool,
+        typer.Option("--resume", help="Continue from the run's checkpoint: flags not given keep "
+                                      "the run's values; a flag that changes the model or the "
+                                      "data order is an error; epoch counts may grow."),
+    ] = False,
+    overwrite: Overwrite = False,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
+    ] = False,
 ) -> None:
     """Train AnchorVLA in two stages: stage 1 the backbone and the decision head (soft-target
     CE + LM loss), stage 2 the DARF decoder on the frozen backbone. Writes
@@ -82,18 +184,21 @@ def train_cmd(
         torchrun --nproc_per_node 4 "$(which anchortools)" train out/dataset \\
             -o out/run --device cuda
     """
-    from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train
 
+    def value(choice: Enum | None) -> str | None:
+        return None if choice is None else str(choice.value)
+
     model: dict[str, Any] = {
-        "decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
-        "hf_path": str(hf_path) if hf_path else None, "reason_first": reason_first,
-        "selection": selection, "flow_supervision": flow_supervision,
-        "flow_space": flow_space, "noise_scale": noise_scale}
+        "decision": value(decision), "flow": value(flow), "backbone": value(backbone),
+        "hidden": hidden, "hf_path": str(hf_path) if hf_path else None,
+        "reason_first": reason_first, "selection": value(selection),
+        "flow_supervision": value(flow_supervision), "flow_space": value(flow_space),
+        "noise_scale": noise_scale}
     given: dict[str, Any] = {
         "stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
-        "batch_size": batch_size, "lr": lr, "seed": seed, "device": device,
-        "schedule": schedule, "select": select,
+        "batch_size": batch_size, "lr": lr, "seed": seed, "device": value(device),
+        "schedule": value(schedule), "select": value(select),
         "stage1_from": str(stage1_from.absolute()) if stage1_from else None}
     fmt = "json"
     if config is not None:
@@ -108,7 +213,8 @@ def train_cmd(
 
         cfg = guarded(lambda: resume_config(output, given, model), as_json=as_json)
     else:
-        defaults = {"decision": "ar", "flow": "residual", "backbone": "small", "hidden": 128}
+        defaults = {"decision": DEFAULT_DECISION, "flow": DEFAULT_FLOW,
+                    "backbone": DEFAULT_BACKBONE, "hidden": DEFAULT_HIDDEN}
         model = {**defaults, "hf_path": None, **{k: v for k, v in model.items() if v is not None}}
         try:
             cfg = TrainConfig(**{k: v for k, v in given.items() if v is not None}, model=model)
