@@ -68,6 +68,7 @@ def build_codebook_cmd(
 
     Example:
 
+    \b
         anchortools build-codebook out/samples -o out/codebook -k 100 --seed 0
     """
     from anchortools.anchors.codebook import build_codebook

@@ -34,6 +34,7 @@ def compare_cmd(
 
     Example:
 
+    \b
         anchortools compare runs/*.eval runs/*.drive -o out/compare
     """
     from anchortools.evaluate.compare import compare

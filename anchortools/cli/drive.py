@@ -83,10 +83,11 @@ def drive_cmd(
     highway-env episodes and score them the Bench2Drive way: route completion, infractions,
     driving score, success rate, efficiency, comfort, success per ability, planner latency.
     Writes REPORT/metrics.json, summary.md, episodes.parquet (and with --record MCAP logs,
-    with --video N videos). Needs the optional simulator: pip install 'anchortools\\[sim]'.
+    with --video N videos). Needs the optional simulator: pip install 'anchortools[sim]'.
 
     Example:
 
+    \b
         anchortools drive out/run -o out/drive --episodes 16 --workers 2
     """
     from anchortools.drive.pipeline import drive

@@ -67,6 +67,7 @@ def eval_cmd(
 
     Example:
 
+    \b
         anchortools eval out/run --dataset out/dataset --split test -o out/report
     """
     from anchortools.evaluate.run import evaluate

@@ -86,8 +86,8 @@ def ingest_cmd(
 
     Example:
 
+    \b
         anchortools ingest ../shared/data/evo/nav2_turtlebot.mcap -o out/logs
-
         anchortools ingest my_logs/ -o out/logs --workers 2 --on-error skip
     """
     from anchortools.ingest.base import IngestOptions

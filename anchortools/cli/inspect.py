@@ -23,6 +23,7 @@ def inspect_cmd(
 
     Example:
 
+    \b
         anchortools inspect out/dataset --rows 3 --plot out/dataset_rows.png
     """
     from anchortools.dataset.inspect import describe, format_description

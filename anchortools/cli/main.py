@@ -12,6 +12,9 @@ import typer
 
 from anchortools import __version__
 
+#: Columns --help may use where the terminal has them (click's default stops at 80).
+HELP_WIDTH = 120
+
 #: Command modules under ``anchortools.cli``, in the order of the pipeline.
 COMMANDS: tuple[str, ...] = (
     "ingest",
@@ -32,15 +35,23 @@ app = typer.Typer(
     name="anchortools",
     help=(
         "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
-        "Pipeline: (simulate ->) ingest -> normalize -> build-codebook -> soft-targets -> "
-        "residual-stats -> make-dataset -> train -> eval -> drive (-> compare); inspect shows "
-        "any store. "
-        "Every command: "
-        "`anchortools CMD INPUT -o OUTPUT`, with an example in its --help."
+        "The stages form a DAG; each reads the folders of earlier ones and writes one folder "
+        "(-o):\n\n"
+        "\b\n"
+        "  (simulate ->) ingest -> normalize -> build-codebook\n"
+        "  normalize + build-codebook -> soft-targets | residual-stats | make-dataset "
+        "(+ ingest's logs)\n"
+        "  make-dataset (+ residual-stats) -> train -> eval | drive -> compare\n\n"
+        "inspect describes any store. Each command's --help has an example; --json "
+        "prints a machine-readable summary (an error as {\"error\": ...})."
     ),
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # click's own help layout: it honours the context's width (below) and prints the examples
+    # (``\b`` blocks) as written, never wrapped, at any terminal width
+    rich_markup_mode=None,
+    context_settings={"max_content_width": HELP_WIDTH},
 )
 
 

@@ -63,8 +63,8 @@ def make_dataset_cmd(
 
     Example:
 
+    \b
         anchortools make-dataset out/samples --codebook out/codebook --logs out/logs -o out/dataset
-
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --mix driving=1,dream=1
     """
     from anchortools.dataset.build import make_dataset

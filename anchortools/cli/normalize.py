@@ -107,6 +107,7 @@ def register(app: typer.Typer) -> None:
 
         Example:
 
+        \b
             anchortools normalize logs/ -o samples/ --preset navsim --stride 1.0 --json
         """
         from anchortools.normalize import from_preset, normalize

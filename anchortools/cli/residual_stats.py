@@ -40,6 +40,7 @@ def residual_stats_cmd(
 
     Example:
 
+    \b
         anchortools residual-stats out/samples --codebook out/codebook -o out/residuals
     """
     from anchortools.anchors.residuals import build_residual_stats

@@ -61,14 +61,13 @@ def simulate_cmd(
     episode: /ego/odom (nav_msgs/Odometry), /perception/objects
     (vision_msgs/Detection3DArray), /route (nav_msgs/Path) and, with --camera, rendered frames.
     Episodes where the expert crashes are dropped and listed in manifest.json.
-    Needs the optional simulator: pip install 'anchortools\\[sim]'.
+    Needs the optional simulator: pip install 'anchortools[sim]'.
 
     Example:
 
+    \b
         anchortools simulate -o out/sim --scenario all --episodes 18 --workers 2
-
         anchortools simulate -o out/ablation --preset ablation --workers 2
-
         anchortools ingest out/sim -o out/logs
     """
     from anchortools.sim.pipeline import simulate

@@ -34,6 +34,7 @@ def soft_targets_cmd(
 
     Example:
 
+    \b
         anchortools soft-targets out/samples --codebook out/codebook -o out/targets --top-n 8
     """
     from anchortools.anchors.soft_targets import build_soft_targets

@@ -177,10 +177,9 @@ def train_cmd(
 
     Example:
 
+    \b
         anchortools train out/dataset -o out/run --stage1-epochs 2 --stage2-epochs 2
-
         anchortools train out/dataset -o out/run2 --config out/run/config.json --seed 1
-
         torchrun --nproc_per_node 4 "$(which anchortools)" train out/dataset \\
             -o out/run --device cuda
     """
