@@ -8,7 +8,7 @@ import numpy as np
 
 from anchortools.anchors.labels import LABELS
 
-__all__ = ["plot_coverage", "plot_fan", "plot_residual_hist"]
+__all__ = ["label_colour", "plot_coverage", "plot_fan", "plot_residual_hist"]
 
 _COLOURS = {
     "stop": "#d62728",
@@ -20,6 +20,12 @@ _COLOURS = {
     "accelerate": "#2ca02c",
     "keep_lane_cruise": "#7f7f7f",
 }
+
+
+def label_colour(label: str) -> str:
+    """The colour of an anchor label in ``fan.png`` (black for a label without one); the
+    notebook draws anchors with it too."""
+    return _COLOURS.get(label, "k")
 
 
 def _plt():
@@ -39,9 +45,9 @@ def plot_fan(anchors: np.ndarray, labels: list[str], path: str | Path, title: st
     for a, lab in zip(np.asarray(anchors), labels, strict=True):
         xs = np.concatenate([[0.0], a[:, 0]])
         ys = np.concatenate([[0.0], a[:, 1]])
-        ax.plot(-ys, xs, "-", lw=1.0, color=_COLOURS.get(lab, "k"), alpha=0.85,
+        ax.plot(-ys, xs, "-", lw=1.0, color=label_colour(lab), alpha=0.85,
                 label=None if lab in seen else lab)
-        ax.plot(-ys[-1], xs[-1], "o", ms=2.5, color=_COLOURS.get(lab, "k"))
+        ax.plot(-ys[-1], xs[-1], "o", ms=2.5, color=label_colour(lab))
         seen.add(lab)
     ax.plot(0, 0, "k^", ms=8)
     ax.set_xlabel("y (m, left of the ego is left)")
