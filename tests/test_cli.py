@@ -110,3 +110,25 @@ def test_an_error_under_json_in_process_is_one_json_document(command: str, tmp_p
                                                 "exit_code": 2}}
     plain = runner.invoke(app, args)
     assert plain.exit_code == 2 and plain.stdout == ""
+
+
+def test_every_json_document_starts_with_the_output_it_wrote(tmp_path: Path, capsys) -> None:
+    from anchortools.cli.common import emit
+
+    emit({"output": "relative/elsewhere", "n": 1}, True, "human", output=tmp_path / "x")
+    doc = json.loads(capsys.readouterr().out)
+    assert list(doc) == ["output", "n"] and doc["output"] == str((tmp_path / "x").absolute())
+    emit({"n": 1}, True, "human", output=None)
+    assert json.loads(capsys.readouterr().out) == {"output": None, "n": 1}
+    emit({"n": 1}, False, "human", output=tmp_path)
+    assert capsys.readouterr().out == "human\n"
+
+
+def test_every_command_passes_its_output_to_emit() -> None:
+    """Each command module hands emit() the folder it wrote (the one key every --json has)."""
+    import ast
+
+    for path in sorted(Path(__file__).parents[1].joinpath("anchortools", "cli").glob("*.py")):
+        calls = [n for n in ast.walk(ast.parse(path.read_text()))
+                 if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "emit"]
+        assert all(any(k.arg == "output" for k in c.keywords) for c in calls), path.name

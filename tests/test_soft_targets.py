@@ -127,6 +127,7 @@ def test_cli_writes_targets(store):
     assert res.exit_code == 0, res.output
     summary = json.loads(res.stdout)
     assert summary["n_samples"] == 3000 and summary["logs"] == 3
+    assert summary["output"] == str(out.absolute())  # the key every --json document has
     man = json.loads((out / "manifest.json").read_text())
     cb = json.loads((root / "codebook" / "codebook.json").read_text())
     assert man["kind"] == "targets" and man["codebook_sha256"] == cb["anchors_sha256"]

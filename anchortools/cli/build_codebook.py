@@ -92,7 +92,7 @@ def build_codebook_cmd(
         f"within 1 m {cov['within_1m']:.1%}\n"
         f"labels: {summary['label_counts']}\nanchors_sha256 {summary['anchors_sha256']}"
     )
-    emit(summary, as_json, human)
+    emit(summary, as_json, human, output=output)
 
 
 def register(app: typer.Typer) -> None:

@@ -10,6 +10,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from enum import Enum
+from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import typer
@@ -106,12 +107,19 @@ def guarded(fn: Callable[[], T], *, as_json: bool = False) -> T:
         raise fail(f"{what}; {left}", code=128 + signum, as_json=as_json) from None
 
 
-def emit(summary: dict[str, Any], as_json: bool, human: str) -> None:
+def emit(summary: dict[str, Any], as_json: bool, human: str, *,
+         output: str | Path | None) -> None:
     """Print the summary's warnings on stderr (``warning: ...``, one a line), then the
-    machine-readable summary (``--json``) or the human line(s) on stdout."""
+    machine-readable summary (``--json``) or the human line(s) on stdout.
+
+    ``output``: what the command wrote, its ``-o`` folder (``inspect``: its ``--plot`` file,
+    ``None`` without one); every ``--json`` document starts with it, as the absolute path under
+    the key ``"output"``."""
     for w in summary.get("warnings") or []:
         typer.echo(f"warning: {w}", err=True)
     if as_json:
-        sys.stdout.write(json.dumps(summary, indent=2, default=str) + "\n")
+        where = None if output is None else str(Path(output).absolute())
+        doc = {"output": where, **{k: v for k, v in summary.items() if k != "output"}}
+        sys.stdout.write(json.dumps(doc, indent=2, default=str) + "\n")
     else:
         typer.echo(human)

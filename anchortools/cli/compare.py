@@ -54,7 +54,7 @@ def compare_cmd(
         if cl and cl["n"]:
             part += f", DS {cl['mean']:.1f} ± {cl['std']:.1f}"
         lines.append(part)
-    emit({"output": str(output), **metrics}, as_json, "\n".join(lines))
+    emit(metrics, as_json, "\n".join(lines), output=output)
 
 
 def register(app: typer.Typer) -> None:

@@ -104,7 +104,7 @@ def drive_cmd(
         ds, sr = d["ds"]["mean"], d["sr"]["rate"]
         lines.append(f"  {name:<20} DS {100 * ds:5.1f}  SR {100 * sr:5.1f} %  "
                      f"infractions {sum(d['infractions'].values())}")
-    emit(metrics, as_json, "\n".join(lines))
+    emit(metrics, as_json, "\n".join(lines), output=output)
 
 
 def register(app: typer.Typer) -> None:

@@ -100,7 +100,7 @@ def eval_cmd(
                      f"{tp['batch_size']}")
     keys = ("overall", "methods", "latency", "throughput", "sample_spread")
     summary: dict[str, Any] = {k: metrics[k] for k in keys if k in metrics}
-    emit({"output": str(output), **summary}, as_json, "\n".join(lines))
+    emit(summary, as_json, "\n".join(lines), output=output)
 
 
 def register(app: typer.Typer) -> None:

@@ -123,7 +123,7 @@ def ingest_cmd(
     )
     for line in skip_lines(manifest["skipped"]):
         typer.echo(line, err=True)
-    emit(manifest, as_json, human)
+    emit(manifest, as_json, human, output=output)
 
 
 def skip_lines(skipped: list[dict[str, str]], each_up_to: int = 3) -> list[str]:

@@ -29,7 +29,7 @@ def inspect_cmd(
     from anchortools.dataset.inspect import describe, format_description
 
     desc = guarded(lambda: describe(store, rows=rows, plot=plot), as_json=as_json)
-    emit(desc, as_json, format_description(desc))
+    emit(desc, as_json, format_description(desc), output=plot)
 
 
 def register(app: typer.Typer) -> None:

@@ -92,7 +92,7 @@ def make_dataset_cmd(
         f"{sp['val']['rows']}, test {sp['test']['rows']}); "
         + ", ".join(f"{k}={sum(sp[s]['kind'].get(k, 0) for s in sp)}" for k in info["mix"])
     )
-    emit(info, as_json, human)
+    emit(info, as_json, human, output=output)
 
 
 def register(app: typer.Typer) -> None:

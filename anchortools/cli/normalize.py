@@ -146,9 +146,8 @@ def register(app: typer.Typer) -> None:
                                              split=fractions, split_seed=split_seed),
                            as_json=as_json)
         summary = {
-            "out": str(out),
             "spec": manifest["spec"],
             "counts": manifest["counts"],
             "warnings": manifest["warnings"],
         }
-        emit(summary, as_json, _human(manifest, out))
+        emit(summary, as_json, _human(manifest, out), output=out)

@@ -60,7 +60,7 @@ def residual_stats_cmd(
         f"{summary['full_std']:.3f} m (ratio {ratio}); "
         f"{summary['thin_anchors']} thin anchors"
     )
-    emit(summary, as_json, human)
+    emit(summary, as_json, human, output=output)
 
 
 def register(app: typer.Typer) -> None:

@@ -96,7 +96,7 @@ def simulate_cmd(
     )
     for d in summary["dropped"]:
         typer.echo(f"dropped: {d['file']}: {d['reason']}", err=True)
-    emit(summary, as_json, human)
+    emit(summary, as_json, human, output=output)
 
 
 def register(app: typer.Typer) -> None:

@@ -51,7 +51,7 @@ def soft_targets_cmd(
         f"nearest-anchor distance mean {summary['nearest_dist_mean']:.3f} m, "
         f"mean top-1 weight {summary['top1_weight_mean']:.3f}"
     )
-    emit(summary, as_json, human)
+    emit(summary, as_json, human, output=output)
 
 
 def register(app: typer.Typer) -> None:

@@ -235,7 +235,7 @@ def train_cmd(
         f"train loss {last.get('train_loss', float('nan')):.4f} val loss {last.get('val_loss')}"
     )
     if _rank() == 0:  # under torchrun every process returns the summary: one prints it
-        emit(summary, as_json, human)
+        emit(summary, as_json, human, output=output)
 
 
 def _rank() -> int:
