@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from typer.main import get_command
@@ -82,3 +83,52 @@ def test_an_error_under_json_is_a_json_document_too(tmp_path) -> None:
                             "--dataset", str(tmp_path), "-o", str(tmp_path / "rep")],
                            capture_output=True, text=True)
     assert plain.returncode == 2 and plain.stdout == ""  # without --json, stdout stays empty
+
+
+def _bad_inputs(tmp: Path) -> dict[str, list[str]]:
+    missing = str(tmp / "missing")
+    return {
+        "eval": ["eval", missing, "--dataset", str(tmp), "-o", str(tmp / "rep")],
+        "ingest": ["ingest", str(tmp), "-o", str(tmp / "logs"), "--map", "no-pairs"],
+        "normalize": ["normalize", missing, "-o", str(tmp / "samples")],
+        "build-codebook": ["build-codebook", missing, "-o", str(tmp / "cb")],
+        "train": ["train", missing, "-o", str(tmp / "run"), "--config", missing],
+    }
+
+
+@pytest.mark.parametrize("command", ["eval", "ingest", "normalize", "build-codebook", "train"])
+def test_an_error_under_json_in_process_is_one_json_document(command: str, tmp_path: Path) -> None:
+    """In-process callers (CliRunner, a program importing the app) get the same contract as the
+    console script: under --json, bad input is exit 2, one line on stderr and one JSON document
+    on stdout; without --json, stdout stays empty."""
+    args = _bad_inputs(tmp_path)[command]
+    res = runner.invoke(app, [*args, "--json"])
+    assert res.exit_code == 2, res.output
+    line = res.stderr.strip()
+    assert len(line.splitlines()) == 1 and line.startswith("error: ")
+    assert json.loads(res.stdout) == {"error": {"message": line.removeprefix("error: "),
+                                                "exit_code": 2}}
+    plain = runner.invoke(app, args)
+    assert plain.exit_code == 2 and plain.stdout == ""
+
+
+def test_every_json_document_starts_with_the_output_it_wrote(tmp_path: Path, capsys) -> None:
+    from anchortools.cli.common import emit
+
+    emit({"output": "relative/elsewhere", "n": 1}, True, "human", output=tmp_path / "x")
+    doc = json.loads(capsys.readouterr().out)
+    assert list(doc) == ["output", "n"] and doc["output"] == str((tmp_path / "x").absolute())
+    emit({"n": 1}, True, "human", output=None)
+    assert json.loads(capsys.readouterr().out) == {"output": None, "n": 1}
+    emit({"n": 1}, False, "human", output=tmp_path)
+    assert capsys.readouterr().out == "human\n"
+
+
+def test_every_command_passes_its_output_to_emit() -> None:
+    """Each command module hands emit() the folder it wrote (the one key every --json has)."""
+    import ast
+
+    for path in sorted(Path(__file__).parents[1].joinpath("anchortools", "cli").glob("*.py")):
+        calls = [n for n in ast.walk(ast.parse(path.read_text()))
+                 if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "emit"]
+        assert all(any(k.arg == "output" for k in c.keywords) for c in calls), path.name

@@ -8,27 +8,50 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterable, Iterator
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
 
 import typer
 
 from anchortools.errors import AnchortoolsError, InputError, Interrupted
 
-__all__ = ["EXIT_BAD_INPUT", "emit", "fail", "guarded", "terminate_as_interrupt"]
+__all__ = [
+    "EXIT_BAD_INPUT",
+    "Overwrite",
+    "choices",
+    "emit",
+    "fail",
+    "guarded",
+    "terminate_as_interrupt",
+]
 
 EXIT_BAD_INPUT = 2
 
 T = TypeVar("T")
 
+#: ``--overwrite``, the same for every command that writes a folder.
+Overwrite = Annotated[
+    bool, typer.Option("--overwrite", help="Replace an existing output folder.")
+]
 
-def fail(message: str, code: int = EXIT_BAD_INPUT) -> typer.Exit:
-    """Print ``error: message`` on one line to stderr and return the Exit to raise; under
-    ``--json`` stdout also gets one document ``{"error": {"message", "exit_code"}}`` so a
-    pipeline reading stdout sees the failure as JSON too."""
+
+def choices(name: str, values: Iterable[str]) -> Any:
+    """A ``str`` Enum of ``values`` (each member named as its value) for an option that takes
+    one of a fixed set: ``--help`` lists the set and the parser refuses anything else (exit
+    2). Modules declare the name as an empty ``str`` Enum for the type checker."""
+    return Enum(name, {v: v for v in values}, type=str)
+
+
+def fail(message: str, code: int = EXIT_BAD_INPUT, *, as_json: bool = False) -> typer.Exit:
+    """Print ``error: message`` on one line to stderr and return the Exit to raise; with
+    ``as_json`` (the command's ``--json``) stdout also gets one document
+    ``{"error": {"message", "exit_code"}}`` so a pipeline reading stdout sees the failure as
+    JSON too."""
     text = " ".join(message.split())
     typer.echo(f"error: {text}", err=True)
-    if "--json" in sys.argv[1:]:
+    if as_json:
         sys.stdout.write(json.dumps({"error": {"message": text, "exit_code": code}}) + "\n")
         sys.stdout.flush()
     return typer.Exit(code)
@@ -64,30 +87,39 @@ def _written_since(t0: float) -> str | None:
     return f"{', '.join(done)} was written before the interrupt" if done else None
 
 
-def guarded(fn: Callable[[], T]) -> T:
+def guarded(fn: Callable[[], T], *, as_json: bool = False) -> T:
     """Run a library call; bad input becomes one line on stderr and exit code 2; SIGINT and
-    SIGTERM become one line saying what was left on disk, exit code 130 / 143."""
+    SIGTERM become one line saying what was left on disk, exit code 130 / 143. ``as_json``:
+    the command's ``--json``, under which the error is a JSON document on stdout too
+    (:func:`fail`)."""
     t0 = time.monotonic()
     try:
         with terminate_as_interrupt():
             return fn()
     except InputError as err:
-        raise fail(str(err)) from None
+        raise fail(str(err), as_json=as_json) from None
     except AnchortoolsError as err:
-        raise fail(str(err), code=1) from None
+        raise fail(str(err), code=1, as_json=as_json) from None
     except KeyboardInterrupt as err:
         signum = int(getattr(err, "signum", signal.SIGINT))
         left = getattr(err, "left", None) or _written_since(t0) or "nothing was written"
         what = "terminated" if signum == signal.SIGTERM else "interrupted"
-        raise fail(f"{what}; {left}", code=128 + signum) from None
+        raise fail(f"{what}; {left}", code=128 + signum, as_json=as_json) from None
 
 
-def emit(summary: dict[str, Any], as_json: bool, human: str) -> None:
+def emit(summary: dict[str, Any], as_json: bool, human: str, *,
+         output: str | Path | None) -> None:
     """Print the summary's warnings on stderr (``warning: ...``, one a line), then the
-    machine-readable summary (``--json``) or the human line(s) on stdout."""
+    machine-readable summary (``--json``) or the human line(s) on stdout.
+
+    ``output``: what the command wrote, its ``-o`` folder (``inspect``: its ``--plot`` file,
+    ``None`` without one); every ``--json`` document starts with it, as the absolute path under
+    the key ``"output"``."""
     for w in summary.get("warnings") or []:
         typer.echo(f"warning: {w}", err=True)
     if as_json:
-        sys.stdout.write(json.dumps(summary, indent=2, default=str) + "\n")
+        where = None if output is None else str(Path(output).absolute())
+        doc = {"output": where, **{k: v for k, v in summary.items() if k != "output"}}
+        sys.stdout.write(json.dumps(doc, indent=2, default=str) + "\n")
     else:
         typer.echo(human)

@@ -23,12 +23,13 @@ def inspect_cmd(
 
     Example:
 
+    \b
         anchortools inspect out/dataset --rows 3 --plot out/dataset_rows.png
     """
     from anchortools.dataset.inspect import describe, format_description
 
-    desc = guarded(lambda: describe(store, rows=rows, plot=plot))
-    emit(desc, as_json, format_description(desc))
+    desc = guarded(lambda: describe(store, rows=rows, plot=plot), as_json=as_json)
+    emit(desc, as_json, format_description(desc), output=plot)
 
 
 def register(app: typer.Typer) -> None:

@@ -6,11 +6,14 @@ Each module in :data:`COMMANDS` defines ``register(app: typer.Typer) -> None``.
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
 from anchortools import __version__
+
+#: Columns --help may use where the terminal has them (click's default stops at 80).
+HELP_WIDTH = 120
 
 #: Command modules under ``anchortools.cli``, in the order of the pipeline.
 COMMANDS: tuple[str, ...] = (
@@ -32,15 +35,23 @@ app = typer.Typer(
     name="anchortools",
     help=(
         "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
-        "Pipeline: (simulate ->) ingest -> normalize -> build-codebook -> soft-targets -> "
-        "residual-stats -> make-dataset -> train -> eval -> drive (-> compare); inspect shows "
-        "any store. "
-        "Every command: "
-        "`anchortools CMD INPUT -o OUTPUT`, with an example in its --help."
+        "The stages form a DAG; each reads the folders of earlier ones and writes one folder "
+        "(-o):\n\n"
+        "\b\n"
+        "  (simulate ->) ingest -> normalize -> build-codebook\n"
+        "  normalize + build-codebook -> soft-targets | residual-stats | make-dataset "
+        "(+ ingest's logs)\n"
+        "  make-dataset (+ residual-stats) -> train -> eval | drive -> compare\n\n"
+        "inspect describes any store. Each command's --help has an example; --json "
+        "prints a machine-readable summary (an error as {\"error\": ...})."
     ),
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # click's own help layout: it honours the context's width (below) and prints the examples
+    # (``\b`` blocks) as written, never wrapped, at any terminal width
+    rich_markup_mode=None,
+    context_settings={"max_content_width": HELP_WIDTH},
 )
 
 
@@ -52,9 +63,11 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: bool = typer.Option(
-        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
-    ),
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_version, is_eager=True,
+                     help="Print the version and exit."),
+    ] = False,
 ) -> None:
     """anchortools: driving logs to decision-anchored VLA planners."""
 

@@ -2,21 +2,40 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
-from anchortools.dataset.augment import ShiftConfig
+from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.defaults import (
+    AUGMENTATIONS,
+    DEFAULT_FRAME,
+    DEFAULT_GAMMA,
+    DEFAULT_MAX_AGENTS,
+    DEFAULT_SHIFT_FRACTION,
+    DEFAULT_SHIFT_MAX_DEG,
+    DEFAULT_SHIFT_MAX_M,
+    DEFAULT_SPEED_LIMIT_KMH,
+    DEFAULT_TOP_N,
+    EXPORT_FRAMES,
+)
 from anchortools.errors import InputError
 
-_SHIFT = ShiftConfig()
+if TYPE_CHECKING:
+    from anchortools.dataset.augment import ShiftConfig
+
+    class Frame(str, Enum): ...
+    class Augment(str, Enum): ...
+else:
+    Frame = choices("Frame", EXPORT_FRAMES)
+    Augment = choices("Augment", AUGMENTATIONS)
 
 
-def _shift_config(kind: str, fraction: float, max_m: float, max_deg: float) -> ShiftConfig:
-    if kind != "shift":
-        raise InputError("--augment", f"unknown augmentation {kind!r} (one of: shift)")
+def _shift_config(fraction: float, max_m: float, max_deg: float) -> ShiftConfig:
+    from anchortools.dataset.augment import ShiftConfig
+
     try:
         return ShiftConfig(fraction=fraction, max_lateral_m=max_m, max_yaw_deg=max_deg)
     except ValueError as err:
@@ -38,33 +57,37 @@ def make_dataset_cmd(
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of every per-row choice.")] = 0,
-    max_agents: Annotated[int, typer.Option(min=0, help="Nearest agents kept per row.")] = 16,
-    top_n: Annotated[int, typer.Option(min=1, help="Anchors sharing the soft target.")] = 8,
-    gamma: Annotated[float, typer.Option(help="Soft-target temperature, metres.")] = 0.5,
+    max_agents: Annotated[
+        int, typer.Option(min=0, help="Nearest agents kept per row.")
+    ] = DEFAULT_MAX_AGENTS,
+    top_n: Annotated[
+        int, typer.Option(min=1, help="Anchors sharing the soft target.")
+    ] = DEFAULT_TOP_N,
+    gamma: Annotated[float, typer.Option(help="Soft-target temperature, metres.")] = DEFAULT_GAMMA,
     speed_limit: Annotated[
         float, typer.Option(help="A dream faster than this (km/h) is unsafe.")
-    ] = 130.0,
+    ] = DEFAULT_SPEED_LIMIT_KMH,
     frame: Annotated[
-        str, typer.Option(help="Export frame: rep103 (x forward, y left) or carla (y right).")
-    ] = "rep103",
+        Frame, typer.Option(help="Export frame: rep103 (x forward, y left) or carla (y right).")
+    ] = Frame(DEFAULT_FRAME),
     augment: Annotated[
-        str | None,
+        Augment | None,
         typer.Option(
-            help="'shift': add recovery rows to the train split (SimLingo's shift "
+            help="shift: add recovery rows to the train split (SimLingo's shift "
             "augmentation: the ego moved sideways and turned, its label steering back onto the "
             "expert's path)."
         ),
     ] = None,
     shift_fraction: Annotated[
         float, typer.Option(min=0.0, max=1.0, help="Share of moving train samples shifted.")
-    ] = _SHIFT.fraction,
+    ] = DEFAULT_SHIFT_FRACTION,
     shift_max_m: Annotated[
         float, typer.Option(min=0.0, help="Largest lateral shift, metres.")
-    ] = _SHIFT.max_lateral_m,
+    ] = DEFAULT_SHIFT_MAX_M,
     shift_max_deg: Annotated[
         float, typer.Option(min=0.0, help="Largest rotation, degrees.")
-    ] = _SHIFT.max_yaw_deg,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+    ] = DEFAULT_SHIFT_MAX_DEG,
+    overwrite: Overwrite = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print info.json as JSON.")] = False,
 ) -> None:
     """Build SimLingo-style training rows (driving, commentary, VQA, dream) with anchor targets,
@@ -75,18 +98,17 @@ def make_dataset_cmd(
 
     Example:
 
+    \b
         anchortools make-dataset out/samples --codebook out/codebook --logs out/logs -o out/dataset
-
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --mix driving=1,dream=1
-
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --augment shift
     """
     from anchortools.dataset.build import make_dataset
 
     shift = None
     if augment is not None:
-        shift = guarded(lambda: _shift_config(augment, shift_fraction, shift_max_m,
-                                              shift_max_deg))
+        shift = guarded(lambda: _shift_config(shift_fraction, shift_max_m, shift_max_deg),
+                        as_json=as_json)
     info = guarded(
         lambda: make_dataset(
             samples,
@@ -99,11 +121,12 @@ def make_dataset_cmd(
             top_n=top_n,
             gamma=gamma,
             speed_limit_kmh=speed_limit,
-            frame=frame,
+            frame=frame.value,
             overwrite=overwrite,
             progress=not as_json,
             augment=shift,
-        )
+        ),
+        as_json=as_json,
     )
     sp = info["splits"]
     human = (
@@ -111,7 +134,7 @@ def make_dataset_cmd(
         f"{sp['val']['rows']}, test {sp['test']['rows']}); "
         + ", ".join(f"{k}={sum(sp[s]['kind'].get(k, 0) for s in sp)}" for k in info["mix"])
     )
-    emit(info, as_json, human)
+    emit(info, as_json, human, output=output)
 
 
 def register(app: typer.Typer) -> None:

@@ -8,7 +8,8 @@ from typing import Annotated, Any
 
 import typer
 
-from anchortools.cli.common import emit, fail, guarded
+from anchortools.cli.common import Overwrite, emit, fail, guarded
+from anchortools.defaults import DEFAULT_SPLIT
 
 
 class Preset(str, Enum):
@@ -96,16 +97,17 @@ def register(app: typer.Typer) -> None:
             str,
             typer.Option(help="Fractions of logs for train,val,test (by log, stratified by "
                               "scenario; every later fit uses the train logs)."),
-        ] = "0.8,0.1,0.1",
+        ] = ",".join(f"{f:g}" for f in DEFAULT_SPLIT),
         split_seed: Annotated[int, typer.Option(help="Seed of the split's log hash.")] = 0,
         workers: Annotated[int, typer.Option(help="Processes (one log per task).")] = 1,
-        overwrite: Annotated[bool, typer.Option(help="Replace an existing output.")] = False,
+        overwrite: Overwrite = False,
         as_json: Annotated[bool, typer.Option("--json", help="JSON summary on stdout.")] = False,
     ) -> None:
         """Cut ego-frame history/future windows with SimLingo-style nav inputs.
 
         Example:
 
+        \b
             anchortools normalize logs/ -o samples/ --preset navsim --stride 1.0 --json
         """
         from anchortools.normalize import from_preset, normalize
@@ -133,19 +135,19 @@ def register(app: typer.Typer) -> None:
                 max_accel=max_accel,
             )
         except ValueError as err:
-            raise fail(f"invalid trajectory spec: {err}") from None
+            raise fail(f"invalid trajectory spec: {err}", as_json=as_json) from None
         from anchortools.normalize.split import parse_split
 
         try:
             fractions = parse_split(split)
         except ValueError as err:
-            raise fail(f"--split: {err}") from None
+            raise fail(f"--split: {err}", as_json=as_json) from None
         manifest = guarded(lambda: normalize(logs, out, spec, workers=workers, overwrite=overwrite,
-                                             split=fractions, split_seed=split_seed))
+                                             split=fractions, split_seed=split_seed),
+                           as_json=as_json)
         summary = {
-            "out": str(out),
             "spec": manifest["spec"],
             "counts": manifest["counts"],
             "warnings": manifest["warnings"],
         }
-        emit(summary, as_json, _human(manifest, out))
+        emit(summary, as_json, _human(manifest, out), output=out)

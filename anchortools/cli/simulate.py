@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import emit, guarded
+from anchortools.cli.common import Overwrite, emit, guarded
 from anchortools.sim.catalog import PRESETS, SCENARIOS
 
 if TYPE_CHECKING:
@@ -53,7 +53,7 @@ def simulate_cmd(
         typer.Option(help="Ego: expert (IDM+MOBIL+yielding), idm (highway-env's), reckless."),
     ] = DriverChoice.expert,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes (one episode each).")] = 1,
-    overwrite: Annotated[bool, typer.Option(help="Replace an existing output folder.")] = False,
+    overwrite: Overwrite = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the run summary as JSON.")] = False,
 ) -> None:
     """Simulate expert driving in highway-env (highway, merge, roundabout, intersection,
@@ -61,14 +61,13 @@ def simulate_cmd(
     episode: /ego/odom (nav_msgs/Odometry), /perception/objects
     (vision_msgs/Detection3DArray), /route (nav_msgs/Path) and, with --camera, rendered frames.
     Episodes where the expert crashes are dropped and listed in manifest.json.
-    Needs the optional simulator: pip install 'anchortools\\[sim]'.
+    Needs the optional simulator: pip install 'anchortools[sim]'.
 
     Example:
 
+    \b
         anchortools simulate -o out/sim --scenario all --episodes 18 --workers 2
-
         anchortools simulate -o out/ablation --preset ablation --workers 2
-
         anchortools ingest out/sim -o out/logs
     """
     from anchortools.sim.pipeline import simulate
@@ -86,7 +85,8 @@ def simulate_cmd(
             driver=driver.value,
             overwrite=overwrite,
             progress=not as_json,
-        )
+        ),
+        as_json=as_json,
     )
     c = summary["counts"]
     human = (
@@ -96,7 +96,7 @@ def simulate_cmd(
     )
     for d in summary["dropped"]:
         typer.echo(f"dropped: {d['file']}: {d['reason']}", err=True)
-    emit(summary, as_json, human)
+    emit(summary, as_json, human, output=output)
 
 
 def register(app: typer.Typer) -> None:

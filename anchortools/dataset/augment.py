@@ -28,6 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from anchortools.dataset.scene import AGENT_FEATURES
+from anchortools.defaults import (
+    DEFAULT_SHIFT_FRACTION,
+    DEFAULT_SHIFT_MAX_DEG,
+    DEFAULT_SHIFT_MAX_M,
+)
 
 __all__ = [
     "ShiftConfig",
@@ -53,9 +58,9 @@ class ShiftConfig:
             cannot move sideways.
     """
 
-    fraction: float = 0.5
-    max_lateral_m: float = 1.5
-    max_yaw_deg: float = 3.0
+    fraction: float = DEFAULT_SHIFT_FRACTION
+    max_lateral_m: float = DEFAULT_SHIFT_MAX_M
+    max_yaw_deg: float = DEFAULT_SHIFT_MAX_DEG
     recover_s: float | None = None
     min_speed: float = 2.0
 
