@@ -192,3 +192,41 @@ def test_topm_flow_normalisation_is_fitted_on_the_m_nearest_residuals() -> None:
     principal = fit_flow_normalisation(data, anchors, "residual", "topm", 4)
     assert set(principal) == {"flow_center", "flow_scale", "flow_basis"}
     np.testing.assert_allclose(principal["flow_scale"], want_s, rtol=1e-12)
+
+
+@pytest.mark.parametrize("space", ["coordinate", "principal"])
+def test_flow_norm_round_trip_in_both_spaces(space: str) -> None:
+    """``FlowNorm`` is the one scaling pair (the model's ``flow_target`` / ``flow_output`` go
+    through it). Coordinate space: ``decode(encode(x)) == x`` and ``encode(decode(z)) == z``.
+    Principal space: ``decode(encode(x))`` is ``x``'s projection onto the basis span about
+    the centre, ``center + P (x - center)`` (``P = basis^T basis``), the identity on the span,
+    and encode is idempotent through the round trip."""
+    g = torch.Generator().manual_seed(3)
+    dim = 2 * T
+    center = torch.randn(T, 2, generator=g)
+    scale = 0.1 + 2.0 * torch.rand(T, 2, generator=g)
+    basis = None
+    if space == "principal":
+        q, _ = torch.linalg.qr(torch.randn(dim, dim, generator=g, dtype=torch.float64))
+        basis = q[:, :3].T.reshape(3, T, 2)  # 3 orthonormal shapes of 2T coordinates
+    norm = fm.FlowNorm(center, scale, basis)
+    assert norm.rank == (0 if basis is None else 3)
+    x = 4.0 * torch.randn(7, 4, T, 2, generator=g)
+    z = norm.encode(x)
+    assert z.shape == x.shape
+    back = norm.decode(z)
+    if basis is None:
+        torch.testing.assert_close(back, x, rtol=1e-5, atol=1e-5)
+        w = torch.randn(7, 4, T, 2, generator=g)
+        torch.testing.assert_close(norm.encode(norm.decode(w)), w, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(z, (x - center) / scale)
+        return
+    b = basis.reshape(3, dim).float()
+    p = b.T @ b
+    want = ((x - center).flatten(-2) @ p).reshape(x.shape) + center  # the projection
+    torch.testing.assert_close(back, want, rtol=1e-5, atol=1e-5)
+    assert float((back - x).abs().max()) > 0.1  # x was not in the span: something was lost
+    torch.testing.assert_close(norm.decode(norm.encode(back)), back, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(norm.encode(back), z, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(norm.project(norm.project(x)), norm.project(x), rtol=1e-5,
+                               atol=1e-5)
