@@ -69,6 +69,7 @@ def main() -> None:
     from anchortools.model.config import ModelConfig
     from anchortools.model.hf import load_hf
     from anchortools.model.planner import AnchorVLA
+    from anchortools.model.processor import Processor
     from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 
     dev = torch.device(args.device)
@@ -85,6 +86,7 @@ def main() -> None:
                           backbone="hf", hf_path=tmp, reason_first=False,
                           max_answer_tokens=0)
         model = AnchorVLA(cfg, anchors, tok, lm=lm).to(dev)
+        batch = Processor(tok, cfg)(batch)
     model.backbone.to(dtype)
     model.eval()
     parts: dict[str, list[float]] = {"decision": [], "darf": [], "total": []}

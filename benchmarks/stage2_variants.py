@@ -84,7 +84,7 @@ def main() -> None:
         for batch in loader:
             for g in opt.param_groups:  # the trainer's schedule: warm-up, cosine to 10 %
                 g["lr"] = args.lr * schedule.lr_factor(step, total)
-            loss, logs = model.stage2_loss(batch, generator=gen)
+            loss, logs = model.stage2_loss(tr.processor(batch), generator=gen)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -101,7 +101,7 @@ def main() -> None:
         kinds: list[str] = []
         with torch.no_grad():
             for b in DataLoader(rows, batch_size=128):
-                p = model.predict(b, generator=torch.Generator().manual_seed(0),
+                p = model.predict(tr.processor(b), generator=torch.Generator().manual_seed(0),
                                   noise_scale=noise, selection=selection)
                 gt = b["trajectory"].float()
                 cv = torch.as_tensor(constant_velocity(b["speed"].numpy(), gt.shape[1], tr.dt),

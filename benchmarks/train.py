@@ -22,6 +22,8 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from anchortools.model.processor import processor_for
+
 
 def matmul_gflops(n: int = 1024, reps: int = 20) -> float:
     """Measured float32 matmul rate (GFLOP/s) of ``n x n`` products on this machine."""
@@ -38,6 +40,7 @@ def flops_per_sample(model: torch.nn.Module, batch: dict, stage: int) -> float:
     from torch.utils.flop_counter import FlopCounterMode
 
     loss_fn = model.stage1_loss if stage == 1 else model.stage2_loss
+    batch = processor_for(model)(batch)
     with FlopCounterMode(display=False) as fc:
         loss, _ = loss_fn(batch)
         loss.backward()
@@ -57,6 +60,7 @@ def plain_loop(model: torch.nn.Module, loader: DataLoader, stage: int, steps: in
     params = list({id(p): p for p in params}.values())
     opt = torch.optim.AdamW(params, lr=1e-3, weight_decay=0.01)
     loss_fn = model.stage1_loss if stage == 1 else model.stage2_loss
+    processor = processor_for(model)
     model.train()
     it = iter(loader)
     n, t0 = 0, 0.0
@@ -68,7 +72,7 @@ def plain_loop(model: torch.nn.Module, loader: DataLoader, stage: int, steps: in
             batch = next(it)
         if i == 5:
             t0, n = time.perf_counter(), 0
-        loss, _ = loss_fn(batch)
+        loss, _ = loss_fn(processor(batch))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)

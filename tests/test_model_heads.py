@@ -9,6 +9,7 @@ import torch
 from anchortools.model.config import ModelConfig
 from anchortools.model.heads import soft_target_ce, soft_targets
 from anchortools.model.planner import AnchorVLA
+from anchortools.model.processor import Processor
 from anchortools.model.tokenizer import build_tokenizer
 from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 
@@ -22,7 +23,7 @@ def _model(decision="ar", **kw):
     tok = build_tokenizer(batch["prompt"] + batch["answer"], K)
     cfg = ModelConfig(num_anchors=K, steps=T, history_steps=H, max_agents=A, agent_features=8,
                       hidden=32, heads=4, top_m=4, decision=decision, **kw)
-    return AnchorVLA(cfg, anchors, tok), batch, tok
+    return AnchorVLA(cfg, anchors, tok), Processor(tok, cfg)(batch), tok
 
 
 def test_soft_targets_dense_and_ce_float64():
@@ -192,3 +193,29 @@ def test_masked_agent_slots_are_ignored():
     moved_real = batch["agents"] + 7.0 * mask[..., None]
     c = model.predict(dict(batch, agents=moved_real))
     assert not torch.allclose(a.anchor_logits, c.anchor_logits, atol=1e-4)
+
+
+def test_processor_tokenises_and_pads_outside_the_model():
+    """The processor's padded ids are the tokenizer's (prompts cut at ``max_prompt_tokens``,
+    answers without their anchor suffix); the model reads ``ids[:len]`` only, so another pad
+    value changes nothing; a batch that skipped the processor is refused by name."""
+    from anchortools.model.processor import PROCESSED_KEYS
+
+    model, batch, tok = _model("ar", max_prompt_tokens=12)
+    assert set(PROCESSED_KEYS) <= set(batch)
+    for i, p in enumerate(batch["prompt"]):
+        n = int(batch["prompt_len"][i])
+        assert batch["prompt_ids"][i, :n].tolist() == tok.encode(p)[:12]
+        assert bool((batch["prompt_ids"][i, n:] == tok.pad_id).all())
+        text = batch["answer"][i].rsplit("<ANCHOR>", 1)[0].strip()
+        assert batch["answer_ids"][i, : int(batch["answer_len"][i])].tolist() == tok.encode(text)
+    other = dict(batch, prompt_ids=batch["prompt_ids"].masked_fill(
+        torch.arange(batch["prompt_ids"].shape[1])[None] >= batch["prompt_len"][:, None], 7))
+    torch.manual_seed(1)
+    a, _ = model.stage1_loss(batch)
+    torch.manual_seed(1)
+    b, _ = model.stage1_loss(other)
+    assert torch.equal(a, b)
+    raw = {k: v for k, v in batch.items() if k not in PROCESSED_KEYS}
+    with pytest.raises(ValueError, match="Processor"):
+        model.stage1_loss(raw)

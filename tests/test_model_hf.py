@@ -13,6 +13,7 @@ from anchortools.errors import InputError  # noqa: E402
 from anchortools.model.config import ModelConfig  # noqa: E402
 from anchortools.model.hf import load_hf  # noqa: E402
 from anchortools.model.planner import AnchorVLA  # noqa: E402
+from anchortools.model.processor import Processor  # noqa: E402
 from anchortools.model.tokenizer import build_tokenizer  # noqa: E402
 from anchortools.testing.batches import synthetic_anchors, synthetic_batch  # noqa: E402
 
@@ -46,7 +47,7 @@ def hf_setup(tmp_path_factory):
     lm, tok = load_hf(path, K)
     cfg = ModelConfig(num_anchors=K, steps=T, history_steps=H, max_agents=A, agent_features=8,
                       hidden=32, heads=4, top_m=3, backbone="hf", hf_path=str(path))
-    return cfg, anchors, batch, lm, tok, n_base
+    return cfg, anchors, Processor(tok, cfg)(batch), lm, tok, n_base
 
 
 def test_load_hf_adds_special_tokens(hf_setup):
@@ -138,11 +139,12 @@ def test_hf_run_is_portable_and_exports_a_from_pretrained_folder(tmp_path):
     ds = AnchorDataset(tmp_path / "ds", "val")
     batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
     gen = torch.Generator().manual_seed(0)
-    want = before.model.predict(batch, generator=gen).trajectory
+    want = before.model.predict(before.processor(batch), generator=gen).trajectory
     shutil.rmtree(src)  # the source LM is gone
     after = load_run(run)
     gen = torch.Generator().manual_seed(0)
-    torch.testing.assert_close(after.model.predict(batch, generator=gen).trajectory, want)
+    torch.testing.assert_close(after.model.predict(after.processor(batch), generator=gen)
+                               .trajectory, want)
     out = export_hf(run, tmp_path / "export")
     lm = transformers.AutoModelForCausalLM.from_pretrained(str(out), local_files_only=True)
     tok = transformers.AutoTokenizer.from_pretrained(str(out), local_files_only=True)

@@ -14,6 +14,7 @@ import torch
 from anchortools.model.config import ModelConfig
 from anchortools.model.flow import FlowNorm, fit_flow_norm
 from anchortools.model.planner import AnchorVLA, gumbel_topm
+from anchortools.model.processor import Processor
 from anchortools.model.tokenizer import build_tokenizer
 from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 from anchortools.train.calibrate import nearest_in_topm_rate, temperature_for_rate
@@ -37,7 +38,7 @@ def _setup(decision="ar", **kw):
     tok = build_tokenizer(batch["prompt"] + batch["answer"], K)
     cfg = ModelConfig(num_anchors=K, steps=T, history_steps=H, max_agents=A, agent_features=8,
                       hidden=32, heads=4, top_m=3, decision=decision, **kw)
-    return AnchorVLA(cfg, anchors, tok), batch, anchors
+    return AnchorVLA(cfg, anchors, tok), Processor(tok, cfg)(batch), anchors
 
 
 def test_flow_norm_is_an_inverse_pair_and_fits_robustly():

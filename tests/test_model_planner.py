@@ -7,6 +7,7 @@ import torch
 
 from anchortools.model.config import ModelConfig
 from anchortools.model.planner import AnchorVLA, paper_distance
+from anchortools.model.processor import Processor
 from anchortools.model.tokenizer import build_tokenizer
 from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 
@@ -29,7 +30,7 @@ def _setup(decision="ar", flow="residual", b=8, seed=4, **kw):
     tok = build_tokenizer(batch["prompt"] + batch["answer"], K)
     cfg = ModelConfig(num_anchors=K, steps=T, history_steps=H, max_agents=A, agent_features=8,
                       hidden=32, heads=4, top_m=3, decision=decision, flow=flow, **kw)
-    return AnchorVLA(cfg, anchors, tok), batch, anchors
+    return AnchorVLA(cfg, anchors, tok), Processor(tok, cfg)(batch), anchors
 
 
 @pytest.mark.parametrize("decision", ["ar", "query", "none"])
@@ -200,6 +201,7 @@ def _bimodal_model(flow, d=1.5, b=32, k0=1):
                       hidden=32, heads=4, top_m=2, decision="none", flow=flow, residual_scale=d,
                       flow_supervision="matched")
     model = AnchorVLA(cfg, anchors, tok)
+    batch = Processor(tok, cfg)(batch)
     opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
     gen = torch.Generator().manual_seed(0)
     for _ in range(300):

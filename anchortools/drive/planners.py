@@ -245,7 +245,7 @@ class RunPlanner:
             "prompt": [r.prompt], "kind": ["driving"],
         }
         t0 = time.perf_counter()
-        pred = self.trained.model.predict(batch, flow_steps=self.flow_steps,
+        pred = self.trained.model.predict(self.trained.processor(batch), flow_steps=self.flow_steps,
                                           generator=self.generator)
         model_s = time.perf_counter() - t0
         traj = pred.trajectory[0].detach().float().cpu().numpy()

@@ -38,7 +38,7 @@ def frame_latency(
 
     with torch.no_grad():
         for i in range(warmup + frames):
-            b = move_batch(default_collate([dataset[i % n]]), dev)
+            b = move_batch(trained.processor(default_collate([dataset[i % n]])), dev)
             sync()
             t0 = time.perf_counter()
             model.predict(b, flow_steps=flow_steps)

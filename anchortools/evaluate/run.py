@@ -51,7 +51,7 @@ def predict_split(
     model = trained.model
     with torch.no_grad():
         for batch in progress_bar(loader, desc="eval", unit="batch", enabled=progress):
-            b = move_batch(batch, device)
+            b = move_batch(trained.processor(batch), device)
             _sync(device)
             t0 = time.perf_counter()
             pred = model.predict(b, flow_steps=flow_steps)

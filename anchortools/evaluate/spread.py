@@ -98,7 +98,7 @@ def draw_samples(
     start = 0
     with torch.no_grad():
         for batch in progress_bar(loader, desc="spread", unit="batch", enabled=progress):
-            b = move_batch(batch, dev)
+            b = move_batch(trained.processor(batch), dev)
             bs = len(batch["anchor_id"])
             want = ids[start:start + bs]
             start += bs

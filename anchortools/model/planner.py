@@ -21,6 +21,10 @@ and without it (the no-reasoning variant)::
   cross-entropy on the answer and on the ``<ANCHOR>`` that ends it. Without ``reason_first`` the
   answer comes after the control token (stage 1 only), the decision never sees it, and the LM
   loss leaves the control position's logits to the anchor tokens.
+
+The model tokenises nothing: every batch it takes has been through
+:class:`~anchortools.model.processor.Processor`, which adds the prompt and answer token ids
+(padded tensors and their lengths) to the collated batch.
 """
 
 from __future__ import annotations
@@ -33,12 +37,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from anchortools.dataset.prompts import ANCHOR_TOKEN_RE, TARGET_POINT_TOKEN
+from anchortools.dataset.prompts import TARGET_POINT_TOKEN
 from anchortools.model import flow as fm
 from anchortools.model.backbone import COORD_SCALE, Backbone, SceneEncoder, SmallBackbone
 from anchortools.model.config import ModelConfig
 from anchortools.model.darf import DARF
 from anchortools.model.heads import ARHead, QueryHead, soft_target_ce, soft_targets
+from anchortools.model.processor import token_rows
 
 __all__ = ["AnchorVLA", "Prediction", "gumbel_topm", "paper_distance"]
 
@@ -113,7 +118,10 @@ def _subset(batch: dict, idx: list[int]) -> dict:
 
 
 class AnchorVLA(nn.Module):
-    """The paper's planner.
+    """The paper's planner. Its losses and :meth:`predict` take a collated batch that went
+    through :class:`~anchortools.model.processor.Processor` (the token ids of the prompts and
+    answers); ``tokenizer`` gives the model its vocabulary size and special ids and decodes
+    the answers it generates.
 
     Args:
         config: the model configuration.
@@ -208,32 +216,20 @@ class AnchorVLA(nn.Module):
                 for k, v in batch.items()}
 
     def answer_ids(self, batch: dict) -> list[list[int]]:
-        """Token ids of each row's logged answer text (without the anchor suffix); empty for
-        driving rows in the no-reasoning layout (they carry no language)."""
-        c, tok = self.config, self.tokenizer
-        n = len(batch["prompt"])
-        kinds = list(batch.get("kind", ["driving"] * n))
-        answers = list(batch.get("answer", [""] * n))
-        out: list[list[int]] = []
-        for i in range(n):
-            if not c.reason_first and kinds[i] == "driving":
-                out.append([])
-                continue
-            text = ANCHOR_TOKEN_RE.sub("", str(answers[i])).strip()
-            out.append(tok.encode(text)[: c.max_answer_tokens] if text else [])
-        return out
+        """Each row's logged answer ids, as the :class:`~anchortools.model.processor.Processor`
+        put them in the batch (``answer_ids`` / ``answer_len``)."""
+        return token_rows(batch, "answer_ids")
 
     def _encode(self, batch: dict, answers: list[list[int]] | None, lm: bool = False) -> _Seq:
         """The embedded sequences of a batch with the given answer ids (None: no answers);
         ``lm``: also list the LM-loss positions and labels."""
         c, tok = self.config, self.tokenizer
-        prompts = list(batch["prompt"])
+        prompts = token_rows(batch, "prompt_ids")
         n = len(prompts)
         answers = answers if answers is not None else [[] for _ in range(n)]
         tail = ([-2] if self.query_head is not None else []) + [tok.control_id]
         ctrl = tok.control_id
-        rows = [(tok.encode(prompts[i])[: c.max_prompt_tokens], list(answers[i]))
-                for i in range(n)]
+        rows = [(prompts[i], list(answers[i])) for i in range(n)]
         width = max(len(p) + len(tail) + len(a) for p, a in rows)
         s = self.scene_len
         ids_t = torch.full((n, width), tok.pad_id, dtype=torch.long)
@@ -445,7 +441,7 @@ class AnchorVLA(nn.Module):
         Returns ``(hidden, mask, seq, answers)`` of the final sequences, right-padded.
         """
         c, tok = self.config, self.tokenizer
-        n = len(batch["prompt"])
+        n = len(token_rows(batch, "prompt_ids"))
         answers: list[list[int]] = [[] for _ in range(n)]
         done_h: list[torch.Tensor | None] = [None] * n
         done_m: list[torch.Tensor | None] = [None] * n

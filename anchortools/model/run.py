@@ -19,6 +19,7 @@ from anchortools.store import file_sha256, load_npy, read_json, read_manifest
 
 if TYPE_CHECKING:
     from anchortools.model.planner import AnchorVLA
+    from anchortools.model.processor import Processor
 
 __all__ = ["TrainedRun", "export_hf", "load_run", "read_run_anchors"]
 
@@ -37,6 +38,13 @@ class TrainedRun:
     codebook_sha256: str
     checkpoint: Path  # the checkpoint folder the weights came from (best, else last)
     frame: str = "rep103"
+
+    @property
+    def processor(self) -> Processor:
+        """The processor of the run's batches (its tokenizer and model config)."""
+        from anchortools.model.processor import processor_for
+
+        return processor_for(self.model)
 
 
 def read_run_anchors(run_dir: str | Path) -> tuple[np.ndarray, dict[str, Any]]:

@@ -68,8 +68,12 @@ def fit_flow_normalisation(data: dict[str, Any], anchors: np.ndarray, flow: str,
 
 @torch.no_grad()
 def _logits_and_nearest(model: Any, dataset: Any, rows: int, batch_size: int,
-                        device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+                        device: torch.device, processor: Any = None
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
     from anchortools.model.build import move_batch
+    from anchortools.model.processor import processor_for
+
+    processor = processor if processor is not None else processor_for(model)
 
     idx = list(range(min(rows, len(dataset))))
     loader = DataLoader(Subset(dataset, idx), batch_size=batch_size, shuffle=False)
@@ -77,7 +81,7 @@ def _logits_and_nearest(model: Any, dataset: Any, rows: int, batch_size: int,
     was = model.training
     model.eval()
     for batch in loader:
-        b = model._batch(move_batch(batch, device))
+        b = model._batch(move_batch(processor(batch), device))
         _, _, lg = model._context(b)
         logits.append(lg.float().cpu())
         nearest.append(batch["anchor_id"].long())
@@ -131,18 +135,19 @@ class CandidateCalibration(TypedDict):
 
 
 def calibrate_candidate_temperature(model: Any, train_ds: Any, val_ds: Any, batch_size: int,
-                                    device: torch.device, rows: int = 2048
-                                    ) -> CandidateCalibration:
+                                    device: torch.device, rows: int = 2048,
+                                    processor: Any = None) -> CandidateCalibration:
     """The stage-2 candidate temperature (:func:`temperature_for_rate`): train rows' drawn
     top-M hold the nearest anchor as often as the validation rows' plain top-M does. 0 without
     validation rows. Returns ``{"temperature", "val_rate", "train_rate_plain",
-    "train_rate"}``."""
+    "train_rate"}``. ``processor``: the batches' :class:`~anchortools.model.processor.
+    Processor` (default: the model's tokenizer and config)."""
     m = int(model.config.top_m)
     if len(val_ds) == 0:
         return {"temperature": 0.0, "val_rate": None, "train_rate_plain": None,
                 "train_rate": None}
-    lv, nv = _logits_and_nearest(model, val_ds, rows, batch_size, device)
-    lt, nt = _logits_and_nearest(model, train_ds, rows, batch_size, device)
+    lv, nv = _logits_and_nearest(model, val_ds, rows, batch_size, device, processor)
+    lt, nt = _logits_and_nearest(model, train_ds, rows, batch_size, device, processor)
     val_rate = nearest_in_topm_rate(lv, nv, m)
     tau = temperature_for_rate(lt, nt, m, val_rate)
     return {"temperature": tau, "val_rate": val_rate,
@@ -156,15 +161,18 @@ INFERENCE_CHOICES = ((1.0, "confidence"), (0.0, "confidence"), (1.0, "joint"), (
 
 @torch.no_grad()
 def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.device,
-                   rows: int = 1024, keep: dict[str, Any] | None = None
-                   ) -> dict[str, Any] | None:
+                   rows: int = 1024, keep: dict[str, Any] | None = None,
+                   processor: Any = None) -> dict[str, Any] | None:
     """Choose the flow's start (``noise_scale``) and the final selection (``selection``) on the
     validation split: the setting of :data:`INFERENCE_CHOICES` with the lowest ADE over the
     first ``rows`` validation rows (the paper's ``(1.0, "confidence")`` on ties), with each
     setting's ADE on all, expert (not dream) and dream rows. A key of ``keep`` (a setting the
     user gave) is not tuned. Sets the model's config to the choice; None without validation
-    rows."""
+    rows. ``processor`` as in :func:`calibrate_candidate_temperature`."""
     from anchortools.model.build import move_batch
+    from anchortools.model.processor import processor_for
+
+    processor = processor if processor is not None else processor_for(model)
 
     if len(val_ds) == 0:
         return None
@@ -181,7 +189,7 @@ def tune_inference(model: Any, val_ds: Any, batch_size: int, device: torch.devic
         gen = torch.Generator().manual_seed(0)
         ade, kinds = [], []
         for batch in loader:
-            b = move_batch(batch, device)
+            b = move_batch(processor(batch), device)
             pred = model.predict(b, generator=gen, noise_scale=noise, selection=selection)
             gt = b["trajectory"].float()
             ade.append((pred.trajectory - gt).norm(dim=-1).mean(-1).cpu())

@@ -37,6 +37,7 @@ from anchortools.model.checkpoint import (
     save_checkpoint,
     update_state,
 )
+from anchortools.model.processor import Processor
 from anchortools.progress import progress_bar
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import file_sha256, write_manifest
@@ -110,14 +111,15 @@ def _optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig, stage: int
 
 
 @torch.no_grad()
-def _validate(model: Any, loader: DataLoader, stage: int, device: torch.device) -> float | None:
+def _validate(model: Any, processor: Processor, loader: DataLoader, stage: int,
+              device: torch.device) -> float | None:
     """Mean validation loss of a stage (rows weighted), None for an empty split."""
     was = model.training
     model.eval()
     total, n = 0.0, 0
     gen = torch.Generator().manual_seed(20_240_611)  # the same flow noise every epoch
     for batch in loader:
-        b = move_batch(batch, device)
+        b = move_batch(processor(batch), device)
         loss, _ = model.stage1_loss(b) if stage == 1 else model.stage2_loss(b, generator=gen)
         bs = len(batch["anchor_id"])
         total += float(loss) * bs
@@ -229,6 +231,7 @@ def train(
                 tokenizer = make_tokenizer(inputs, model_cfg, texts)
         torch.manual_seed(cfg.seed)
         model = build_model(model_cfg, inputs.anchors, tokenizer, lm).to(device)
+        processor = Processor(tokenizer, model_cfg)
         start_epoch, step = 0, 0
         opt_state_stage = None
         stage1_record: dict[str, str] | None = state.get("stage1_from") if state else None
@@ -278,7 +281,8 @@ def train(
                         load_checkpoint(folder.path, model, name="best")
                     if cfg.calibrate_candidates and model_cfg.decision != "none":
                         calibration = calibrate_candidate_temperature(
-                            model, train_ds, val_ds, cfg.batch_size, device)
+                            model, train_ds, val_ds, cfg.batch_size, device,
+                            processor=processor)
                         model_cfg.candidate_temperature = float(calibration["temperature"])
                 params = _stage_params(model, stage)
                 if not params:
@@ -323,7 +327,7 @@ def train(
                                        stage_epochs * per_epoch)
                 for group in opt.param_groups:
                     group["lr"] = base_lr * factor
-                b = move_batch(batch, device)
+                b = move_batch(processor(batch), device)
                 loss, logs = wrapped(b)
                 if not torch.isfinite(loss):
                     raise RuntimeError(f"non-finite stage-{stage} loss at step {step}")
@@ -358,8 +362,8 @@ def train(
             }
             if dinfo.is_main:
                 rec["val_loss"] = _validate(
-                    model, DataLoader(val_ds, batch_size=cfg.batch_size), stage, device
-                )
+                    model, processor, DataLoader(val_ds, batch_size=cfg.batch_size), stage,
+                    device)
                 rec["wall_s"] = time.perf_counter() - t0
                 rec["lr_last"] = float(opt.param_groups[0]["lr"])
                 if stage == 2 and calibration is not None:
@@ -392,8 +396,8 @@ def train(
                     save_checkpoint(folder.path, model, None, {**new_state, "selected": best},
                                     name="best")
                 if epoch + 1 == cfg.total_epochs and cfg.tune_inference and stage == 2:
-                    inference = _tune_inference(folder.path, model, model_cfg, cfg, best,
-                                                epoch, val_ds, device)
+                    inference = _tune_inference(folder.path, model, processor, model_cfg, cfg,
+                                                best, epoch, val_ds, device)
                 if resume:  # the resumed settings (epoch counts may have grown), with the
                     # epoch's checkpoint: a resume refused before it leaves the run as it was
                     saved = config_path(folder.path)
@@ -435,7 +439,8 @@ def train(
         D.cleanup(dinfo)
 
 
-def _tune_inference(run_dir: Path, model: Any, model_cfg: Any, cfg: TrainConfig,
+def _tune_inference(run_dir: Path, model: Any, processor: Processor, model_cfg: Any,
+                    cfg: TrainConfig,
                     best: dict[str, Any] | None, epoch: int, val_ds: Any,
                     device: torch.device) -> dict[str, Any] | None:
     """After the last epoch: choose the inference settings on the validation split with the
@@ -444,7 +449,8 @@ def _tune_inference(run_dir: Path, model: Any, model_cfg: Any, cfg: TrainConfig,
     if cfg.select == "best" and best is not None and best["epoch"] != epoch + 1:
         load_checkpoint(run_dir, model, name="best")
     keep = {k: cfg.model[k] for k in ("noise_scale", "selection") if cfg.model.get(k) is not None}
-    result = tune_inference(model, val_ds, cfg.batch_size, device, keep=keep)
+    result = tune_inference(model, val_ds, cfg.batch_size, device, keep=keep,
+                            processor=processor)
     if result is None:
         return None
     for name in ("last", "best"):
