@@ -19,6 +19,7 @@ import json
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -55,6 +56,7 @@ from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_confi
 from anchortools.train.share import read_stage1_source
 
 if TYPE_CHECKING:
+    from anchortools.model.config import ModelConfig
     from anchortools.model.planner import AnchorVLA
 
 __all__ = ["epoch_seed", "train"]
@@ -141,6 +143,40 @@ def _check_resume(state: dict[str, Any], inputs: RunInputs, run_dir: Path) -> li
     return warnings
 
 
+@dataclass
+class _Run:
+    """What :func:`_setup` prepares and every epoch of one :func:`train` call shares."""
+
+    cfg: TrainConfig
+    run_dir: Path
+    inputs: RunInputs
+    dinfo: D.DistInfo
+    device: torch.device
+    folder: RunFolder
+    train_ds: AnchorDataset
+    val_ds: AnchorDataset
+    model: AnchorVLA
+    processor: Processor
+    model_cfg: ModelConfig
+    resume: bool
+    config_format: str
+    progress: bool | None
+    history: list[dict[str, Any]]
+    warnings: list[str]
+    start_epoch: int = 0
+    step: int = 0
+    opt_state_stage: int | None = None  # the stage of the optimizer state a resume loads
+    stage1_record: dict[str, str] | None = None
+    best: dict[str, Any] | None = None
+    inference: dict[str, Any] | None = None
+    calibration: Any = None
+    t_start: float = 0.0
+    opt: torch.optim.AdamW | None = None
+    opt_stage: int | None = None
+    wrapped: torch.nn.Module | None = None  # the model, or DDP around it
+    metrics_log: MetricsLog | None = None
+
+
 def train(
     dataset_dir: str | Path,
     codebook_dir: str | Path | None,
@@ -174,254 +210,35 @@ def train(
         InputError: bad inputs, an existing run without ``overwrite``/``resume``, or a resume
             with another codebook.
     """
-    from anchortools.model.config import ModelConfig
-
     if config_format not in CONFIG_FORMATS:
         raise ValueError(f"config_format must be one of {CONFIG_FORMATS}, got {config_format!r}")
     run_dir = Path(run_dir).absolute()
     inputs = read_inputs(dataset_dir, codebook_dir, residuals)
     dinfo, device = D.setup(cfg.device)
-    warnings: list[str] = []
-    history: list[dict[str, Any]] = []
     folder: RunFolder | None = None
     try:
         folder = RunFolder(run_dir, resume=resume, overwrite=overwrite, is_main=dinfo.is_main,
                            inputs=[inputs.dataset_dir, inputs.codebook_dir, inputs.residuals_path])
-        if not resume and cfg.total_epochs < 1:
-            raise InputError(run_dir, "nothing to train: --stage1-epochs and --stage2-epochs "
-                             "are both 0")
-        folder.lock_now()
-        train_ds = AnchorDataset(inputs.dataset_dir, "train")
-        val_ds = AnchorDataset(inputs.dataset_dir, "val")
-        if len(train_ds) == 0:
-            raise InputError(inputs.dataset_dir, "train split is empty")
-        source = None
-        if resume:
-            state = read_state(run_dir)
-            warnings += _check_resume(state, inputs, run_dir)
-            check_resume_flags(state, cfg, run_dir, world_size=dinfo.world_size)
-            model_cfg = ModelConfig.from_dict(state["model_config"])
-            history = list(state.get("history", []))
-            tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
-        else:
-            state = None
-            lm = None
-            if cfg.stage1_from:
-                source = read_stage1_source(cfg.stage1_from)
-            try:
-                model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
-                if model_cfg.flow_scale is None:
-                    fitted = fit_flow_normalisation(
-                        train_ds.data, inputs.anchors, model_cfg.flow,
-                        model_cfg.flow_supervision, model_cfg.num_candidates,
-                        model_cfg.flow_space, model_cfg.flow_variance)
-                    model_cfg = ModelConfig(**{**model_cfg.to_dict(), **fitted})
-            except (TypeError, ValueError) as err:
-                raise InputError(inputs.dataset_dir, f"bad model configuration: {err}") from None
-            if source is not None:
-                source.check(model_cfg.to_dict(), cfg.stage1_epochs, inputs.codebook_sha256,
-                             inputs.info_sha256)
-                tokenizer, lm = load_tokenizer_and_lm(source.run, model_cfg)
-            elif model_cfg.backbone == "hf":  # pretrained, from hf_path
-                tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg, from_run=False)
-            else:
-                texts = [str(t) for t in train_ds.data["prompt"]] + [
-                    str(t) for t in train_ds.data["answer"]
-                ]
-                tokenizer = make_tokenizer(inputs, model_cfg, texts)
-        torch.manual_seed(cfg.seed)
-        model = build_model(model_cfg, inputs.anchors, tokenizer, lm).to(device)
-        processor = Processor(tokenizer, model_cfg)
-        start_epoch, step = 0, 0
-        opt_state_stage = None
-        stage1_record: dict[str, str] | None = state.get("stage1_from") if state else None
-        if state is None and source is not None:  # stage 1 is the source's: start at stage 2
-            stage1_record = source.load_into(model)
-            start_epoch, step = cfg.stage1_epochs, source.steps()
-            history = source.history()
-        if state is not None:
-            load_checkpoint(run_dir, model)
-            start_epoch, step = int(state["epochs_done"]), int(state["step"])
-            opt_state_stage = int(state["stage"])
-        elif dinfo.is_main:
-            tmp = folder.start()  # the temporary sibling until the first checkpoint
-            np.save(tmp / "anchors.npy", inputs.anchors)
-            (tmp / "codebook.json").write_text(json.dumps({
-                "format_version": FORMAT_VERSION, "kind": RUN_CODEBOOK_KIND,
-                "anchors_npy_sha256": file_sha256(tmp / "anchors.npy"),
-                "anchors_sha256": inputs.codebook_sha256,
-                "frame": inputs.info.get("frame", "rep103"),
-                "dt": inputs.dt,
-                "labels": inputs.labels,
-            }, indent=2) + "\n")
-            write_config_file(tmp / f"config.{config_format}", cfg)
-            if model_cfg.backbone != "hf":
-                tokenizer.save(tmp / "tokenizer.json")
-            else:  # the tokenizer with its added tokens and the LM's config: a portable run
-                from anchortools.model.hf import save_hf_files
-
-                save_hf_files(tmp / HF_DIR, model.backbone.lm, tokenizer)
-        D.barrier(dinfo)
-
-        t_start = time.perf_counter()
-        opt = None
-        opt_stage = None
-        best: dict[str, Any] | None = state.get("best") if state is not None else None
-        inference: dict[str, Any] | None = state.get("inference") if state is not None else None
-        calibration = state.get("calibration") if state is not None else None
-        metrics_log = MetricsLog(lambda: folder.path)
-        for epoch in range(start_epoch, cfg.total_epochs):
-            stage = cfg.stage_of(epoch)
-            if opt_stage != stage:
-                if stage == 2 and opt_state_stage != 2:  # entering stage 2 afresh
-                    if dinfo.enabled and epoch > 0:  # only rank 0 tracks it: read what it saved
-                        best = read_state(folder.path).get("best")
-                    if (cfg.select == "best" and best is not None and best["stage"] == 1
-                            and best["epoch"] != epoch):
-                        load_checkpoint(folder.path, model, name="best")
-                    if cfg.calibrate_candidates and model_cfg.decision != "none":
-                        calibration = calibrate_candidate_temperature(
-                            model, train_ds, val_ds, cfg.batch_size, device,
-                            processor=processor)
-                        model_cfg.candidate_temperature = float(calibration["temperature"])
-                params = _stage_params(model, stage)
-                if not params:
-                    raise InputError(run_dir, f"the model has no stage-{stage} parameters")
-                opt = _optimizer(params, cfg, stage)
-                opt_stage = stage
-                if opt_state_stage == stage:  # resumed inside this stage
-                    load_checkpoint(run_dir, model, opt, map_location=device)
-                    opt_state_stage = None
-                wrapped: torch.nn.Module = _StageLoss(model, stage)
-                if dinfo.enabled:
-                    wrapped = torch.nn.parallel.DistributedDataParallel(
-                        wrapped,
-                        device_ids=[device.index] if device.type == "cuda" else None,
-                        find_unused_parameters=True,
-                    )
-            assert opt is not None  # made when this stage began
-            seed = epoch_seed(cfg.seed, epoch)
-            gen = torch.Generator().manual_seed(seed)
-            if dinfo.enabled:
-                sampler: DistributedSampler[int] = DistributedSampler(
-                    train_ds, num_replicas=dinfo.world_size, rank=dinfo.rank, shuffle=True,
-                    seed=seed,
-                )
-                loader = DataLoader(train_ds, batch_size=cfg.batch_size, sampler=sampler)
-            else:
-                loader = DataLoader(train_ds, batch_size=cfg.batch_size, shuffle=True,
-                                    generator=gen)
-            torch.manual_seed(seed + dinfo.rank)
-            stage_first = 0 if stage == 1 else cfg.stage1_epochs
-            stage_epochs = cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs
-            per_epoch = len(loader)
-            base_lr = cfg.lr if stage == 1 or cfg.stage2_lr is None else cfg.stage2_lr
-            model.train()
-            t0 = time.perf_counter()
-            tot, n = 0.0, 0
-            logs_sum: dict[str, float] = {}
-            bar = progress_bar(loader, desc=f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}",
-                               unit="steps", enabled=progress if dinfo.is_main else False)
-            for i_batch, batch in enumerate(bar):
-                factor = cfg.lr_factor((epoch - stage_first) * per_epoch + i_batch,
-                                       stage_epochs * per_epoch)
-                for group in opt.param_groups:
-                    group["lr"] = base_lr * factor
-                b = move_batch(processor(batch), device)
-                loss, logs = wrapped(b)
-                if not torch.isfinite(loss):
-                    raise RuntimeError(f"non-finite stage-{stage} loss at step {step}")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(
-                        [p for g in opt.param_groups for p in g["params"]], cfg.grad_clip
-                    )
-                opt.step()
-                step += 1
-                bs = len(batch["anchor_id"])
-                loss_value = float(loss.detach())  # one device sync per step
-                tot += loss_value * bs
-                n += bs
-                for k, v in logs.items():
-                    logs_sum[k] = logs_sum.get(k, 0.0) + float(v) * bs
-                bar.set_postfix(loss=f"{loss_value:.4f}")
-                if dinfo.is_main and step % cfg.log_every == 0:
-                    metrics_log.write("step", {"step": step, "epoch": epoch + 1,
-                                               "stage": stage, "loss": loss_value,
-                                               "lr": base_lr * factor, **logs})
-            bar.close()
-            rec: dict[str, Any] = {
-                "epoch": epoch + 1,
-                "stage": stage,
-                "step": step,
-                "train_loss": tot / n if n else math.nan,
-                "train_logs": {k: v / n for k, v in logs_sum.items()} if n else {},
-                "wall_s": time.perf_counter() - t0,
-                "config": epoch_config(cfg, stage, device, dinfo.world_size),
-            }
+        run = _setup(folder, inputs, dinfo, device, run_dir, cfg, resume, config_format,
+                     progress)
+        for epoch in range(run.start_epoch, cfg.total_epochs):
+            rec, t0 = _train_epoch(run, epoch)
             if dinfo.is_main:
-                rec["val_loss"] = _validate(
-                    model, processor, DataLoader(val_ds, batch_size=cfg.batch_size), stage,
-                    device)
-                rec["wall_s"] = time.perf_counter() - t0
-                rec["lr_last"] = float(opt.param_groups[0]["lr"])
-                if stage == 2 and calibration is not None:
-                    rec["candidate_temperature"] = model_cfg.candidate_temperature
-                history.append(rec)
-                metrics_log.write("epoch", {k: v for k, v in rec.items() if k != "config"})
-                improved = rec["val_loss"] is not None and (
-                    best is None or best["stage"] != stage or rec["val_loss"] < best["val_loss"])
-                if cfg.select == "best" and improved:
-                    best = {"stage": stage, "epoch": epoch + 1, "val_loss": rec["val_loss"]}
-                new_state = {
-                    "model_config": model_cfg.to_dict(),
-                    "train_config": cfg.to_dict(),
-                    "stage": stage,
-                    "epochs_done": epoch + 1,
-                    "step": step,
-                    "codebook_sha256": inputs.codebook_sha256,
-                    "dataset_info_sha256": inputs.info_sha256,
-                    "seeds": {"seed": cfg.seed, "epoch_seed": seed,
-                              "rule": "seed*100003 + epoch*7919 + 17 (+ rank for draws)"},
-                    "history": history,
-                    "best": best,
-                    "calibration": calibration,
-                    "inference": inference,
-                    "world_size": dinfo.world_size,
-                    "stage1_from": stage1_record,
-                }
-                save_checkpoint(folder.path, model, opt, new_state)
-                if cfg.select == "best" and improved:
-                    save_checkpoint(folder.path, model, None, {**new_state, "selected": best},
-                                    name="best")
-                if epoch + 1 == cfg.total_epochs and cfg.tune_inference and stage == 2:
-                    inference = _tune_inference(folder.path, model, processor, model_cfg, cfg,
-                                                best, epoch, val_ds, device)
-                if resume:  # the resumed settings (epoch counts may have grown), with the
-                    # epoch's checkpoint: a resume refused before it leaves the run as it was
-                    saved = config_path(folder.path)
-                    write_config_file(saved or folder.path / f"config.{config_format}", cfg)
-                _write_run_manifest(folder.path, inputs, model_cfg, cfg, history, warnings,
-                                    complete=epoch + 1 == cfg.total_epochs,
-                                    wall=time.perf_counter() - t_start,
-                                    world_size=dinfo.world_size, selected=best,
-                                    calibration=calibration, inference=inference)
-                folder.checkpointed(epoch + 1, cfg.total_epochs)
+                _save_epoch(run, epoch, rec, t0)
                 if on_epoch is not None:
                     on_epoch(rec)
             D.barrier(dinfo)
-        if dinfo.is_main and start_epoch >= cfg.total_epochs:
-            warnings.append(f"nothing to do: the run already has {start_epoch} epochs")
-            _write_run_manifest(run_dir, inputs, model_cfg, cfg, history, warnings,
+        if dinfo.is_main and run.start_epoch >= cfg.total_epochs:
+            run.warnings.append(f"nothing to do: the run already has {run.start_epoch} epochs")
+            _write_run_manifest(run_dir, inputs, run.model_cfg, cfg, run.history, run.warnings,
                                 complete=True, wall=0.0)
         return {
             "run": str(run_dir),
-            "epochs": len(history),
-            "step": step,
-            "history": history,
-            "model_config": model_cfg.to_dict(),
-            "warnings": warnings,
+            "epochs": len(run.history),
+            "step": run.step,
+            "history": run.history,
+            "model_config": run.model_cfg.to_dict(),
+            "warnings": run.warnings,
             "world_size": dinfo.world_size,
         }
     except KeyboardInterrupt as err:
@@ -437,6 +254,272 @@ def train(
         if folder is not None:
             folder.close()
         D.cleanup(dinfo)
+
+
+def _setup(folder: RunFolder, inputs: RunInputs, dinfo: D.DistInfo, device: torch.device,
+           run_dir: Path, cfg: TrainConfig, resume: bool, config_format: str,
+           progress: bool | None) -> _Run:
+    """Everything before the first epoch: the splits, the model configuration (fitted flow
+    space, or the resumed run's), the tokenizer, the model (the seed's initialisation, then a
+    resumed checkpoint or a ``stage1_from`` source), the processor, and for a new run the run
+    folder's fixed files (anchors, codebook, config, tokenizer)."""
+    from anchortools.model.config import ModelConfig
+
+    warnings: list[str] = []
+    history: list[dict[str, Any]] = []
+    if not resume and cfg.total_epochs < 1:
+        raise InputError(run_dir, "nothing to train: --stage1-epochs and --stage2-epochs "
+                         "are both 0")
+    folder.lock_now()
+    train_ds = AnchorDataset(inputs.dataset_dir, "train")
+    val_ds = AnchorDataset(inputs.dataset_dir, "val")
+    if len(train_ds) == 0:
+        raise InputError(inputs.dataset_dir, "train split is empty")
+    source = None
+    if resume:
+        state = read_state(run_dir)
+        warnings += _check_resume(state, inputs, run_dir)
+        check_resume_flags(state, cfg, run_dir, world_size=dinfo.world_size)
+        model_cfg = ModelConfig.from_dict(state["model_config"])
+        history = list(state.get("history", []))
+        tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
+    else:
+        state = None
+        lm = None
+        if cfg.stage1_from:
+            source = read_stage1_source(cfg.stage1_from)
+        try:
+            model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
+            if model_cfg.flow_scale is None:
+                fitted = fit_flow_normalisation(
+                    train_ds.data, inputs.anchors, model_cfg.flow,
+                    model_cfg.flow_supervision, model_cfg.num_candidates,
+                    model_cfg.flow_space, model_cfg.flow_variance)
+                model_cfg = ModelConfig(**{**model_cfg.to_dict(), **fitted})
+        except (TypeError, ValueError) as err:
+            raise InputError(inputs.dataset_dir, f"bad model configuration: {err}") from None
+        if source is not None:
+            source.check(model_cfg.to_dict(), cfg.stage1_epochs, inputs.codebook_sha256,
+                         inputs.info_sha256)
+            tokenizer, lm = load_tokenizer_and_lm(source.run, model_cfg)
+        elif model_cfg.backbone == "hf":  # pretrained, from hf_path
+            tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg, from_run=False)
+        else:
+            texts = [str(t) for t in train_ds.data["prompt"]] + [
+                str(t) for t in train_ds.data["answer"]
+            ]
+            tokenizer = make_tokenizer(inputs, model_cfg, texts)
+    torch.manual_seed(cfg.seed)
+    model = build_model(model_cfg, inputs.anchors, tokenizer, lm).to(device)
+    run = _Run(cfg=cfg, run_dir=run_dir, inputs=inputs, dinfo=dinfo, device=device,
+               folder=folder, train_ds=train_ds, val_ds=val_ds, model=model,
+               processor=Processor(tokenizer, model_cfg), model_cfg=model_cfg, resume=resume,
+               config_format=config_format, progress=progress, history=history,
+               warnings=warnings,
+               stage1_record=state.get("stage1_from") if state else None)
+    if state is None and source is not None:  # stage 1 is the source's: start at stage 2
+        run.stage1_record = source.load_into(model)
+        run.start_epoch, run.step = cfg.stage1_epochs, source.steps()
+        run.history = source.history()
+    if state is not None:
+        load_checkpoint(run_dir, model)
+        run.start_epoch, run.step = int(state["epochs_done"]), int(state["step"])
+        run.opt_state_stage = int(state["stage"])
+    elif dinfo.is_main:
+        _write_run_files(folder.start(), inputs, cfg, model, tokenizer, config_format)
+    D.barrier(dinfo)
+    run.t_start = time.perf_counter()
+    if state is not None:
+        run.best, run.inference = state.get("best"), state.get("inference")
+        run.calibration = state.get("calibration")
+    run.metrics_log = MetricsLog(lambda: folder.path)
+    return run
+
+
+def _write_run_files(tmp: Path, inputs: RunInputs, cfg: TrainConfig, model: AnchorVLA,
+                     tokenizer: Any, config_format: str) -> None:
+    """A new run's fixed files in its temporary folder (there until the first checkpoint):
+    anchors, ``codebook.json``, the settings file and the tokenizer (or the HF files)."""
+    np.save(tmp / "anchors.npy", inputs.anchors)
+    (tmp / "codebook.json").write_text(json.dumps({
+        "format_version": FORMAT_VERSION, "kind": RUN_CODEBOOK_KIND,
+        "anchors_npy_sha256": file_sha256(tmp / "anchors.npy"),
+        "anchors_sha256": inputs.codebook_sha256,
+        "frame": inputs.info.get("frame", "rep103"),
+        "dt": inputs.dt,
+        "labels": inputs.labels,
+    }, indent=2) + "\n")
+    write_config_file(tmp / f"config.{config_format}", cfg)
+    if model.config.backbone != "hf":
+        tokenizer.save(tmp / "tokenizer.json")
+    else:  # the tokenizer with its added tokens and the LM's config: a portable run
+        from anchortools.model.hf import save_hf_files
+
+        save_hf_files(tmp / HF_DIR, model.backbone.lm, tokenizer)
+
+
+def _enter_stage(run: _Run, stage: int, epoch: int) -> None:
+    """A stage's start (or a resume inside it): for a fresh stage 2 the selected stage-1
+    weights and the candidate temperature, then the stage's parameters, optimizer (a resumed
+    one's state) and the module the steps call."""
+    cfg, model, dinfo = run.cfg, run.model, run.dinfo
+    if stage == 2 and run.opt_state_stage != 2:  # entering stage 2 afresh
+        if dinfo.enabled and epoch > 0:  # only rank 0 tracks it: read what it saved
+            run.best = read_state(run.folder.path).get("best")
+        best = run.best
+        if (cfg.select == "best" and best is not None and best["stage"] == 1
+                and best["epoch"] != epoch):
+            load_checkpoint(run.folder.path, model, name="best")
+        if cfg.calibrate_candidates and run.model_cfg.decision != "none":
+            run.calibration = calibrate_candidate_temperature(
+                model, run.train_ds, run.val_ds, cfg.batch_size, run.device,
+                processor=run.processor)
+            run.model_cfg.candidate_temperature = float(run.calibration["temperature"])
+    params = _stage_params(model, stage)
+    if not params:
+        raise InputError(run.run_dir, f"the model has no stage-{stage} parameters")
+    run.opt = _optimizer(params, cfg, stage)
+    run.opt_stage = stage
+    if run.opt_state_stage == stage:  # resumed inside this stage
+        load_checkpoint(run.run_dir, model, run.opt, map_location=run.device)
+        run.opt_state_stage = None
+    wrapped: torch.nn.Module = _StageLoss(model, stage)
+    if dinfo.enabled:
+        wrapped = torch.nn.parallel.DistributedDataParallel(
+            wrapped,
+            device_ids=[run.device.index] if run.device.type == "cuda" else None,
+            find_unused_parameters=True,
+        )
+    run.wrapped = wrapped
+
+
+def _train_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], float]:
+    """One epoch of steps (the stage entered first where it changes): its record without the
+    validation loss, and when it began (``time.perf_counter``)."""
+    cfg, dinfo, device = run.cfg, run.dinfo, run.device
+    stage = cfg.stage_of(epoch)
+    if run.opt_stage != stage:
+        _enter_stage(run, stage, epoch)
+    opt, wrapped, metrics_log = run.opt, run.wrapped, run.metrics_log
+    assert opt is not None and wrapped is not None and metrics_log is not None
+    seed = epoch_seed(cfg.seed, epoch)
+    gen = torch.Generator().manual_seed(seed)
+    if dinfo.enabled:
+        sampler: DistributedSampler[int] = DistributedSampler(
+            run.train_ds, num_replicas=dinfo.world_size, rank=dinfo.rank, shuffle=True,
+            seed=seed,
+        )
+        loader = DataLoader(run.train_ds, batch_size=cfg.batch_size, sampler=sampler)
+    else:
+        loader = DataLoader(run.train_ds, batch_size=cfg.batch_size, shuffle=True,
+                            generator=gen)
+    torch.manual_seed(seed + dinfo.rank)
+    stage_first = 0 if stage == 1 else cfg.stage1_epochs
+    stage_epochs = cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs
+    per_epoch = len(loader)
+    base_lr = cfg.lr if stage == 1 or cfg.stage2_lr is None else cfg.stage2_lr
+    run.model.train()
+    t0 = time.perf_counter()
+    tot, n = 0.0, 0
+    logs_sum: dict[str, float] = {}
+    bar = progress_bar(loader, desc=f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}",
+                       unit="steps", enabled=run.progress if dinfo.is_main else False)
+    for i_batch, batch in enumerate(bar):
+        factor = cfg.lr_factor((epoch - stage_first) * per_epoch + i_batch,
+                               stage_epochs * per_epoch)
+        for group in opt.param_groups:
+            group["lr"] = base_lr * factor
+        b = move_batch(run.processor(batch), device)
+        loss, logs = wrapped(b)
+        if not torch.isfinite(loss):
+            raise RuntimeError(f"non-finite stage-{stage} loss at step {run.step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(
+                [p for g in opt.param_groups for p in g["params"]], cfg.grad_clip
+            )
+        opt.step()
+        run.step += 1
+        bs = len(batch["anchor_id"])
+        loss_value = float(loss.detach())  # one device sync per step
+        tot += loss_value * bs
+        n += bs
+        for k, v in logs.items():
+            logs_sum[k] = logs_sum.get(k, 0.0) + float(v) * bs
+        bar.set_postfix(loss=f"{loss_value:.4f}")
+        if dinfo.is_main and run.step % cfg.log_every == 0:
+            metrics_log.write("step", {"step": run.step, "epoch": epoch + 1,
+                                       "stage": stage, "loss": loss_value,
+                                       "lr": base_lr * factor, **logs})
+    bar.close()
+    return {
+        "epoch": epoch + 1,
+        "stage": stage,
+        "step": run.step,
+        "train_loss": tot / n if n else math.nan,
+        "train_logs": {k: v / n for k, v in logs_sum.items()} if n else {},
+        "wall_s": time.perf_counter() - t0,
+        "config": epoch_config(cfg, stage, device, dinfo.world_size),
+    }, t0
+
+
+def _save_epoch(run: _Run, epoch: int, rec: dict[str, Any], t0: float) -> None:
+    """Rank 0 after an epoch: the validation loss into the record, the metrics line, the
+    checkpoints (``last``, and ``best`` when it improved), after the last epoch the tuned
+    inference settings, the manifest."""
+    cfg, model, model_cfg, folder = run.cfg, run.model, run.model_cfg, run.folder
+    opt, metrics_log = run.opt, run.metrics_log
+    assert opt is not None and metrics_log is not None
+    stage = int(rec["stage"])
+    rec["val_loss"] = _validate(
+        model, run.processor, DataLoader(run.val_ds, batch_size=cfg.batch_size), stage,
+        run.device)
+    rec["wall_s"] = time.perf_counter() - t0
+    rec["lr_last"] = float(opt.param_groups[0]["lr"])
+    if stage == 2 and run.calibration is not None:
+        rec["candidate_temperature"] = model_cfg.candidate_temperature
+    run.history.append(rec)
+    metrics_log.write("epoch", {k: v for k, v in rec.items() if k != "config"})
+    best = run.best
+    improved = rec["val_loss"] is not None and (
+        best is None or best["stage"] != stage or rec["val_loss"] < best["val_loss"])
+    if cfg.select == "best" and improved:
+        run.best = best = {"stage": stage, "epoch": epoch + 1, "val_loss": rec["val_loss"]}
+    new_state = {
+        "model_config": model_cfg.to_dict(),
+        "train_config": cfg.to_dict(),
+        "stage": stage,
+        "epochs_done": epoch + 1,
+        "step": run.step,
+        "codebook_sha256": run.inputs.codebook_sha256,
+        "dataset_info_sha256": run.inputs.info_sha256,
+        "seeds": {"seed": cfg.seed, "epoch_seed": epoch_seed(cfg.seed, epoch),
+                  "rule": "seed*100003 + epoch*7919 + 17 (+ rank for draws)"},
+        "history": run.history,
+        "best": best,
+        "calibration": run.calibration,
+        "inference": run.inference,
+        "world_size": run.dinfo.world_size,
+        "stage1_from": run.stage1_record,
+    }
+    save_checkpoint(folder.path, model, opt, new_state)
+    if cfg.select == "best" and improved:
+        save_checkpoint(folder.path, model, None, {**new_state, "selected": best},
+                        name="best")
+    if epoch + 1 == cfg.total_epochs and cfg.tune_inference and stage == 2:
+        run.inference = _tune_inference(folder.path, model, run.processor, model_cfg, cfg,
+                                        best, epoch, run.val_ds, run.device)
+    if run.resume:  # the resumed settings (epoch counts may have grown), with the
+        # epoch's checkpoint: a resume refused before it leaves the run as it was
+        saved = config_path(folder.path)
+        write_config_file(saved or folder.path / f"config.{run.config_format}", cfg)
+    _write_run_manifest(folder.path, run.inputs, model_cfg, cfg, run.history, run.warnings,
+                        complete=epoch + 1 == cfg.total_epochs,
+                        wall=time.perf_counter() - run.t_start,
+                        world_size=run.dinfo.world_size, selected=best,
+                        calibration=run.calibration, inference=run.inference)
+    folder.checkpointed(epoch + 1, cfg.total_epochs)
 
 
 def _tune_inference(run_dir: Path, model: Any, processor: Processor, model_cfg: Any,
