@@ -421,9 +421,15 @@ class AnchorVLA(nn.Module):
         }
         return loss, logs
 
-    def forward(self, batch: dict, stage: int = 1) -> tuple[torch.Tensor, dict[str, float]]:
-        """The loss of a training stage (1: DAAR + LM, 2: DARF) — what DDP wraps."""
-        return self.stage1_loss(batch) if stage == 1 else self.stage2_loss(batch)
+    def forward(self, batch: dict, stage: int = 1, generator: torch.Generator | None = None
+                ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss of a training stage and its logs: 1 :meth:`stage1_loss` (DAAR + LM), 2
+        :meth:`stage2_loss` (DARF; ``generator`` draws its flow noise and time, the global
+        generator without one). What the trainer calls, through DDP under torchrun (DDP
+        wraps this module)."""
+        if stage not in (1, 2):
+            raise ValueError(f"stage must be 1 or 2, got {stage!r}")
+        return self.stage1_loss(batch) if stage == 1 else self.stage2_loss(batch, generator)
 
     # -- inference -----------------------------------------------------------------------------
     def _sync(self) -> None:

@@ -74,20 +74,6 @@ def make_tokenizer(inputs: RunInputs, model_cfg: Any, train_prompts: list[str]) 
     return build_tokenizer(train_prompts, int(model_cfg.num_anchors))
 
 
-class _StageLoss(torch.nn.Module):
-    """Wraps the planner so DDP sees the stage loss as ``forward`` (gradient sync hooks)."""
-
-    def __init__(self, model: AnchorVLA, stage: int) -> None:
-        super().__init__()
-        self.model = model
-        self.stage = stage
-
-    def forward(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        if self.stage == 1:
-            return self.model.stage1_loss(batch)
-        return self.model.stage2_loss(batch)
-
-
 def _stage_params(model: Any, stage: int) -> list[torch.nn.Parameter]:
     """Trainable parameters of a stage; the others are frozen (requires_grad False)."""
     if stage == 1:
@@ -122,7 +108,7 @@ def _validate(model: Any, processor: Processor, loader: DataLoader, stage: int,
     gen = torch.Generator().manual_seed(20_240_611)  # the same flow noise every epoch
     for batch in loader:
         b = move_batch(processor(batch), device)
-        loss, _ = model.stage1_loss(b) if stage == 1 else model.stage2_loss(b, generator=gen)
+        loss, _ = model(b, stage, generator=gen)
         bs = len(batch["anchor_id"])
         total += float(loss) * bs
         n += bs
@@ -383,10 +369,10 @@ def _enter_stage(run: _Run, stage: int, epoch: int) -> None:
     if run.opt_state_stage == stage:  # resumed inside this stage
         load_checkpoint(run.run_dir, model, run.opt, map_location=run.device)
         run.opt_state_stage = None
-    wrapped: torch.nn.Module = _StageLoss(model, stage)
+    wrapped: torch.nn.Module = model  # its forward(batch, stage) is the stage's loss
     if dinfo.enabled:
         wrapped = torch.nn.parallel.DistributedDataParallel(
-            wrapped,
+            model,
             device_ids=[run.device.index] if run.device.type == "cuda" else None,
             find_unused_parameters=True,
         )
@@ -430,7 +416,7 @@ def _train_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], float]:
         for group in opt.param_groups:
             group["lr"] = base_lr * factor
         b = move_batch(run.processor(batch), device)
-        loss, logs = wrapped(b)
+        loss, logs = wrapped(b, stage)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite stage-{stage} loss at step {run.step}")
         opt.zero_grad(set_to_none=True)
