@@ -323,3 +323,106 @@ def test_config_file_trains_and_the_saved_config_repeats_the_run(data: dict[str,
     assert res.exit_code == 0, res.output
     saved_json = json.loads((plain / "config.json").read_text())  # no --config: JSON
     assert saved_json["stage2_epochs"] == 0 and saved_json["model"]["hidden"] == 32
+
+
+def test_log_tensorboard_without_the_package_is_one_clear_error(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without the ``tensorboard`` package (its import made to fail here), ``--log
+    tensorboard`` is one line naming the package, exit 2, before any input is read; the
+    library raises MissingPackage likewise."""
+    import sys
+
+    from anchortools.train.metrics_log import MissingPackage
+
+    monkeypatch.setitem(sys.modules, "torch.utils.tensorboard", None)  # import -> ImportError
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["train", str(tmp_path / "no_dataset"), "-o", str(out),
+                                   "--log", "tensorboard"])
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "'tensorboard'" in lines[0]
+    assert not out.exists()
+    with pytest.raises(MissingPackage, match="'tensorboard' package"):
+        train(tmp_path / "no_dataset", None, out, tiny_cfg(1, 0), log="tensorboard")
+    res = CliRunner().invoke(app, ["train", str(tmp_path / "no_dataset"), "-o", str(out),
+                                   "--log", "wandb"])
+    assert res.exit_code == 2 and "--log" in res.stderr
+
+
+def test_log_tensorboard_writes_the_metrics_scalars(tmp_path: Path) -> None:
+    """``--log tensorboard``: ``RUN/tensorboard/`` holds the step losses and each epoch's train
+    and validation loss, the values of ``RUN/metrics.jsonl``."""
+    pytest.importorskip("tensorboard")
+    import polars as pl
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    write_synthetic_stores(tmp_path, n_logs=3, duration_s=12.0, sample_every=4, seed=5)
+    write_synthetic_codebook(tmp_path / "cb", k=16)
+    make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "ds", seed=0)
+    res = CliRunner().invoke(app, ["train", str(tmp_path / "ds"), "-o", str(tmp_path / "run"),
+                                   "--hidden", "32", "--stage1-epochs", "1", "--stage2-epochs",
+                                   "1", "--batch-size", "8", "--log", "tensorboard"])
+    assert res.exit_code == 0, res.output
+    lines = pl.read_ndjson(tmp_path / "run" / "metrics.jsonl")
+    epochs = lines.filter(pl.col("type") == "epoch")
+    steps = lines.filter(pl.col("type") == "step")
+    acc = EventAccumulator(str(tmp_path / "run" / "tensorboard"))
+    acc.Reload()
+
+    def scalars(tag: str) -> list[tuple[int, float]]:
+        return [(e.step, e.value) for e in acc.Scalars(tag)]
+
+    assert scalars("step/loss") == [
+        (s, pytest.approx(v, rel=1e-6)) for s, v in zip(steps["step"], steps["loss"],
+                                                         strict=True)]
+    for key in ("train_loss", "val_loss"):
+        assert scalars(f"epoch/{key}") == [
+            (e, pytest.approx(v, rel=1e-6)) for e, v in zip(epochs["epoch"], epochs[key],
+                                                            strict=True)]
+
+
+def test_tensorboard_scalars_are_the_metrics_records(tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The scalars MetricsLog hands the SummaryWriter (a stand-in here, so this runs without
+    the package): ``step/loss`` at the global step, ``epoch/train_loss`` and
+    ``epoch/val_loss`` at the epoch, the JSON lines' values; a run folder that moved gets a
+    writer in its new place."""
+    from anchortools.train import metrics_log
+
+    made: list[dict] = []
+
+    class FakeWriter:
+        def __init__(self, log_dir: str) -> None:
+            self.rec = {"log_dir": log_dir, "scalars": [], "closed": False}
+            made.append(self.rec)
+
+        def add_scalar(self, tag: str, value: float, step: int) -> None:
+            self.rec["scalars"].append((tag, value, step))
+
+        def flush(self) -> None:
+            pass
+
+        def close(self) -> None:
+            self.rec["closed"] = True
+
+    monkeypatch.setattr(metrics_log, "require_tensorboard", lambda: FakeWriter)
+    where = {"path": tmp_path / "tmp_run"}
+    for p in (tmp_path / "tmp_run", tmp_path / "run"):
+        p.mkdir()
+    log = metrics_log.MetricsLog(lambda: where["path"], log="tensorboard")
+    log.write("step", {"step": 2, "epoch": 1, "stage": 1, "loss": 1.5, "lr": 0.1})
+    log.write("epoch", {"epoch": 1, "stage": 1, "train_loss": 1.25, "val_loss": None})
+    where["path"] = tmp_path / "run"
+    log.write("epoch", {"epoch": 2, "stage": 2, "train_loss": 0.5, "val_loss": 0.75})
+    log.close()
+    assert [m["log_dir"] for m in made] == [str(tmp_path / "tmp_run" / "tensorboard"),
+                                            str(tmp_path / "run" / "tensorboard")]
+    assert made[0]["scalars"] == [("step/loss", 1.5, 2), ("epoch/train_loss", 1.25, 1)]
+    assert made[1]["scalars"] == [("epoch/train_loss", 0.5, 2), ("epoch/val_loss", 0.75, 2)]
+    assert all(m["closed"] for m in made)
+    plain = metrics_log.MetricsLog(lambda: where["path"])  # no log: only the JSON lines
+    plain.write("step", {"step": 4, "loss": 1.0})
+    assert len(made) == 2
+    assert (tmp_path / "run" / "metrics.jsonl").read_text().count("\n") == 2
+    with pytest.raises(ValueError, match="log"):
+        metrics_log.MetricsLog(lambda: tmp_path, log="wandb")

@@ -66,6 +66,10 @@ def train_cmd(
                                 "the model or the data order is an error; epoch counts may "
                                 "grow."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing run."),
+    log: str | None = typer.Option(
+        None, "--log", help="Also log to: tensorboard (the step loss and each epoch's train and "
+        "val loss of RUN/metrics.jsonl as scalars in RUN/tensorboard/; needs the tensorboard "
+        "package)."),
     as_json: bool = typer.Option(False, "--json", help="Machine-readable summary on stdout."),
 ) -> None:
     """Train AnchorVLA in two stages: stage 1 the backbone and the decision head (soft-target
@@ -84,6 +88,15 @@ def train_cmd(
     """
     from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train
+    from anchortools.train.metrics_log import LOG_TARGETS, MissingPackage, require_tensorboard
+
+    if log is not None:  # before any input is read
+        if log not in LOG_TARGETS:
+            raise fail(f"--log must be one of: {', '.join(LOG_TARGETS)} (got {log!r})")
+        try:
+            require_tensorboard()
+        except MissingPackage as err:
+            raise fail(str(err)) from None
 
     model: dict[str, Any] = {
         "decision": decision, "flow": flow, "backbone": backbone, "hidden": hidden,
@@ -116,7 +129,8 @@ def train_cmd(
             raise fail(f"{config}: {err}" if config is not None else str(err)) from None
     try:
         summary = guarded(lambda: train(dataset, codebook, output, cfg, residuals=residuals,
-                                        resume=resume, overwrite=overwrite, config_format=fmt))
+                                        resume=resume, overwrite=overwrite, config_format=fmt,
+                                        log=log))
     except typer.Exit:
         raise
     except RuntimeError as err:  # e.g. --device cuda without CUDA, a non-finite loss

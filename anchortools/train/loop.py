@@ -51,7 +51,7 @@ from anchortools.train.calibrate import (
 from anchortools.train.config import TrainConfig
 from anchortools.train.config_file import CONFIG_FORMATS, config_path, write_config_file
 from anchortools.train.inputs import RunInputs, read_inputs
-from anchortools.train.metrics_log import MetricsLog
+from anchortools.train.metrics_log import LOG_TARGETS, MetricsLog, require_tensorboard
 from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
 from anchortools.train.share import read_stage1_source
 
@@ -174,6 +174,7 @@ def train(
     progress: bool | None = None,
     on_epoch: Callable[[dict[str, Any]], None] | None = None,
     config_format: str = "json",
+    log: str | None = None,
 ) -> dict[str, Any]:
     """Train a run; returns the summary (also written to ``RUN/manifest.json``).
 
@@ -191,22 +192,32 @@ def train(
         on_epoch: called with each epoch's record (tests).
         config_format: ``json`` or ``toml``: the format of ``RUN/config.*``, the resolved
             settings (:mod:`anchortools.train.config_file`; a resumed run keeps its file's).
+        log: None, or ``"tensorboard"``: the scalars of ``RUN/metrics.jsonl`` (step loss,
+            epoch train and validation losses) also into ``RUN/tensorboard/``
+            (:mod:`anchortools.train.metrics_log`).
 
     Raises:
         InputError: bad inputs, an existing run without ``overwrite``/``resume``, or a resume
             with another codebook.
+        MissingPackage: ``log="tensorboard"`` without the ``tensorboard`` package (before
+            anything is read or written).
     """
     if config_format not in CONFIG_FORMATS:
         raise ValueError(f"config_format must be one of {CONFIG_FORMATS}, got {config_format!r}")
+    if log is not None:
+        if log not in LOG_TARGETS:
+            raise ValueError(f"log must be one of {LOG_TARGETS} or None, got {log!r}")
+        require_tensorboard()
     run_dir = Path(run_dir).absolute()
     inputs = read_inputs(dataset_dir, codebook_dir, residuals)
     dinfo, device = D.setup(cfg.device)
     folder: RunFolder | None = None
+    run: _Run | None = None
     try:
         folder = RunFolder(run_dir, resume=resume, overwrite=overwrite, is_main=dinfo.is_main,
                            inputs=[inputs.dataset_dir, inputs.codebook_dir, inputs.residuals_path])
         run = _setup(folder, inputs, dinfo, device, run_dir, cfg, resume, config_format,
-                     progress)
+                     progress, log)
         for epoch in range(run.start_epoch, cfg.total_epochs):
             rec, t0 = _train_epoch(run, epoch)
             if dinfo.is_main:
@@ -237,6 +248,8 @@ def train(
             folder.close(err)
         raise
     finally:
+        if run is not None and run.metrics_log is not None:
+            run.metrics_log.close()
         if folder is not None:
             folder.close()
         D.cleanup(dinfo)
@@ -244,11 +257,12 @@ def train(
 
 def _setup(folder: RunFolder, inputs: RunInputs, dinfo: D.DistInfo, device: torch.device,
            run_dir: Path, cfg: TrainConfig, resume: bool, config_format: str,
-           progress: bool | None) -> _Run:
+           progress: bool | None, log: str | None = None) -> _Run:
     """Everything before the first epoch: the splits, the model configuration (fitted flow
     space, or the resumed run's), the tokenizer, the model (the seed's initialisation, then a
     resumed checkpoint or a ``stage1_from`` source), the processor, and for a new run the run
-    folder's fixed files (anchors, codebook, config, tokenizer)."""
+    folder's fixed files (anchors, codebook, config, tokenizer); the metrics log (``log``: also
+    TensorBoard)."""
     from anchortools.model.config import ModelConfig
 
     warnings: list[str] = []
@@ -318,7 +332,7 @@ def _setup(folder: RunFolder, inputs: RunInputs, dinfo: D.DistInfo, device: torc
     if state is not None:
         run.best, run.inference = state.get("best"), state.get("inference")
         run.calibration = state.get("calibration")
-    run.metrics_log = MetricsLog(lambda: folder.path)
+    run.metrics_log = MetricsLog(lambda: folder.path, log=log if dinfo.is_main else None)
     return run
 
 
