@@ -51,6 +51,7 @@ __all__ = [
     "FLOW_SPACES",
     "FLOW_SUPERVISIONS",
     "LOG_FORMATS",
+    "LOG_TARGETS",
     "SELECTIONS",
     "SPLITS",
     "TABLE_PRESETS",
@@ -159,3 +160,7 @@ DEFAULT_SHIFT_FRACTION = 0.5
 DEFAULT_SHIFT_MAX_M = 1.5
 #: Largest rotation of a recovery row, degrees.
 DEFAULT_SHIFT_MAX_DEG = 3.0
+
+# train --log
+#: Where ``train --log`` also writes the metrics (besides RUN/metrics.jsonl).
+LOG_TARGETS = ("tensorboard",)

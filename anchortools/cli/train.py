@@ -24,6 +24,7 @@ from anchortools.defaults import (
     FLOW_SPACES,
     FLOW_SUPERVISIONS,
     FLOWS,
+    LOG_TARGETS,
     SELECTIONS,
 )
 from anchortools.train.config import DEVICES, SCHEDULES, SELECTS, TrainConfig
@@ -46,6 +47,7 @@ if TYPE_CHECKING:
     class FlowSpace(str, Enum): ...
 
     class Device(str, Enum): ...
+    class LogTarget(str, Enum): ...
 else:
     Decision = choices("Decision", DECISIONS)
     Flow = choices("Flow", FLOWS)
@@ -56,6 +58,7 @@ else:
     FlowSupervision = choices("FlowSupervision", FLOW_SUPERVISIONS)
     FlowSpace = choices("FlowSpace", FLOW_SPACES)
     Device = choices("Device", DEVICES)
+    LogTarget = choices("LogTarget", LOG_TARGETS)
 
 _T = TrainConfig  # the defaults of the flags below are TrainConfig's and ModelConfig's
 
@@ -166,6 +169,12 @@ def train_cmd(
                                       "data order is an error; epoch counts may grow."),
     ] = False,
     overwrite: Overwrite = False,
+    log: Annotated[
+        LogTarget | None,
+        typer.Option(help="Also log to: tensorboard (the step loss and each epoch's train and "
+                          "val loss of RUN/metrics.jsonl as scalars in RUN/tensorboard/; needs "
+                          "the tensorboard package)."),
+    ] = None,
     as_json: Annotated[
         bool, typer.Option("--json", help="Machine-readable summary on stdout.")
     ] = False,
@@ -184,6 +193,13 @@ def train_cmd(
             -o out/run --device cuda
     """
     from anchortools.train.loop import train
+    from anchortools.train.metrics_log import MissingPackage, require_tensorboard
+
+    if log is not None:  # before any input is read
+        try:
+            require_tensorboard()
+        except MissingPackage as err:
+            raise fail(str(err), as_json=as_json) from None
 
     def value(choice: Enum | None) -> str | None:
         return None if choice is None else str(choice.value)
@@ -222,7 +238,8 @@ def train_cmd(
                        as_json=as_json) from None
     try:
         summary = guarded(lambda: train(dataset, codebook, output, cfg, residuals=residuals,
-                                        resume=resume, overwrite=overwrite, config_format=fmt),
+                                        resume=resume, overwrite=overwrite, config_format=fmt,
+                                        log=value(log)),
                           as_json=as_json)
     except typer.Exit:
         raise
