@@ -111,25 +111,35 @@ def parse_mix(text: str | Mapping[str, float] | None) -> dict[str, float]:
     return {k: items.get(k, 0.0) / total for k in KINDS}
 
 
+@dataclasses.dataclass(frozen=True)
+class RowSettings:
+    """What every row of one build shares: ``make_dataset``'s resolved options."""
+
+    spec: dict[str, Any]
+    anchors: np.ndarray
+    mix: dict[str, float]
+    seed: int
+    max_agents: int
+    top_n: int
+    gamma: float
+    limits: Limits
+    schema: pa.Schema
+
+
 def _build_log(
     log: str,
     table: pa.Table,
     files: list[Path],
-    spec: dict[str, Any],
-    anchors: np.ndarray,
     scene_src: LogScene | None,
-    mix: dict[str, float],
-    seed: int,
-    max_agents: int,
-    top_n: int,
-    gamma: float,
     speed_limit: float,
-    limits: Limits,
-    schema: pa.Schema,
+    rs: RowSettings,
     shift: tuple[np.ndarray, np.ndarray, float | None] | None = None,
 ) -> pa.Table:
     """The rows of one log's samples; with ``shift`` = ``(d, psi, recover_s)`` per sample,
     recovery rows instead (:mod:`anchortools.dataset.augment`), all of kind ``driving``."""
+    spec, anchors, mix, seed = rs.spec, rs.anchors, rs.mix, rs.seed
+    max_agents, top_n, gamma, limits, schema = (rs.max_agents, rs.top_n, rs.gamma, rs.limits,
+                                                rs.schema)
     steps, dt = int(spec["steps"]), float(spec["dt"])
     hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
     n = table.num_rows
@@ -298,22 +308,14 @@ def _shifted_rows(
     log: str,
     table: pa.Table,
     files: list[Path],
-    spec: dict[str, Any],
-    anchors: np.ndarray,
     scene_src: LogScene | None,
-    mix: dict[str, float],
-    seed: int,
-    max_agents: int,
-    top_n: int,
-    gamma: float,
     speed_limit: float,
-    limits: Limits,
-    schema: pa.Schema,
+    rs: RowSettings,
     cfg: ShiftConfig,
 ) -> pa.Table | None:
     """One log's recovery rows (None when no sample is picked)."""
     sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
-    keys = sample_keys(sids, seed)
+    keys = sample_keys(sids, rs.seed)
     speed = finite_column(table, "speed", files[0])
     picked, d, psi = draw_shifts(uniform(keys, _S_SHIFT_PICK), uniform(keys, _S_SHIFT_LAT),
                                  uniform(keys, _S_SHIFT_YAW), speed, cfg)
@@ -324,8 +326,8 @@ def _shifted_rows(
     col = sub.schema.get_field_index("sample_id")
     sub = sub.set_column(col, sub.schema.field(col),
                          pa.array([f"{s}{SHIFT_SUFFIX}" for s in sids[idx]], pa.string()))
-    return _build_log(log, sub, files, spec, anchors, scene_src, mix, seed, max_agents, top_n,
-                      gamma, speed_limit, limits, schema, shift=(d[idx], psi[idx], cfg.recover_s))
+    return _build_log(log, sub, files, scene_src, speed_limit, rs,
+                      shift=(d[idx], psi[idx], cfg.recover_s))
 
 
 def _augment_info(cfg: ShiftConfig | None, rows: int | None) -> dict[str, Any] | None:
@@ -464,6 +466,7 @@ def make_dataset(
             )
     schema = row_schema(steps, hs, pp, max_agents, top_n, frame)
     limits = Limits()
+    settings = RowSettings(spec, anchors, weights, seed, max_agents, top_n, gamma, limits, schema)
     stats: dict[str, dict[str, Counter[str]]] = {
         s: {
             "kind": Counter(),
@@ -495,28 +498,12 @@ def make_dataset(
                         logs_path,
                     )
                 limit = (log_speed_limits_kmh or {}).get(log, speed_limit_kmh) / 3.6
-                rows = _build_log(
-                    log,
-                    table,
-                    groups[log],
-                    spec,
-                    anchors,
-                    scene_src,
-                    weights,
-                    seed,
-                    max_agents,
-                    top_n,
-                    gamma,
-                    limit,
-                    limits,
-                    schema,
-                )
+                rows = _build_log(log, table, groups[log], scene_src, limit, settings)
                 sp = assignment[log]
                 writer.write(sp, to_frame(rows, frame))
                 if augment is not None and sp == "train":
-                    extra = _shifted_rows(log, table, groups[log], spec, anchors, scene_src,
-                                          weights, seed, max_agents, top_n, gamma, limit,
-                                          limits, schema, augment)
+                    extra = _shifted_rows(log, table, groups[log], scene_src, limit,
+                                          settings, augment)
                     if extra is not None:
                         n_shifted += extra.num_rows
                         writer.write(sp, to_frame(extra, frame))
