@@ -157,6 +157,7 @@ def test_make_dataset_adds_recovery_rows_to_train_only(stores: Path, tmp_path: P
     n_shift = info["augment"]["rows"]
     assert n_shift > 0 and plain["augment"] is None
     assert info["rows"] == plain["rows"] + n_shift
+    assert info["rows_with_scene"] == plain["rows_with_scene"] + n_shift  # counted like any row
     for split in ("val", "test"):  # evaluation rows are untouched
         assert _rows(tmp_path / "aug", split) == _rows(tmp_path / "plain", split)
     train = _rows(tmp_path / "aug", "train")

@@ -500,22 +500,21 @@ def make_dataset(
                 limit = (log_speed_limits_kmh or {}).get(log, speed_limit_kmh) / 3.6
                 rows = _build_log(log, table, groups[log], scene_src, limit, settings)
                 sp = assignment[log]
-                writer.write(sp, to_frame(rows, frame))
+                parts_out = [rows]
                 if augment is not None and sp == "train":
                     extra = _shifted_rows(log, table, groups[log], scene_src, limit,
                                           settings, augment)
                     if extra is not None:
                         n_shifted += extra.num_rows
-                        writer.write(sp, to_frame(extra, frame))
-                        stats[sp]["kind"].update(["driving"] * extra.num_rows)
-                        stats[sp]["nav_source"].update(
-                            str(v).lower() for v in extra.column("nav_source").to_pylist())
-                for col in ("kind", "instruction_type", "safe", "dream_mode", "nav_source"):
-                    vals = rows.column(col).to_pylist()
-                    stats[sp][col].update(str(v).lower() for v in vals if v is not None)
-                if scene_src is not None:
-                    n_scene += rows.num_rows
-                    n_frames += rows.num_rows - rows.column("frame_ref").null_count
+                        parts_out.append(extra)
+                for part in parts_out:  # the log's rows, then its recovery rows
+                    writer.write(sp, to_frame(part, frame))
+                    for col in ("kind", "instruction_type", "safe", "dream_mode", "nav_source"):
+                        vals = part.column(col).to_pylist()
+                        stats[sp][col].update(str(v).lower() for v in vals if v is not None)
+                    if scene_src is not None:
+                        n_scene += part.num_rows
+                        n_frames += part.num_rows - part.column("frame_ref").null_count
                 bar.update(rows.num_rows)
         finally:
             writer.close()

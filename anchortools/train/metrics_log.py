@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from anchortools.defaults import LOG_TARGETS as _LOG_TARGETS
+from anchortools.defaults import LOG_TARGETS
 from anchortools.errors import AnchortoolsError
 
 __all__ = ["LOG_TARGETS", "METRICS_FILE", "TENSORBOARD_DIR", "MetricsLog", "MissingPackage",
@@ -24,8 +24,6 @@ __all__ = ["LOG_TARGETS", "METRICS_FILE", "TENSORBOARD_DIR", "MetricsLog", "Miss
 METRICS_FILE = "metrics.jsonl"
 #: The run's TensorBoard folder (``RUN/tensorboard/``) with ``log="tensorboard"``.
 TENSORBOARD_DIR = "tensorboard"
-#: What ``train(log=...)`` / ``anchortools train --log`` accept besides the JSON lines.
-LOG_TARGETS = _LOG_TARGETS
 
 
 class MissingPackage(AnchortoolsError):
