@@ -33,6 +33,7 @@ from anchortools.defaults import (
     DEFAULT_SHIFT_MAX_DEG,
     DEFAULT_SHIFT_MAX_M,
 )
+from anchortools.geometry import to_ego
 
 __all__ = [
     "ShiftConfig",
@@ -90,12 +91,12 @@ def draw_shifts(
     return picked, d, psi
 
 
-def _rot(pts: np.ndarray, ang: np.ndarray) -> np.ndarray:
-    """Rotate ``(N, ..., 2)`` points by ``ang`` ``(N,)`` radians (counter-clockwise)."""
-    c = np.cos(ang).reshape((-1,) + (1,) * (pts.ndim - 2))
-    s = np.sin(ang).reshape(c.shape)
-    x, y = pts[..., 0], pts[..., 1]
-    return np.stack([c * x - s * y, s * x + c * y], -1)
+def _into(pts: np.ndarray, origin: np.ndarray | float, psi: np.ndarray) -> np.ndarray:
+    """``(N, ..., 2)`` points into the frame at ``origin`` ``(N, 2)`` turned by ``psi`` ``(N,)``
+    (:func:`anchortools.geometry.to_ego`; ``origin = 0`` rotates a vector)."""
+    o = np.broadcast_to(np.asarray(origin, np.float64), (len(psi), 2))
+    x, y = to_ego(pts[..., 0], pts[..., 1], o[:, 0], o[:, 1], psi)
+    return np.stack([x, y], -1)
 
 
 def _normals(future: np.ndarray) -> np.ndarray:
@@ -156,7 +157,7 @@ def shift_window(
         ``path``, and ``delta`` ``(N, 2)``: the new ego origin in the old frame.
     """
     future = np.asarray(future, np.float64)
-    n, t, _ = future.shape
+    t = future.shape[1]
     d = np.asarray(d, np.float64)
     psi = np.asarray(psi, np.float64)
     normals = _normals(future)
@@ -167,13 +168,11 @@ def shift_window(
     label = future + normals[:, 1:] * e[..., None]
 
     def world(p: np.ndarray) -> np.ndarray:
-        p = np.asarray(p, np.float64)
-        shift = delta.reshape((n,) + (1,) * (p.ndim - 2) + (2,))
-        return _rot(p - shift, -psi)
+        return _into(np.asarray(p, np.float64), delta, psi)
 
     return {
         "future": world(label),
-        "history": _rot(np.asarray(history, np.float64), -psi),
+        "history": _into(np.asarray(history, np.float64), 0.0, psi),
         "target_point": world(target_point[:, None])[:, 0],
         "target_point_next": world(target_point_next[:, None])[:, 0],
         "path": world(path),
@@ -188,8 +187,8 @@ def shift_agents(agents: np.ndarray, mask: np.ndarray, delta: np.ndarray,
     out = np.array(agents, dtype=np.float64, copy=True)
     n = out.shape[0]
     psi = np.asarray(psi, np.float64)
-    pos = _rot(out[..., [_X, _Y]] - np.asarray(delta, np.float64)[:, None, :], -psi)
-    vel = _rot(out[..., [_VX, _VY]], -psi)
+    pos = _into(out[..., [_X, _Y]], np.asarray(delta, np.float64), psi)
+    vel = _into(out[..., [_VX, _VY]], 0.0, psi)
     head = out[..., _H] - psi[:, None]
     head = (head + np.pi) % (2 * np.pi) - np.pi
     out[..., _X], out[..., _Y] = pos[..., 0], pos[..., 1]
