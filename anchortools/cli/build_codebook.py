@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.cli.common import AsJson, Overwrite, choices, emit, guarded
 from anchortools.defaults import (
     CODEBOOK_METHODS,
     DEFAULT_CODEBOOK_METHOD,
@@ -57,9 +57,7 @@ def build_codebook_cmd(
                           "normalize decided); all: every log (recorded in the manifest)."),
     ] = FitSplit(DEFAULT_FIT_SPLIT),
     overwrite: Overwrite = False,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
-    ] = False,
+    as_json: AsJson = False,
 ) -> None:
     """Cluster the samples' futures into K anchors (k-means) and label them.
 

@@ -35,6 +35,8 @@ T = TypeVar("T")
 Overwrite = Annotated[
     bool, typer.Option("--overwrite", help="Replace an existing output folder.")
 ]
+#: The ``--json`` flag of a command whose JSON document is its summary.
+AsJson = Annotated[bool, typer.Option("--json", help="Machine-readable summary on stdout.")]
 
 
 def choices(name: str, values: Iterable[str]) -> Any:

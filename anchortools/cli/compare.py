@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from anchortools.cli.common import Overwrite, emit, guarded
+from anchortools.cli.common import AsJson, Overwrite, emit, guarded
 from anchortools.defaults import DEFAULT_BOOTSTRAP
 
 
@@ -22,9 +22,7 @@ def compare_cmd(
     ] = None,
     bootstrap: Annotated[int, typer.Option(help="Bootstrap resamples.")] = DEFAULT_BOOTSTRAP,
     overwrite: Overwrite = False,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
-    ] = False,
+    as_json: AsJson = False,
 ) -> None:
     """Group reports by their run's variant (decision, flow and every non-default setting but
     the seed) and write OUT/metrics.json, summary.md and variants.png: mean ± std over seeds of

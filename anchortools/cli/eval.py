@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.cli.common import AsJson, Overwrite, choices, emit, guarded
 from anchortools.defaults import (
     DEFAULT_DEVICE,
     DEFAULT_EVAL_BATCH_SIZE,
@@ -54,9 +54,7 @@ def eval_cmd(
         typer.Option(help="torch CPU threads (0: torch's default); latency is per frame."),
     ] = 0,
     overwrite: Overwrite = False,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
-    ] = False,
+    as_json: AsJson = False,
 ) -> None:
     """Predict a split with the run's last checkpoint and write REPORT/metrics.json (ADE, FDE,
     L2 per-step and cumulative, minADE, miss rate, anchor accuracy, collisions, comfort; for

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.cli.common import AsJson, Overwrite, choices, emit, guarded
 from anchortools.defaults import DEFAULT_FIT_SPLIT, DEFAULT_MIN_COUNT, FIT_SPLITS
 from anchortools.progress import progress_bar
 
@@ -31,9 +31,7 @@ def residual_stats_cmd(
                           "every log (recorded)."),
     ] = FitSplit(DEFAULT_FIT_SPLIT),
     overwrite: Overwrite = False,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
-    ] = False,
+    as_json: AsJson = False,
 ) -> None:
     """Residuals tau - a_k against each sample's nearest anchor: per anchor and step count,
     mean and std; the global residual std and the full-trajectory std.

@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from anchortools.cli.common import Overwrite, emit, guarded
+from anchortools.cli.common import AsJson, Overwrite, emit, guarded
 from anchortools.defaults import DEFAULT_GAMMA, DEFAULT_TOP_N
 from anchortools.progress import progress_bar
 
@@ -24,9 +24,7 @@ def soft_targets_cmd(
         typer.Option(help="Temperature in metres: weights exp(-d/gamma) over the top-N."),
     ] = DEFAULT_GAMMA,
     overwrite: Overwrite = False,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
-    ] = False,
+    as_json: AsJson = False,
 ) -> None:
     """Nearest anchor and top-N soft weights exp(-d/gamma) of every sample.
 

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from anchortools.cli.common import Overwrite, choices, emit, fail, guarded
+from anchortools.cli.common import AsJson, Overwrite, choices, emit, fail, guarded
 from anchortools.defaults import (
     BACKBONES,
     DECISIONS,
@@ -175,9 +175,7 @@ def train_cmd(
                           "val loss of RUN/metrics.jsonl as scalars in RUN/tensorboard/; needs "
                           "the tensorboard package)."),
     ] = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Machine-readable summary on stdout.")
-    ] = False,
+    as_json: AsJson = False,
 ) -> None:
     """Train AnchorVLA in two stages: stage 1 the backbone and the decision head (soft-target
     CE + LM loss), stage 2 the DARF decoder on the frozen backbone. Writes
