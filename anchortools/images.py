@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -155,13 +156,13 @@ class ImageSpec:
                 "format": self.format, "quality": self.quality}
 
     @classmethod
-    def from_dict(cls, d: dict[str, object]) -> ImageSpec:
-        size = d.get("size", [224, 224])
+    def from_dict(cls, d: dict[str, Any]) -> ImageSpec:
+        size = d.get("size") or [224, 224]
         crop = d.get("crop")
-        assert isinstance(size, list | tuple)
         return cls(size=(int(size[0]), int(size[1])),
-                   crop=None if crop is None else tuple(float(c) for c in crop),  # type: ignore[arg-type, union-attr]
-                   format=str(d.get("format", "jpeg")), quality=int(d.get("quality", 90)))  # type: ignore[call-overload]
+                   crop=None if crop is None else (float(crop[0]), float(crop[1]),
+                                                   float(crop[2]), float(crop[3])),
+                   format=str(d.get("format", "jpeg")), quality=int(d.get("quality", 90)))
 
 
 def materialise(arr: np.ndarray, spec: ImageSpec) -> bytes:
