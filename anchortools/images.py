@@ -125,7 +125,7 @@ def resize(
     if (a.shape[1], a.shape[0]) == tuple(size):
         return np.array(a, copy=True)
     im = Image.fromarray(np.ascontiguousarray(a), "RGB").resize(
-        tuple(size), Image.Resampling.BILINEAR, reducing_gap=None)
+        (int(size[0]), int(size[1])), Image.Resampling.BILINEAR, reducing_gap=None)
     return np.asarray(im, dtype=np.uint8)
 
 
