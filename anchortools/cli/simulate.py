@@ -21,6 +21,11 @@ else:
     PresetChoice = Enum("PresetChoice", {n: n for n in PRESETS}, type=str)
 
 
+class CameraView(str, Enum):
+    ego = "ego"
+    world = "world"
+
+
 class DriverChoice(str, Enum):
     expert = "expert"
     idm = "idm"
@@ -46,8 +51,14 @@ def simulate_cmd(
                           ">= 20,000 train windows)."),
     ] = None,
     camera: Annotated[
-        bool, typer.Option(help="Also log rendered frames (PNG, 2 Hz) on /camera/front/compressed.")
+        bool, typer.Option(help="Also log camera frames (top-down render, PNG, 2 Hz) on "
+                                "/camera/front/compressed.")
     ] = False,
+    camera_view: Annotated[
+        CameraView,
+        typer.Option(help="Camera view: ego (ego-centred, heading up, 60 m ahead) or world "
+                          "(highway-env's world-aligned render)."),
+    ] = CameraView.ego,
     driver: Annotated[
         DriverChoice,
         typer.Option(help="Ego: expert (IDM+MOBIL+yielding), idm (highway-env's), reckless."),
@@ -80,6 +91,7 @@ def simulate_cmd(
             seed=seed,
             workers=workers,
             camera=camera,
+            camera_view=camera_view.value,
             duration=duration,
             preset=None if preset is None else PresetChoice(preset).value,
             driver=driver.value,

@@ -13,6 +13,8 @@ bytes.
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import time
 from collections.abc import Iterator
@@ -24,17 +26,20 @@ from typing import Any
 import numpy as np
 
 from anchortools.errors import AnchortoolsError, InputError
+from anchortools.sim.camera import CAMERA_VIEWS, CameraSpec
 from anchortools.sim.catalog import ABILITY, PRESETS, SCENARIOS
 from anchortools.store import OutputDir, write_manifest
 from anchortools.workers import process_pool
 
 __all__ = [
+    "CAMERA_VIEWS",
     "DRIVERS",
     "EPOCH_NS",
     "PRESETS",
     "SCENARIO_CHOICES",
     "EpisodeSpec",
     "SimDependencyError",
+    "camera_every",
     "episode_seeds",
     "plan_episodes",
     "require_simulator",
@@ -103,10 +108,15 @@ class EpisodeSpec:
             :func:`plan_episodes` numbers each scenario's episodes 0, 1, 2, ...
         run_seed: the seed of the run the episode belongs to (recorded, not used).
         duration: seconds to simulate (less if the ego reaches the end of its route).
-        camera: also log rendered frames on ``/camera/front/compressed``.
+        camera: also log camera frames (:func:`anchortools.sim.camera.render_camera`, PNG) on
+            ``/camera/front/compressed``.
+        camera_view: the camera's view, ``ego`` (ego-centred, heading up; the default
+            :class:`~anchortools.sim.camera.CameraSpec`) or ``world`` (highway-env's own).
         driver: ``expert``, ``idm`` (highway-env's plain IDMVehicle) or ``reckless``.
         log_hz / sim_hz / camera_hz: logging, simulation and camera rates (``sim_hz`` must be a
-            multiple of ``log_hz``).
+            multiple of ``log_hz``, and the camera period a whole number of logged steps). The
+            camera's first frame is at the episode's first pose, where the dataset's t0 grid
+            starts: at the default 2 Hz every t0 of the default 0.5 s stride has its frame.
         sensor_range: road users within this distance of the ego are logged (m).
     """
 
@@ -118,6 +128,7 @@ class EpisodeSpec:
     run_seed: int | None = None
     duration: float = 40.0
     camera: bool = False
+    camera_view: str = "ego"
     driver: str = "expert"
     log_hz: int = 10
     sim_hz: int = 10
@@ -127,6 +138,11 @@ class EpisodeSpec:
     @property
     def t0_ns(self) -> int:
         return EPOCH_NS + self.index * _EPISODE_SPACING_NS
+
+    @property
+    def camera_spec(self) -> CameraSpec:
+        """The :class:`~anchortools.sim.camera.CameraSpec` of the frames (``camera``)."""
+        return CameraSpec(view=self.camera_view)
 
 
 def plan_episodes(scenario: str, episodes: int, seed: int, **options: Any) -> list[EpisodeSpec]:
@@ -154,6 +170,23 @@ def episode_seeds(manifest: dict[str, Any]) -> set[int]:
     return {int(e["seed"]) for e in manifest.get("episodes", [])}
 
 
+def camera_every(sim_hz: int, log_hz: int, camera_hz: float) -> int:
+    """Simulator steps between camera frames.
+
+    Raises:
+        ValueError: the camera period is not a whole number of logged steps (a frame would
+            fall between logged states).
+    """
+    if not (math.isfinite(camera_hz) and camera_hz > 0):
+        raise ValueError(f"camera_hz must be positive, got {camera_hz}")
+    steps = sim_hz / camera_hz
+    log_every = sim_hz // log_hz
+    if abs(steps - round(steps)) > 1e-9 or round(steps) % log_every:
+        raise ValueError(f"camera_hz {camera_hz:g}: the camera period is not a whole number of "
+                         f"logged steps (log_hz {log_hz}, sim_hz {sim_hz})")
+    return round(steps)
+
+
 def _goal_reached(ego: Any) -> bool:
     """At the end of the last lane of the network along the ego's way."""
     net = ego.road.network
@@ -177,19 +210,21 @@ def _crash_reason(ego: Any, road: Any, rec: Any, t: float) -> str:
 def _run(spec: EpisodeSpec) -> tuple[list[Any], dict[str, Any]]:
     """Simulate one episode; its messages and facts (``dropped`` set when the ego failed)."""
     require_simulator()
+    from anchortools.sim.camera import render_camera
     from anchortools.sim.mcap_writer import Message
     from anchortools.sim.recorder import Recorder
-    from anchortools.sim.scenarios import build_scene, render_frame
+    from anchortools.sim.scenarios import build_scene
 
     if spec.sim_hz % spec.log_hz:
         raise ValueError(f"sim_hz {spec.sim_hz} is not a multiple of log_hz {spec.log_hz}")
+    cam_every = camera_every(spec.sim_hz, spec.log_hz, spec.camera_hz) if spec.camera else 0
+    cam_spec = spec.camera_spec
     scene = build_scene(spec.scenario, spec.seed, spec.driver, render=spec.camera,
                         variant=spec.variant)
     road, ego = scene.road, scene.ego
     rec = Recorder(sensor_range=spec.sensor_range)
     step_ns = 1_000_000_000 // spec.sim_hz
     log_every = spec.sim_hz // spec.log_hz
-    cam_every = max(1, round(spec.sim_hz / spec.camera_hz))
     n_steps = round(spec.duration * spec.sim_hz)
     dt = 1.0 / spec.sim_hz
     t0 = spec.t0_ns
@@ -204,7 +239,8 @@ def _run(spec: EpisodeSpec) -> tuple[list[Any], dict[str, Any]]:
             msgs.append(Message("/perception/objects", t,
                                 rec.detections(t, ego, road.vehicles + road.objects)))
         if spec.camera and step % cam_every == 0:
-            msgs.append(Message("/camera/front/compressed", t, rec.image(t, render_frame(scene))))
+            msgs.append(Message("/camera/front/compressed", t,
+                                rec.image(t, render_camera(scene, cam_spec))))
 
     facts: dict[str, Any] = {"dropped": None, "end": "duration"}
     log(0)
@@ -242,7 +278,7 @@ def _run(spec: EpisodeSpec) -> tuple[list[Any], dict[str, Any]]:
             facts["end"] = "goal"
             break
     wall = time.perf_counter() - t_wall
-    if spec.camera and scene.env.viewer is not None:
+    if spec.camera:
         scene.env.close()
     sim_s = step * dt
     facts.update({
@@ -277,6 +313,8 @@ def simulate_episode(spec: EpisodeSpec, out_dir: str | Path) -> dict[str, Any]:
             "duration": spec.duration, "destination": facts["destination"],
             "time_limit_s": facts.get("time_limit_s"), "goal": facts.get("goal"),
             "frame": "map (x, y up = -y_sim, yaw = -heading_sim)", "t0_ns": spec.t0_ns}
+    if spec.camera:
+        meta["camera"] = json.dumps(_camera_record(spec), sort_keys=True)
     counts = write_mcap(Path(out_dir) / spec.file, msgs, meta)
     entry.update(status="written", messages=counts, **facts)
     return entry
@@ -312,6 +350,7 @@ def simulate(
     *,
     workers: int = 1,
     camera: bool = False,
+    camera_view: str = "ego",
     duration: float | None = None,
     preset: str | None = None,
     driver: str = "expert",
@@ -329,7 +368,10 @@ def simulate(
             preset's, else 4.
         seed: run seed; episode i's seed is derived from (seed, i).
         workers: processes (one episode each at a time).
-        camera: log rendered frames (PNG, 2 Hz) on ``/camera/front/compressed``.
+        camera: log camera frames (PNG, ``camera_hz`` = 2 Hz) on ``/camera/front/compressed``.
+        camera_view: ``ego`` (ego-centred, heading up) or ``world`` (highway-env's own view);
+            see :mod:`anchortools.sim.camera`. The camera's spec is recorded in the manifest's
+            ``parameters.camera_spec`` and in each log's metadata (``camera``).
         duration: seconds per episode; default: the preset's, else 40.
         preset: a named corpus size from :data:`PRESETS` (``quickstart``, ``ablation``);
             explicit ``episodes`` / ``duration`` win over it.
@@ -369,9 +411,18 @@ def simulate(
         raise InputError(out, f"workers must be at least 1, got {workers}")
     if driver not in DRIVERS:
         raise InputError(out, f"unknown driver {driver!r} (one of {', '.join(DRIVERS)})")
+    if camera_view not in CAMERA_VIEWS:
+        raise InputError(out, f"unknown camera view {camera_view!r} (one of "
+                              f"{', '.join(CAMERA_VIEWS)})")
     versions = require_simulator()
     specs = plan_episodes(scenario, episodes, seed, duration=float(duration), camera=camera,
-                          driver=driver, **spec_options)
+                          camera_view=camera_view, driver=driver, **spec_options)
+    first = specs[0]
+    if camera:
+        try:
+            camera_every(first.sim_hz, first.log_hz, first.camera_hz)
+        except ValueError as err:
+            raise InputError(out, str(err)) from None
     from anchortools.progress import progress_bar
 
     t_start = time.perf_counter()
@@ -393,7 +444,9 @@ def simulate(
             tmp, "sim_logs",
             parameters={"scenario": scenario, "episodes": episodes, "seed": seed,
                         "preset": preset,
-                        "workers": workers, "camera": camera, "duration": float(duration),
+                        "workers": workers, "camera": camera,
+                        "camera_spec": _camera_record(first) if camera else None,
+                        "duration": float(duration),
                         "driver": driver, **{k: v for k, v in asdict(specs[0]).items()
                                              if k in ("log_hz", "sim_hz", "camera_hz",
                                                       "sensor_range")}},
@@ -409,6 +462,12 @@ def simulate(
         )
     summary["warnings"] = warnings
     return summary
+
+
+def _camera_record(spec: EpisodeSpec) -> dict[str, Any]:
+    """The camera as the logs record it: the :class:`~anchortools.sim.camera.CameraSpec`,
+    its rate and the encoding of the frames."""
+    return {**spec.camera_spec.as_dict(), "hz": spec.camera_hz, "format": "png"}
 
 
 def _topics(camera: bool) -> dict[str, str]:

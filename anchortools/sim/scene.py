@@ -22,6 +22,7 @@ from highway_env.road.road import LaneIndex, Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from anchortools.sim.camera import EGO_COLOR
 from anchortools.sim.expert import ExpertParams, make_ego
 from anchortools.sim.recorder import sim_to_world
 
@@ -62,6 +63,8 @@ class Scene:
             route's end point in the logs' ``map`` frame, ``[x, y]``).
         route_fn: ``length -> (points (n, 2), headings (n,))`` of the route in the simulator
             frame; ``None``: :func:`route_points` along the ego's lanes from its start.
+        cameras: the viewers :func:`anchortools.sim.camera.render_camera` keeps for this scene
+            (one per frame geometry; not part of the scenario).
     """
 
     name: str
@@ -72,6 +75,7 @@ class Scene:
     tick: Callable[[float], None] | None = None
     info: dict[str, Any] = field(default_factory=dict)
     route_fn: Callable[[float], tuple[np.ndarray, np.ndarray]] | None = None
+    cameras: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self._start: LaneIndex = self.ego.target_lane_index
@@ -136,7 +140,7 @@ def install_ego(env: AbstractEnv, template: Vehicle, driver: str, params: Expert
     else:
         road.vehicles.insert(0, ego)
     env.controlled_vehicles = [ego]
-    ego.color = (50, 200, 0)  # green in rendered frames
+    ego.color = EGO_COLOR  # green in rendered frames
     return ego
 
 
