@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -210,3 +211,200 @@ def test_simulate_logs_the_live_render_on_the_row_grid(tmp_path: Path) -> None:
             np.testing.assert_array_equal(render_camera(scene, SPEC), frames[t])
             checked += 1
     assert checked == 8
+
+
+# -- drive: the live camera of a vision run ----------------------------------------------------
+
+IMAGES = {"size": [96, 64], "crop": [0.0, 0.0, 1.0, 0.75], "format": "jpeg", "quality": 90,
+          "history_frames": 2}
+
+
+def _step(scene, n: int, dt: float = 0.05) -> None:
+    for _ in range(n):
+        scene.road.act()
+        scene.road.step(dt)
+
+
+def test_the_live_frame_is_the_dataset_frame_of_the_render() -> None:
+    from anchortools.drive.inputs import LiveFrames
+    from anchortools.images import ImageSpec, decode_image, materialise
+
+    spec = ImageSpec.from_dict(IMAGES)
+    scene = build_scene("roundabout", 2)
+    _step(scene, 30)
+    live = LiveFrames(SPEC, spec, 2, 500_000_000)
+    frame = live.frame(scene)
+    want = decode_image(materialise(render_camera(scene, SPEC), spec))
+    assert frame.shape == (64, 96, 3) and frame.dtype == np.uint8
+    np.testing.assert_array_equal(frame, want)
+    # the world view of older logs goes through the same path
+    world = LiveFrames(CameraSpec(view="world"), spec, 0, 500_000_000).frame(scene)
+    np.testing.assert_array_equal(world, decode_image(materialise(render_frame(scene), spec)))
+
+
+def test_history_is_oldest_first_at_the_camera_period_and_invalid_before_the_start() -> None:
+    from anchortools.drive.inputs import LiveFrames
+    from anchortools.images import ImageSpec
+
+    scene = build_scene("highway", 1)
+    live = LiveFrames(SPEC, ImageSpec.from_dict(IMAGES), 2, 500_000_000)
+    seen = {}
+    for k in range(12):  # frames every 0.1 s for 1.1 s
+        t = k * 100_000_000
+        live.observe(t, scene)
+        seen[t] = live.frame(scene).transpose(2, 0, 1)
+        _step(scene, 2)
+    assert len({v.tobytes() for v in seen.values()}) == len(seen)  # the ego moves
+    with pytest.raises(KeyError):
+        live.window(1_200_000_000)  # not observed
+    image, valid = live.window(1_100_000_000)
+    assert image.shape == (3, 3, 64, 96) and image.dtype == np.uint8 and valid.dtype == bool
+    assert valid.tolist() == [True, True, True]
+    for k, t in enumerate((100_000_000, 600_000_000, 1_100_000_000)):
+        np.testing.assert_array_equal(image[k], seen[t])
+    # frames older than the history needs are gone: an earlier t0 is not in the buffer
+    with pytest.raises(KeyError):
+        live.window(0)
+    early = LiveFrames(SPEC, ImageSpec.from_dict(IMAGES), 2, 500_000_000)
+    for t in (0, 100_000_000, 500_000_000):
+        early.observe(t, scene)
+    assert early.window(0)[1].tolist() == [False, False, True]
+    assert early.window(500_000_000)[1].tolist() == [False, True, True]
+    image, valid = early.window(100_000_000)
+    assert valid.tolist() == [False, False, True] and not image[:2].any()  # black, not valid
+
+
+class _FakeVisionPlanner:
+    """The parts of a vision :class:`RunPlanner` ``drive_episode`` uses, without a model: it
+    keeps every row it is asked to plan and plans to stand still."""
+
+    def __init__(self, image_spec) -> None:
+        from anchortools.normalize.spec import TrajectorySpec
+
+        self.spec = TrajectorySpec()
+        self.max_agents = 8
+        self.image_spec = image_spec
+        self.camera = SPEC
+        self.camera_hz = 2.0
+        self.history_frames = 2
+        self.rows: list = []
+
+    def plan(self, row):
+        self.rows.append(row)
+        traj = np.zeros((self.spec.steps, 2))
+        return {"trajectory": traj, "candidates": traj[None], "anchor_ids": np.zeros(1, int),
+                "chosen_anchor": 0, "anchor": traj, "model_s": 0.0}
+
+
+@pytest.mark.parametrize("plan_hz", [10, 5])
+def test_drive_gives_a_vision_run_its_frames(monkeypatch, plan_hz: int) -> None:
+    import anchortools.drive.planners as planners
+    from anchortools.drive.episode import Task, drive_episode, plan_drive_episodes
+    from anchortools.images import ImageSpec
+
+    fake = _FakeVisionPlanner(ImageSpec.from_dict(IMAGES))
+    monkeypatch.setattr(planners, "load_planner", lambda driver, seed: fake)
+    ep = next(e for e in plan_drive_episodes("all", 4, 1000) if e.scenario == "roundabout")
+    drive_episode(Task(planners.DriverSpec("run", "run", "unused"), ep, plan_hz=plan_hz,
+                       time_limit_s=1.6))
+    rows = fake.rows
+    assert len(rows) == round(1.6 * plan_hz) + 1
+    half = 500_000_000
+    for row in rows:
+        assert row.image.shape == (3, 3, 64, 96) and row.image.dtype == np.uint8
+        want = [row.t0_ns - k * half >= ep.t0_ns for k in (2, 1, 0)]
+        assert row.image_valid.tolist() == want  # every history frame exists once it can
+    by_t = {row.t0_ns: row for row in rows}
+    for row in rows:  # a history frame is the frame of the row half a second earlier
+        earlier = by_t.get(row.t0_ns - half)
+        if earlier is not None:
+            np.testing.assert_array_equal(row.image[1], earlier.image[2])
+
+
+def test_the_run_planner_batch_carries_image_and_image_valid() -> None:
+    torch = pytest.importorskip("torch")
+    from types import SimpleNamespace
+
+    from anchortools.drive.inputs import Row
+    from anchortools.drive.planners import RunPlanner
+    from anchortools.images import ImageSpec
+
+    seen = {}
+
+    def predict(batch, flow_steps=None, generator=None):
+        seen.update(batch)
+        z = torch.zeros(1, 3, 10, 2)
+        return SimpleNamespace(trajectory=z[:, 0], candidates=z, topm_ids=torch.zeros(1, 3),
+                               chosen=torch.zeros(1, dtype=torch.long))
+
+    planner = object.__new__(RunPlanner)
+    planner.trained = SimpleNamespace(model=SimpleNamespace(predict=predict),
+                                      processor=lambda b: b)
+    planner.frame, planner.flow_steps, planner.generator = "rep103", 2, None
+    planner.anchors_rep103 = np.zeros((3, 10, 2))
+    planner.image_spec = ImageSpec.from_dict(IMAGES)
+    image = np.random.default_rng(0).integers(0, 255, (3, 3, 64, 96), dtype=np.uint8)
+    row = Row(0, np.zeros((4, 2)), 5.0, 0.0, 0.0, np.ones(2), np.ones(2), 2,
+              np.zeros((8, 8), np.float32), np.zeros(8, bool), "drive", (0.0, 0.0, 0.0),
+              image, np.array([False, True, True]))
+    planner.plan(row)
+    assert seen["image"].dtype == torch.uint8 and tuple(seen["image"].shape) == (1, 3, 3, 64, 96)
+    assert (seen["image"][0].numpy() == image).all()
+    assert seen["image_valid"].dtype == torch.bool
+    assert seen["image_valid"].tolist() == [[False, True, True]]
+    with pytest.raises(ValueError, match="camera frames"):
+        planner.plan(Row(*[getattr(row, f) for f in ("t0_ns", "history", "speed", "accel",
+                                                     "yaw_rate", "target_point",
+                                                     "target_point_next", "command", "agents",
+                                                     "agents_mask", "prompt", "pose")]))
+    # a run without vision gets no image keys
+    seen.clear()
+    planner.image_spec = None
+    planner.plan(row)
+    assert "image" not in seen and "image_valid" not in seen
+
+
+def _chain(tmp: Path, sim_manifest: dict, name: str = "ep.mcap") -> Path:
+    """A run -> dataset -> log store -> sim logs chain of manifests (no model, no data)."""
+    sim, logs, ds, run = tmp / "sim", tmp / "logs", tmp / "ds", tmp / "run"
+    for d in (sim, logs, ds, run):
+        d.mkdir(parents=True)
+    (sim / name).write_bytes(b"")
+    (sim / "manifest.json").write_text(json.dumps({"format_version": 1, "kind": "sim_logs",
+                                                   **sim_manifest}))
+    (logs / "manifest.json").write_text(json.dumps({
+        "format_version": 1, "kind": "log_store", "inputs": [{"path": str(sim / name)}]}))
+    (ds / "info.json").write_text("{}")
+    (ds / "manifest.json").write_text(json.dumps({
+        "format_version": 1, "kind": "dataset", "inputs": {"logs": {"path": str(logs)}}}))
+    (run / "manifest.json").write_text(json.dumps({
+        "format_version": 1, "kind": "run", "inputs": {"dataset": {"path": str(ds)}}}))
+    return run
+
+
+def test_drive_reads_the_training_camera_back(tmp_path: Path) -> None:
+    from anchortools.drive.planners import training_camera
+    from anchortools.errors import InputError
+    from anchortools.sim.pipeline import plan_episodes
+
+    spec = plan_episodes("roundabout", 1, 0, camera=True)[0]
+    entry = {**asdict(spec), "status": "written"}
+    rec = {**CameraSpec(side_m=30.0).as_dict(), "hz": 2.0, "format": "png"}
+    run = _chain(tmp_path / "a", {"parameters": {"camera": True, "camera_spec": rec},
+                                  "episodes": [{**entry, "file": "ep.mcap"}]})
+    cam, hz, how = training_camera(run)
+    assert cam == CameraSpec(side_m=30.0) and hz == 2.0 and "camera" in how
+    # logs from before the spec was recorded: highway-env's world view
+    old = {k: v for k, v in entry.items() if k != "camera_view"}
+    run = _chain(tmp_path / "b", {"parameters": {"camera": True},
+                                  "episodes": [{**old, "file": "ep.mcap"}]})
+    assert training_camera(run)[0] == CameraSpec(view="world")
+    # no camera in the logs, or a chain that breaks: None, and why
+    run = _chain(tmp_path / "c", {"parameters": {}, "episodes": [
+        {**entry, "camera": False, "file": "ep.mcap"}]})
+    assert training_camera(run)[0] is None and "no camera" in training_camera(run)[2]
+    # two cameras in one dataset: refused
+    run = _chain(tmp_path / "d", {"parameters": {}, "episodes": [
+        {**entry, "file": "ep.mcap"}, {**old, "file": "ep.mcap"}]})
+    with pytest.raises(InputError, match="different cameras"):
+        training_camera(run)

@@ -114,6 +114,8 @@ class Task:
     video_dir: str | None = None
     probe_spec: Any = None  # a TrajectorySpec: build the live rows for any driver (tests)
     probe_agents: int = 16
+    # (CameraSpec, ImageSpec, history_frames, camera_hz): the probe rows carry frames (tests)
+    probe_camera: Any = None
     time_limit_s: float | None = None  # override (tests)
 
 
@@ -206,8 +208,12 @@ def drive_episode(task: Task) -> dict[str, Any]:
     require_simulator()
     ep, drv = task.episode, task.driver
     video = task.video_dir is not None
+    planner = load_planner(drv, ep.seed)
+    plan_every = max(1, SIM_HZ // task.plan_hz)
+    log_every = SIM_HZ // LOG_HZ
+    camera, render_every = _live_frames(planner, task, plan_every, log_every)
     scene = build_scene(ep.scenario, ep.seed, "idm" if drv.kind == "idm" else "expert",
-                        render=video, variant=ep.variant)
+                        render=video or camera is not None, variant=ep.variant)
     install_driver(scene, drv.kind)
     road, ego = scene.road, scene.ego
     limit = task.time_limit_s if task.time_limit_s is not None else ep.time_limit_s
@@ -217,7 +223,6 @@ def drive_episode(task: Task) -> dict[str, Any]:
     goal, _ = scene.route(ep.route_m)
     progress = RouteProgress(route_w[:len(goal)])
     rec = Recorder(sensor_range=100.0)
-    planner = load_planner(drv, ep.seed)
     spec = planner.spec if planner is not None else task.probe_spec
     live = None
     if spec is not None:
@@ -226,8 +231,6 @@ def drive_episode(task: Task) -> dict[str, Any]:
     controller = PlanController(length=float(ego.LENGTH))
     dt = 1.0 / SIM_HZ
     step_ns = 1_000_000_000 // SIM_HZ
-    log_every = SIM_HZ // LOG_HZ
-    plan_every = max(1, SIM_HZ // task.plan_hz)
     n_steps = round(limit * SIM_HZ)
     t0 = ep.t0_ns
     record = task.record_dir is not None
@@ -248,6 +251,8 @@ def drive_episode(task: Task) -> dict[str, Any]:
     for step in range(n_steps + 1):
         t_ns = t0 + step * step_ns
         t = step * dt
+        if camera is not None and step % render_every == 0:
+            camera.observe(t_ns, scene)
         if step % log_every == 0:
             odom = rec.odometry(t_ns, ego)
             det = rec.detections(t_ns, ego, road.vehicles + road.objects)
@@ -267,10 +272,10 @@ def drive_episode(task: Task) -> dict[str, Any]:
                     live.prefill(odom, 1.0 / LOG_HZ)
                 live.observe(odom, det)
                 if planner is None:
-                    rows.append(live.row())
+                    rows.append(_with_frames(live.row(), camera))
         if planner is not None and live is not None and step % plan_every == 0:
             tp0 = time.perf_counter()
-            row = live.row()
+            row = _with_frames(live.row(), camera)
             out = planner.plan(row)
             if not np.isfinite(np.asarray(out["trajectory"], np.float64)).all():
                 # a planner failure ends the route (scored as such), not the whole command
@@ -390,6 +395,38 @@ def drive_episode(task: Task) -> dict[str, Any]:
     if task.probe_spec is not None:
         result["rows"] = rows
     return result
+
+
+def _live_frames(planner: Any, task: Task, plan_every: int, log_every: int
+                 ) -> tuple[Any, int]:
+    """The episode's :class:`~anchortools.drive.inputs.LiveFrames` (None unless a vision run
+    drives, or the probe rows ask for frames) and every how many simulator steps to render:
+    every step a row is built at (its frame) or that a later row's history will need (``t0``
+    minus whole camera periods), so every history frame is the one at its exact time."""
+    from anchortools.drive.inputs import LiveFrames
+
+    if planner is not None and planner.image_spec is not None:
+        camera, image_spec = planner.camera, planner.image_spec
+        history, hz, row_every = planner.history_frames, planner.camera_hz, plan_every
+    elif planner is None and task.probe_spec is not None and task.probe_camera is not None:
+        camera, image_spec, history, hz = task.probe_camera
+        row_every = log_every
+    else:
+        return None, 0
+    cam_steps = SIM_HZ / float(hz)
+    if abs(cam_steps - round(cam_steps)) > 1e-9 or round(cam_steps) < 1:
+        raise ValueError(f"the camera rate {hz:g} Hz is not a whole number of simulator steps "
+                         f"(1/{SIM_HZ} s)")
+    period_ns = round(cam_steps) * (1_000_000_000 // SIM_HZ)
+    every = math.gcd(row_every, round(cam_steps)) if history else row_every
+    return LiveFrames(camera, image_spec, int(history), period_ns), every
+
+
+def _with_frames(row: Any, frames: Any) -> Any:
+    """The row with its camera frames (``image``, ``image_valid``) when there is a camera."""
+    if frames is not None:
+        row.image, row.image_valid = frames.window(row.t0_ns)
+    return row
 
 
 def _safe(name: str) -> str:

@@ -33,7 +33,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -48,7 +48,11 @@ from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.windows import window_states
 from anchortools.schema import AGENTS_SCHEMA, POSES_SCHEMA
 
-__all__ = ["LiveInputs", "Row"]
+if TYPE_CHECKING:
+    from anchortools.images import ImageSpec
+    from anchortools.sim.camera import CameraSpec
+
+__all__ = ["LiveFrames", "LiveInputs", "Row"]
 
 #: Agent features mirrored by the ``carla`` export frame (y, heading, vy).
 _MIRRORED = np.array([a in ("y", "heading", "vy") for a in AGENT_FEATURES])
@@ -70,6 +74,8 @@ class Row:
     agents_mask: np.ndarray  # (A,) bool
     prompt: str
     pose: tuple[float, float, float]  # world (x, y, yaw) of the ego at t0
+    image: np.ndarray | None = None  # (F, 3, H, W) uint8 camera frames, oldest first, t0 last
+    image_valid: np.ndarray | None = None  # (F,) bool: False for history before the episode
 
     def in_frame(self, frame: str) -> Row:
         """The row in a dataset's export frame (``rep103`` or ``carla``: y mirrored)."""
@@ -80,7 +86,7 @@ class Row:
         return Row(self.t0_ns, points_to_frame(self.history, frame), self.speed, self.accel,
                    -self.yaw_rate, points_to_frame(self.target_point, frame),
                    points_to_frame(self.target_point_next, frame), self.command, agents,
-                   self.agents_mask, self.prompt, self.pose)
+                   self.agents_mask, self.prompt, self.pose, self.image, self.image_valid)
 
 
 def _stamp(t: int | None) -> int:
@@ -212,3 +218,66 @@ class LiveInputs:
             prompt=prompt,
             pose=(x0, y0, yaw0),
         )
+
+
+class LiveFrames:
+    """The live camera of a vision run: each frame as its dataset stored it, and its history.
+
+    A frame is :func:`anchortools.sim.camera.render_camera` of the scene with the camera the
+    training logs were rendered with, through the dataset's own crop, resize and encoding
+    (:func:`anchortools.images.materialise`) and decoded back
+    (:func:`~anchortools.images.decode_image`), so the model sees exactly what a dataset row
+    holds. (The logs store the frames as PNG, lossless: a logged frame decodes to the render.)
+    The pixels do not depend on the dataset's export frame (``carla`` mirrors points only).
+
+    :meth:`window` gives the frames at ``t0 - N p, ..., t0 - p, t0`` (``p`` the camera period,
+    ``N`` the dataset's ``history_frames``), as a dataset row's history holds the camera's
+    previous frames; a time before the episode's first frame is not valid (a black frame).
+
+    Args:
+        camera: the :class:`~anchortools.sim.camera.CameraSpec` of the training logs.
+        image_spec: the dataset's :class:`~anchortools.images.ImageSpec`.
+        history_frames: ``N``.
+        period_ns: the camera period (the training logs' ``1 / camera_hz``).
+    """
+
+    def __init__(self, camera: CameraSpec, image_spec: ImageSpec, history_frames: int,
+                 period_ns: int) -> None:
+        if history_frames < 0:
+            raise ValueError(f"history_frames must be >= 0, got {history_frames}")
+        if period_ns <= 0:
+            raise ValueError(f"the camera period must be positive, got {period_ns} ns")
+        self.camera = camera
+        self.image_spec = image_spec
+        self.history_frames = int(history_frames)
+        self.period_ns = int(period_ns)
+        self._frames: dict[int, np.ndarray] = {}  # t_ns -> (3, H, W) uint8
+
+    def frame(self, scene: Any) -> np.ndarray:
+        """The scene's frame now, ``(H, W, 3)`` uint8, as the dataset stores it."""
+        from anchortools.images import decode_image, materialise
+        from anchortools.sim.camera import render_camera
+
+        return decode_image(materialise(render_camera(scene, self.camera), self.image_spec))
+
+    def observe(self, t_ns: int, scene: Any) -> None:
+        """Render the frame at ``t_ns``; frames older than the history needs are dropped."""
+        self._frames[int(t_ns)] = np.ascontiguousarray(self.frame(scene).transpose(2, 0, 1))
+        oldest = int(t_ns) - self.history_frames * self.period_ns
+        for t in [t for t in self._frames if t < oldest]:
+            del self._frames[t]
+
+    def window(self, t0_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(image (F, 3, H, W) uint8, valid (F,) bool)`` at ``t0_ns`` (F = 1 + N, oldest
+        first, ``t0`` last; frames not rendered are black and not valid).
+
+        Raises:
+            KeyError: the frame at ``t0_ns`` itself was not observed.
+        """
+        if int(t0_ns) not in self._frames:
+            raise KeyError(f"no camera frame observed at t0 {t0_ns}")
+        now = self._frames[int(t0_ns)]
+        times = [int(t0_ns) - k * self.period_ns for k in range(self.history_frames, -1, -1)]
+        valid = np.array([t in self._frames for t in times], dtype=bool)
+        image = np.stack([self._frames.get(t, np.zeros_like(now)) for t in times])
+        return image, valid

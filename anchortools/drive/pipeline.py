@@ -111,6 +111,26 @@ def _held_out(drivers: list[DriverSpec], seeds: list[int], allow: bool,
     return {"status": status, "runs": per_run}, warnings
 
 
+def _camera_warnings(drivers: list[DriverSpec], device: str) -> list[str]:
+    """A vision run whose training camera is not found drives with the default camera: say so.
+
+    Raises:
+        InputError: a vision run without images in its dataset, or with mixed cameras.
+    """
+    from anchortools.drive.planners import RunPlanner
+
+    out = []
+    for d in drivers:
+        if d.kind != "run":
+            continue
+        assert d.run_dir is not None  # a run driver names its run
+        planner = RunPlanner(d.run_dir, d.flow_steps, device)
+        if planner.image_spec is not None and planner.camera_how.startswith("the default"):
+            out.append(f"{d.name}: the simulated camera of its training logs is unknown; "
+                       f"driving with {planner.camera_how}")
+    return out
+
+
 def drive(
     runs: Sequence[str | Path],
     out: str | Path,
@@ -193,6 +213,7 @@ def drive(
         raise InputError(out, str(err)) from None
     seeds = [e.seed for e in eps]
     held, warnings = _held_out(drivers, seeds, allow_train_seeds, out)
+    warnings += _camera_warnings(drivers, device)
     from anchortools.progress import progress_bar
 
     t_start = time.perf_counter()

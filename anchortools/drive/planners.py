@@ -23,11 +23,15 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from anchortools.errors import InputError
+
+if TYPE_CHECKING:
+    from anchortools.images import ImageSpec
+    from anchortools.sim.camera import CameraSpec
 
 __all__ = [
     "REFERENCES",
@@ -37,6 +41,7 @@ __all__ = [
     "install_driver",
     "load_planner",
     "run_spec",
+    "training_camera",
     "training_seeds",
 ]
 
@@ -140,13 +145,15 @@ def run_spec(run_dir: str | Path) -> tuple[Any, dict[str, Any]]:
     return spec, info
 
 
-def training_seeds(run_dir: str | Path) -> tuple[set[int] | None, str]:
-    """Seeds of the simulated episodes the run's dataset was made from.
+def _training_sim_logs(run_dir: str | Path
+                       ) -> tuple[list[tuple[dict[str, Any], list[dict[str, Any]]]] | None, str]:
+    """The ``sim_logs`` manifests the run's dataset was made from, each with the episodes of it
+    that were ingested: ``(manifests, how)``.
 
     Follows run -> dataset -> sample store / log store -> each ingested file's folder
-    ``manifest.json`` of kind ``sim_logs`` (its ``episodes[].file`` and ``seed``). Returns
-    ``(seeds, how)``; ``seeds`` is None when the chain cannot be followed (``how`` says where
-    it broke), an empty set when the data was not simulated.
+    ``manifest.json`` of kind ``sim_logs`` (its ``episodes[].file``). ``manifests`` is None
+    when the chain cannot be followed (``how`` says where it broke); ``how`` otherwise counts
+    the ingested inputs.
     """
     d = _dataset_dir(Path(run_dir))
     dm = _read_json(d / "manifest.json") or {}
@@ -162,7 +169,6 @@ def training_seeds(run_dir: str | Path) -> tuple[set[int] | None, str]:
             log_dirs.append(Path(ld))
     if not log_dirs:
         return None, f"{d / 'manifest.json'} names no log store"
-    seeds: set[int] = set()
     files: set[Path] = set()
     for ld in dict.fromkeys(log_dirs):
         lm = _read_json(ld / "manifest.json")
@@ -176,15 +182,74 @@ def training_seeds(run_dir: str | Path) -> tuple[set[int] | None, str]:
         return None, (f"{len(missing)} of the log store's {len(files)} inputs are not found "
                       f"from here (e.g. {missing[0]})")
     sim_dirs = {f.parent for f in files} | {f for f in files if f.is_dir()}
-    for sd in sim_dirs:
+    names = {f.name for f in files}
+    out = []
+    for sd in sorted(sim_dirs):
         sim = _read_json(sd / "manifest.json")
         if not sim or sim.get("kind") != "sim_logs":
             continue
-        names = {f.name for f in files}
-        for ep in sim.get("episodes") or []:
-            if ep.get("file") in names or sd in files:
-                seeds.add(int(ep["seed"]))
-    return seeds, f"{len(seeds)} simulated episode seed(s) from {len(files)} ingested input(s)"
+        eps = [ep for ep in sim.get("episodes") or []
+               if ep.get("file") in names or sd in files]
+        out.append((sim, eps))
+    return out, f"{len(files)} ingested input(s)"
+
+
+def training_seeds(run_dir: str | Path) -> tuple[set[int] | None, str]:
+    """Seeds of the simulated episodes the run's dataset was made from.
+
+    Follows run -> dataset -> sample store / log store -> each ingested file's folder
+    ``manifest.json`` of kind ``sim_logs`` (its ``episodes[].file`` and ``seed``). Returns
+    ``(seeds, how)``; ``seeds`` is None when the chain cannot be followed (``how`` says where
+    it broke), an empty set when the data was not simulated.
+    """
+    sims, how = _training_sim_logs(run_dir)
+    if sims is None:
+        return None, how
+    seeds = {int(ep["seed"]) for _sim, eps in sims for ep in eps}
+    return seeds, f"{len(seeds)} simulated episode seed(s) from {how}"
+
+
+#: The camera rate ``simulate`` logs at unless told otherwise (Hz).
+DEFAULT_CAMERA_HZ = 2.0
+
+
+def training_camera(run_dir: str | Path) -> tuple[CameraSpec | None, float, str]:
+    """The simulated camera the run's dataset frames were rendered with: ``(spec, hz, how)``.
+
+    Read from the ``sim_logs`` manifests of the run's data (:func:`training_seeds`' chain):
+    ``parameters.camera_spec`` (with its rate), or, for logs written before the spec was
+    recorded, highway-env's world view. ``spec`` is None when the chain cannot be followed or
+    no ingested episode logged a camera (``how`` says which).
+
+    Raises:
+        InputError: the ingested episodes were logged with different cameras.
+    """
+    from anchortools.sim.camera import CameraSpec
+
+    sims, how = _training_sim_logs(run_dir)
+    if sims is None:
+        return None, DEFAULT_CAMERA_HZ, how
+    found: set[tuple[CameraSpec, float]] = set()
+    for sim, eps in sims:
+        params = sim.get("parameters") or {}
+        for ep in eps:
+            if not ep.get("camera"):
+                continue
+            rec = params.get("camera_spec")
+            if rec:
+                cam = CameraSpec.from_dict(rec)
+                hz = float(rec.get("hz", ep.get("camera_hz", DEFAULT_CAMERA_HZ)))
+            else:
+                cam = CameraSpec(view=str(ep.get("camera_view", "world")))
+                hz = float(ep.get("camera_hz", DEFAULT_CAMERA_HZ))
+            found.add((cam, hz))
+    if not found:
+        return None, DEFAULT_CAMERA_HZ, f"no camera in the simulated logs of {how}"
+    if len(found) > 1:
+        raise InputError(Path(run_dir), f"the run's data was logged with {len(found)} different "
+                                        "cameras: drive cannot render its live frame")
+    cam, hz = found.pop()
+    return cam, hz, f"the simulated logs' camera ({how})"
 
 
 @functools.lru_cache(maxsize=4)
@@ -199,8 +264,24 @@ def _load(run_dir: str, device: str) -> tuple[Any, Any, dict[str, Any]]:
     return trained, spec, info
 
 
+def run_vision(trained: Any) -> str:
+    """The run's ``vision`` (``none``, ``patch``, ``hf``): whether its model reads camera
+    frames (``none`` for a config without the field)."""
+    cfg = getattr(trained, "model_config", None)
+    if cfg is None:
+        cfg = getattr(getattr(trained, "model", None), "config", None)
+    return str(getattr(cfg, "vision", "none") or "none")
+
+
 class RunPlanner:
     """A trained run as a planner: one input row -> the plan (REP-103 ego frame).
+
+    A run whose model reads images (:func:`run_vision` not ``none``) gets the live camera:
+    ``image_spec`` (its dataset's ``info.json["images"]``), ``history_frames``, and the
+    simulated camera its training logs were rendered with (``camera``, ``camera_hz``;
+    :func:`training_camera`, the default :class:`~anchortools.sim.camera.CameraSpec` where the
+    logs cannot be found, said in ``camera_how``). Its rows then carry ``image`` and
+    ``image_valid`` (:class:`~anchortools.drive.inputs.LiveFrames`).
 
     Args:
         run_dir: the run folder.
@@ -223,6 +304,25 @@ class RunPlanner:
         from anchortools.dataset.frames import points_to_frame
 
         self.anchors_rep103 = points_to_frame(anchors, self.frame)  # the codebook is REP-103
+        self.vision = run_vision(self.trained)
+        self.image_spec: ImageSpec | None = None
+        self.history_frames = 0
+        self.camera: CameraSpec | None = None
+        self.camera_hz = DEFAULT_CAMERA_HZ
+        self.camera_how = ""
+        if self.vision != "none":
+            from anchortools.images import ImageSpec
+            from anchortools.sim.camera import CameraSpec
+
+            images = self.info.get("images")
+            if not images:
+                raise InputError(Path(run_dir), f"the run's model reads images (vision "
+                                                f"{self.vision!r}) but its dataset has none")
+            self.image_spec = ImageSpec.from_dict(images)
+            self.history_frames = int(images.get("history_frames") or 0)
+            cam, self.camera_hz, how = training_camera(run_dir)
+            self.camera = cam if cam is not None else CameraSpec()
+            self.camera_how = how if cam is not None else f"the default camera ({how})"
 
     def plan(self, row: Any) -> dict[str, Any]:
         """``{"trajectory" (T, 2), "candidates" (M, T, 2), "anchor_ids" (M,), "chosen_anchor",
@@ -244,6 +344,11 @@ class RunPlanner:
             "command": torch.tensor([r.command], dtype=torch.long),
             "prompt": [r.prompt], "kind": ["driving"],
         }
+        if self.image_spec is not None:
+            if r.image is None or r.image_valid is None:
+                raise ValueError("a vision run's row needs its camera frames (image)")
+            batch["image"] = torch.as_tensor(r.image, dtype=torch.uint8)[None]  # (1, F, 3, H, W)
+            batch["image_valid"] = torch.as_tensor(r.image_valid, dtype=torch.bool)[None]
         t0 = time.perf_counter()
         pred = self.trained.model.predict(self.trained.processor(batch), flow_steps=self.flow_steps,
                                           generator=self.generator)
