@@ -13,7 +13,7 @@ import pytest
 
 pytest.importorskip("highway_env", reason="the sim extra (highway-env) is not installed")
 
-from anchortools.sim.camera import CameraSpec, render_camera
+from anchortools.sim.camera import CAMERA_VIEWS, CameraSpec, render_camera
 from anchortools.sim.pipeline import require_simulator
 
 require_simulator()
@@ -181,6 +181,14 @@ def test_simulate_logs_the_live_render_on_the_row_grid(tmp_path: Path) -> None:
     manifest = json.loads((tmp_path / "sim" / "manifest.json").read_text())
     recorded = manifest["parameters"]["camera_spec"]
     assert CameraSpec.from_dict(recorded) == SPEC and recorded["hz"] == 2.0
+    assert manifest["episodes"][0]["camera_view"] == "ego"
+    jsonschema = pytest.importorskip("jsonschema")
+    schema = json.loads((Path(__file__).resolve().parents[1] / "schemas" /
+                         "sim_logs.manifest.schema.json").read_text())
+    assert schema["$defs"]["camera_view"]["enum"] == list(CAMERA_VIEWS)
+    assert schema["$defs"]["camera_spec"]["required"] == list(recorded)
+    errors = [e.message for e in jsonschema.Draft202012Validator(schema).iter_errors(manifest)]
+    assert not errors, errors
     with open(path, "rb") as fh:
         meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
     assert json.loads(meta["anchortools.sim"]["camera"]) == recorded
