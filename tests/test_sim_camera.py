@@ -348,7 +348,8 @@ def test_the_run_planner_batch_carries_image_and_image_valid() -> None:
     planner = object.__new__(RunPlanner)
     planner.trained = SimpleNamespace(model=SimpleNamespace(predict=predict),
                                       processor=lambda b: b)
-    planner.frame, planner.flow_steps, planner.generator = "rep103", 2, None
+    planner.frame, planner.flow_steps = "rep103", 2
+    planner.generator = torch.Generator()
     planner.anchors_rep103 = np.zeros((3, 10, 2))
     planner.image_spec = ImageSpec.from_dict(IMAGES)
     image = np.random.default_rng(0).integers(0, 255, (3, 3, 64, 96), dtype=np.uint8)
