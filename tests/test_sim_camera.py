@@ -221,6 +221,35 @@ def test_simulate_logs_the_live_render_on_the_row_grid(tmp_path: Path) -> None:
     assert checked == 8
 
 
+def test_every_dataset_row_references_the_frame_at_its_t0(tmp_path: Path) -> None:
+    """simulate --camera -> ingest -> normalize -> make-dataset: each row's frame is the one
+    logged at exactly its t0 (the camera's 2 Hz on the 0.5 s stride grid)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from anchortools.dataset.build import make_dataset
+    from anchortools.ingest.pipeline import ingest
+    from anchortools.normalize.pipeline import normalize
+    from anchortools.normalize.spec import TrajectorySpec
+    from anchortools.sim import simulate
+    from anchortools.testing.stores import write_synthetic_codebook
+
+    spec = TrajectorySpec()
+    simulate(tmp_path / "sim", "intersection", episodes=1, seed=2, duration=9.0, camera=True,
+             progress=False)
+    logs, samples, ds = tmp_path / "logs", tmp_path / "samples", tmp_path / "ds"
+    ingest([tmp_path / "sim"], logs, progress=False)
+    normalize(logs, samples, spec, progress=False)
+    write_synthetic_codebook(tmp_path / "cb", steps=spec.steps, dt=spec.dt, k=16)
+    make_dataset(samples, tmp_path / "cb", ds, logs_dir=logs, mix="driving=1", max_agents=8)
+    rows = pa.concat_tables([pq.read_table(f) for f in sorted(ds.rglob("part-*.parquet"))])
+    assert rows.num_rows >= 8
+    for t0, ref in zip(rows.column("t0_ns").to_pylist(), rows.column("frame_ref").to_pylist(),
+                       strict=True):
+        assert ref is not None and ref["sensor"] == "/camera/front/compressed"
+        assert ref["t_ns"] == t0 and ref["format"] == "png"
+
+
 # -- drive: the live camera of a vision run ----------------------------------------------------
 
 IMAGES = {"size": [96, 64], "crop": [0.0, 0.0, 1.0, 0.75], "format": "jpeg", "quality": 90,
