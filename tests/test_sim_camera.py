@@ -402,6 +402,24 @@ def test_the_run_planner_batch_carries_image_and_image_valid() -> None:
     assert "image" not in seen and "image_valid" not in seen
 
 
+def test_run_vision_reads_the_config_defensively() -> None:
+    from enum import Enum
+    from types import SimpleNamespace
+
+    from anchortools.drive.planners import run_vision
+
+    class Vision(str, Enum):
+        none = "none"
+        patch = "patch"
+
+    assert run_vision(SimpleNamespace(model_config=SimpleNamespace())) == "none"
+    assert run_vision(SimpleNamespace(model_config=SimpleNamespace(vision="hf"))) == "hf"
+    assert run_vision(SimpleNamespace(model_config=SimpleNamespace(vision=Vision.none))) == "none"
+    assert run_vision(SimpleNamespace(model=SimpleNamespace(
+        config=SimpleNamespace(vision=Vision.patch)))) == "patch"
+    assert run_vision(SimpleNamespace()) == "none"
+
+
 def _chain(tmp: Path, sim_manifest: dict, name: str = "ep.mcap") -> Path:
     """A run -> dataset -> log store -> sim logs chain of manifests (no model, no data)."""
     sim, logs, ds, run = tmp / "sim", tmp / "logs", tmp / "ds", tmp / "run"

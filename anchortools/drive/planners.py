@@ -270,7 +270,9 @@ def run_vision(trained: Any) -> str:
     cfg = getattr(trained, "model_config", None)
     if cfg is None:
         cfg = getattr(getattr(trained, "model", None), "config", None)
-    return str(getattr(cfg, "vision", "none") or "none")
+    vision = getattr(cfg, "vision", None)
+    vision = getattr(vision, "value", vision)  # a str enum gives its value
+    return str(vision or "none")
 
 
 class RunPlanner:
