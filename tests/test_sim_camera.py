@@ -358,6 +358,23 @@ def test_drive_gives_a_vision_run_its_frames(monkeypatch, plan_hz: int) -> None:
             np.testing.assert_array_equal(row.image[1], earlier.image[2])
 
 
+def test_probe_rows_of_a_reference_driver_carry_frames() -> None:
+    from anchortools.drive.episode import Task, drive_episode, plan_drive_episodes
+    from anchortools.drive.planners import DriverSpec
+    from anchortools.images import ImageSpec
+    from anchortools.normalize.spec import TrajectorySpec
+
+    ep = next(e for e in plan_drive_episodes("all", 4, 1000) if e.scenario == "intersection")
+    r = drive_episode(Task(DriverSpec("expert", "expert"), ep, probe_spec=TrajectorySpec(),
+                           probe_camera=(SPEC, ImageSpec.from_dict(IMAGES), 1, 2.0),
+                           time_limit_s=1.0))
+    rows = r["rows"]
+    assert len(rows) == 11  # every logged step, 10 Hz
+    for row in rows:
+        assert row.image.shape == (2, 3, 64, 96)
+        assert row.image_valid.tolist() == [row.t0_ns - 500_000_000 >= ep.t0_ns, True]
+
+
 def test_the_run_planner_batch_carries_image_and_image_valid() -> None:
     torch = pytest.importorskip("torch")
     from types import SimpleNamespace
