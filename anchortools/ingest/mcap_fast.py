@@ -26,7 +26,15 @@ if TYPE_CHECKING:
     from mcap.records import ChunkIndex
     from mcap.summary import Summary
 
-__all__ = ["Batch", "FastPathError", "iter_channel_batches", "plan_chunks"]
+__all__ = [
+    "Batch",
+    "FastPathError",
+    "Locations",
+    "iter_channel_batches",
+    "message_locations",
+    "plan_chunks",
+    "read_chunk_messages",
+]
 
 _CHUNK_OP = 0x06
 _MESSAGE_OP = 0x05
@@ -55,6 +63,7 @@ class Batch:
     log_time: np.ndarray
     publish_time: np.ndarray
     chunk_offset: np.ndarray  # file offset of the chunk record that holds each message
+    record_offset: np.ndarray  # offset of each message record in its decompressed chunk
 
     def __len__(self) -> int:
         return len(self.offsets)
@@ -169,11 +178,12 @@ class _Acc:
         self.log: list[np.ndarray] = []
         self.pub: list[np.ndarray] = []
         self.chunk: list[np.ndarray] = []
+        self.record: list[np.ndarray] = []
         self.nbytes = 0
         self.count = 0
 
     def add(self, data: bytes, starts: np.ndarray, lens: np.ndarray,
-            log_t: np.ndarray, pub_t: np.ndarray, chunk_off: int) -> None:
+            log_t: np.ndarray, pub_t: np.ndarray, chunk_off: int, records: np.ndarray) -> None:
         take = lens if self.prefix is None else np.minimum(lens, self.prefix)
         mv = memoryview(data)
         pairs = zip(starts.tolist(), take.tolist(), strict=True)
@@ -183,6 +193,7 @@ class _Acc:
         self.log.append(log_t)
         self.pub.append(pub_t)
         self.chunk.append(np.full(len(starts), chunk_off, dtype=np.int64))
+        self.record.append(records)
         self.nbytes += int(take.sum())
         self.count += len(starts)
 
@@ -201,6 +212,7 @@ class _Acc:
             np.concatenate(self.log).astype(np.int64),
             np.concatenate(self.pub).astype(np.int64),
             np.concatenate(self.chunk),
+            np.concatenate(self.record).astype(np.int64),
         )
         self.reset()
         return batch
@@ -269,7 +281,8 @@ def iter_channel_batches(
             log_t = _u(arr, offs + 15, 8, "<u8").astype(np.int64)
             pub_t = _u(arr, offs + 23, 8, "<u8").astype(np.int64)
             acc = accs[ch]
-            acc.add(data, offs + _MSG_HEAD, rec_len - 22, log_t, pub_t, ci.chunk_start_offset)
+            acc.add(data, offs + _MSG_HEAD, rec_len - 22, log_t, pub_t, ci.chunk_start_offset,
+                    offs)
             seen[ch] += len(offs)
             if acc.nbytes >= batch_bytes:
                 batch = acc.flush()
@@ -284,3 +297,78 @@ def iter_channel_batches(
             want = expected_counts.get(ch)
             if want is not None and want != n:
                 raise FastPathError(f"channel {ch}: indexes list {n} messages, statistics {want}")
+
+
+# --------------------------------------------------------------------------- single messages
+
+
+@dataclass
+class Locations:
+    """Where each message of some channels is, from the message indexes alone, in file order
+    (chunk start, then position in the chunk); one row per message."""
+
+    chunk: list[ChunkIndex]  # the chunks holding the channels, in file order
+    chunk_pos: np.ndarray  # index into ``chunk`` of each message
+    record: np.ndarray  # offset of the message record in its decompressed chunk
+    log_time: np.ndarray
+    channel_id: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.record)
+
+
+def message_locations(fh: BinaryIO, summary: Summary | None,
+                      channel_ids: Sequence[int]) -> Locations:
+    """Every message of ``channel_ids``, located through the message index records that follow
+    each chunk: one small read per chunk that holds the channels, no chunk decompressed.
+
+    Raises:
+        FastPathError: as :func:`plan_chunks`, or a message index that disagrees with the file.
+    """
+    fh.seek(0, io.SEEK_END)
+    file_size = fh.tell()
+    chunks = plan_chunks(summary, channel_ids)
+    parts: list[tuple[int, np.ndarray, int]] = []
+    for k, ci in enumerate(chunks):
+        if not ci.message_index_length:
+            raise FastPathError("a chunk has no message index records")
+        start = ci.chunk_start_offset + ci.chunk_length
+        block = _read_exact(fh, start, ci.message_index_length, file_size)
+        for ch in channel_ids:
+            off = ci.message_index_offsets.get(ch)
+            if off is not None:
+                parts.append((k, _message_index(block, off - start, ch), ch))
+    if not parts:
+        z = np.zeros(0, np.int64)
+        return Locations(chunks, z, z, z, z)
+    pos = np.concatenate([np.full(len(e), k, np.int64) for k, e, _ in parts])
+    rec = np.concatenate([e[:, 1] for _, e, _ in parts]).astype(np.int64)
+    log_t = np.concatenate([e[:, 0] for _, e, _ in parts]).astype(np.int64)
+    chan = np.concatenate([np.full(len(e), ch, np.int64) for _, e, ch in parts])
+    order = np.lexsort((rec, pos))
+    return Locations(chunks, pos[order], rec[order], log_t[order], chan[order])
+
+
+def read_chunk_messages(fh: BinaryIO, ci: ChunkIndex, records: Sequence[int],
+                        channel_ids: Sequence[int]) -> list[tuple[int, int, memoryview]]:
+    """``(channel id, log time, payload)`` of the message records at ``records`` (offsets in
+    the decompressed chunk, e.g. :attr:`Locations.record`): the chunk is read and decompressed
+    once, only those records are parsed.
+
+    Raises:
+        FastPathError: an offset does not hold a message record of one of ``channel_ids``.
+    """
+    fh.seek(0, io.SEEK_END)
+    file_size = fh.tell()
+    data = memoryview(_chunk_records(
+        _read_exact(fh, ci.chunk_start_offset, ci.chunk_length, file_size), ci))
+    out = []
+    wanted = set(channel_ids)
+    for r in records:
+        if r < 0 or r + _MSG_HEAD > len(data) or data[r] != _MESSAGE_OP:
+            raise FastPathError("message index does not point at a message record")
+        rec_len, ch, _seq, log_t = struct.unpack_from("<QHIQ", data, r + 1)
+        if ch not in wanted or rec_len < 22 or r + 9 + rec_len > len(data):
+            raise FastPathError("message record disagrees with its index")
+        out.append((int(ch), int(log_t), data[r + _MSG_HEAD : r + 9 + rec_len]))
+    return out
