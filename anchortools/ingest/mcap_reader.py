@@ -292,7 +292,7 @@ def _read_fast(fh: BinaryIO, summary: Any, log: _Log) -> set[str]:
     channels = sorted(pose) + sorted(frames)
     expected = dict(summary.statistics.channel_message_counts) if summary.statistics else None
     staged_pose: list[tuple[str, dict[str, Any], np.ndarray]] = []
-    staged_frames: list[tuple[str, int, int, str]] = []
+    staged_frames: list[tuple[int, int, str, int, int, str]] = []
     prefix = dict.fromkeys(frames, _IMAGE_PREFIX)
     for batch in iter_channel_batches(fh, summary, channels, prefix=prefix,
                                       expected_counts=expected):
@@ -308,19 +308,23 @@ def _read_fast(fh: BinaryIO, summary: Any, log: _Log) -> set[str]:
         else:
             ct = frames[batch.channel_id]
             view = memoryview(batch.buf)
-            for off, n, t in zip(batch.offsets.tolist(), batch.lengths.tolist(),
-                                 batch.log_time.tolist(), strict=True):
+            where = zip(batch.chunk_offset.tolist(), batch.record_offset.tolist(), strict=True)
+            for (chunk, rec), off, n, t in zip(where, batch.offsets.tolist(),
+                                               batch.lengths.tolist(), batch.log_time.tolist(),
+                                               strict=True):
                 peek = cdr_fast.peek_image(bytes(view[off : off + n]), ct,
                                            cdr=ch.message_encoding == "cdr")
                 if peek is None:
                     raise FastPathError(f"{ch.topic}: an image header did not parse")
-                staged_frames.append((ch.topic, t, peek[0], peek[1]))
+                staged_frames.append((chunk, rec, ch.topic, t, peek[0], peek[1]))
     # A topic split over several channels comes channel by channel (read order; the pipeline
-    # sorts by time).
+    # sorts by time). Frames are added in file order, as the library path adds them: their
+    # index within the topic is the locator ``frame_decode`` finds them by.
     for topic, cols, log_t in staged_pose:
         log.asm.add_decoded(topic, cols, log_t)
         log.stats["vectorised"] += len(log_t)
-    for topic, t, stamp, fmt in staged_frames:
+    staged_frames.sort(key=lambda f: (f[0], f[1]))
+    for _chunk, _rec, topic, t, stamp, fmt in staged_frames:
         log.asm.add_frame(topic, t, stamp, fmt)
         log.stats["frames_peeked"] += 1
     return {log.channels[c].topic for c in channels}
