@@ -54,9 +54,10 @@ AGENTS_SCHEMA = pa.schema(
 )
 
 #: References to camera frames (never the pixels): where to find the frame logged at ``t_ns``.
-#: ``source`` is the log file's absolute path, ``sensor`` the topic or camera name, ``format``
-#: the encoding (``jpeg``, ``png`` ...), ``offset`` a reader-specific locator (e.g. the MCAP
-#: message's log time, or -1).
+#: ``source`` is the log's absolute path, ``sensor`` the topic or camera name, ``format`` the
+#: encoding (``jpeg``, ``png``, a raw encoding such as ``rgb8``), ``offset`` the message's index
+#: within its topic in the reader's order (:mod:`anchortools.ingest.frame_sources`), or -1 when
+#: ``source`` is an image file. :func:`anchortools.ingest.frame_decode.read_frames` decodes them.
 FRAMES_SCHEMA = pa.schema(
     [
         pa.field("log_id", pa.string(), nullable=False),

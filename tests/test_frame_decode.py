@@ -1,0 +1,267 @@
+"""Camera frame decoding: logs of every container written with known pixels, ingested by the
+real pipeline, their ``frames/`` references decoded by ``read_frames`` and compared with the
+source pixels (exactly for PNG and raw encodings, closely for JPEG); only the requested
+messages are decoded; bad input costs only the frames it touches, with one warning each."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from anchortools.ingest import frame_decode, mcap_fast
+from anchortools.ingest.frame_decode import read_frames
+from anchortools.ingest.pipeline import ingest
+from anchortools.testing.frame_logs import CAM_TOPIC, CameraLog, write_camera_log
+
+JPEG_TOL = 8  # max abs difference of a quality-95 JPEG of the smooth test frames
+
+
+def _suffix(container: str) -> str:
+    return {"ros1": ".bag", "ros2": "", "ros2-mcap": ""}.get(container, ".mcap")
+
+
+def _write(tmp: Path, container: str, name: str = "log", **kw) -> CameraLog:
+    return write_camera_log(tmp / f"{name}{_suffix(container)}", container, **kw)
+
+
+def _refs(log_path: Path, tmp: Path) -> list[dict]:
+    """The frame references ``ingest`` records for one log, in offset order."""
+    out = tmp / f"store_{log_path.name}"
+    ingest([log_path], out, progress=False)
+    rows = pq.read_table(out / "frames").to_pylist()
+    for r in rows:
+        r.pop("log_id", None)
+    return sorted(rows, key=lambda r: r["offset"])
+
+
+def _same(got: np.ndarray | None, want: np.ndarray, jpeg: bool) -> None:
+    assert got is not None
+    assert got.dtype == np.uint8 and got.shape == want.shape
+    diff = np.abs(got.astype(int) - want.astype(int))
+    if jpeg:
+        assert diff.max() <= JPEG_TOL and diff.mean() < 2
+    else:
+        np.testing.assert_array_equal(got, want)
+
+
+def _all_decoded(res, n: int) -> None:
+    assert res.warnings == []
+    assert res.counts["requested"] == n and res.counts["decoded"] == n
+
+
+# --------------------------------------------------------------------------- MCAP
+
+MCAP_KINDS = ["mcap", "mcap-ros1", "mcap-protobuf", "mcap-json"]
+
+
+@pytest.mark.parametrize("container", MCAP_KINDS)
+@pytest.mark.parametrize("image", ["jpeg", "png"])
+def test_mcap_compressed_frames_round_trip(tmp_path: Path, container: str, image: str) -> None:
+    log = _write(tmp_path, container, n=12, image=image)
+    refs = _refs(log.path, tmp_path)
+    assert [r["offset"] for r in refs] == list(range(12))
+    assert {r["format"] for r in refs} == {image}
+    assert all(r["source"] == str(log.path.absolute()) for r in refs)
+    assert all(r["sensor"] == CAM_TOPIC for r in refs)
+    res = read_frames(refs)
+    _all_decoded(res, 12)
+    for got, want in zip(res.frames, log.expected, strict=True):
+        _same(got, want, image == "jpeg")
+    # frame i is frame i: distinct blue levels
+    assert len({int(f[0, 0, 2]) for f in res.frames}) == 12
+
+
+@pytest.mark.parametrize("container", MCAP_KINDS)
+@pytest.mark.parametrize("image,pad", [("rgb8", 0), ("bgr8", 5), ("rgba8", 0), ("bgra8", 4),
+                                       ("mono8", 3), ("mono16", 2), ("mono16-be", 0),
+                                       ("bayer_rggb8", 1)])
+def test_mcap_raw_frames_exact_with_row_padding(tmp_path: Path, container: str, image: str,
+                                                pad: int) -> None:
+    if container in ("mcap-protobuf", "mcap-json") and image == "mono16-be":
+        pytest.skip("Foxglove RawImage has no byte-order field")
+    log = _write(tmp_path, container, n=6, image=image, pad=pad, size=(30, 20))
+    refs = _refs(log.path, tmp_path)
+    assert {r["format"] for r in refs} == {image.removesuffix("-be")}
+    res = read_frames(refs)
+    _all_decoded(res, 6)
+    for got, want in zip(res.frames, log.expected, strict=True):
+        _same(got, want, False)
+
+
+def test_mcap_sparse_request_decodes_only_those_and_skips_chunks(tmp_path: Path,
+                                                                 monkeypatch) -> None:
+    log = _write(tmp_path, "mcap", n=50, image="png", chunk_size=4096)
+    refs = _refs(log.path, tmp_path)
+    decoded, chunks = [], []
+    real_rgb, real_chunk = frame_decode.to_rgb, mcap_fast._chunk_records
+
+    def count_rgb(msg):
+        decoded.append(msg.stamp_ns)
+        return real_rgb(msg)
+
+    def count_chunk(block, ci):
+        chunks.append(ci.chunk_start_offset)
+        return real_chunk(block, ci)
+
+    monkeypatch.setattr(frame_decode, "to_rgb", count_rgb)
+    monkeypatch.setattr(mcap_fast, "_chunk_records", count_chunk)
+    pick = [refs[41], None, refs[7]]
+    res = read_frames(pick)
+    assert res.counts == {"requested": 2, "decoded": 2, "no_ref": 1, "missing": 0, "corrupt": 0,
+                          "unknown_encoding": 0, "mismatch": 0}
+    _same(res.frames[0], log.expected[41], False)
+    assert res.frames[1] is None
+    _same(res.frames[2], log.expected[7], False)
+    assert sorted(decoded) == sorted([log.stamps[41], log.stamps[7]])
+    assert len(chunks) == 2  # of many: only the chunks holding the two frames are read
+
+
+def test_the_same_frame_twice_is_decoded_once(tmp_path: Path, monkeypatch) -> None:
+    log = _write(tmp_path, "mcap", n=5, image="png")
+    refs = _refs(log.path, tmp_path)
+    calls = []
+    real = frame_decode.to_rgb
+    monkeypatch.setattr(frame_decode, "to_rgb", lambda m: calls.append(1) or real(m))
+    res = read_frames([refs[3], refs[3], refs[1]])
+    assert res.counts["decoded"] == 3 and len(calls) == 2
+    _same(res.frames[0], log.expected[3], False)
+    _same(res.frames[1], log.expected[3], False)
+
+
+def test_unindexed_mcap_is_scanned(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+    from mcap.writer import IndexType, Writer
+
+    log = _write(tmp_path, "mcap", n=8, image="png")
+    refs = _refs(log.path, tmp_path)
+    bare = tmp_path / "bare.mcap"  # the same records, no summary, no indexes
+    with open(log.path, "rb") as src, open(bare, "wb") as fh:
+        r = make_reader(src)
+        w = Writer(fh, index_types=IndexType.NONE, use_summary_offsets=False,
+                   use_statistics=False, repeat_channels=False, repeat_schemas=False)
+        w.start()
+        ids: dict[int, int] = {}
+        for schema, ch, m in r.iter_messages(log_time_order=False):
+            if ch.id not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[ch.id] = w.register_channel(ch.topic, ch.message_encoding, sid)
+            w.add_message(ids[ch.id], m.log_time, m.data, m.publish_time)
+        w.finish()
+    res = read_frames([dict(r, source=str(bare)) for r in refs[::3]])
+    _all_decoded(res, 3)
+    for got, k in zip(res.frames, range(0, 8, 3), strict=True):
+        _same(got, log.expected[k], False)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_corrupt_jpeg_costs_only_its_frame(tmp_path: Path) -> None:
+    log = _write(tmp_path, "mcap", n=10, image="jpeg", corrupt=frozenset({3, 6}))
+    refs = _refs(log.path, tmp_path)
+    assert len(refs) == 10  # ingest peeks headers: corrupt pixels are still referenced
+    res = read_frames(refs)
+    assert res.counts["decoded"] == 8 and res.counts["corrupt"] == 2
+    assert res.frames[3] is None and res.frames[6] is None
+    for k in (0, 1, 2, 4, 5, 7, 8, 9):
+        _same(res.frames[k], log.expected[k], True)
+    assert len(res.warnings) == 1
+    w = res.warnings[0]
+    assert str(log.path.absolute()) in w and CAM_TOPIC in w and "2 of 10" in w and "corrupt" in w
+
+
+def test_unknown_raw_encoding_is_counted_and_named(tmp_path: Path) -> None:
+    log = _write(tmp_path, "mcap", n=6, image="rgb8", relabel={2: "yuv420p", 4: "yuv420p"})
+    refs = _refs(log.path, tmp_path)
+    res = read_frames(refs)
+    assert res.counts["unknown_encoding"] == 2 and res.counts["decoded"] == 4
+    assert res.frames[2] is None and res.frames[4] is None
+    _same(res.frames[5], log.expected[5], False)
+    assert len(res.warnings) == 1 and "yuv420p" in res.warnings[0]
+    assert "2 of 6" in res.warnings[0]
+
+
+def test_topic_vanishing_mid_log_and_stale_indexes(tmp_path: Path) -> None:
+    log = _write(tmp_path, "mcap", n=12, image="png", vanish_after=5)
+    refs = _refs(log.path, tmp_path)
+    assert len(refs) == 5  # the poses go on, the camera does not
+    res = read_frames(refs)
+    _all_decoded(res, 5)
+    # references beyond the topic's end (a log cut after ingest, a hand-edited offset)
+    beyond = [dict(refs[0], offset=k) for k in (5, 9)]
+    res = read_frames([*refs[:2], *beyond])
+    assert res.counts["decoded"] == 2 and res.counts["missing"] == 2
+    assert len(res.warnings) == 1
+    assert "2 of 4" in res.warnings[0] and "past the topic's 5 messages" in res.warnings[0]
+
+
+def test_missing_source_topic_and_mismatched_frame(tmp_path: Path) -> None:
+    log = _write(tmp_path, "mcap", n=4, image="png")
+    refs = _refs(log.path, tmp_path)
+    gone = [dict(r, source=str(tmp_path / "gone.mcap")) for r in refs[:3]]
+    other = [dict(refs[0], sensor="/no/such/topic")]
+    wrong = [dict(refs[1], offset=2)]  # the index of another message than the one at t_ns
+    res = read_frames([*gone, *other, *wrong, refs[3]])
+    assert res.counts == {"requested": 6, "decoded": 1, "no_ref": 0, "missing": 4,
+                          "corrupt": 0, "unknown_encoding": 0, "mismatch": 1}
+    _same(res.frames[5], log.expected[3], False)
+    assert len(res.warnings) == 3
+    text = "\n".join(res.warnings)
+    assert "gone.mcap" in text and "3 of 3" in text and "missing" in text
+    assert "/no/such/topic" in text and "not in the log" in text
+    assert "mismatch" in text
+
+
+def test_empty_and_malformed_requests() -> None:
+    assert read_frames([]).frames == []
+    res = read_frames([None, {"sensor": "x"}])
+    assert res.frames == [None, None]
+    assert res.counts["no_ref"] == 1 and res.counts["missing"] == 1
+    assert "malformed" in res.warnings[0]
+
+
+def _split_camera_channel(src_path: Path, out: Path) -> None:
+    """``src_path`` rewritten with its camera topic on two channels, alternating (as a
+    recorder that re-advertises a topic writes it)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src_path, "rb") as src, open(out, "wb") as fh:
+        r = make_reader(src)
+        w = Writer(fh, chunk_size=1 << 20)
+        w.start()
+        ids: dict[tuple[int, int], int] = {}
+        k = 0
+        for schema, ch, m in r.iter_messages(log_time_order=True):
+            key = (ch.id, k % 2 if ch.topic == CAM_TOPIC else 0)
+            k += ch.topic == CAM_TOPIC
+            if key not in ids:
+                sid = w.register_schema(schema.name, schema.encoding, schema.data)
+                ids[key] = w.register_channel(ch.topic, ch.message_encoding, sid)
+            w.add_message(ids[key], m.log_time, m.data, m.publish_time)
+        w.finish()
+
+
+def test_topic_on_two_channels_same_offsets_on_fast_and_library_paths(tmp_path: Path) -> None:
+    """The MCAP fast path used to number a topic's frames channel by channel, the library path
+    in file order: the same log gave two meanings of ``offset``. Both are file order now."""
+    from anchortools.ingest.base import IngestOptions
+    from anchortools.ingest.mcap_reader import read_mcap
+
+    log = _write(tmp_path, "mcap", n=10, image="png")
+    two = tmp_path / "two_channels.mcap"
+    _split_camera_channel(log.path, two)
+    fast, slow = (next(read_mcap(two, IngestOptions(), fast=f)) for f in (True, False))
+    assert fast.info["reader_path"] == "fast" and slow.info["reader_path"] == "library"
+    for raw in (fast, slow):
+        assert raw.frames is not None
+        order = np.argsort(raw.frames.offset)
+        np.testing.assert_array_equal(raw.frames.t_ns[order], log.stamps)
+    refs = _refs(two, tmp_path)
+    res = read_frames(refs)
+    _all_decoded(res, 10)
+    for got, want in zip(res.frames, log.expected, strict=True):
+        _same(got, want, False)
