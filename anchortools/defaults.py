@@ -29,12 +29,16 @@ __all__ = [
     "DEFAULT_FRAME",
     "DEFAULT_GAMMA",
     "DEFAULT_HIDDEN",
+    "DEFAULT_HISTORY_FRAMES",
+    "DEFAULT_IMAGE_QUALITY",
+    "DEFAULT_IMAGE_SIZE",
     "DEFAULT_LATENCY_FRAMES",
     "DEFAULT_MAX_AGENTS",
     "DEFAULT_MAX_GAP_S",
     "DEFAULT_MIN_COUNT",
     "DEFAULT_NOISE_SCALE",
     "DEFAULT_N_INIT",
+    "DEFAULT_ON_MISSING_IMAGE",
     "DEFAULT_PLAN_HZ",
     "DEFAULT_SELECTION",
     "DEFAULT_SHIFT_FRACTION",
@@ -50,8 +54,10 @@ __all__ = [
     "FLOWS",
     "FLOW_SPACES",
     "FLOW_SUPERVISIONS",
+    "IMAGE_ENCODINGS",
     "LOG_FORMATS",
     "LOG_TARGETS",
+    "MISSING_IMAGE",
     "SELECTIONS",
     "SPLITS",
     "TABLE_PRESETS",
@@ -160,6 +166,18 @@ DEFAULT_SHIFT_FRACTION = 0.5
 DEFAULT_SHIFT_MAX_M = 1.5
 #: Largest rotation of a recovery row, degrees.
 DEFAULT_SHIFT_MAX_DEG = 3.0
+
+# make-dataset --images
+#: What ``--on-missing-image`` does with a row whose frame is missing or unreadable.
+MISSING_IMAGE = ("drop", "blank")
+DEFAULT_ON_MISSING_IMAGE = "drop"
+#: Stored frame size, WIDTHxHEIGHT.
+DEFAULT_IMAGE_SIZE = "224x224"
+#: Encodings a dataset stores its frames in.
+IMAGE_ENCODINGS = ("jpeg", "png")
+DEFAULT_IMAGE_QUALITY = 90
+#: Previous frames stored with each row.
+DEFAULT_HISTORY_FRAMES = 0
 
 # train --log
 #: Where ``train --log`` also writes the metrics (besides RUN/metrics.jsonl).

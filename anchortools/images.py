@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from anchortools.defaults import IMAGE_ENCODINGS
+
 __all__ = [
     "IMAGE_FORMATS",
     "IMAGE_STRUCT",
@@ -34,7 +36,7 @@ __all__ = [
 #: Arrow type of an encoded image cell (Hugging Face ``datasets``' ``Image`` feature).
 IMAGE_STRUCT = pa.struct([pa.field("bytes", pa.binary()), pa.field("path", pa.string())])
 #: Encodings a dataset may store its images in.
-IMAGE_FORMATS = ("jpeg", "png")
+IMAGE_FORMATS = IMAGE_ENCODINGS
 
 
 def parse_size(text: str) -> tuple[int, int]:

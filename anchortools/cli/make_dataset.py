@@ -13,24 +13,35 @@ from anchortools.defaults import (
     AUGMENTATIONS,
     DEFAULT_FRAME,
     DEFAULT_GAMMA,
+    DEFAULT_HISTORY_FRAMES,
+    DEFAULT_IMAGE_QUALITY,
+    DEFAULT_IMAGE_SIZE,
     DEFAULT_MAX_AGENTS,
+    DEFAULT_ON_MISSING_IMAGE,
     DEFAULT_SHIFT_FRACTION,
     DEFAULT_SHIFT_MAX_DEG,
     DEFAULT_SHIFT_MAX_M,
     DEFAULT_SPEED_LIMIT_KMH,
     DEFAULT_TOP_N,
     EXPORT_FRAMES,
+    IMAGE_ENCODINGS,
+    MISSING_IMAGE,
 )
 from anchortools.errors import InputError
 
 if TYPE_CHECKING:
     from anchortools.dataset.augment import ShiftConfig
+    from anchortools.dataset.images import ImageOptions
 
     class Frame(str, Enum): ...
     class Augment(str, Enum): ...
+    class OnMissing(str, Enum): ...
+    class Encoding(str, Enum): ...
 else:
     Frame = choices("Frame", EXPORT_FRAMES)
     Augment = choices("Augment", AUGMENTATIONS)
+    OnMissing = choices("OnMissing", MISSING_IMAGE)
+    Encoding = choices("Encoding", IMAGE_ENCODINGS)
 
 
 def _shift_config(fraction: float, max_m: float, max_deg: float) -> ShiftConfig:
@@ -40,6 +51,19 @@ def _shift_config(fraction: float, max_m: float, max_deg: float) -> ShiftConfig:
         return ShiftConfig(fraction=fraction, max_lateral_m=max_m, max_yaw_deg=max_deg)
     except ValueError as err:
         raise InputError("--augment shift", str(err)) from None
+
+
+def _image_options(size: str, crop: str | None, encoding: str, quality: int, history: int,
+                   on_missing: str) -> ImageOptions:
+    from anchortools.dataset.images import ImageOptions
+    from anchortools.images import ImageSpec, parse_crop, parse_size
+
+    try:
+        spec = ImageSpec(size=parse_size(size), crop=None if crop is None else parse_crop(crop),
+                         format=encoding, quality=quality)
+        return ImageOptions(spec=spec, history_frames=history, on_missing=on_missing)
+    except ValueError as err:
+        raise InputError("--images", str(err)) from None
 
 
 def make_dataset_cmd(
@@ -87,6 +111,35 @@ def make_dataset_cmd(
     shift_max_deg: Annotated[
         float, typer.Option(min=0.0, help="Largest rotation, degrees.")
     ] = DEFAULT_SHIFT_MAX_DEG,
+    images: Annotated[
+        bool,
+        typer.Option(
+            "--images",
+            help="Store each row's camera frame (the log store's primary camera, nearest to t0) "
+            "in the row, resized and encoded: the Hugging Face Image column 'image'. Needs --logs.",
+        ),
+    ] = False,
+    image_size: Annotated[
+        str, typer.Option(help="Stored frame size WIDTHxHEIGHT (after --crop).")
+    ] = DEFAULT_IMAGE_SIZE,
+    crop: Annotated[
+        str | None,
+        typer.Option(help="Crop before resizing: LEFT,TOP,RIGHT,BOTTOM fractions, e.g. 0,0.2,1,1."),
+    ] = None,
+    image_format: Annotated[
+        Encoding, typer.Option(help="Encoding of the stored frames.")
+    ] = Encoding(IMAGE_ENCODINGS[0]),
+    image_quality: Annotated[
+        int, typer.Option(min=1, max=100, help="JPEG quality of the stored frames.")
+    ] = DEFAULT_IMAGE_QUALITY,
+    history_frames: Annotated[
+        int, typer.Option(min=0, max=16, help="Previous camera frames stored with each row.")
+    ] = DEFAULT_HISTORY_FRAMES,
+    on_missing_image: Annotated[
+        OnMissing,
+        typer.Option(help="A row without a readable frame: drop it, or store a black frame "
+                     "flagged image_missing."),
+    ] = OnMissing(DEFAULT_ON_MISSING_IMAGE),
     overwrite: Overwrite = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print info.json as JSON.")] = False,
 ) -> None:
@@ -102,6 +155,7 @@ def make_dataset_cmd(
         anchortools make-dataset out/samples --codebook out/codebook --logs out/logs -o out/dataset
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --mix driving=1,dream=1
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --augment shift
+        anchortools make-dataset out/samples --codebook out/cb --logs out/logs -o out/ds --images
     """
     from anchortools.dataset.build import make_dataset
 
@@ -109,6 +163,11 @@ def make_dataset_cmd(
     if augment is not None:
         shift = guarded(lambda: _shift_config(shift_fraction, shift_max_m, shift_max_deg),
                         as_json=as_json)
+    img = None
+    if images:
+        img = guarded(lambda: _image_options(image_size, crop, image_format.value, image_quality,
+                                             history_frames, on_missing_image.value),
+                      as_json=as_json)
     info = guarded(
         lambda: make_dataset(
             samples,
@@ -125,6 +184,7 @@ def make_dataset_cmd(
             overwrite=overwrite,
             progress=not as_json,
             augment=shift,
+            images=img,
         ),
         as_json=as_json,
     )
@@ -134,6 +194,10 @@ def make_dataset_cmd(
         f"{sp['val']['rows']}, test {sp['test']['rows']}); "
         + ", ".join(f"{k}={sum(sp[s]['kind'].get(k, 0) for s in sp)}" for k in info["mix"])
     )
+    if info.get("images"):
+        im = info["images"]
+        human += (f"; images {im['size'][0]}x{im['size'][1]}: {im['rows_with_image']} rows with "
+                  f"a frame, {im['rows_blank']} blank, {im['rows_dropped']} dropped")
     emit(info, as_json, human, output=output)
 
 

@@ -30,6 +30,7 @@ from anchortools.dataset.augment import ShiftConfig, draw_shifts, shift_agents, 
 from anchortools.dataset.commentary import commentary_texts, driving_facts
 from anchortools.dataset.dream import Limits
 from anchortools.dataset.frames import FRAMES, to_frame
+from anchortools.dataset.images import ImageOptions, ImageStats, attach_images, image_fields
 from anchortools.dataset.inputs import (
     AGENT_COLUMNS,
     FRAME_COLUMNS,
@@ -126,6 +127,104 @@ class RowSettings:
     schema: pa.Schema
 
 
+@dataclasses.dataclass
+class _KindInputs:
+    """What the row builders of one log read (per sample, numpy)."""
+
+    keys: np.ndarray
+    speed: np.ndarray
+    command: np.ndarray
+    tp: np.ndarray
+    use_cmd: np.ndarray
+    future: np.ndarray
+    path: np.ndarray
+    accel: np.ndarray
+    yaw_rate: np.ndarray
+    scene: Any
+    facts: Any
+    head: list[str]
+    steps: int
+    dt: float
+    speed_limit: float
+    limits: Limits
+
+
+@dataclasses.dataclass
+class _KindRows:
+    """What the row builders write (per row): the text, the trajectory to output, the dream."""
+
+    prompt: np.ndarray
+    answer_text: np.ndarray
+    traj: np.ndarray
+    dream_traj: np.ndarray
+    dream_mode: np.ndarray
+    itype: np.ndarray
+    safe: np.ndarray
+    reason: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int, future: np.ndarray) -> _KindRows:
+        def none() -> np.ndarray:
+            return np.full(n, None, dtype=object)
+
+        return cls(prompt=np.empty(n, dtype=object), answer_text=np.empty(n, dtype=object),
+                   traj=future.copy(), dream_traj=np.full(future.shape, np.nan),
+                   dream_mode=none(), itype=none(), safe=none(), reason=none())
+
+
+def _driving_rows(c: _KindInputs, m: np.ndarray, out: _KindRows) -> None:
+    """Plain driving rows: the driving prompt, the expert's trajectory."""
+    for i in m:
+        out.prompt[i] = P.driving_prompt(c.speed[i], c.command[i], c.tp[i], c.use_cmd[i])
+        out.answer_text[i] = "Waypoints:"
+
+
+def _commentary_rows(c: _KindInputs, m: np.ndarray, out: _KindRows) -> None:
+    """Commentary rows: the answer explains the expert's next action before the waypoints."""
+    texts = commentary_texts(_subset_facts(c.facts, m), _subset_scene(c.scene, m), c.keys[m],
+                             _S_COMM)
+    for i, txt in zip(m, texts, strict=True):
+        out.prompt[i] = f"{c.head[i]} What should the ego do next?"
+        out.answer_text[i] = f"{txt} Waypoints:"
+        out.itype[i] = "commentary"
+
+
+def _vqa_rows(c: _KindInputs, m: np.ndarray, out: _KindRows) -> None:
+    """VQA rows: a question about the scene, its answer computed from the data."""
+    pairs = vqa_pairs(c.speed[m], c.command[m], _subset_facts(c.facts, m),
+                      _subset_scene(c.scene, m), c.keys[m], _S_VQA)
+    for i, (qkey, q, a) in zip(m, pairs, strict=True):
+        out.prompt[i] = f"{c.head[i]} Q: {q}"
+        out.answer_text[i] = f"A: {a} Waypoints:"
+        out.itype[i] = f"vqa_{qkey}"
+
+
+def _dream_rows(c: _KindInputs, m: np.ndarray, out: _KindRows) -> None:
+    """Dream rows: an instruction rolled out, followed (or refused in safety mode when unsafe)."""
+    dreams = make_dreams(c.keys[m], c.future[m], c.path[m], c.speed[m], c.accel[m],
+                         c.yaw_rate[m], _subset_scene(c.scene, m), c.steps, c.dt,
+                         np.full(len(m), c.speed_limit), c.limits, _S_DREAM)
+    mode_safety = uniform(c.keys[m], _S_MODE) < 0.5
+    for j, i in enumerate(m):
+        token = P.SAFETY_TOKEN if mode_safety[j] else P.INSTRUCTION_FOLLOWING_TOKEN
+        out.prompt[i] = f"{token} {c.head[i]} {dreams.text[j]}"
+        out.dream_mode[i] = "safety" if mode_safety[j] else "instruction_following"
+        out.itype[i] = dreams.category[j]
+        out.safe[i] = bool(dreams.safe[j])
+        out.reason[i] = dreams.reason[j]
+        out.dream_traj[i] = dreams.rollout.traj[j]
+        if mode_safety[j] and not dreams.safe[j]:
+            out.answer_text[i] = f"{REFUSALS[dreams.reason[j]]} Waypoints:"
+        else:
+            out.traj[i] = dreams.rollout.traj[j]
+            out.answer_text[i] = "Following the given instruction. Waypoints:"
+
+
+#: One row builder per kind, in :data:`KINDS` order.
+ROW_BUILDERS = {"driving": _driving_rows, "commentary": _commentary_rows, "vqa": _vqa_rows,
+                "dream": _dream_rows}
+
+
 def _build_log(
     log: str,
     table: pa.Table,
@@ -183,71 +282,21 @@ def _build_log(
     if shift is not None:
         kinds[:] = "driving"
     use_cmd = uniform(keys, _S_NAV) < 0.5
-    facts = driving_facts(future, path, speed, command, dt, scene)
-    prompt = np.empty(n, dtype=object)
-    answer_text = np.empty(n, dtype=object)
-    traj = future.copy()
-    dream_traj = np.full((n, steps, 2), np.nan)
-    dream_mode = np.full(n, None, dtype=object)
-    itype = np.full(n, None, dtype=object)
-    safe = np.full(n, None, dtype=object)
-    reason = np.full(n, None, dtype=object)
-    head = [
-        P.prompt_head(v, c, p, u) for v, c, p, u in zip(speed, command, tp, use_cmd, strict=True)
-    ]
-    refuse = np.zeros(n, bool)
-    m = kinds == "driving"
-    for i in np.nonzero(m)[0]:
-        prompt[i] = P.driving_prompt(speed[i], command[i], tp[i], use_cmd[i])
-        answer_text[i] = "Waypoints:"
-    m = np.nonzero(kinds == "commentary")[0]
-    if len(m):
-        sub = _subset_scene(scene, m)
-        texts = commentary_texts(_subset_facts(facts, m), sub, keys[m], _S_COMM)
-        for i, txt in zip(m, texts, strict=True):
-            prompt[i] = f"{head[i]} What should the ego do next?"
-            answer_text[i] = f"{txt} Waypoints:"
-            itype[i] = "commentary"
-    m = np.nonzero(kinds == "vqa")[0]
-    if len(m):
-        pairs = vqa_pairs(
-            speed[m], command[m], _subset_facts(facts, m), _subset_scene(scene, m), keys[m], _S_VQA
-        )
-        for i, (qkey, q, a) in zip(m, pairs, strict=True):
-            prompt[i] = f"{head[i]} Q: {q}"
-            answer_text[i] = f"A: {a} Waypoints:"
-            itype[i] = f"vqa_{qkey}"
-    m = np.nonzero(kinds == "dream")[0]
-    if len(m):
-        dreams = make_dreams(
-            keys[m],
-            future[m],
-            path[m],
-            speed[m],
-            accel[m],
-            yaw_rate[m],
-            _subset_scene(scene, m),
-            steps,
-            dt,
-            np.full(len(m), speed_limit),
-            limits,
-            _S_DREAM,
-        )
-        mode_safety = uniform(keys[m], _S_MODE) < 0.5
-        for j, i in enumerate(m):
-            token = P.SAFETY_TOKEN if mode_safety[j] else P.INSTRUCTION_FOLLOWING_TOKEN
-            prompt[i] = f"{token} {head[i]} {dreams.text[j]}"
-            dream_mode[i] = "safety" if mode_safety[j] else "instruction_following"
-            itype[i] = dreams.category[j]
-            safe[i] = bool(dreams.safe[j])
-            reason[i] = dreams.reason[j]
-            dream_traj[i] = dreams.rollout.traj[j]
-            if mode_safety[j] and not dreams.safe[j]:
-                refuse[i] = True
-                answer_text[i] = f"{REFUSALS[dreams.reason[j]]} Waypoints:"
-            else:
-                traj[i] = dreams.rollout.traj[j]
-                answer_text[i] = "Following the given instruction. Waypoints:"
+    ctx = _KindInputs(
+        keys=keys, speed=speed, command=command, tp=tp, use_cmd=use_cmd, future=future,
+        path=path, accel=accel, yaw_rate=yaw_rate, scene=scene,
+        facts=driving_facts(future, path, speed, command, dt, scene),
+        head=[P.prompt_head(v, c, p, u)
+              for v, c, p, u in zip(speed, command, tp, use_cmd, strict=True)],
+        steps=steps, dt=dt, speed_limit=speed_limit, limits=limits,
+    )
+    out = _KindRows.empty(n, future)
+    for kind, build in ROW_BUILDERS.items():
+        idx = np.nonzero(kinds == kind)[0]
+        if len(idx):
+            build(ctx, idx, out)
+    prompt, answer_text, traj, dream_traj = out.prompt, out.answer_text, out.traj, out.dream_traj
+    dream_mode, itype, safe, reason = out.dream_mode, out.itype, out.safe, out.reason
     st = compute_soft_targets(traj.astype(np.float32), anchors, top_n=top_n, gamma=gamma)
     answers = [f"{a} {P.anchor_suffix(k)}" for a, k in zip(answer_text, st.anchor_id, strict=True)]
     agents = scene.agents[:, :max_agents]
@@ -330,6 +379,17 @@ def _shifted_rows(
                       shift=(d[idx], psi[idx], cfg.recover_s))
 
 
+def _with_images(part: pa.Table, scene_src: LogScene | None, opts: ImageOptions,
+                 stats: ImageStats, warnings: list[str]) -> pa.Table:
+    """``part`` with its image columns (:func:`~anchortools.dataset.images.attach_images`)."""
+    hist: list[list[dict[str, Any] | None]] | None = None
+    if opts.history_frames:
+        t0 = part.column("t0_ns").to_numpy()
+        hist = (scene_src.frame_history_refs(t0, opts.history_frames) if scene_src is not None
+                else [[None] * opts.history_frames for _ in range(part.num_rows)])
+    return attach_images(part, hist, opts, stats, warnings)
+
+
 def _augment_info(cfg: ShiftConfig | None, rows: int | None) -> dict[str, Any] | None:
     if cfg is None:
         return None
@@ -365,6 +425,7 @@ def make_dataset(
     overwrite: bool = False,
     progress: bool = False,
     augment: ShiftConfig | None = None,
+    images: ImageOptions | None = None,
 ) -> dict[str, Any]:
     """Build a dataset folder; return its ``info.json`` content.
 
@@ -389,6 +450,8 @@ def make_dataset(
             in the train split only, a share of the moving samples get one extra ``driving`` row
             whose ego is shifted and turned, its label recovering onto the expert's path. Their
             sample ids end in :data:`SHIFT_SUFFIX`.
+        images: materialise each row's camera frame (and its previous ones) into the row
+            (:mod:`anchortools.dataset.images`); needs ``logs_dir`` with a ``frames`` table.
 
     Raises:
         InputError: bad stores, mismatched trajectory specs, bad options.
@@ -403,6 +466,12 @@ def make_dataset(
         weights = parse_mix(mix)
     except ValueError as err:
         raise InputError(out_dir, f"--mix: {err}") from None
+    if images is not None and logs_dir is None:
+        raise InputError(out_dir, "--images needs --logs (the log store whose frames/ table "
+                         "references the camera frames)")
+    if images is not None and augment is not None:
+        raise InputError(out_dir, "--images with --augment shift is not supported yet (the "
+                         "recovery rows would need their camera frame shifted too)")
     if max_agents < 0:
         raise InputError(out_dir, f"max_agents must be >= 0, got {max_agents}")
     if not (np.isfinite(gamma) and gamma > 0):
@@ -457,6 +526,9 @@ def make_dataset(
         for t in ("poses", "agents", "frames"):
             if (logs_path / t).is_dir():
                 inputs["logs"][f"{t}_sha256"] = file_sha256(logs_path / t)
+        if images is not None and not parts["frames"]:
+            raise InputError(logs_path, "--images: the log store has no frames/ table (no log "
+                             "had a camera topic when it was ingested)")
         missing = sorted(set(groups) - set(parts["poses"]))
         if missing:
             warnings.append(
@@ -465,6 +537,8 @@ def make_dataset(
                 + (" ..." if len(missing) > 5 else "")
             )
     schema = row_schema(steps, hs, pp, max_agents, top_n, frame)
+    out_schema = schema if images is None else pa.schema([*schema, *image_fields(images)])
+    img_stats = ImageStats()
     limits = Limits()
     settings = RowSettings(spec, anchors, weights, seed, max_agents, top_n, gamma, limits, schema)
     stats: dict[str, dict[str, Counter[str]]] = {
@@ -479,7 +553,7 @@ def make_dataset(
     }
     n_scene = n_frames = n_shifted = 0
     with OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset") as tmp:
-        writer = SplitWriter(tmp, schema, rows_per_part)
+        writer = SplitWriter(tmp, out_schema, rows_per_part)
         bar = progress_bar(total=sum(counts.values()), unit="sample", desc="make-dataset",
                            enabled=progress)
         try:
@@ -508,6 +582,8 @@ def make_dataset(
                         n_shifted += extra.num_rows
                         parts_out.append(extra)
                 for part in parts_out:  # the log's rows, then its recovery rows
+                    if images is not None:
+                        part = _with_images(part, scene_src, images, img_stats, warnings)
                     writer.write(sp, to_frame(part, frame))
                     for col in ("kind", "instruction_type", "safe", "dream_mode", "nav_source"):
                         vals = part.column(col).to_pylist()
@@ -562,7 +638,8 @@ def make_dataset(
             "rows_with_scene": int(n_scene),
             "rows_with_frame": int(n_frames),
             "augment": _augment_info(augment, n_shifted),
-            "columns": [f.name for f in schema],
+            "images": None if images is None else {**images.as_dict(), **img_stats.as_dict()},
+            "columns": [f.name for f in out_schema],
             "warnings": warnings,
         }
         (tmp / "info.json").write_text(json.dumps(info, indent=2) + "\n")
@@ -581,6 +658,7 @@ def make_dataset(
                 "log_speed_limits_kmh": dict(log_speed_limits_kmh or {}),
                 "rows_per_part": rows_per_part,
                 "augment": _augment_info(augment, None),
+                "images": None if images is None else images.as_dict(),
             },
             inputs=inputs,
             counts={"rows": info["rows"], **{s: split_info[s]["rows"] for s in SPLITS}},

@@ -59,6 +59,7 @@ def _describe_dataset(
             for s in SPLITS
         },
         "warnings": info.get("warnings", []),
+        "images": info.get("images"),
         "examples": [],
     }
     split = next((s for s in SPLITS if split_files(folder, s)), None)
@@ -81,6 +82,15 @@ def _describe_dataset(
                 "frame_ref": batch["frame_ref"][i],
             }
         )
+        if "image" in batch:
+            from anchortools.images import decode_image
+
+            cell = batch["image"][i]
+            img = decode_image(cell["bytes"])
+            out["examples"][-1]["image"] = {
+                "size": [int(img.shape[1]), int(img.shape[0])], "bytes": len(cell["bytes"]),
+                "missing": bool(batch["image_missing"][i]),
+            }
     if plot is not None:
         from anchortools.dataset.plot import plot_rows
 
@@ -117,6 +127,11 @@ def format_description(desc: dict[str, Any]) -> str:
     for s, v in desc["splits"].items():
         kinds = ", ".join(f"{k}={c}" for k, c in v["kind"].items())
         lines.append(f"  {s}: {v['rows']} rows from {v['logs']} log(s)  [{kinds}]")
+    im = desc.get("images")
+    if im:
+        lines.append(f"  images: {im['size'][0]}x{im['size'][1]} {im['format']}, "
+                     f"{im['rows_with_image']} rows with a frame, {im['rows_blank']} blank, "
+                     f"{im['rows_dropped']} dropped, history {im['history_frames']}")
     for w in desc["warnings"]:
         lines.append(f"  warning: {w}")
     for ex in desc["examples"]:
@@ -124,6 +139,8 @@ def format_description(desc: dict[str, Any]) -> str:
             f"  - [{ex['split']}] {ex['kind']}"
             + (f"/{ex['instruction_type']}" if ex["instruction_type"] else "")
             + f"  {ex['sample_id']}  agents={ex['agents']}"
+            + (f"  image={ex['image']['size'][0]}x{ex['image']['size'][1]}"
+               + (" (blank)" if ex["image"]["missing"] else "") if "image" in ex else "")
         )
         lines.append(f"      prompt: {ex['prompt']}")
         lines.append(f"      answer: {ex['answer']}")

@@ -12,6 +12,20 @@ from anchortools.geometry import to_world
 __all__ = ["plot_rows"]
 
 
+def _draw_image(ax: Any, cell: dict[str, Any] | None, missing: bool) -> None:
+    from anchortools.images import decode_image
+
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if cell is None or not cell.get("bytes"):
+        ax.set_title("no frame", fontsize=9)
+        return
+    img = decode_image(cell["bytes"])
+    ax.imshow(img)
+    ax.set_title(f"camera {img.shape[1]}x{img.shape[0]}" + (" (blank: missing)" if missing
+                                                            else ""), fontsize=9)
+
+
 def plot_rows(
     rows: dict[str, Any], anchors: np.ndarray | None, out: str | Path, max_rows: int = 6
 ) -> Path:
@@ -19,7 +33,8 @@ def plot_rows(
 
     Each panel (ego frame, x forward up, y left to the left): the expert future (black), the
     row's target trajectory (blue; the dream where it is followed), the dreamed trajectory
-    (orange dashes, where the row has one), the nearest anchor (green), agents at t0 as boxes.
+    (orange dashes, where the row has one), the nearest anchor (green), agents at t0 as boxes;
+    beside it, the row's camera frame where the dataset stores images (``--images``).
     """
     import matplotlib
 
@@ -30,12 +45,19 @@ def plot_rows(
     n = min(max_rows, len(rows["kind"]))
     cols = min(3, max(n, 1))
     nrows = max(1, int(np.ceil(n / cols)))
-    fig, axes = plt.subplots(nrows, cols, figsize=(4.2 * cols, 5.0 * nrows), squeeze=False)
+    images = rows.get("image")
+    per = 2 if images is not None else 1  # axes per row panel: [image,] trajectories
+    fig, axes = plt.subplots(nrows, cols * per, figsize=(4.2 * cols * per, 5.0 * nrows),
+                             squeeze=False)
     for i in range(nrows * cols):
-        ax = axes[i // cols][i % cols]
+        ax = axes[i // cols][(i % cols) * per + per - 1]
         if i >= n:
-            ax.axis("off")
+            for j in range(per):
+                axes[i // cols][(i % cols) * per + j].axis("off")
             continue
+        if images is not None:
+            _draw_image(axes[i // cols][(i % cols) * per], images[i],
+                        bool(np.asarray(rows.get("image_missing", [False] * n))[i]))
 
         def draw(xy: np.ndarray, **kw: Any) -> None:
             xy = np.concatenate([[[0.0, 0.0]], np.asarray(xy, np.float64)])

@@ -3,7 +3,8 @@
 Fixed-size list columns come back reshaped: ``trajectory``, ``expert_future`` and
 ``dream_trajectory`` as ``(B, T, 2)`` (NaN rows where a row has no dream), ``history``
 ``(B, H, 2)``, ``path`` ``(B, P, 2)``, ``agents`` ``(B, max_agents, F)``; strings as object
-arrays; ``frame_ref`` as a list of dicts (or None).
+arrays; ``frame_ref`` and ``image`` as lists of dicts (or None), ``history_images`` as a list
+of lists of them.
 """
 
 from __future__ import annotations
@@ -68,7 +69,9 @@ def table_to_numpy(table: pa.Table, info: dict[str, Any]) -> dict[str, Any]:
     }
     for name in table.column_names:
         col = table.column(name).combine_chunks()
-        if pa.types.is_fixed_size_list(col.type):
+        if pa.types.is_fixed_size_list(col.type) and pa.types.is_struct(col.type.value_type):
+            out[name] = col.to_pylist()  # history_images: per row a list of image cells
+        elif pa.types.is_fixed_size_list(col.type):
             width = col.type.list_size
             flat = (
                 col.flatten()

@@ -334,24 +334,36 @@ class LogScene:
         self.cam_offset = frames.column("offset").to_numpy()[sel][order].astype(np.int64)
         self.cam_tol_ns = int(tol_s * 1e9)
 
+    def _ref(self, i: int) -> dict[str, Any]:
+        return {
+            "source": str(self.cam_source[i]),
+            "sensor": self.frame_sensor,
+            "t_ns": int(self.cam_t[i]),
+            "format": str(self.cam_format[i]),
+            "offset": int(self.cam_offset[i]),
+        }
+
+    def frame_history_refs(self, t0_ns: np.ndarray, n: int) -> list[list[dict[str, Any] | None]]:
+        """The ``n`` primary-camera frames before each row's frame (oldest first): the previous
+        frames of the camera's own sequence, None before the log's first frame or where the row
+        has no frame."""
+        t0 = np.asarray(t0_ns, dtype=np.int64)
+        if self.frame_sensor is None or n <= 0:
+            return [[None] * max(n, 0) for _ in range(len(t0))]
+        idx, ok = _nearest_index(self.cam_t, t0, self.cam_tol_ns)
+        out: list[list[dict[str, Any] | None]] = []
+        for i, good in zip(idx.tolist(), ok.tolist(), strict=True):
+            out.append([self._ref(j) if good and j >= 0 else None for j in range(i - n, i)])
+        return out
+
     def frame_refs(self, t0_ns: np.ndarray) -> list[dict[str, Any] | None]:
         """The primary camera's frame nearest to each t0 (within the tolerance), or None."""
         t0 = np.asarray(t0_ns, dtype=np.int64)
         if self.frame_sensor is None:
             return [None] * len(t0)
         idx, ok = _nearest_index(self.cam_t, t0, self.cam_tol_ns)
-        return [
-            {
-                "source": str(self.cam_source[i]),
-                "sensor": self.frame_sensor,
-                "t_ns": int(self.cam_t[i]),
-                "format": str(self.cam_format[i]),
-                "offset": int(self.cam_offset[i]),
-            }
-            if good
-            else None
-            for i, good in zip(idx.tolist(), ok.tolist(), strict=True)
-        ]
+        return [self._ref(i) if good else None
+                for i, good in zip(idx.tolist(), ok.tolist(), strict=True)]
 
 
 def path_coordinates(points: np.ndarray, path: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,187 @@
+"""``make-dataset --images``: camera frames from the logs materialised into the rows.
+
+A short simulated episode with a camera (PNG frames at 2 Hz) and a real log without one (the
+Husky bag) go through ingest -> normalize -> build-codebook -> make-dataset --images; the stored
+images are checked against the frames read straight from the MCAP with the ``mcap`` library
+and resized with Pillow.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from anchortools.cli.main import app
+
+pytest.importorskip("highway_env")
+
+REAL = "robot_localization/test1.bag"  # no camera
+
+
+def _ok(args: list[str]) -> None:
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, (args, res.output, res.exception)
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory: pytest.TempPathFactory, shared_data: Path) -> dict[str, Path]:
+    r = tmp_path_factory.mktemp("img")
+    _ok(["simulate", "-o", str(r / "sim"), "--scenario", "highway", "--episodes", "1",
+         "--duration", "10", "--camera"])
+    _ok(["ingest", str(shared_data / REAL), str(r / "sim"), "-o", str(r / "logs")])
+    _ok(["normalize", str(r / "logs"), "-o", str(r / "samples")])
+    _ok(["build-codebook", str(r / "samples"), "-o", str(r / "codebook"), "-k", "8",
+         "--n-init", "1"])
+    return {"root": r, "sim": r / "sim", "logs": r / "logs", "samples": r / "samples",
+            "codebook": r / "codebook"}
+
+
+def _build(stores: dict[str, Path], name: str, *extra: str) -> Path:
+    out = stores["root"] / name
+    _ok(["make-dataset", str(stores["samples"]), "--codebook", str(stores["codebook"]),
+         "--logs", str(stores["logs"]), "-o", str(out), "--mix", "driving=1", *extra])
+    return out
+
+
+def _rows(ds: Path) -> list[dict]:
+    rows: list[dict] = []
+    for f in sorted(ds.glob("*/*.parquet")):
+        rows.extend(pq.read_table(f).to_pylist())
+    return rows
+
+
+def _mcap_frames(sim: Path) -> dict[int, np.ndarray]:
+    """Every logged camera frame of the simulated episode by its header stamp, decoded with the
+    mcap library and Pillow (independently of anchortools)."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from PIL import Image
+
+    out: dict[int, np.ndarray] = {}
+    for f in sorted(sim.glob("*.mcap")):
+        with open(f, "rb") as fh:
+            reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+            topics = ["/camera/front/compressed"]
+            for _s, _c, _m, msg in reader.iter_decoded_messages(topics=topics):
+                t = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+                out[t] = np.asarray(Image.open(io.BytesIO(bytes(msg.data))).convert("RGB"))
+    return out
+
+
+def _pil(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+def test_images_match_the_logged_frames(stores: dict[str, Path]) -> None:
+    from PIL import Image
+
+    ds = _build(stores, "png", "--images", "--image-size", "64x32", "--image-format", "png")
+    info = json.loads((ds / "info.json").read_text())
+    rows = _rows(ds)
+    frames = _mcap_frames(stores["sim"])
+    assert len(frames) >= 15
+    sim_rows = [r for r in rows if r["frame_ref"] is not None]
+    assert sim_rows and len(sim_rows) == len(rows)  # drop (the default): the bag's rows are gone
+    im = info["images"]
+    assert im["rows_dropped"] > 0 and im["rows_with_image"] == len(rows) and im["rows_blank"] == 0
+    assert im["size"] == [64, 32] and im["format"] == "png"
+    assert info["rows"] == len(rows)
+    for r in sim_rows:
+        ref = r["frame_ref"]
+        assert abs(ref["t_ns"] - r["t0_ns"]) <= 100_000_000
+        src = frames[ref["t_ns"]]
+        want = np.asarray(Image.fromarray(src).resize((64, 32), Image.Resampling.BILINEAR))
+        got = _pil(r["image"]["bytes"])
+        assert got.shape == (32, 64, 3)
+        assert np.abs(got.astype(int) - want.astype(int)).max() <= 1
+        assert r["image_missing"] is False
+
+
+def test_blank_keeps_rows_without_a_frame(stores: dict[str, Path]) -> None:
+    plain = _rows(_build(stores, "plain"))
+    ds = _build(stores, "blank", "--images", "--image-size", "32x32", "--on-missing-image",
+                "blank")
+    rows = _rows(ds)
+    assert len(rows) == len(plain)
+    info = json.loads((ds / "info.json").read_text())
+    missing = [r for r in rows if r["frame_ref"] is None]
+    assert missing and info["images"]["rows_blank"] == len(missing)
+    for r in rows:
+        assert r["image_missing"] is (r["frame_ref"] is None)
+    for r in missing:
+        assert _pil(r["image"]["bytes"]).max() <= 8  # black (JPEG may ring a little)
+    # the images change nothing else in a row
+    base = {r["sample_id"]: r for r in plain}
+    for r in rows:
+        b = base[r["sample_id"]]
+        assert {k: v for k, v in r.items() if k in b} == b
+
+
+def test_history_frames_are_the_previous_frames(stores: dict[str, Path]) -> None:
+    ds = _build(stores, "hist", "--images", "--image-size", "32x16", "--image-format", "png",
+                "--history-frames", "2")
+    rows = _rows(ds)
+    frames = _mcap_frames(stores["sim"])
+    times = np.array(sorted(frames))
+    from PIL import Image
+
+    checked = 0
+    for r in rows:
+        hist = r["history_images"]
+        assert len(hist) == 2
+        k = int(np.searchsorted(times, r["frame_ref"]["t_ns"]))
+        for j, cell in enumerate(hist):  # oldest first
+            src = k - 2 + j
+            if src < 0:
+                assert cell is None
+                continue
+            want = np.asarray(Image.fromarray(frames[int(times[src])]).resize(
+                (32, 16), Image.Resampling.BILINEAR))
+            assert np.abs(_pil(cell["bytes"]).astype(int) - want.astype(int)).max() <= 1
+            checked += 1
+    assert len(rows) >= 3 and checked >= len(rows)
+
+
+def test_hugging_face_opens_the_image_column(stores: dict[str, Path]) -> None:
+    datasets = pytest.importorskip("datasets")
+    ds = _build(stores, "hf", "--images", "--image-size", "48x24")
+    files = sorted(str(f) for f in (ds / "train").glob("*.parquet"))
+    d = datasets.load_dataset("parquet", data_files={"train": files}, split="train")
+    d = d.cast_column("image", datasets.Image())
+    img = d[0]["image"]
+    assert img.size == (48, 24)
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["--images", "--image-size", "4x4"], "8 to 4096"),
+        (["--images", "--crop", "0.5,0,0.2,1"], "left < right"),
+        (["--images", "--augment", "shift"], "not supported"),
+    ],
+)
+def test_bad_image_options_fail_cleanly(stores: dict[str, Path], extra: list[str],
+                                        needle: str) -> None:
+    out = stores["root"] / "bad"
+    res = CliRunner().invoke(app, ["make-dataset", str(stores["samples"]), "--codebook",
+                                   str(stores["codebook"]), "--logs", str(stores["logs"]),
+                                   "-o", str(out), *extra])
+    assert res.exit_code == 2, res.output
+    assert needle in res.output
+    assert not out.exists()
+
+
+def test_images_need_frames(stores: dict[str, Path], tmp_path: Path) -> None:
+    res = CliRunner().invoke(app, ["make-dataset", str(stores["samples"]), "--codebook",
+                                   str(stores["codebook"]), "-o", str(tmp_path / "x"),
+                                   "--images"])
+    assert res.exit_code == 2 and "--images needs --logs" in res.output
+    assert not (tmp_path / "x").exists()
