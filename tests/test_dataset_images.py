@@ -185,3 +185,23 @@ def test_images_need_frames(stores: dict[str, Path], tmp_path: Path) -> None:
                                    "--images"])
     assert res.exit_code == 2 and "--images needs --logs" in res.output
     assert not (tmp_path / "x").exists()
+
+
+def test_inspect_shows_the_frame(stores: dict[str, Path]) -> None:
+    from PIL import Image
+
+    from anchortools.dataset.inspect import describe, format_description
+
+    ds = _build(stores, "insp", "--images", "--image-size", "40x20", "--on-missing-image",
+                "blank")
+    desc = describe(ds, rows=3, plot=stores["root"] / "rows.png")
+    ex = desc["examples"]
+    assert ex and all(e["image"]["size"] == [40, 20] for e in ex)
+    assert all(e["image"]["missing"] is (e["frame_ref"] is None) for e in ex)
+    text = format_description(desc)
+    assert "images: 40x20 jpeg" in text and "image=40x20" in text
+    with Image.open(desc["plot"]) as im:
+        w = im.size[0]
+    plain = describe(_build(stores, "insp_plain"), rows=0, plot=stores["root"] / "plain.png")
+    with Image.open(plain["plot"]) as im:
+        assert w > im.size[0]  # the image panels widen the figure
