@@ -221,17 +221,22 @@ def test_simulate_logs_the_live_render_on_the_row_grid(tmp_path: Path) -> None:
     assert checked == 8
 
 
-def test_every_dataset_row_references_the_frame_at_its_t0(tmp_path: Path) -> None:
-    """simulate --camera -> ingest -> normalize -> make-dataset: each row's frame is the one
-    logged at exactly its t0 (the camera's 2 Hz on the 0.5 s stride grid)."""
+def test_a_dataset_row_holds_the_live_frame_of_its_t0(tmp_path: Path) -> None:
+    """simulate --camera -> ingest -> normalize -> make-dataset --images: each row's frame is
+    the one logged at exactly its t0, and its stored image and history are what drive's live
+    camera gives for the same simulator state (one rendering function, one materialise)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from anchortools.dataset.build import make_dataset
+    from anchortools.dataset.images import ImageOptions
+    from anchortools.drive.inputs import LiveFrames
+    from anchortools.images import ImageSpec, decode_image
     from anchortools.ingest.pipeline import ingest
     from anchortools.normalize.pipeline import normalize
     from anchortools.normalize.spec import TrajectorySpec
     from anchortools.sim import simulate
+    from anchortools.sim.pipeline import plan_episodes
     from anchortools.testing.stores import write_synthetic_codebook
 
     spec = TrajectorySpec()
@@ -241,13 +246,43 @@ def test_every_dataset_row_references_the_frame_at_its_t0(tmp_path: Path) -> Non
     ingest([tmp_path / "sim"], logs, progress=False)
     normalize(logs, samples, spec, progress=False)
     write_synthetic_codebook(tmp_path / "cb", steps=spec.steps, dt=spec.dt, k=16)
-    make_dataset(samples, tmp_path / "cb", ds, logs_dir=logs, mix="driving=1", max_agents=8)
-    rows = pa.concat_tables([pq.read_table(f) for f in sorted(ds.rglob("part-*.parquet"))])
-    assert rows.num_rows >= 8
-    for t0, ref in zip(rows.column("t0_ns").to_pylist(), rows.column("frame_ref").to_pylist(),
-                       strict=True):
+    image_spec = ImageSpec.from_dict(IMAGES)
+    make_dataset(samples, tmp_path / "cb", ds, logs_dir=logs, mix="driving=1", max_agents=8,
+                 images=ImageOptions(spec=image_spec, history_frames=2))
+    table = pa.concat_tables([pq.read_table(f) for f in sorted(ds.rglob("part-*.parquet"))])
+    rows = {r["t0_ns"]: r for r in table.to_pylist()}
+    assert len(rows) >= 8
+    for t0, r in rows.items():
+        ref = r["frame_ref"]
         assert ref is not None and ref["sensor"] == "/camera/front/compressed"
         assert ref["t_ns"] == t0 and ref["format"] == "png"
+    # replay the episode as simulate steps it; drive's live camera at each row's t0
+    ep = plan_episodes("intersection", 1, 2, duration=9.0, camera=True)[0]
+    scene = build_scene(ep.scenario, ep.seed, ep.driver, render=True, variant=ep.variant)
+    live = LiveFrames(SPEC, image_spec, 2, 500_000_000)
+    step_ns = 1_000_000_000 // ep.sim_hz
+    live.observe(ep.t0_ns, scene)
+    checked = 0
+    for step in range(1, round(9.0 * ep.sim_hz) + 1):
+        if scene.tick is not None and (step - 1) % ep.sim_hz == 0:
+            scene.tick((step - 1) / ep.sim_hz)
+        scene.road.act()
+        scene.road.step(1.0 / ep.sim_hz)
+        t = ep.t0_ns + step * step_ns
+        if step % 5 == 0:
+            live.observe(t, scene)
+        if t not in rows:
+            continue
+        image, valid = live.window(t)
+        r = rows[t]
+        np.testing.assert_array_equal(image[-1].transpose(1, 2, 0),
+                                      decode_image(r["image"]["bytes"]))
+        hist = r["history_images"]
+        assert [h is not None for h in hist] == valid[:-1].tolist() == [True, True]
+        for k, h in enumerate(hist):
+            np.testing.assert_array_equal(image[k].transpose(1, 2, 0), decode_image(h["bytes"]))
+        checked += 1
+    assert checked == len(rows)
 
 
 # -- drive: the live camera of a vision run ----------------------------------------------------
