@@ -36,6 +36,7 @@ __all__ = [
     "DEFAULT_NOISE_SCALE",
     "DEFAULT_N_INIT",
     "DEFAULT_PLAN_HZ",
+    "DEFAULT_SCENE",
     "DEFAULT_SELECTION",
     "DEFAULT_SHIFT_FRACTION",
     "DEFAULT_SHIFT_MAX_DEG",
@@ -44,6 +45,7 @@ __all__ = [
     "DEFAULT_SPLIT",
     "DEFAULT_SPREAD_SAMPLES",
     "DEFAULT_TOP_N",
+    "DEFAULT_VISION",
     "DRIVE_PLANNERS",
     "EXPORT_FRAMES",
     "FIT_SPLITS",
@@ -52,10 +54,12 @@ __all__ = [
     "FLOW_SUPERVISIONS",
     "LOG_FORMATS",
     "LOG_TARGETS",
+    "SCENES",
     "SELECTIONS",
     "SPLITS",
     "TABLE_PRESETS",
     "TIME_UNITS",
+    "VISIONS",
 ]
 
 #: Nearest anchors sharing the paper's soft target (top-N).
@@ -114,6 +118,11 @@ BACKBONES = ("small", "hf")
 FLOW_SUPERVISIONS = ("matched", "topm")
 #: The final candidate: DARF's confidence (the paper) or confidence x decision.
 SELECTIONS = ("confidence", "joint")
+#: What reads the camera frames: nothing, a small convolutional stem (trains on a CPU), or
+#: the vision tower of a local Hugging Face model.
+VISIONS = ("none", "patch", "hf")
+#: The agent-list scene tokens: kept (``agents``) or dropped (``none``).
+SCENES = ("agents", "none")
 #: Width of the small backbone and DARF.
 DEFAULT_HIDDEN = 128
 #: Euler steps of DARF at inference.
@@ -126,6 +135,8 @@ DEFAULT_BACKBONE = "small"
 DEFAULT_FLOW_SPACE = "principal"
 DEFAULT_FLOW_SUPERVISION = "topm"
 DEFAULT_SELECTION = "confidence"
+DEFAULT_VISION = "none"
+DEFAULT_SCENE = "agents"
 
 # eval, drive
 #: Where eval and drive run the model (``TrainConfig.device`` for training).

@@ -20,12 +20,16 @@ from anchortools.defaults import (
     DEFAULT_FLOW_SUPERVISION,
     DEFAULT_HIDDEN,
     DEFAULT_NOISE_SCALE,
+    DEFAULT_SCENE,
     DEFAULT_SELECTION,
+    DEFAULT_VISION,
     FLOW_SPACES,
     FLOW_SUPERVISIONS,
     FLOWS,
     LOG_TARGETS,
+    SCENES,
     SELECTIONS,
+    VISIONS,
 )
 from anchortools.train.config import DEVICES, SCHEDULES, SELECTS, TrainConfig
 
@@ -48,6 +52,10 @@ if TYPE_CHECKING:
 
     class Device(str, Enum): ...
     class LogTarget(str, Enum): ...
+
+    class Vision(str, Enum): ...
+
+    class Scene(str, Enum): ...
 else:
     Decision = choices("Decision", DECISIONS)
     Flow = choices("Flow", FLOWS)
@@ -59,6 +67,8 @@ else:
     FlowSpace = choices("FlowSpace", FLOW_SPACES)
     Device = choices("Device", DEVICES)
     LogTarget = choices("LogTarget", LOG_TARGETS)
+    Vision = choices("Vision", VISIONS)
+    Scene = choices("Scene", SCENES)
 
 _T = TrainConfig  # the defaults of the flags below are TrainConfig's and ModelConfig's
 
@@ -96,6 +106,22 @@ def train_cmd(
     hidden: Annotated[
         int | None,
         typer.Option(help=f"Width of the small backbone and DARF (default {DEFAULT_HIDDEN})."),
+    ] = None,
+    vision: Annotated[
+        Vision | None,
+        typer.Option(help=f"What reads the camera frames (a dataset made with --images): none, "
+                          f"patch (a small conv stem, trains on a CPU) or hf (the vision tower "
+                          f"of --vision-path); default {DEFAULT_VISION}."),
+    ] = None,
+    vision_path: Annotated[
+        Path | None,
+        typer.Option(help="Local Hugging Face vision model folder (--vision hf): SigLIP, "
+                          "CLIP, ... with its image processor."),
+    ] = None,
+    scene: Annotated[
+        Scene | None,
+        typer.Option(help=f"The agent-list scene tokens: agents (kept) or none (dropped: the "
+                          f"camera only with --vision); default {DEFAULT_SCENE}."),
     ] = None,
     stage1_epochs: Annotated[
         int | None,
@@ -187,6 +213,7 @@ def train_cmd(
     \b
         anchortools train out/dataset -o out/run --stage1-epochs 2 --stage2-epochs 2
         anchortools train out/dataset -o out/run2 --config out/run/config.json --seed 1
+        anchortools train out/dataset-images -o out/run-cam --vision patch --scene none
         torchrun --nproc_per_node 4 "$(which anchortools)" train out/dataset \\
             -o out/run --device cuda
     """
@@ -207,7 +234,9 @@ def train_cmd(
         "hidden": hidden, "hf_path": str(hf_path) if hf_path else None,
         "reason_first": reason_first, "selection": value(selection),
         "flow_supervision": value(flow_supervision), "flow_space": value(flow_space),
-        "noise_scale": noise_scale}
+        "noise_scale": noise_scale, "vision": value(vision),
+        "vision_path": str(vision_path.absolute()) if vision_path else None,
+        "scene": value(scene)}
     given: dict[str, Any] = {
         "stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
         "batch_size": batch_size, "lr": lr, "seed": seed, "device": value(device),

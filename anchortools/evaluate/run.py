@@ -225,9 +225,18 @@ def evaluate(
             f"dataset is in the {frame!r} frame, the run {run_dir} was trained in "
             f"{trained.frame!r} (make the dataset with --frame {trained.frame})",
         )
-    ds = AnchorDataset(dataset_dir, split)
+    cfg = trained.model_config
+    ds = AnchorDataset(dataset_dir, split, images=cfg.vision != "none")
     if len(ds) == 0:
         raise InputError(dataset_dir, f"split {split!r} is empty")
+    if cfg.vision != "none" and ds.num_frames < cfg.num_frames:
+        raise InputError(dataset_dir / "info.json",
+                         f"the run reads {cfg.num_frames} camera frame(s) per row (vision "
+                         f"{cfg.vision}), the dataset has {ds.num_frames} (make it with "
+                         f"make-dataset --images and {cfg.history_frames} history frames)"
+                         if ds.num_frames else
+                         f"has no camera images: the run {run_dir} reads them (vision "
+                         f"{cfg.vision}); make the dataset with make-dataset --images")
     t0 = time.perf_counter()
     torch.manual_seed(0)  # the flow's noise: the same report for the same run
     preds = predict_split(trained, ds, batch_size, flow_steps, dev, progress)

@@ -27,28 +27,32 @@ class SceneEncoder(nn.Module):
     """Scene tokens and target-point embeddings, in the backbone's width ``dim``.
 
     Scene tokens, in order: one for speed + command, one for the history (flattened ``H x 2``),
-    one per agent slot (valid where ``agents_mask``).
+    one per agent slot (valid where ``agents_mask``); without ``agents`` (``scene="none"``) the
+    two ego tokens only.
     """
 
-    def __init__(self, dim: int, history_steps: int, agent_features: int) -> None:
+    def __init__(self, dim: int, history_steps: int, agent_features: int,
+                 agents: bool = True) -> None:
         super().__init__()
         self.speed = mlp(1, dim, dim)
         self.command = nn.Embedding(8, dim)
         self.history = mlp(2 * history_steps, dim, dim)
-        self.agent = mlp(agent_features, dim, dim)
+        self.agent = mlp(agent_features, dim, dim) if agents else None
         self.target_point = mlp(2, dim, dim)
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        """Scene tokens ``(B, 2 + A, dim)`` and their mask ``(B, 2 + A)``."""
+        """Scene tokens ``(B, 2 + A, dim)`` and their mask ``(B, 2 + A)`` (``A = 0`` without
+        ``agents``)."""
         speed = batch["speed"].float().reshape(-1, 1) * COORD_SCALE
         ego = self.speed(speed) + self.command(batch["command"].long().clamp(0, 7))
         hist = self.history(batch["history"].float().flatten(1) * COORD_SCALE)
-        agents = self.agent(batch["agents"].float() * COORD_SCALE)
-        tokens = torch.cat([ego[:, None], hist[:, None], agents], dim=1)
-        b = tokens.shape[0]
-        ones = torch.ones(b, 2, dtype=torch.bool, device=tokens.device)
-        mask = torch.cat([ones, batch["agents_mask"].bool()], dim=1)
-        return tokens, mask
+        parts = [ego[:, None], hist[:, None]]
+        b = ego.shape[0]
+        masks = [torch.ones(b, 2, dtype=torch.bool, device=ego.device)]
+        if self.agent is not None:
+            parts.append(self.agent(batch["agents"].float() * COORD_SCALE))
+            masks.append(batch["agents_mask"].bool())
+        return torch.cat(parts, dim=1), torch.cat(masks, dim=1)
 
     def target_points(self, batch: dict) -> torch.Tensor:
         """Embeddings of ``target_point`` and ``target_point_next``: ``(B, 2, dim)``."""
@@ -84,6 +88,7 @@ class SmallBackbone(Backbone):
         super().__init__()
         self.hidden_size = dim
         self.vocab_size = vocab_size
+        self.heads = heads
         self.tokens = nn.Embedding(vocab_size, dim)
         self.positions = nn.Embedding(max_positions, dim)
         nn.init.normal_(self.tokens.weight, std=0.02)
@@ -103,7 +108,15 @@ class SmallBackbone(Backbone):
         pos = torch.arange(length, device=embeds.device)
         x = embeds + self.positions(pos)[None]
         causal = torch.ones(length, length, dtype=torch.bool, device=x.device).triu(1)
-        x = self.encoder(x, mask=causal, src_key_padding_mask=~mask)
+        if bool((mask[:, 1:] & ~mask[:, :-1]).any()):
+            # a masked token before a real one (an invalid camera frame's tokens first in the
+            # row): every token may also attend to itself, so that no query row is all
+            # masked (NaN); no real token attends to a masked one
+            eye = torch.eye(length, dtype=torch.bool, device=x.device)
+            blocked = (causal[None] | ~mask[:, None, :]) & ~eye[None]
+            x = self.encoder(x, mask=blocked.repeat_interleave(self.heads, dim=0))
+        else:  # right padding only (real tokens first): the padding mask
+            x = self.encoder(x, mask=causal, src_key_padding_mask=~mask)
         return self.norm(x)
 
     def logits(self, hidden: torch.Tensor) -> torch.Tensor:

@@ -1,6 +1,6 @@
 """Building an AnchorVLA from a run's files, shared by the trainer, ``eval`` and ``drive``
-(which must not import the trainer): the model from its config, the tokenizer and LM, batches
-to a device."""
+(which must not import the trainer): the model from its config, the tokenizer and LM, the
+vision tower, batches to a device."""
 
 from __future__ import annotations
 
@@ -12,10 +12,13 @@ import torch
 if TYPE_CHECKING:
     from anchortools.model.planner import AnchorVLA
 
-__all__ = ["HF_DIR", "build_model", "load_tokenizer_and_lm", "move_batch"]
+__all__ = ["HF_DIR", "VISION_DIR", "build_model", "load_tokenizer_and_lm", "load_vision",
+           "move_batch"]
 
 #: The run's own Hugging Face files (tokenizer, LM config) for ``backbone="hf"``.
 HF_DIR = "hf"
+#: The run's own Hugging Face vision files (tower config, image processor) for ``vision="hf"``.
+VISION_DIR = "vision"
 
 
 def move_batch(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
@@ -23,14 +26,31 @@ def move_batch(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
 
 
-def build_model(model_cfg: Any, anchors: Any, tokenizer: Any, lm: Any = None) -> AnchorVLA:
-    """``AnchorVLA(config, anchors, tokenizer)`` (imported here: the model package is heavy)."""
+def build_model(model_cfg: Any, anchors: Any, tokenizer: Any, lm: Any = None,
+                vision: tuple[Any, Any] | None = None) -> AnchorVLA:
+    """``AnchorVLA(config, anchors, tokenizer)`` (imported here: the model package is heavy);
+    ``lm`` and ``vision`` (``(tower, image_processor)``) as :func:`load_tokenizer_and_lm` and
+    :func:`load_vision` give them."""
     from anchortools.model.planner import AnchorVLA
 
     a = torch.as_tensor(anchors, dtype=torch.float32)
-    return AnchorVLA(model_cfg, a, tokenizer, lm=lm) if lm is not None else AnchorVLA(
-        model_cfg, a, tokenizer
-    )
+    return AnchorVLA(model_cfg, a, tokenizer, lm=lm, vision=vision)
+
+
+def load_vision(run_dir: Path, model_cfg: Any, from_run: bool = True
+                ) -> tuple[Any, Any] | None:
+    """For ``vision="hf"`` the vision tower and its image processor: from the run's own
+    ``RUN/vision/`` (``from_run``, where it exists: the weights come from the checkpoint, so
+    the source folder may be gone), else pretrained from ``vision_path``; None for the other
+    visions (the patch stem needs no files)."""
+    if model_cfg.vision != "hf":
+        return None
+    from anchortools.model.vision import load_hf_vision, load_hf_vision_from_run
+
+    saved = Path(run_dir) / VISION_DIR
+    if from_run and (saved / "config.json").is_file():
+        return load_hf_vision_from_run(saved)
+    return load_hf_vision(model_cfg.vision_path)
 
 
 def load_tokenizer_and_lm(run_dir: Path, model_cfg: Any, from_run: bool = True

@@ -5,7 +5,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-__all__ = ["BACKBONES", "DECISIONS", "FLOWS", "FLOW_SPACES", "ModelConfig"]
+from anchortools.defaults import SCENES, VISIONS
+
+__all__ = ["BACKBONES", "DECISIONS", "FLOWS", "FLOW_SPACES", "SCENES", "VISIONS", "ModelConfig"]
 
 #: DAAR decision heads: autoregressive anchor tokens, a learnable query, or none (all K anchors).
 DECISIONS = ("ar", "query", "none")
@@ -87,6 +89,20 @@ class ModelConfig:
             log-probabilities over the top-M).
         noise_scale: the flow starts from ``z_0 = noise_scale * eps`` at inference (1 = the
             paper; smaller values move each candidate toward its conditional mean).
+        vision: what reads the batch's camera frames (``image``, ``image_valid``): ``none``
+            (no image tokens), ``patch`` (a small convolutional stem,
+            :class:`anchortools.model.vision.PatchStem`) or ``hf`` (the vision tower of the
+            local Hugging Face model at ``vision_path``); the image tokens come first in the
+            sequence, as in SimLingo.
+        vision_path: local folder of a Hugging Face vision model (required for ``vision="hf"``).
+        image_size: ``[width, height]`` of the frames the model reads (the dataset's
+            ``info.json["images"]["size"]``; required with a vision); frames of another size
+            are resized inside the model.
+        history_frames: past frames per row besides the current one (the dataset's
+            ``info.json["images"]["history_frames"]``): the model reads ``1 + history_frames``.
+        scene: ``agents``: one scene token per agent slot (the agent list) after the ego
+            tokens; ``none``: no agent tokens (the speed + command and history tokens stay), so
+            a run reads the camera only, the agent list only, or both.
     """
 
     num_anchors: int
@@ -124,6 +140,11 @@ class ModelConfig:
     flow_supervision: str = "topm"
     selection: str = "confidence"
     noise_scale: float = 1.0
+    vision: str = "none"
+    vision_path: str | None = None
+    image_size: list[int] | None = None
+    history_frames: int = 0
+    scene: str = "agents"
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, what: str) -> None:
@@ -189,6 +210,29 @@ class ModelConfig:
              "noise_scale", "must be in [0, 10]")
         need(isinstance(self.candidate_temperature, (int, float))
              and self.candidate_temperature >= 0, "candidate_temperature", "must be >= 0")
+        need(self.vision in VISIONS, "vision", f"must be one of {VISIONS}")
+        need(self.vision != "hf" or bool(self.vision_path), "vision_path",
+             'is required with vision="hf"')
+        need(self.vision_path is None or isinstance(self.vision_path, str), "vision_path",
+             "must be a folder path")
+        need(self.image_size is None or (
+            isinstance(self.image_size, (list, tuple)) and len(self.image_size) == 2
+            and all(isinstance(x, int) and not isinstance(x, bool) and 8 <= x <= 4096
+                    for x in self.image_size)), "image_size",
+             "must be [width, height], each 8 to 4096 pixels")
+        need(self.vision == "none" or self.image_size is not None, "image_size",
+             "is required with a vision (the dataset's images.size)")
+        need(isinstance(self.history_frames, int) and not isinstance(self.history_frames, bool)
+             and 0 <= self.history_frames <= 64, "history_frames",
+             "must be an integer in [0, 64]")
+        need(self.scene in SCENES, "scene", f"must be one of {SCENES}")
+        if self.image_size is not None:
+            self.image_size = [int(x) for x in self.image_size]
+
+    @property
+    def num_frames(self) -> int:
+        """Frames per row the vision reads: the current one and ``history_frames`` past ones."""
+        return 1 + int(self.history_frames)
 
     @property
     def num_candidates(self) -> int:

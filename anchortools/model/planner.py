@@ -3,11 +3,18 @@
 Sequence of every row (right-padded to the batch's longest), with ``reason_first`` (the
 paper's layout, the default)::
 
-    [speed+command][history][agent_1 .. agent_A][prompt tokens][answer]?[query token]?[<ANCHOR>]
+    [image]?[speed+command][history][agent_1 .. agent_A]?[prompt tokens][answer]?[query token]?
+    [<ANCHOR>]
 
 and without it (the no-reasoning variant)::
 
-    [speed+command][history][agent_1 .. agent_A][prompt tokens][query token]?[<ANCHOR>][answer]?
+    [image]?[speed+command][history][agent_1 .. agent_A]?[prompt tokens][query token]?
+    [<ANCHOR>][answer]?
+
+- the image tokens (``vision`` ``patch`` or ``hf``, :mod:`anchortools.model.vision`) come first,
+  as SimLingo puts the image before the prompt: ``1 + history_frames`` frames, oldest first, each
+  frame's tokens masked out of attention where ``image_valid`` is false; the agent tokens only
+  with ``scene="agents"`` (the default);
 
 - the two ``<TARGET_POINT>`` placeholders of the prompt get the MLP embeddings of
   ``target_point`` and ``target_point_next`` (in that order) instead of their token embeddings;
@@ -44,11 +51,13 @@ from anchortools.model.config import ModelConfig
 from anchortools.model.darf import DARF
 from anchortools.model.heads import ARHead, QueryHead, soft_target_ce, soft_targets
 from anchortools.model.processor import token_rows
+from anchortools.model.vision import VisionEncoder, build_vision
 
 __all__ = ["AnchorVLA", "Prediction", "gumbel_topm", "paper_distance"]
 
 _TENSOR_KEYS = ("trajectory", "history", "target_point", "target_point_next", "speed",
-                "agents", "agents_mask", "topn_ids", "topn_weights", "anchor_id", "command")
+                "agents", "agents_mask", "topn_ids", "topn_weights", "anchor_id", "command",
+                "image", "image_valid")
 
 
 @dataclass
@@ -129,12 +138,14 @@ class AnchorVLA(nn.Module):
         tokenizer: :class:`~anchortools.model.tokenizer.Tokenizer` (small backbone) or the
             :class:`~anchortools.model.hf.HFTokenizer` of :func:`~anchortools.model.hf.load_hf`.
         lm: optional already-loaded causal LM for ``backbone="hf"`` (else ``load_hf(hf_path)``).
+        vision: optional already-loaded ``(tower, image_processor)`` for ``vision="hf"`` (else
+            :func:`~anchortools.model.vision.load_hf_vision` of ``vision_path``).
     """
 
     anchors: torch.Tensor  # buffer (K, T, 2)
 
     def __init__(self, config: ModelConfig, anchors: torch.Tensor, tokenizer: Any,
-                 lm: Any = None) -> None:
+                 lm: Any = None, vision: tuple[Any, Any] | None = None) -> None:
         super().__init__()
         c = config
         anchors = torch.as_tensor(anchors, dtype=torch.float32)
@@ -147,10 +158,16 @@ class AnchorVLA(nn.Module):
         self.config = c
         self.tokenizer = tokenizer
         self.register_buffer("anchors", anchors, persistent=False)
-        self.scene_len = 2 + c.max_agents
+        #: scene tokens (ego + history, and the agent slots with ``scene="agents"``)
+        self.scene_len = 2 + (c.max_agents if c.scene == "agents" else 0)
         self.backbone: Backbone
+        tower, image_processor = vision if vision is not None else (None, None)
+        self.vision: VisionEncoder | None
         if c.backbone == "small":
-            max_pos = self.scene_len + 2 * c.max_prompt_tokens + c.max_answer_tokens + 3
+            self.vision = build_vision(c, c.hidden, tower, image_processor)
+            #: tokens before the prompt: the image tokens, then the scene tokens
+            self.prefix_len = self.scene_len + (self.vision.num_tokens if self.vision else 0)
+            max_pos = self.prefix_len + 2 * c.max_prompt_tokens + c.max_answer_tokens + 3
             self.backbone = SmallBackbone(tokenizer.vocab_size, c.hidden, c.layers, c.heads,
                                           max_pos)
         else:
@@ -164,8 +181,11 @@ class AnchorVLA(nn.Module):
             if tokenizer.vocab_size > self.backbone.vocab_size:
                 raise ValueError(f"tokenizer has {tokenizer.vocab_size} ids, the LM's embeddings "
                                  f"{self.backbone.vocab_size}")
+            self.vision = build_vision(c, self.backbone.hidden_size, tower, image_processor)
+            self.prefix_len = self.scene_len + (self.vision.num_tokens if self.vision else 0)
         dim = self.backbone.hidden_size
-        self.scene = SceneEncoder(dim, c.history_steps, c.agent_features)
+        self.scene = SceneEncoder(dim, c.history_steps, c.agent_features,
+                                  agents=c.scene == "agents")
         self.query_head = (QueryHead(dim, c.num_anchors) if c.decision in ("query", "none")
                            else None)
         self.ar_head = ARHead(tokenizer.anchor_ids)
@@ -193,8 +213,11 @@ class AnchorVLA(nn.Module):
 
     # -- parameter groups --------------------------------------------------------------------
     def backbone_parameters(self) -> list[nn.Parameter]:
-        """Backbone + scene/target-point encoders (the LM head is the tied token embedding)."""
-        return [*self.backbone.parameters(), *self.scene.parameters()]
+        """Backbone + scene/target-point encoders (the LM head is the tied token embedding) +
+        the vision (stem or tower, projector, frame embeddings): what stage 1 trains and stage 2
+        freezes, as the paper freezes the whole VLM in stage 2."""
+        vision = [] if self.vision is None else list(self.vision.parameters())
+        return [*self.backbone.parameters(), *self.scene.parameters(), *vision]
 
     def decision_parameters(self) -> list[nn.Parameter]:
         """Query token + its MLP (``query``, and the auxiliary head of ``none``); empty for
@@ -220,10 +243,29 @@ class AnchorVLA(nn.Module):
         put them in the batch (``answer_ids`` / ``answer_len``)."""
         return token_rows(batch, "answer_ids")
 
-    def _encode(self, batch: dict, answers: list[list[int]] | None, lm: bool = False) -> _Seq:
+    def image_tokens(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The batch's image tokens ``(B, F * N, D)`` and mask ``(B, F * N)`` (None without a
+        vision)."""
+        return None if self.vision is None else self.vision(batch)
+
+    def _prefix(self, batch: dict, images: tuple[torch.Tensor, torch.Tensor] | None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The tokens before the prompt: ``[image tokens][scene tokens]`` and their mask."""
+        scene, smask = self.scene(batch)
+        if images is None:
+            return scene, smask
+        tok, mask = images
+        return torch.cat([tok.to(scene.dtype), scene], dim=1), torch.cat([mask, smask], dim=1)
+
+    def _encode(self, batch: dict, answers: list[list[int]] | None, lm: bool = False,
+                images: tuple[torch.Tensor, torch.Tensor] | None = None) -> _Seq:
         """The embedded sequences of a batch with the given answer ids (None: no answers);
-        ``lm``: also list the LM-loss positions and labels."""
+        ``lm``: also list the LM-loss positions and labels; ``images``: the batch's
+        :meth:`image_tokens` where already computed (the generation loop's passes share
+        them)."""
         c, tok = self.config, self.tokenizer
+        if images is None:
+            images = self.image_tokens(batch)
         prompts = token_rows(batch, "prompt_ids")
         n = len(prompts)
         answers = answers if answers is not None else [[] for _ in range(n)]
@@ -231,7 +273,7 @@ class AnchorVLA(nn.Module):
         ctrl = tok.control_id
         rows = [(prompts[i], list(answers[i])) for i in range(n)]
         width = max(len(p) + len(tail) + len(a) for p, a in rows)
-        s = self.scene_len
+        s = self.prefix_len
         ids_t = torch.full((n, width), tok.pad_id, dtype=torch.long)
         tmask = torch.zeros(n, width, dtype=torch.bool)
         tp_sel = torch.full((n, width), -1, dtype=torch.long)
@@ -270,10 +312,10 @@ class AnchorVLA(nn.Module):
         if self.query_head is not None:
             is_q = torch.arange(width, device=dev)[None] == (qpos - s)[:, None]
             emb = torch.where(is_q[..., None], self.query_head.query.to(emb.dtype), emb)
-        scene, smask = self.scene(batch)
+        prefix, pmask = self._prefix(batch, images)
         return _Seq(
-            embeds=torch.cat([scene.to(emb.dtype), emb], dim=1),
-            mask=torch.cat([smask, tmask], dim=1),
+            embeds=torch.cat([prefix.to(emb.dtype), emb], dim=1),
+            mask=torch.cat([pmask, tmask], dim=1),
             ctrl_pos=torch.tensor(ctrl_pos, dtype=torch.long, device=dev),
             query_pos=qpos,
             last_pos=torch.tensor(last_pos, dtype=torch.long, device=dev),
@@ -439,7 +481,8 @@ class AnchorVLA(nn.Module):
     def _generate(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, _Seq, list[list[int]]]:
         """Greedy answer generation, then the sequence with the answer and the control token.
 
-        Every pass runs the whole sequence ``[scene][prompt][answer so far][query?][<ANCHOR>]``;
+        Every pass runs the whole sequence ``[image?][scene][prompt][answer so far][query?]
+        [<ANCHOR>]`` (the image tokens computed once);
         the causal mask keeps the tail from touching earlier positions, so the logits at the
         last answer position give the next token, and the pass in which a row emits
         ``<ANCHOR>`` (or reaches ``max_answer_tokens``) already is that row's final sequence.
@@ -455,9 +498,14 @@ class AnchorVLA(nn.Module):
         done_query = [0] * n
         banned = torch.tensor([tok.pad_id, *tok.anchor_ids], device=self.device)
         active = list(range(n))
+        images = self.image_tokens(batch)
         while active:
             sub = _subset(batch, active) if len(active) < n else batch
-            seq = self._encode(sub, [answers[i] for i in active])
+            sub_images = images
+            if images is not None and len(active) < n:
+                sel = torch.tensor(active, dtype=torch.long, device=images[0].device)
+                sub_images = (images[0][sel], images[1][sel])
+            seq = self._encode(sub, [answers[i] for i in active], images=sub_images)
             hidden = self.backbone(seq.embeds, seq.mask)
             rows = torch.arange(len(active), device=hidden.device)
             logits = self.backbone.logits(hidden[rows, seq.last_pos]).float()

@@ -77,7 +77,7 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
     Raises:
         InputError: not a run folder, or weights that do not fit the saved config.
     """
-    from anchortools.model.build import build_model, load_tokenizer_and_lm
+    from anchortools.model.build import build_model, load_tokenizer_and_lm, load_vision
     from anchortools.model.config import ModelConfig
 
     run_dir = Path(run_dir)
@@ -97,7 +97,7 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu") -> Trained
         ) from None
     anchors, cb = read_run_anchors(run_dir)
     tokenizer, lm = load_tokenizer_and_lm(run_dir, cfg)
-    model = build_model(cfg, anchors, tokenizer, lm)
+    model = build_model(cfg, anchors, tokenizer, lm, load_vision(run_dir, cfg))
     load_checkpoint(run_dir, model, name=checkpoint)
     model.to(device).eval()
     return TrainedRun(

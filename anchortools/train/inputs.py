@@ -54,6 +54,23 @@ class RunInputs:
             out["full_scale"] = float(scales["full_std"])
         return out
 
+    def image_shape(self, vision: str) -> dict[str, Any]:
+        """ModelConfig fields fixed by the dataset's camera frames (``image_size``,
+        ``history_frames``) for a model with ``vision``.
+
+        Raises:
+            InputError: the dataset has no images (made without ``make-dataset --images``).
+        """
+        spec = self.info.get("images")
+        spec = spec if isinstance(spec, dict) else {}
+        size = spec.get("size")
+        if not isinstance(size, list) or len(size) != 2:
+            raise InputError(self.dataset_dir, f"has no camera images (info.json has no "
+                             f"images.size): --vision {vision} needs a dataset made with "
+                             "make-dataset --images")
+        return {"image_size": [int(size[0]), int(size[1])],
+                "history_frames": int(spec.get("history_frames") or 0)}
+
     def hashes(self) -> dict[str, Any]:
         """Input paths and content hashes for manifests."""
         d: dict[str, Any] = {

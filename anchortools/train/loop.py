@@ -30,7 +30,14 @@ from torch.utils.data.distributed import DistributedSampler
 
 from anchortools.dataset.torch_dataset import AnchorDataset
 from anchortools.errors import InputError, Interrupted
-from anchortools.model.build import HF_DIR, build_model, load_tokenizer_and_lm, move_batch
+from anchortools.model.build import (
+    HF_DIR,
+    VISION_DIR,
+    build_model,
+    load_tokenizer_and_lm,
+    load_vision,
+    move_batch,
+)
 from anchortools.model.checkpoint import (
     RUN_CODEBOOK_KIND,
     load_checkpoint,
@@ -210,6 +217,9 @@ def train(
         require_tensorboard()
     run_dir = Path(run_dir).absolute()
     inputs = read_inputs(dataset_dir, codebook_dir, residuals)
+    vision = _vision_of(cfg, run_dir, resume)
+    if vision != "none":  # refused before anything is written
+        inputs.image_shape(vision)
     dinfo, device = D.setup(cfg.device)
     folder: RunFolder | None = None
     run: _Run | None = None
@@ -255,6 +265,16 @@ def train(
         D.cleanup(dinfo)
 
 
+def _vision_of(cfg: TrainConfig, run_dir: Path, resume: bool) -> str:
+    """The run's ``vision``: the resumed checkpoint's, else the configured one."""
+    if resume:
+        try:
+            return str(read_state(run_dir)["model_config"].get("vision") or "none")
+        except (InputError, AttributeError):  # the resume itself reports a bad run folder
+            pass
+    return str(cfg.model.get("vision") or "none")
+
+
 def _setup(folder: RunFolder, inputs: RunInputs, dinfo: D.DistInfo, device: torch.device,
            run_dir: Path, cfg: TrainConfig, resume: bool, config_format: str,
            progress: bool | None, log: str | None = None) -> _Run:
@@ -271,11 +291,13 @@ def _setup(folder: RunFolder, inputs: RunInputs, dinfo: D.DistInfo, device: torc
         raise InputError(run_dir, "nothing to train: --stage1-epochs and --stage2-epochs "
                          "are both 0")
     folder.lock_now()
-    train_ds = AnchorDataset(inputs.dataset_dir, "train")
-    val_ds = AnchorDataset(inputs.dataset_dir, "val")
+    vision = _vision_of(cfg, run_dir, resume)
+    train_ds = AnchorDataset(inputs.dataset_dir, "train", images=vision != "none")
+    val_ds = AnchorDataset(inputs.dataset_dir, "val", images=vision != "none")
     if len(train_ds) == 0:
         raise InputError(inputs.dataset_dir, "train split is empty")
     source = None
+    vision_files: tuple[Any, Any] | None = None
     if resume:
         state = read_state(run_dir)
         warnings += _check_resume(state, inputs, run_dir)
@@ -283,13 +305,17 @@ def _setup(folder: RunFolder, inputs: RunInputs, dinfo: D.DistInfo, device: torc
         model_cfg = ModelConfig.from_dict(state["model_config"])
         history = list(state.get("history", []))
         tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg)
+        vision_files = load_vision(run_dir, model_cfg)
     else:
         state = None
         lm = None
         if cfg.stage1_from:
             source = read_stage1_source(cfg.stage1_from)
+        shape = inputs.model_shape()
+        if vision != "none":
+            shape.update(inputs.image_shape(vision))
         try:
-            model_cfg = ModelConfig(**{**cfg.model, **inputs.model_shape()})
+            model_cfg = ModelConfig(**{**cfg.model, **shape})
             if model_cfg.flow_scale is None:
                 fitted = fit_flow_normalisation(
                     train_ds.data, inputs.anchors, model_cfg.flow,
@@ -302,15 +328,18 @@ def _setup(folder: RunFolder, inputs: RunInputs, dinfo: D.DistInfo, device: torc
             source.check(model_cfg.to_dict(), cfg.stage1_epochs, inputs.codebook_sha256,
                          inputs.info_sha256)
             tokenizer, lm = load_tokenizer_and_lm(source.run, model_cfg)
-        elif model_cfg.backbone == "hf":  # pretrained, from hf_path
-            tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg, from_run=False)
+            vision_files = load_vision(source.run, model_cfg)
         else:
-            texts = [str(t) for t in train_ds.data["prompt"]] + [
-                str(t) for t in train_ds.data["answer"]
-            ]
-            tokenizer = make_tokenizer(inputs, model_cfg, texts)
+            if model_cfg.backbone == "hf":  # pretrained, from hf_path
+                tokenizer, lm = load_tokenizer_and_lm(run_dir, model_cfg, from_run=False)
+            else:
+                texts = [str(t) for t in train_ds.data["prompt"]] + [
+                    str(t) for t in train_ds.data["answer"]
+                ]
+                tokenizer = make_tokenizer(inputs, model_cfg, texts)
+            vision_files = load_vision(run_dir, model_cfg, from_run=False)  # from vision_path
     torch.manual_seed(cfg.seed)
-    model = build_model(model_cfg, inputs.anchors, tokenizer, lm).to(device)
+    model = build_model(model_cfg, inputs.anchors, tokenizer, lm, vision_files).to(device)
     run = _Run(cfg=cfg, run_dir=run_dir, inputs=inputs, dinfo=dinfo, device=device,
                folder=folder, train_ds=train_ds, val_ds=val_ds, model=model,
                processor=Processor(tokenizer, model_cfg), model_cfg=model_cfg, resume=resume,
@@ -356,6 +385,11 @@ def _write_run_files(tmp: Path, inputs: RunInputs, cfg: TrainConfig, model: Anch
         from anchortools.model.hf import save_hf_files
 
         save_hf_files(tmp / HF_DIR, model.backbone.lm, tokenizer)
+    if model.config.vision == "hf":  # the tower's config and image processor, likewise
+        from anchortools.model.vision import HFVision, save_hf_vision_files
+
+        assert isinstance(model.vision, HFVision)  # what vision "hf" builds
+        save_hf_vision_files(tmp / VISION_DIR, model.vision.tower, model.vision.processor)
 
 
 def _enter_stage(run: _Run, stage: int, epoch: int) -> None:
