@@ -108,14 +108,14 @@ class SmallBackbone(Backbone):
         pos = torch.arange(length, device=embeds.device)
         x = embeds + self.positions(pos)[None]
         causal = torch.ones(length, length, dtype=torch.bool, device=x.device).triu(1)
-        if bool((mask[:, 1:] & ~mask[:, :-1]).any()):
-            # a masked token before a real one (an invalid camera frame's tokens first in the
-            # row): every token may also attend to itself, so that no query row is all
-            # masked (NaN); no real token attends to a masked one
+        if not bool(mask[:, 0].all()):
+            # a row that starts with masked tokens (an invalid camera frame's, first in the
+            # row): its first queries would see no key at all (NaN), so every token may also
+            # attend to itself; no real token attends to a masked one
             eye = torch.eye(length, dtype=torch.bool, device=x.device)
             blocked = (causal[None] | ~mask[:, None, :]) & ~eye[None]
             x = self.encoder(x, mask=blocked.repeat_interleave(self.heads, dim=0))
-        else:  # right padding only (real tokens first): the padding mask
+        else:  # every row starts with a real token: each query sees at least that one
             x = self.encoder(x, mask=causal, src_key_padding_mask=~mask)
         return self.norm(x)
 
