@@ -93,6 +93,19 @@ def test_image_tokens_come_first_and_count():
     assert none.vision is None and none.prefix_len == 2 + A
 
 
+def test_patch_stem_tokens_at_224():
+    from anchortools.model.vision import PatchStem
+
+    frames = {"image": torch.zeros(1, 2, 3, 224, 224, dtype=torch.uint8)}
+    for grid, n in ((4, 16), (7, 49), (8, 49)):
+        stem = PatchStem(32, (224, 224), 2, grid)
+        tok, mask = stem(frames)
+        assert stem.tokens_per_frame == n and tok.shape == (1, 2 * n, 32) and mask.all()
+    small = PatchStem(32, (64, 64), 1)
+    # frames of another size are resized to the stem's
+    assert small({"image": torch.zeros(1, 3, 96, 128, dtype=torch.uint8)})[0].shape == (1, 4, 32)
+
+
 @pytest.mark.parametrize("vision", ["patch", "none"])
 def test_the_image_reaches_the_decision_and_darf(vision):
     model, batch = _model(vision=vision)

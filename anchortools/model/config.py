@@ -100,6 +100,9 @@ class ModelConfig:
             are resized inside the model.
         history_frames: past frames per row besides the current one (the dataset's
             ``info.json["images"]["history_frames"]``): the model reads ``1 + history_frames``.
+        patch_grid: the ``patch`` stem's largest token grid side: at most ``patch_grid ** 2``
+            tokens per frame (its stride-32 grid average-pooled down to it; 4: 16 tokens of a
+            224 x 224 frame's 7 x 7).
         scene: ``agents``: one scene token per agent slot (the agent list) after the ego
             tokens; ``none``: no agent tokens (the speed + command and history tokens stay), so
             a run reads the camera only, the agent list only, or both.
@@ -144,6 +147,7 @@ class ModelConfig:
     vision_path: str | None = None
     image_size: list[int] | None = None
     history_frames: int = 0
+    patch_grid: int = 4
     scene: str = "agents"
 
     def __post_init__(self) -> None:
@@ -225,6 +229,8 @@ class ModelConfig:
         need(isinstance(self.history_frames, int) and not isinstance(self.history_frames, bool)
              and 0 <= self.history_frames <= 64, "history_frames",
              "must be an integer in [0, 64]")
+        need(isinstance(self.patch_grid, int) and not isinstance(self.patch_grid, bool)
+             and 1 <= self.patch_grid <= 16, "patch_grid", "must be an integer in [1, 16]")
         need(self.scene in SCENES, "scene", f"must be one of {SCENES}")
         if self.image_size is not None:
             self.image_size = [int(x) for x in self.image_size]

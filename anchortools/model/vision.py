@@ -6,9 +6,11 @@ frame). An encoder turns them into ``(B, F * N, D)`` tokens and their mask ``(B,
 ``N`` tokens of every frame get the frame's learned embedding, and the tokens of an invalid
 frame are zeroed and masked out of attention, so what an invalid frame holds never matters.
 
-- :class:`PatchStem` (``vision="patch"``): four strided convolutions with GELU (total stride 32:
-  7 x 7 = 49 tokens per frame at 224 x 224, at most 8 x 8 = 64, larger grids are average-pooled),
-  a linear to the backbone's width, learned row and column position embeddings. Trains on a CPU.
+- :class:`PatchStem` (``vision="patch"``): three strided convolutions with GELU (an 8 x 8
+  patchify, then two 2 x 2 merges: total stride 32, a 7 x 7 grid at 224 x 224), average-pooled
+  to at most ``patch_grid`` x ``patch_grid`` tokens per frame (4 x 4 = 16 by default: the
+  backbone's sequence, not the stem, is what image tokens make expensive), a linear to the
+  backbone's width, learned row and column position embeddings. Trains on a CPU.
 - :class:`HFVision` (``vision="hf"``): the vision tower of a local Hugging Face model (SigLIP,
   CLIP, ... anything whose ``AutoModel`` takes ``pixel_values`` and returns
   ``last_hidden_state``; a full SigLIP / CLIP folder gives its vision half) and a linear
@@ -48,8 +50,6 @@ __all__ = [
 #: ImageNet mean and std of RGB in [0, 1]: the patch stem's pixel normalisation.
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
-#: Largest token grid side of the patch stem (larger grids are average-pooled to it).
-MAX_GRID = 8
 
 
 def frames_of(batch: dict, num_frames: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -128,36 +128,40 @@ class VisionEncoder(nn.Module):
 class PatchStem(VisionEncoder):
     """A convolutional stem (stride 32) with learned 2-D positions, for CPU training.
 
+    The pixel normalisation (``/ 255``, ImageNet mean and std) is folded into the first
+    convolution's weights, so the frames are converted to float once and never rescaled.
+
     Args:
         dim: the backbone's width.
         image_size: ``(width, height)`` of the frames it reads (each side >= 32).
         num_frames: frames per row.
-        widths: channels of the four convolutions.
+        grid: largest side of the token grid (a larger one is average-pooled to it).
+        widths: channels of the three convolutions (8 x 8 / 8, 2 x 2 / 2, 2 x 2 / 2).
     """
 
     mean: torch.Tensor  # buffers (3,)
     std: torch.Tensor
 
     def __init__(self, dim: int, image_size: tuple[int, int] | list[int], num_frames: int,
-                 widths: tuple[int, int, int, int] = (16, 32, 64, 64)) -> None:
+                 grid: int = 4, widths: tuple[int, int, int] = (32, 64, 64)) -> None:
         super().__init__(dim, num_frames)
         w, h = int(image_size[0]), int(image_size[1])
         if min(w, h) < 32:
             raise ValueError(f"vision 'patch' needs frames of at least 32 pixels a side, "
                              f"got {w}x{h}")
         self.image_size = (w, h)
-        c1, c2, c3, c4 = widths
+        c1, c2, c3 = widths
+        self.patchify = nn.Conv2d(3, c1, 8, stride=8)
         self.convs = nn.Sequential(
-            nn.Conv2d(3, c1, 4, stride=4), nn.GELU(),
+            nn.GELU(),
             nn.Conv2d(c1, c2, 2, stride=2), nn.GELU(),
             nn.Conv2d(c2, c3, 2, stride=2), nn.GELU(),
-            nn.Conv2d(c3, c4, 2, stride=2), nn.GELU(),
         )
         gh, gw = h // 32, w // 32
-        self.grid = (min(gh, MAX_GRID), min(gw, MAX_GRID))
+        self.grid = (min(gh, grid), min(gw, grid))
         self.pool = (nn.AdaptiveAvgPool2d(self.grid) if (gh, gw) != self.grid
                      else nn.Identity())
-        self.proj = nn.Sequential(nn.Linear(c4, dim), nn.LayerNorm(dim))
+        self.proj = nn.Sequential(nn.Linear(c3, dim), nn.LayerNorm(dim))
         self.row = nn.Embedding(self.grid[0], dim)
         self.col = nn.Embedding(self.grid[1], dim)
         nn.init.normal_(self.row.weight, std=0.02)
@@ -167,8 +171,18 @@ class PatchStem(VisionEncoder):
         self.register_buffer("std", torch.tensor(IMAGE_STD), persistent=False)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
-        x = _pixels(x, self.image_size, self.mean, self.std)
-        g = self.pool(self.convs(x))  # (N, C, gh, gw)
+        x = x.float()  # 0 .. 255
+        if (x.shape[-1], x.shape[-2]) != self.image_size:
+            w, h = self.image_size
+            x = F.interpolate(x, size=(h, w), mode="bilinear", align_corners=False,
+                              antialias=True)
+        # conv((x / 255 - mean) / std) as one convolution of x
+        wt, bias = self.patchify.weight, self.patchify.bias
+        assert bias is not None
+        inv = 1.0 / (255.0 * self.std)
+        w_x = wt * inv.view(1, 3, 1, 1)
+        b_x = bias - (wt * (self.mean / self.std).view(1, 3, 1, 1)).sum(dim=(1, 2, 3))
+        g = self.pool(self.convs(F.conv2d(x, w_x, b_x, stride=8)))  # (N, C, gh, gw)
         tok = self.proj(g.flatten(2).transpose(1, 2))  # (N, gh * gw, dim)
         pos = (self.row.weight[:, None] + self.col.weight[None]).reshape(-1, self.dim)
         return tok + pos[None]
@@ -251,7 +265,7 @@ def build_vision(config: Any, dim: int, tower: Any = None,
     if config.vision == "none":
         return None
     if config.vision == "patch":
-        return PatchStem(dim, config.image_size, config.num_frames)
+        return PatchStem(dim, config.image_size, config.num_frames, config.patch_grid)
     if tower is None or processor is None:
         tower, processor = load_hf_vision(config.vision_path)
     return HFVision(tower, processor, dim, config.num_frames)
