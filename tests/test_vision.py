@@ -324,3 +324,46 @@ def test_hf_vision_run_evaluates(hf_run, data, tmp_path):
     res = _invoke("eval", hf_run, "--dataset", data["ds"], "-o", tmp_path / "ev",
                   "--spread-samples", "0", "--latency-frames", "1")
     assert res.exit_code == 0, res.output
+
+
+def test_hf_backbone_reads_images_with_a_leading_masked_frame(tmp_path):
+    """The HF backbone's attention mask: a row whose first tokens (its image) are masked stays
+    finite and ignores the masked frame."""
+    import tokenizers
+    import transformers
+
+    from anchortools.model.hf import load_hf
+
+    anchors = synthetic_anchors(K, T)
+    batch = synthetic_batch(anchors, 4, H, A, seed=1)
+    words = ["<pad>", "<unk>", *(w for w in build_tokenizer(batch["prompt"] + batch["answer"],
+                                                           0).vocab if not w.startswith("<"))]
+    wl = tokenizers.Tokenizer(tokenizers.models.WordLevel({w: i for i, w in enumerate(words)},
+                                                          unk_token="<unk>"))
+    wl.pre_tokenizer = tokenizers.pre_tokenizers.Whitespace()
+    transformers.PreTrainedTokenizerFast(tokenizer_object=wl, unk_token="<unk>",
+                                         pad_token="<pad>").save_pretrained(tmp_path)
+    torch.manual_seed(0)
+    transformers.Qwen2ForCausalLM(transformers.Qwen2Config(
+        vocab_size=len(words), hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+        num_attention_heads=4, num_key_value_heads=2, max_position_embeddings=256,
+        tie_word_embeddings=True)).save_pretrained(tmp_path)
+    lm, tok = load_hf(tmp_path, K)
+    cfg = ModelConfig(num_anchors=K, steps=T, history_steps=H, max_agents=A, agent_features=8,
+                      hidden=32, heads=4, top_m=3, backbone="hf", hf_path=str(tmp_path),
+                      vision="patch", image_size=[SIZE, SIZE], scene="none",
+                      max_answer_tokens=3)
+    model = AnchorVLA(cfg, anchors, tok, lm=lm).eval()
+    with torch.no_grad():  # DARF's velocity head starts at zero (see _model)
+        for p in model.darf.vel_head[2].parameters():
+            p.normal_(0, 0.1)
+    batch["image"] = torch.randint(0, 256, (4, 1, 3, SIZE, SIZE), dtype=torch.uint8)
+    batch["image_valid"] = torch.tensor([[False], [True], [False], [True]])
+    batch = Processor(tok, cfg)(batch)
+    a = _outputs(model, batch)
+    b = _outputs(model, _with(batch, image=255 - batch["image"]))
+    assert all(torch.isfinite(v).all() for v in a.values())
+    for k in a:
+        assert torch.allclose(a[k][0::2], b[k][0::2], atol=1e-5), k  # the masked rows
+        assert not torch.allclose(a[k][1::2], b[k][1::2]), k  # the valid ones
+    assert torch.isfinite(model.predict(batch).trajectory).all()
