@@ -279,11 +279,13 @@ def _read_fast_and_cameras(reader: Any, asm: LogAssembler, dbs: list[Path] | Non
     if dbs is not None:
         for topic in camera_topics:
             ct = canonical_type(asm.topics[topic])
+            base = 0  # the topic's messages in the earlier databases
             for db in dbs:
-                frames = db_camera_frames(db, topic, ct)
-                for t, stamp, fmt in frames:
-                    asm.add_frame(topic, t, stamp, fmt)
+                frames, n = db_camera_frames(db, topic, ct)
+                for k, t, stamp, fmt in frames:
+                    asm.add_frame(topic, t, stamp, fmt, offset=base + k)
                 stats["frames_peeked"] += len(frames)
+                base += n
             done.add(topic)
     return done
 
@@ -303,7 +305,7 @@ def _read_sqlite_folder(path: Path, meta: Meta, reader: LazyRosbag2, asm: LogAss
         return list(_decode_fast(reader, ct, msgtype_of(topic), [(log_t, payloads)]))
 
     passes: list[Pass] = []
-    frames: dict[tuple[int, str], list[tuple[int, int, str]]] = {}
+    frames: dict[tuple[int, str], tuple[list[tuple[int, int, int, str]], int]] = {}
     try:
         for k, db in enumerate(meta.dbs):
             con = connect(db)
@@ -323,10 +325,11 @@ def _read_sqlite_folder(path: Path, meta: Meta, reader: LazyRosbag2, asm: LogAss
                         ids, ts, lengths = (np.concatenate(a)
                                             for a in (cam.ids, cam.ts, cam.lengths))
                         o = np.argsort(ts, kind="stable")
-                        frames[k, topic] = camera_frames(con, ids[o], ts[o], lengths[o],
-                                                         canonical_type(asm.topics[topic]))
+                        frames[k, topic] = (camera_frames(con, ids[o], ts[o], lengths[o],
+                                                          canonical_type(asm.topics[topic])),
+                                            len(ids))
                     else:
-                        frames[k, topic] = []
+                        frames[k, topic] = ([], 0)
             finally:
                 con.close()
     except apsw.Error as err:  # no id column, odd schema ...: rosbags decides
@@ -357,10 +360,13 @@ def _read_sqlite_folder(path: Path, meta: Meta, reader: LazyRosbag2, asm: LogAss
         _feed(asm, topic, todo, stats)
     # 2. the camera topics: each blob's head, parsed for all messages at once
     for topic in camera_topics:
+        base = 0  # the topic's messages in the earlier databases
         for k in range(len(meta.dbs)):
-            for log_t, stamp, fmt in frames[k, topic]:
-                asm.add_frame(topic, log_t, stamp, fmt)
-            stats["frames_peeked"] += len(frames[k, topic])
+            peeked, n = frames[k, topic]
+            for index, log_t, stamp, fmt in peeked:
+                asm.add_frame(topic, log_t, stamp, fmt, offset=base + index)
+            stats["frames_peeked"] += len(peeked)
+            base += n
     stats["frame_heads"] = "vectorised" if camera_topics else None
     return set(fast_topics) | set(camera_topics)
 

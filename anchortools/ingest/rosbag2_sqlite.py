@@ -369,16 +369,16 @@ def read_heads(con: Any, ids: np.ndarray, lengths: np.ndarray, head: int) -> np.
 
 
 def camera_frames(con: Any, ids: np.ndarray, ts: np.ndarray, lengths: np.ndarray, ct: str
-                   ) -> list[tuple[int, int, str]]:
-    """``(log time, header stamp, format)`` of camera messages (rows ``ids``, in the order
-    given), parsed for all of them at once from their heads; a message the vectorised parse
-    cannot vouch for is peeked from its whole blob (and left out, as before, if even that
-    fails)."""
+                   ) -> list[tuple[int, int, int, str]]:
+    """``(index, log time, header stamp, format)`` of camera messages (rows ``ids``, in the order
+    given; ``index`` is the position in that order), parsed for all of them at once from their
+    heads; a message the vectorised parse cannot vouch for is peeked from its whole blob (and
+    left out if even that fails: the others keep their index, the locator of their frame)."""
     if not len(ids):
         return []
     ok, stamps, fmts = frame_heads(read_heads(con, ids, lengths, HEAD), lengths, ct)
     if ok.all():
-        return list(zip(ts.tolist(), stamps.tolist(), fmts, strict=True))
+        return list(zip(range(len(ids)), ts.tolist(), stamps.tolist(), fmts, strict=True))
     out = []
     for k, (t, good, st, f) in enumerate(zip(ts.tolist(), ok.tolist(), stamps.tolist(), fmts,
                                              strict=True)):
@@ -388,20 +388,21 @@ def camera_frames(con: Any, ids: np.ndarray, ts: np.ndarray, lengths: np.ndarray
             if peek is None:
                 continue
             st, f = peek
-        out.append((t, st, f))
+        out.append((k, t, st, f))
     return out
 
 
-def db_camera_frames(db: Path, topic: str, ct: str) -> list[tuple[int, int, str]]:
-    """:func:`camera_frames` of one topic of a database, ``ORDER BY timestamp``."""
+def db_camera_frames(db: Path, topic: str, ct: str) -> tuple[list[tuple[int, int, int, str]], int]:
+    """:func:`camera_frames` of one topic of a database, ``ORDER BY timestamp, id``, and the
+    topic's number of rows there."""
     con = connect(db)
     try:
         row = con.execute("SELECT id FROM topics WHERE name = ?", (topic,)).fetchone()
         if row is None:
-            return []
+            return [], 0
         rows = con.execute("SELECT id, timestamp, length(data) FROM messages "
-                           "WHERE topic_id = ? ORDER BY timestamp", (row[0],)).fetchall()
+                           "WHERE topic_id = ? ORDER BY timestamp, id", (row[0],)).fetchall()
         a = np.array(rows, dtype=np.int64).reshape(-1, 3)
-        return camera_frames(con, a[:, 0], a[:, 1], a[:, 2], ct)
+        return camera_frames(con, a[:, 0], a[:, 1], a[:, 2], ct), len(a)
     finally:
         con.close()
