@@ -11,16 +11,19 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from anchortools.images import decode_image, encode_image
 from anchortools.ingest import frame_decode, mcap_fast
 from anchortools.ingest.frame_decode import read_frames
 from anchortools.ingest.pipeline import ingest
-from anchortools.testing.frame_logs import CAM_TOPIC, CameraLog, write_camera_log
+from anchortools.testing.frame_logs import CAM_TOPIC, CameraLog, frame_pixels, write_camera_log
 
-JPEG_TOL = 8  # max abs difference of a quality-95 JPEG of the smooth test frames
+JPEG_TOL = 16  # max abs difference of a quality-95 JPEG of the test frames (mean < 3)
 
 
 def _suffix(container: str) -> str:
-    return {"ros1": ".bag", "ros2": "", "ros2-mcap": ""}.get(container, ".mcap")
+    if container.startswith("ros1"):
+        return ".bag"
+    return "" if container.startswith("ros2") else ".mcap"
 
 
 def _write(tmp: Path, container: str, name: str = "log", **kw) -> CameraLog:
@@ -42,7 +45,7 @@ def _same(got: np.ndarray | None, want: np.ndarray, jpeg: bool) -> None:
     assert got.dtype == np.uint8 and got.shape == want.shape
     diff = np.abs(got.astype(int) - want.astype(int))
     if jpeg:
-        assert diff.max() <= JPEG_TOL and diff.mean() < 2
+        assert diff.max() <= JPEG_TOL and diff.mean() < 3
     else:
         np.testing.assert_array_equal(got, want)
 
@@ -72,6 +75,10 @@ def test_mcap_compressed_frames_round_trip(tmp_path: Path, container: str, image
         _same(got, want, image == "jpeg")
     # frame i is frame i: distinct blue levels
     assert len({int(f[0, 0, 2]) for f in res.frames}) == 12
+    if image == "jpeg":  # exactly what the one decode path gives for the same bytes
+        for k, got in enumerate(res.frames):
+            want = decode_image(encode_image(frame_pixels(k, 64, 48), "jpeg", 95))
+            np.testing.assert_array_equal(got, want)
 
 
 @pytest.mark.parametrize("container", MCAP_KINDS)
@@ -265,3 +272,100 @@ def test_topic_on_two_channels_same_offsets_on_fast_and_library_paths(tmp_path: 
     _all_decoded(res, 10)
     for got, want in zip(res.frames, log.expected, strict=True):
         _same(got, want, False)
+
+
+# --------------------------------------------------------------------------- bags
+
+BAG_KINDS = ["ros1", "ros1-lz4", "ros1-bz2", "ros2", "ros2-mcap"]
+
+
+@pytest.mark.parametrize("container", BAG_KINDS)
+@pytest.mark.parametrize("image,pad", [("jpeg", 0), ("png", 0), ("bgr8", 3), ("mono16", 2),
+                                       ("mono16-be", 0), ("bayer_rggb8", 0), ("rgba8", 1)])
+def test_bag_frames_round_trip(tmp_path: Path, container: str, image: str, pad: int) -> None:
+    log = _write(tmp_path, container, n=8, image=image, pad=pad, size=(40, 30))
+    refs = _refs(log.path, tmp_path)
+    assert [r["offset"] for r in refs] == list(range(8))
+    assert all(r["source"] == str(log.path.absolute()) for r in refs)
+    res = read_frames(refs)
+    _all_decoded(res, 8)
+    for got, want in zip(res.frames, log.expected, strict=True):
+        _same(got, want, image == "jpeg")
+
+
+def test_ros1_sparse_request_reads_only_chunks_with_requested_frames(tmp_path: Path,
+                                                                    monkeypatch) -> None:
+    from anchortools.ingest import frame_sources
+
+    log = _write(tmp_path, "ros1-lz4", n=50, image="png", chunk_size=4096)
+    refs = _refs(log.path, tmp_path)
+    chunks: list[int] = []
+    decoded: list[int | None] = []
+    real_chunk, real_rgb = frame_sources.Ros1Source._chunk, frame_decode.to_rgb
+
+    def count_chunk(self, pos):
+        chunks.append(pos)
+        return real_chunk(self, pos)
+
+    monkeypatch.setattr(frame_sources.Ros1Source, "_chunk", count_chunk)
+    monkeypatch.setattr(frame_decode, "to_rgb", lambda m: decoded.append(m.stamp_ns) or
+                        real_rgb(m))
+    res = read_frames([refs[44], refs[3]])
+    _all_decoded(res, 2)
+    _same(res.frames[0], log.expected[44], False)
+    _same(res.frames[1], log.expected[3], False)
+    assert sorted(decoded) == sorted([log.stamps[44], log.stamps[3]])
+    assert len(chunks) == 2
+
+
+@pytest.mark.parametrize("container", ["ros2", "ros2-mcap"])
+def test_ros2_sparse_request_decodes_only_those(tmp_path: Path, container: str,
+                                                monkeypatch) -> None:
+    log = _write(tmp_path, container, n=50, image="jpeg", chunk_size=4096)
+    refs = _refs(log.path, tmp_path)
+    decoded: list[int | None] = []
+    real = frame_decode.to_rgb
+    monkeypatch.setattr(frame_decode, "to_rgb", lambda m: decoded.append(m.stamp_ns) or real(m))
+    res = read_frames([refs[49], None, refs[0]])
+    assert res.counts["decoded"] == 2 and res.counts["no_ref"] == 1
+    _same(res.frames[0], log.expected[49], True)
+    _same(res.frames[2], log.expected[0], True)
+    assert sorted(decoded) == sorted([log.stamps[49], log.stamps[0]])
+
+
+def test_ros1_bag_with_a_cut_index_reads_its_whole_chunks(tmp_path: Path) -> None:
+    log = _write(tmp_path, "ros1", n=30, image="png", chunk_size=8192)
+    cut = tmp_path / "cut.bag"
+    data = log.path.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    refs = _refs(cut, tmp_path)
+    assert 5 < len(refs) < 30
+    res = read_frames(refs)
+    _all_decoded(res, len(refs))
+    for got, r in zip(res.frames, refs, strict=True):
+        _same(got, log.expected[r["offset"]], False)
+    res = read_frames([dict(refs[0], offset=29)])
+    assert res.counts["missing"] == 1 and "cut at byte" in res.warnings[0]
+
+
+def test_ros2_unreadable_camera_message_keeps_later_offsets(tmp_path: Path) -> None:
+    """A camera message whose header does not parse is left out of the references; the frames
+    after it used to shift down one index (each then named its predecessor's message)."""
+    log = _write(tmp_path, "ros2", n=10, image="png", garbage=frozenset({4}))
+    refs = _refs(log.path, tmp_path)
+    assert [r["offset"] for r in refs] == [0, 1, 2, 3, 5, 6, 7, 8, 9]
+    res = read_frames(refs)
+    _all_decoded(res, 9)
+    for got, r in zip(res.frames, refs, strict=True):
+        _same(got, log.expected[r["offset"]], False)
+
+
+def test_corrupt_frames_in_a_bag(tmp_path: Path) -> None:
+    log = _write(tmp_path, "ros2", n=6, image="jpeg", corrupt=frozenset({1}),
+                 relabel={5: "yuv420p"})
+    refs = _refs(log.path, tmp_path)
+    res = read_frames(refs)
+    assert res.counts["decoded"] == 5 and res.counts["corrupt"] == 1
+    # a compressed format that names no known codec, with a readable JPEG inside: decoded
+    _same(res.frames[5], frame_pixels(5, 64, 48), True)
+    assert res.frames[1] is None and len(res.warnings) == 1

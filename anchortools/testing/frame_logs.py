@@ -2,9 +2,10 @@
 
 :func:`write_camera_log` writes an ego pose topic (``/odom``, nav_msgs/Odometry, 20 Hz, driving
 straight) and one camera topic (10 Hz) in one container: ``mcap`` (ROS 2 CDR), ``mcap-ros1``,
-``mcap-protobuf`` / ``mcap-json`` (Foxglove schemas), ``ros1`` (a .bag), ``ros2`` (rosbag2,
-sqlite3) or ``ros2-mcap`` (rosbag2, mcap storage). Frame ``i`` shows :func:`frame_pixels`;
-the function returns the pixels a reader must give back for each frame.
+``mcap-protobuf`` / ``mcap-json`` (Foxglove schemas), ``ros1`` (a .bag; ``ros1-lz4`` /
+``ros1-bz2`` with compressed chunks), ``ros2`` (rosbag2, sqlite3) or ``ros2-mcap`` (rosbag2,
+mcap storage). Frame ``i`` shows :func:`frame_pixels`; the function returns the pixels a
+reader must give back for each frame.
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ import numpy as np
 
 from anchortools.images import encode_image
 
-__all__ = ["CONTAINERS", "CameraLog", "encode_raw", "frame_pixels", "write_camera_log"]
+__all__ = ["CONTAINERS", "GARBAGE", "CameraLog", "encode_raw", "frame_pixels", "write_camera_log"]
 
-CONTAINERS = ("mcap", "mcap-ros1", "mcap-protobuf", "mcap-json", "ros1", "ros2", "ros2-mcap")
+CONTAINERS = ("mcap", "mcap-ros1", "mcap-protobuf", "mcap-json", "ros1", "ros1-lz4", "ros1-bz2",
+              "ros2", "ros2-mcap")
 T0 = 1_700_000_000_000_000_000
 POSE_DT = 50_000_000  # 20 Hz
 CAM_TOPIC = "/camera/front/image"
@@ -93,10 +95,19 @@ class _Frame:
     height: int = 0
     step: int = 0
     bigendian: bool = False
+    garbage: bool = False  # the whole message replaced by :data:`GARBAGE`
+
+
+#: A camera message that is no message at all (a CDR header, then 3 bytes).
+GARBAGE = b"\x00\x01\x00\x00\x07\x07\x07"
+
+
+def _ser(ser: Callable[[Any, str], Any], msg: Any, typ: str) -> bytes:
+    return msg if isinstance(msg, bytes) else bytes(ser(msg, typ))
 
 
 def _frames(n: int, image: str, size: tuple[int, int], pad: int, corrupt: set[int],
-            quality: int, relabel: Mapping[int, str]
+            quality: int, relabel: Mapping[int, str], garbage: set[int]
             ) -> tuple[list[_Frame], list[np.ndarray | None]]:
     w, h = size
     out, expect = [], []
@@ -119,6 +130,8 @@ def _frames(n: int, image: str, size: tuple[int, int], pad: int, corrupt: set[in
             out.append(_Frame(stamp, t, False, enc, data, w, h, step, big))
         if i in relabel:
             out[-1].fmt, exp = relabel[i], None
+        if i in garbage:
+            out[-1].garbage, exp = True, None
         expect.append(exp)
     return out, expect
 
@@ -167,7 +180,8 @@ def _ros_image(ts: Any, f: _Frame, ros1: bool) -> tuple[str, Any]:
 
 def _ros_events(frames: list[_Frame], ros1: bool, vanish_after: int | None
                 ) -> tuple[Any, list[tuple[int, str, str, Any]]]:
-    """``(typestore, [(log time, topic, type, message)])`` in log-time order."""
+    """``(typestore, [(log time, topic, type, message)])`` in log-time order; a message is
+    ``bytes`` where it is already serialised (a garbage one)."""
     ts = _typestore(ros1)
     ev: list[tuple[int, str, str, Any]] = []
     for k in range(2 * len(frames) + 2):
@@ -177,7 +191,7 @@ def _ros_events(frames: list[_Frame], ros1: bool, vanish_after: int | None
         if vanish_after is not None and i >= vanish_after:
             break
         typ, msg = _ros_image(ts, f, ros1)
-        ev.append((f.log_time, CAM_TOPIC, typ, msg))
+        ev.append((f.log_time, CAM_TOPIC, typ, GARBAGE if f.garbage else msg))
     ev.sort(key=lambda e: e[0])
     return ts, ev
 
@@ -201,7 +215,7 @@ def _write_mcap_ros(path: Path, frames: list[_Frame], ros1: bool, chunk_size: in
                 name = typ.replace("/msg/", "/") if ros1 else typ
                 sid = w.register_schema(name, "ros1msg" if ros1 else "ros2msg", text.encode())
                 chans[topic] = w.register_channel(topic, "ros1" if ros1 else "cdr", sid)
-            w.add_message(chans[topic], t, bytes(ser(msg, typ)), t)
+            w.add_message(chans[topic], t, _ser(ser, msg, typ), t)
         w.finish()
 
 
@@ -286,18 +300,20 @@ def _write_mcap_json(path: Path, frames: list[_Frame], chunk_size: int,
 
 
 def _write_ros1(path: Path, frames: list[_Frame], chunk_size: int,
-                vanish_after: int | None) -> None:
+                vanish_after: int | None, compression: str = "") -> None:
     from rosbags.rosbag1 import Writer
 
     ts, ev = _ros_events(frames, True, vanish_after)
     w = Writer(path)
     w.chunk_threshold = chunk_size
+    if compression:
+        w.set_compression(Writer.CompressionFormat[compression.upper()])
     with w:
         conns: dict[str, Any] = {}
         for t, topic, typ, msg in ev:
             if topic not in conns:
                 conns[topic] = w.add_connection(topic, typ, typestore=ts)
-            w.write(conns[topic], t, ts.serialize_ros1(msg, typ))
+            w.write(conns[topic], t, _ser(ts.serialize_ros1, msg, typ))
 
 
 def _write_ros2(path: Path, frames: list[_Frame], vanish_after: int | None,
@@ -311,7 +327,7 @@ def _write_ros2(path: Path, frames: list[_Frame], vanish_after: int | None,
         for t, topic, typ, msg in ev:
             if topic not in conns:
                 conns[topic] = w.add_connection(topic, typ, typestore=ts)
-            w.write(conns[topic], t, ts.serialize_cdr(msg, typ))
+            w.write(conns[topic], t, _ser(ts.serialize_cdr, msg, typ))
 
 
 _WRITERS: dict[str, Callable[..., None]] = {
@@ -320,6 +336,8 @@ _WRITERS: dict[str, Callable[..., None]] = {
     "mcap-protobuf": _write_mcap_protobuf,
     "mcap-json": _write_mcap_json,
     "ros1": _write_ros1,
+    "ros1-lz4": lambda p, f, c, v: _write_ros1(p, f, c, v, "lz4"),
+    "ros1-bz2": lambda p, f, c, v: _write_ros1(p, f, c, v, "bz2"),
     "ros2": lambda p, f, c, v: _write_ros2(p, f, v, "sqlite3"),
     "ros2-mcap": lambda p, f, c, v: _write_ros2(p, f, v, "mcap"),
 }
@@ -329,7 +347,8 @@ def write_camera_log(path: str | Path, container: str, n: int = 20, image: str =
                      size: tuple[int, int] = (64, 48), *, pad: int = 0,
                      corrupt: frozenset[int] = frozenset(), quality: int = 95,
                      chunk_size: int = 64 * 1024, vanish_after: int | None = None,
-                     relabel: Mapping[int, str] | None = None) -> CameraLog:
+                     relabel: Mapping[int, str] | None = None,
+                     garbage: frozenset[int] = frozenset()) -> CameraLog:
     """Write a log of ``n`` camera frames (see the module docstring).
 
     Args:
@@ -345,9 +364,11 @@ def write_camera_log(path: str | Path, container: str, n: int = 20, image: str =
         vanish_after: the camera topic stops after this many frames (the poses go on).
         relabel: frame index -> the format / encoding written in its message instead (the
             pixels unchanged; the expected frame is then ``None``).
+        garbage: frame indices whose whole message is :data:`GARBAGE` (ROS containers).
     """
     path = Path(path)
-    frames, expect = _frames(n, image, size, pad, set(corrupt), quality, relabel or {})
+    frames, expect = _frames(n, image, size, pad, set(corrupt), quality, relabel or {},
+                             set(garbage))
     _WRITERS[container](path, frames, chunk_size, vanish_after)
     keep = len(frames) if vanish_after is None else min(vanish_after, len(frames))
     return CameraLog(path, [f.stamp for f in frames[:keep]], [f.log_time for f in frames[:keep]],
