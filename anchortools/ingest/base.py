@@ -126,12 +126,14 @@ class AgentArrays:
 
 @dataclass
 class FrameRefs:
-    """Where camera frames are (never the pixels): time, sensor (topic), format, locator."""
+    """Where camera frames are (never the pixels): time, sensor (topic), format, locator, and
+    per frame its own file where it is one (``source``; else the log's file holds them)."""
 
     t_ns: np.ndarray
     sensor: list[str]
     format: list[str]
     offset: np.ndarray
+    source: list[str] | None = None
 
     def __len__(self) -> int:
         return len(self.t_ns)

@@ -91,8 +91,11 @@ def sniff_format(path: str | Path) -> str | None:
 
 
 def _is_sidecar(p: Path) -> bool:
-    """Files read as part of another log (KITTI times, a bag's own storage files)."""
-    if p.name.endswith("_times.txt") or p.name == "times.txt":
+    """Files read as part of another log (KITTI times, a bag's own storage files, a table's
+    camera images)."""
+    from anchortools.ingest.table_frames import is_table_frame
+
+    if p.name.endswith("_times.txt") or p.name == "times.txt" or is_table_frame(p):
         return True
     parent = p.parent
     return _is_ros2_bag_dir(parent) or any(_is_comma_segment(a) for a in p.parents[:3])

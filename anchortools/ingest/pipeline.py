@@ -153,12 +153,14 @@ def _frames_table(log_id: str, raw: RawLog) -> pa.Table | None:
         return None
     order = np.argsort(np.asarray(f.t_ns), kind="stable")
     n = len(f)
+    own = str(Path(raw.source).absolute())
     return pa.Table.from_arrays(
         [
             pa.array([log_id] * n, pa.string()),
             pa.array(np.asarray(f.t_ns, np.int64)[order]),
             pa.array([f.sensor[i] for i in order], pa.string()),
-            pa.array([str(Path(raw.source).absolute())] * n, pa.string()),
+            pa.array([own] * n if f.source is None else [f.source[i] for i in order],
+                     pa.string()),
             pa.array([f.format[i] for i in order], pa.string()),
             pa.array(np.asarray(f.offset, np.int64)[order]),
         ],

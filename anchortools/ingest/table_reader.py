@@ -44,6 +44,7 @@ from anchortools.ingest.presets import (
     read_interaction,
     resolve_column,
 )
+from anchortools.ingest.table_frames import table_frames
 from anchortools.store import safe_id
 
 __all__ = ["read_comma2k19", "read_kitti", "read_table_file", "scan_table", "table_format"]
@@ -321,13 +322,26 @@ def read_table_file(path: Path, options: IngestOptions) -> Iterator[RawLog]:
     """Read a Parquet / CSV / Feather pose table: one RawLog per log.
 
     See the module docstring for how the columns are chosen. ``options.preset`` may be
-    ``store``, ``av2-scenario``, ``av2-city-se3``, ``interaction`` or ``euroc``.
+    ``store``, ``av2-scenario``, ``av2-city-se3``, ``interaction`` or ``euroc``. Camera image
+    files beside the table (:mod:`anchortools.ingest.table_frames`) become the log's frame
+    references.
 
     Raises:
         InputError: unreadable bytes, missing columns (the message lists the table's columns),
             a table with no rows ("no poses"), or a log with no finite pose.
     """
     path = Path(path)
+    for raw in _read_table_logs(path, options):
+        refs, warnings, per_sensor = table_frames(path, raw.log_id, raw.poses.t_ns)
+        if refs is not None:
+            raw.frames = refs
+            raw.info["frame_files"] = per_sensor
+        raw.warnings.extend(warnings)
+        yield raw
+
+
+def _read_table_logs(path: Path, options: IngestOptions) -> Iterator[RawLog]:
+    """The logs of :func:`read_table_file`, without their frames."""
     lf, fmt = scan_table(path)
     columns = list(lf.collect_schema().names())
     try:
