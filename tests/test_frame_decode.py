@@ -369,3 +369,117 @@ def test_corrupt_frames_in_a_bag(tmp_path: Path) -> None:
     # a compressed format that names no known codec, with a readable JPEG inside: decoded
     _same(res.frames[5], frame_pixels(5, 64, 48), True)
     assert res.frames[1] is None and len(res.warnings) == 1
+
+
+# --------------------------------------------------------------------------- table logs
+
+AV2_LOG = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+
+
+def _save(path: Path, rgb: np.ndarray, fmt: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(encode_image(rgb, fmt, 95))
+
+
+def test_av2_sensor_log_camera_images(tmp_path: Path, shared_data: Path) -> None:
+    import pyarrow.feather as pf
+
+    src = shared_data / "av2-api" / AV2_LOG / "city_SE3_egovehicle.feather"
+    log = tmp_path / AV2_LOG
+    log.mkdir()
+    table = log / src.name
+    table.write_bytes(src.read_bytes())
+    ts = pf.read_table(table).column("timestamp_ns").to_numpy()
+    cams = log / "sensors" / "cameras"
+    want: dict[tuple[str, int], np.ndarray] = {}
+    for k, t in enumerate(ts[::200]):
+        rgb = frame_pixels(k, 48, 32)
+        _save(cams / "ring_front_center" / f"{int(t)}.jpg", rgb, "jpeg")
+        want["ring_front_center", int(t)] = rgb
+    for k, t in enumerate(ts[100::400]):
+        rgb = frame_pixels(50 + k, 32, 24)
+        _save(cams / "stereo_front_left" / f"{int(t)}.png", rgb, "png")
+        want["stereo_front_left", int(t)] = rgb
+    bad_t = int(ts[5])
+    (cams / "ring_front_center" / f"{bad_t}.jpg").write_bytes(b"\xff\xd8\xff\xe0 not a jpeg")
+    (cams / "ring_front_center" / "thumbnail.jpg").write_bytes(b"x")  # not <t_ns>.jpg
+    _save(cams / "ring_front_center" / f"{int(ts[-1]) + 5 * 10**9}.jpg",  # after the log
+          frame_pixels(0, 8, 8), "jpeg")
+
+    out = tmp_path / "store"
+    manifest = ingest([log], out, progress=False)  # the folder: the images are no logs
+    assert not any("cameras" in i["path"] for i in manifest["ignored"])
+    rows = pq.read_table(out / "frames").to_pylist()
+    assert len(rows) == len(want) + 1  # the corrupt file is referenced, not pre-judged
+    assert {r["offset"] for r in rows} == {-1}
+    assert {r["sensor"] for r in rows} == {"ring_front_center", "stereo_front_left"}
+    for r in rows:
+        p = Path(r["source"])
+        assert p.is_absolute() and p.is_file() and int(p.stem) == r["t_ns"]
+        assert r["format"] == ("jpeg" if p.suffix == ".jpg" else "png")
+    res = read_frames(rows)
+    assert res.counts["decoded"] == len(want) and res.counts["corrupt"] == 1
+    for r, got in zip(rows, res.frames, strict=True):
+        if r["t_ns"] == bad_t:
+            assert got is None
+        else:
+            _same(got, want[r["sensor"], r["t_ns"]], r["format"] == "jpeg")
+    assert len(res.warnings) == 1
+    assert "ring_front_center" in res.warnings[0] and "1 of" in res.warnings[0]
+    log_warn = " ".join(m for lg in manifest["logs"] for m in lg.get("warnings", []))
+    assert "not named <t_ns>" in log_warn and "outside the log's time range" in log_warn
+    # an image deleted after ingest: that frame is missing, the rest still decode
+    gone = next(r for r in rows if r["sensor"] == "stereo_front_left")
+    Path(gone["source"]).unlink()
+    res = read_frames(rows)
+    assert res.counts["missing"] == 1 and res.counts["decoded"] == len(want) - 1
+
+
+def test_generic_table_layout_one_folder_per_log(tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    t = np.arange(40, dtype=np.int64) * 100_000_000 + 10**18
+    n = len(t)
+    tab = pa.table({"log_id": ["a"] * n + ["b"] * n, "t_ns": np.concatenate([t, t + 10**12]),
+                    "x": np.tile(np.arange(n) * 1.0, 2), "y": np.zeros(2 * n),
+                    "z": np.zeros(2 * n), "yaw": np.zeros(2 * n)})
+    path = tmp_path / "drives.parquet"
+    pq.write_table(tab, path)
+    frames = tmp_path / "drives_frames"
+    want = {}
+    for log_id, base in (("a", t), ("b", t + 10**12)):
+        for k in range(0, n, 10):
+            rgb = frame_pixels(k + (0 if log_id == "a" else 100), 40, 30)
+            _save(frames / log_id / "front" / f"{int(base[k])}.png", rgb, "png")
+            want[log_id, int(base[k])] = rgb
+    out = tmp_path / "store"
+    ingest([path], out, progress=False)
+    rows = pq.read_table(out / "frames").to_pylist()
+    assert len(rows) == len(want)
+    assert {(r["log_id"], r["sensor"]) for r in rows} == {("a", "front"), ("b", "front")}
+    res = read_frames(rows)
+    _all_decoded(res, len(rows))
+    for r, got in zip(rows, res.frames, strict=True):
+        assert Path(r["source"]).parts[-3] == r["log_id"]
+        _same(got, want[r["log_id"], r["t_ns"]], False)
+
+
+def test_generic_table_layout_flat(tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    t = np.arange(30, dtype=np.int64) * 100_000_000 + 5 * 10**17
+    tab = pa.table({"t_ns": t, "x": np.arange(30) * 1.0, "y": np.zeros(30), "z": np.zeros(30),
+                    "yaw": np.zeros(30)})
+    path = tmp_path / "run.feather"
+    import pyarrow.feather as pf
+
+    pf.write_feather(tab, path)
+    for k in (0, 13, 29):
+        _save(tmp_path / "run_frames" / "cam0" / f"{int(t[k])}.jpg", frame_pixels(k, 40, 30),
+              "jpeg")
+    rows = _refs(path, tmp_path)
+    assert [r["t_ns"] for r in rows] == [int(t[k]) for k in (0, 13, 29)]
+    res = read_frames(rows)
+    _all_decoded(res, 3)
+    for k, got in zip((0, 13, 29), res.frames, strict=True):
+        _same(got, frame_pixels(k, 40, 30), True)
