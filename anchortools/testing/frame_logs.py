@@ -107,12 +107,16 @@ def _ser(ser: Callable[[Any, str], Any], msg: Any, typ: str) -> bytes:
 
 
 def _frames(n: int, image: str, size: tuple[int, int], pad: int, corrupt: set[int],
-            quality: int, relabel: Mapping[int, str], garbage: set[int]
+            quality: int, relabel: Mapping[int, str], garbage: set[int], noise: int
             ) -> tuple[list[_Frame], list[np.ndarray | None]]:
     w, h = size
     out, expect = [], []
+    rng = np.random.default_rng(0)
     for i in range(n):
         rgb = frame_pixels(i, w, h)
+        if noise:
+            grain = rng.integers(-noise, noise + 1, rgb.shape)
+            rgb = np.clip(rgb.astype(np.int16) + grain, 0, 255).astype(np.uint8)
         t = T0 + 2 * i * POSE_DT + 1_000
         stamp = t - 2_000_000
         if image in ("jpeg", "png"):
@@ -348,7 +352,7 @@ def write_camera_log(path: str | Path, container: str, n: int = 20, image: str =
                      corrupt: frozenset[int] = frozenset(), quality: int = 95,
                      chunk_size: int = 64 * 1024, vanish_after: int | None = None,
                      relabel: Mapping[int, str] | None = None,
-                     garbage: frozenset[int] = frozenset()) -> CameraLog:
+                     garbage: frozenset[int] = frozenset(), noise: int = 0) -> CameraLog:
     """Write a log of ``n`` camera frames (see the module docstring).
 
     Args:
@@ -365,10 +369,12 @@ def write_camera_log(path: str | Path, container: str, n: int = 20, image: str =
         relabel: frame index -> the format / encoding written in its message instead (the
             pixels unchanged; the expected frame is then ``None``).
         garbage: frame indices whose whole message is :data:`GARBAGE` (ROS containers).
+        noise: add uniform grain of +-``noise`` levels (camera-like JPEG sizes; the frames are
+            then no longer constant on 2x2 cells).
     """
     path = Path(path)
     frames, expect = _frames(n, image, size, pad, set(corrupt), quality, relabel or {},
-                             set(garbage))
+                             set(garbage), noise)
     _WRITERS[container](path, frames, chunk_size, vanish_after)
     keep = len(frames) if vanish_after is None else min(vanish_after, len(frames))
     return CameraLog(path, [f.stamp for f in frames[:keep]], [f.log_time for f in frames[:keep]],
