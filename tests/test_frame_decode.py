@@ -483,3 +483,49 @@ def test_generic_table_layout_flat(tmp_path: Path) -> None:
     _all_decoded(res, 3)
     for k, got in zip((0, 13, 29), res.frames, strict=True):
         _same(got, frame_pixels(k, 40, 30), True)
+
+
+# --------------------------------------------------------------------------- raw encodings
+
+
+@pytest.mark.parametrize("pattern", ["rggb", "bggr", "gbrg", "grbg"])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_bayer_patterns_demosaic_cell_constant_frames(pattern: str, bits: int) -> None:
+    from anchortools.ingest.image_messages import raw_to_rgb
+
+    rgb = frame_pixels(3, 10, 6)
+    m = np.empty((6, 10), np.uint16)
+    for k, ch in enumerate(pattern):
+        i, j = divmod(k, 2)
+        m[i::2, j::2] = rgb[i::2, j::2, "rgb".index(ch)]
+    data = (m * 257).astype("<u2").tobytes() if bits == 16 else m.astype(np.uint8).tobytes()
+    got = raw_to_rgb(data, 10, 6, f"bayer_{pattern}{bits}")
+    np.testing.assert_array_equal(got, rgb)
+
+
+@pytest.mark.parametrize("order", ["uyvy", "yuyv", "yuv422"])
+def test_packed_yuv422(order: str) -> None:
+    from anchortools.ingest.image_messages import raw_to_rgb
+
+    y = np.array([[16, 235, 30, 126]], np.uint8)  # grey (U = V = 128), studio swing
+    quad = [(128, y[0, 2 * k], 128, y[0, 2 * k + 1]) for k in range(2)]
+    if order == "yuyv":
+        quad = [(a, b, c, d) for b, a, d, c in quad]
+    data = bytes(int(v) for q in quad for v in q)
+    got = raw_to_rgb(data, 4, 1, order)
+    grey = np.array([[0, 255, 16, 128]], np.uint8)  # round(1.164 * (Y - 16))
+    np.testing.assert_array_equal(got, np.repeat(grey[:, :, None], 3, axis=2))
+    red = raw_to_rgb(bytes([90, 81, 240, 81] if order != "yuyv" else [81, 90, 81, 240]), 2, 1,
+                     order)  # BT.601 red
+    assert red[0, 0, 0] > 240 and red[0, 0, 1] < 10 and red[0, 0, 2] < 10
+
+
+def test_short_pixel_data_and_nonsense_geometry_are_corrupt() -> None:
+    from anchortools.ingest.image_messages import CorruptFrame, UnknownEncoding, raw_to_rgb
+
+    with pytest.raises(CorruptFrame):
+        raw_to_rgb(bytes(10), 4, 4, "rgb8")
+    with pytest.raises(CorruptFrame):
+        raw_to_rgb(bytes(100), 4, 4, "rgb8", step=5)  # step shorter than a row
+    with pytest.raises(UnknownEncoding):
+        raw_to_rgb(bytes(100), 4, 4, "nv12")

@@ -239,7 +239,8 @@ def _demosaic(m: np.ndarray, pattern: str) -> np.ndarray:
 
 
 def _yuv422(rows: np.ndarray, order: str) -> np.ndarray:
-    """Packed 4:2:2 (``uyvy``: U Y0 V Y1; ``yuyv``: Y0 U Y1 V) to RGB, BT.601 full swing."""
+    """Packed 4:2:2 (``uyvy``: U Y0 V Y1; ``yuyv``: Y0 U Y1 V) to RGB: BT.601 studio swing
+    (Y 16..235), as OpenCV (and so ``cv_bridge``) converts it."""
     h, n = rows.shape
     w = n // 2
     q = np.ascontiguousarray(rows[:, : (w // 2) * 4]).reshape(h, -1, 4).astype(np.float32)
@@ -247,10 +248,10 @@ def _yuv422(rows: np.ndarray, order: str) -> np.ndarray:
         u, y0, v, y1 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     else:
         y0, u, y1, v = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    y = np.stack([y0, y1], axis=-1).reshape(h, -1)
+    y = 1.164 * (np.stack([y0, y1], axis=-1).reshape(h, -1) - 16.0)
     u = np.repeat(u, 2, axis=1) - 128.0
     v = np.repeat(v, 2, axis=1) - 128.0
-    rgb = np.stack([y + 1.402 * v, y - 0.344136 * u - 0.714136 * v, y + 1.772 * u], axis=-1)
+    rgb = np.stack([y + 1.596 * v, y - 0.392 * u - 0.813 * v, y + 2.017 * u], axis=-1)
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
 
 
@@ -260,7 +261,7 @@ def raw_to_rgb(data: bytes | memoryview, width: int, height: int, encoding: str,
 
     Grey (``mono8``, ``mono16`` scaled to 8 bits) is repeated on three channels; alpha is
     dropped; Bayer mosaics are demosaiced per 2x2 cell; ``yuv422`` (UYVY) and ``yuyv`` convert
-    with BT.601. ``step`` = 0 means rows without padding.
+    with BT.601 (studio swing). ``step`` = 0 means rows without padding.
 
     Raises:
         UnknownEncoding: ``encoding`` is not in :data:`RAW_ENCODINGS`.
