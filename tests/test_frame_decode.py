@@ -529,3 +529,33 @@ def test_short_pixel_data_and_nonsense_geometry_are_corrupt() -> None:
         raw_to_rgb(bytes(100), 4, 4, "rgb8", step=5)  # step shorter than a row
     with pytest.raises(UnknownEncoding):
         raw_to_rgb(bytes(100), 4, 4, "nv12")
+
+
+def test_damaged_mcap_chunk_costs_only_its_frames(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    log = _write(tmp_path, "mcap", n=30, image="png", chunk_size=4096)
+    refs = _refs(log.path, tmp_path)
+    with open(log.path, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    ci = chunks[len(chunks) // 2]
+    data = bytearray(log.path.read_bytes())
+    mid = ci.chunk_start_offset + ci.chunk_length // 2
+    data[mid : mid + 64] = bytes(64)  # zstd cannot decompress it now
+    log.path.write_bytes(bytes(data))
+    res = read_frames(refs)
+    assert 1 <= res.counts["corrupt"] < 30
+    assert res.counts["decoded"] + res.counts["corrupt"] == 30
+    assert len(res.warnings) == 1 and "unreadable" in res.warnings[0]
+    for k, got in enumerate(res.frames):
+        if got is not None:
+            _same(got, log.expected[k], False)
+
+
+def test_a_topic_that_is_not_a_camera(tmp_path: Path) -> None:
+    log = _write(tmp_path, "mcap", n=3, image="png")
+    refs = _refs(log.path, tmp_path)
+    res = read_frames([dict(refs[0], sensor="/odom")])
+    assert res.counts["unknown_encoding"] == 1
+    assert "no camera image" in res.warnings[0] and "/odom" in res.warnings[0]

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from anchortools.errors import one_line
 from anchortools.images import decode_image
 from anchortools.ingest.frame_sources import (
     FrameSource,
@@ -38,6 +39,7 @@ from anchortools.ingest.image_messages import (
     parse_ros_image,
     to_rgb,
 )
+from anchortools.ingest.messages import FRAME_TYPES
 
 __all__ = ["REASONS", "FrameRead", "read_frames"]
 
@@ -157,9 +159,10 @@ def _read_source(source: str, sensors: Mapping[str, list[_Ref]],
     """Every requested frame of one log, the log opened once."""
     try:
         src = open_source(source)
-    except SourceError as err:
+    except Exception as err:  # SourceError, or a library's own error on a damaged file
+        why = str(err) if isinstance(err, SourceError) else _unreadable_source(err)
         for sensor, items in sensors.items():
-            tally.fail(source, sensor, "missing", str(err), len(items))
+            tally.fail(source, sensor, "missing", why, len(items))
         return
     try:
         for sensor, items in sensors.items():
@@ -181,8 +184,9 @@ def _read_topic(src: FrameSource, source: str, sensor: str, items: list[_Ref],
     except TopicMissing:
         tally.fail(source, sensor, "missing", "the topic is not in the log", len(items))
         return
-    except SourceError as err:
-        tally.fail(source, sensor, "missing", str(err), sum(
+    except Exception as err:  # the log is damaged past what its reader recovers from
+        why = str(err) if isinstance(err, SourceError) else _unreadable_source(err)
+        tally.fail(source, sensor, "missing", why, sum(
             len(v) for k, v in by_index.items() if k not in done))
         return
     total = src.totals.get(sensor, 0)
@@ -196,12 +200,24 @@ def _read_topic(src: FrameSource, source: str, sensor: str, items: list[_Ref],
         tally.fail(source, sensor, "missing", why, len(refs))
 
 
+def _unreadable_source(err: BaseException) -> str:
+    return f"the log cannot be read ({type(err).__name__}: {one_line(err, limit=200)})"
+
+
 def _message(raw: RawFrame) -> ImageMsg:
+    """The camera fields of one fetched message (CorruptFrame / UnknownEncoding if none)."""
+    if raw.error is not None:
+        raise CorruptFrame(raw.error)
+    if raw.ctype not in FRAME_TYPES:
+        raise UnknownEncoding(f"message type {raw.ctype or 'unknown'!r} is no camera image")
     if raw.encoding in ("cdr", "ros1"):
         return parse_ros_image(raw.payload, raw.ctype, cdr=raw.encoding == "cdr")
-    assert raw.decode is not None
+    if raw.decode is None:
+        raise UnknownEncoding(f"message encoding {raw.encoding!r}")
     try:
         msg = raw.decode(bytes(raw.payload))
+    except UnknownEncoding:
+        raise
     except Exception as err:  # any decoder's error: the message does not decode
         raise CorruptFrame(f"{raw.encoding} message does not decode ({type(err).__name__})"
                            ) from None

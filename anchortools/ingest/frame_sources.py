@@ -60,7 +60,8 @@ class RawFrame:
 
     ``encoding`` is the message encoding (``cdr``, ``ros1``, ``protobuf``, ``json``);
     ``decode`` turns the payload into a message object for encodings other than ``cdr`` and
-    ``ros1`` (whose images are parsed straight from their bytes).
+    ``ros1`` (whose images are parsed straight from their bytes); it raises
+    :class:`~anchortools.ingest.image_messages.UnknownEncoding` where no decoder exists.
     """
 
     index: int
@@ -69,6 +70,11 @@ class RawFrame:
     ctype: str
     encoding: str
     decode: Callable[[bytes], Any] | None = None
+    error: str | None = None  # the message was found but its record cannot be read
+
+
+def _unreadable(index: int, why: str) -> RawFrame:
+    return RawFrame(index, b"", -1, "", "", error=why)
 
 
 @dataclass
@@ -120,8 +126,24 @@ class McapSource(FrameSource):
         if enc == "json":
             dec = json.loads
         elif enc not in ("cdr", "ros1"):
-            dec = self.decoders.get(self.path, channel, sch)
+            dec = self._decoder(channel, sch)
         return RawFrame(index, payload, log_time, ct, enc, dec)
+
+    def _decoder(self, channel: Any, schema: Any) -> Callable[[bytes], Any]:
+        """The mcap decoder factories' decoder of ``channel``, or one that raises
+        UnknownEncoding (no factory reads its encoding / schema)."""
+        from anchortools.errors import InputError
+        from anchortools.ingest.image_messages import UnknownEncoding
+
+        try:
+            return self.decoders.get(self.path, channel, schema)
+        except InputError as err:
+            why = err.message
+
+            def refuse(_data: bytes) -> Any:
+                raise UnknownEncoding(why)
+
+            return refuse
 
     def fetch(self, topic: str, wanted: Iterable[int]) -> Iterator[RawFrame]:
         from anchortools.ingest.mcap_fast import FastPathError
@@ -129,20 +151,29 @@ class McapSource(FrameSource):
         want = set(wanted)
         if self._channels is not None and self.summary.chunk_indexes:
             try:
-                yield from self._fetch_indexed(topic, want)
-                return
+                locations = self._locate(topic)
             except FastPathError:
-                pass  # an index the file disagrees with: scan it
+                locations = None  # an index the file disagrees with: scan it
+            if locations is not None:
+                yield from self._fetch_indexed(topic, want, *locations)
+                return
         yield from self._fetch_scan(topic, want)
 
-    def _fetch_indexed(self, topic: str, want: set[int]) -> Iterator[RawFrame]:
-        from anchortools.ingest.mcap_fast import message_locations, read_chunk_messages
+    def _locate(self, topic: str) -> tuple[list[int], Any]:
+        """The topic's channels and their messages' locations (FastPathError: no index)."""
+        from anchortools.ingest.mcap_fast import message_locations
 
         assert self._channels is not None
         cids = sorted(c for c, ch in self._channels.items() if ch.topic == topic)
         if not cids:
             raise TopicMissing(topic)
-        loc = message_locations(self.fh, self.summary, cids)
+        return cids, message_locations(self.fh, self.summary, cids)
+
+    def _fetch_indexed(self, topic: str, want: set[int], cids: list[int], loc: Any
+                       ) -> Iterator[RawFrame]:
+        from anchortools.ingest.mcap_fast import read_chunk_messages
+
+        assert self._channels is not None
         order = np.arange(len(loc))
         if self.time_order:
             order = np.lexsort((order, loc.chunk_pos, loc.log_time))  # stable
@@ -153,7 +184,14 @@ class McapSource(FrameSource):
             by_chunk[int(loc.chunk_pos[row])].append((int(loc.record[row]), index))
         for k in sorted(by_chunk):
             recs = by_chunk[k]
-            msgs = read_chunk_messages(self.fh, loc.chunk[k], [r for r, _ in recs], cids)
+            try:
+                msgs = read_chunk_messages(self.fh, loc.chunk[k], [r for r, _ in recs], cids)
+            except Exception as err:  # a damaged chunk (zstd / lz4 errors vary): its frames
+                why = f"{type(err).__name__}: {err}"
+                for _, index in recs:
+                    yield _unreadable(index, f"chunk at byte {loc.chunk[k].chunk_start_offset} "
+                                             f"unreadable ({why})")
+                continue
             for (_, index), (cid, log_t, payload) in zip(recs, msgs, strict=True):
                 yield self._frame(index, self._channels[cid], log_t, payload)
 
@@ -229,11 +267,22 @@ class Ros1Source(FrameSource):
         types = {c.id: canonical_type(c.msgtype) for c in conns}
         picks = sorted((entries[i].chunk_pos, entries[i].offset, i) for i in want
                         if 0 <= i < len(entries))
-        chunk_pos, data = None, b""
+        chunk_pos, data, bad = None, b"", ""
         for pos, off, index in picks:
             if pos != chunk_pos:
-                chunk_pos, data = pos, self._chunk(pos)
-            conn, payload = _ros1_record(data, off)
+                chunk_pos, bad = pos, ""
+                try:
+                    data = self._chunk(pos)
+                except Exception as err:  # a damaged chunk (decompressor errors vary)
+                    bad = f"chunk at byte {pos} unreadable ({type(err).__name__}: {err})"
+            if bad:
+                yield _unreadable(index, bad)
+                continue
+            try:
+                conn, payload = _ros1_record(data, off)
+            except ValueError as err:
+                yield _unreadable(index, str(err))
+                continue
             yield RawFrame(index, payload, entries[index].time, types.get(conn, ""), "ros1")
 
     def _chunk(self, pos: int) -> bytes:
