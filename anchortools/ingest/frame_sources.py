@@ -244,9 +244,10 @@ class Ros1Source(FrameSource):
 
     def _open_scan(self) -> None:
         from anchortools.ingest import ros1_scan
+        from anchortools.ingest.ros1_scanned import ScannedBag
 
         try:
-            self.scan = ros1_scan.scan_ros1(self.path)
+            self.scan = ScannedBag(ros1_scan.scan_ros1(self.path))
         except (ros1_scan.BagDamage, OSError) as err:
             raise SourceError(f"not a readable ROS1 bag ({err})") from None
 
@@ -293,19 +294,19 @@ class Ros1Source(FrameSource):
         return bytes(head.decompressor(read_bytes(self.reader.bio, head.datasize)))
 
     def _fetch_scan(self, topic: str, want: set[int]) -> Iterator[RawFrame]:
-        from rosbags.typesys.msg import normalize_msgtype
-
-        conns = {c.id: c for c in self.scan.connections.values() if c.topic == topic}
+        """File order of the whole chunks, as ingest read the bag (:class:`ScannedBag`)."""
+        conns = [c for c in self.scan.connections if c.topic == topic]
         if not conns:
             raise TopicMissing(topic)
         k = 0
-        for c, t, raw in self.scan.messages(set(conns)):
+        for c, t, raw in self.scan.messages(conns):
             if k in want:
-                yield RawFrame(k, raw, t, canonical_type(normalize_msgtype(c.msgtype)), "ros1")
+                yield RawFrame(k, raw, t, canonical_type(c.msgtype), "ros1")
             k += 1
         self.totals[topic] = k
-        if self.scan.damage_at is not None or self.scan.truncated:
-            self.damage[topic] = f"the bag is cut at byte {self.scan.end_whole}"
+        sc = self.scan.scan
+        if sc.damage_at is not None or sc.truncated:
+            self.damage[topic] = f"the bag is cut at byte {sc.end_whole}"
 
 
 def _ros1_record(chunk: bytes, offset: int) -> tuple[int, memoryview]:
