@@ -13,7 +13,7 @@ frame references, then times, per container:
   only the wanted indices).
 
 Pixels are checked equal between the two (max abs difference). Prints frames/s and the ratio,
-the best of ``--repeat`` runs each, and deletes its files.
+the best of ``--repeat`` rounds in which the two take turns, and deletes its files.
 
     python benchmarks/frames.py --frames 300 --size 640x320 --sparse 10
 """
@@ -21,6 +21,7 @@ the best of ``--repeat`` runs each, and deletes its files.
 from __future__ import annotations
 
 import argparse
+import gc
 import io
 import json
 import shutil
@@ -73,13 +74,20 @@ def alt_bag(path: Path, topic: str, wanted: set[int]) -> dict[int, np.ndarray]:
     return out
 
 
-def _best(fn: Callable[[], Any], repeat: int) -> tuple[Any, float]:
-    best, res = float("inf"), None
+def _race(fns: dict[str, Callable[[], Any]], repeat: int
+          ) -> tuple[dict[str, Any], dict[str, float]]:
+    """Best time of each function over ``repeat`` rounds, the functions taking turns (so a
+    change in the machine's load hits both); a result is dropped before the next round."""
+    best = dict.fromkeys(fns, float("inf"))
+    last: dict[str, Any] = {}
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        res = fn()
-        best = min(best, time.perf_counter() - t0)
-    return res, best
+        for name, fn in fns.items():
+            last.pop(name, None)
+            gc.collect()
+            t0 = time.perf_counter()
+            last[name] = fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return last, best
 
 
 def _refs(log: Path, work: Path) -> list[dict[str, Any]]:
@@ -104,8 +112,9 @@ def bench_container(name: str, log: Path, alt: Callable[..., dict[int, np.ndarra
     pick = sorted(set(np.linspace(0, n - 1, sparse).round().astype(int).tolist()))
     rows = []
     for case, idx in (("all", list(range(n))), (f"sparse {len(pick)}/{n}", pick)):
-        ours, t_ours = _best(lambda idx=idx: read_frames([refs[i] for i in idx]), repeat)
-        theirs, t_alt = _best(lambda idx=idx: alt(log, CAM_TOPIC, set(idx)), repeat)
+        res, sec = _race({"ours": lambda idx=idx: read_frames([refs[i] for i in idx]),
+                          "alt": lambda idx=idx: alt(log, CAM_TOPIC, set(idx))}, repeat)
+        ours, theirs, t_ours, t_alt = res["ours"], res["alt"], sec["ours"], sec["alt"]
         assert ours.counts["decoded"] == len(idx) and len(theirs) == len(idx), (ours.counts,)
         diff = max(int(np.abs(a.astype(int) - theirs[i].astype(int)).max())
                    for a, i in zip(ours.frames, idx, strict=True))
