@@ -122,13 +122,26 @@ def read_frames(refs: Sequence[Mapping[str, Any] | None]) -> FrameRead:
     """
     out: list[np.ndarray | None] = [None] * len(refs)
     tally = _Tally()
+    groups, files = _group(refs, tally)
+    for source, sensors in groups.items():
+        _read_source(source, sensors, out, tally)
+    for sensor, items in files.items():
+        _read_files(sensor, items, out, tally)
+    n_ref = sum(r is not None for r in refs)
+    counts = {"requested": n_ref, "decoded": sum(f is not None for f in out),
+              "no_ref": len(refs) - n_ref}
+    counts.update({k: tally.counts.get(k, 0) for k in REASONS})
+    return FrameRead(out, tally.warnings(), counts)
+
+
+def _group(refs: Sequence[Mapping[str, Any] | None], tally: _Tally
+           ) -> tuple[dict[str, dict[str, list[_Ref]]], dict[str, list[_Ref]]]:
+    """``({source: {sensor: refs}}, {sensor: image-file refs})``; malformed ones are tallied."""
     groups: dict[str, dict[str, list[_Ref]]] = defaultdict(lambda: defaultdict(list))
     files: dict[str, list[_Ref]] = defaultdict(list)
-    n_ref = 0
     for i, r in enumerate(refs):
         if r is None:
             continue
-        n_ref += 1
         try:
             source, sensor, offset, t_ns = _parse_ref(r)
         except ValueError as err:
@@ -141,14 +154,7 @@ def read_frames(refs: Sequence[Mapping[str, Any] | None]) -> FrameRead:
         else:
             groups[source][sensor].append(_Ref(i, offset, t_ns))
             tally.asked[source, sensor] += 1
-    for source, sensors in groups.items():
-        _read_source(source, sensors, out, tally)
-    for sensor, items in files.items():
-        _read_files(sensor, items, out, tally)
-    counts = {"requested": n_ref, "decoded": sum(f is not None for f in out),
-              "no_ref": len(refs) - n_ref}
-    counts.update({k: tally.counts.get(k, 0) for k in REASONS})
-    return FrameRead(out, tally.warnings(), counts)
+    return groups, files
 
 
 # --------------------------------------------------------------------------- logs
