@@ -81,14 +81,16 @@ def test_mcap_compressed_frames_round_trip(tmp_path: Path, container: str, image
             np.testing.assert_array_equal(got, want)
 
 
-@pytest.mark.parametrize("container", MCAP_KINDS)
-@pytest.mark.parametrize("image,pad", [("rgb8", 0), ("bgr8", 5), ("rgba8", 0), ("bgra8", 4),
-                                       ("mono8", 3), ("mono16", 2), ("mono16-be", 0),
-                                       ("bayer_rggb8", 1)])
+RAW_CASES = [("rgb8", 0), ("bgr8", 5), ("rgba8", 0), ("bgra8", 4), ("mono8", 3), ("mono16", 2),
+             ("mono16-be", 0), ("bayer_rggb8", 1)]
+
+
+@pytest.mark.parametrize("container,image,pad", [
+    (c, image, pad) for c in MCAP_KINDS for image, pad in RAW_CASES
+    # Foxglove RawImage has no byte-order field
+    if not (c in ("mcap-protobuf", "mcap-json") and image == "mono16-be")])
 def test_mcap_raw_frames_exact_with_row_padding(tmp_path: Path, container: str, image: str,
                                                 pad: int) -> None:
-    if container in ("mcap-protobuf", "mcap-json") and image == "mono16-be":
-        pytest.skip("Foxglove RawImage has no byte-order field")
     log = _write(tmp_path, container, n=6, image=image, pad=pad, size=(30, 20))
     refs = _refs(log.path, tmp_path)
     assert {r["format"] for r in refs} == {image.removesuffix("-be")}
