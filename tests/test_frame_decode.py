@@ -561,3 +561,25 @@ def test_a_topic_that_is_not_a_camera(tmp_path: Path) -> None:
     res = read_frames([dict(refs[0], sensor="/odom")])
     assert res.counts["unknown_encoding"] == 1
     assert "no camera image" in res.warnings[0] and "/odom" in res.warnings[0]
+
+
+def test_simulated_camera_log_matches_an_independent_decode(tmp_path: Path) -> None:
+    """``simulate --camera`` writes real camera frames: ours equal mcap_ros2 + Pillow's."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from anchortools.sim.pipeline import simulate
+
+    s = simulate(tmp_path / "cam", "intersection", episodes=1, seed=0, duration=3.0,
+                 camera=True, progress=False)
+    path = tmp_path / "cam" / s["files"][0]
+    refs = _refs(path, tmp_path)
+    res = read_frames(refs)
+    _all_decoded(res, len(refs))
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        want = [decode_image(bytes(msg.data)) for *_, msg in reader.iter_decoded_messages(
+            topics=[refs[0]["sensor"]], log_time_order=False)]
+    assert len(want) == len(refs) > 3
+    for got, w in zip(res.frames, want, strict=True):
+        np.testing.assert_array_equal(got, w)
