@@ -29,6 +29,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -70,7 +71,8 @@ def alt_bag(path: Path, topic: str, wanted: set[int]) -> dict[int, np.ndarray]:
         conns = [c for c in reader.connections if c.topic == topic]
         for k, (conn, _t, raw) in enumerate(reader.messages(connections=conns)):
             if k in wanted:
-                out[k] = _pillow(reader.deserialize(raw, conn.msgtype).data)
+                msg: Any = reader.deserialize(raw, conn.msgtype)
+                out[k] = _pillow(msg.data)
     return out
 
 
@@ -112,8 +114,9 @@ def bench_container(name: str, log: Path, alt: Callable[..., dict[int, np.ndarra
     pick = sorted(set(np.linspace(0, n - 1, sparse).round().astype(int).tolist()))
     rows = []
     for case, idx in (("all", list(range(n))), (f"sparse {len(pick)}/{n}", pick)):
-        res, sec = _race({"ours": lambda idx=idx: read_frames([refs[i] for i in idx]),
-                          "alt": lambda idx=idx: alt(log, CAM_TOPIC, set(idx))}, repeat)
+        wanted = [refs[i] for i in idx]
+        res, sec = _race({"ours": partial(read_frames, wanted),
+                          "alt": partial(alt, log, CAM_TOPIC, set(idx))}, repeat)
         ours, theirs, t_ours, t_alt = res["ours"], res["alt"], sec["ours"], sec["alt"]
         assert ours.counts["decoded"] == len(idx) and len(theirs) == len(idx), (ours.counts,)
         diff = max(int(np.abs(a.astype(int) - theirs[i].astype(int)).max())
