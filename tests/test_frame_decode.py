@@ -583,3 +583,19 @@ def test_simulated_camera_log_matches_an_independent_decode(tmp_path: Path) -> N
     assert len(want) == len(refs) > 3
     for got, w in zip(res.frames, want, strict=True):
         np.testing.assert_array_equal(got, w)
+
+
+@pytest.mark.parametrize("container", ["mcap", "mcap-json", "ros1", "ros2", "ros2-mcap"])
+def test_frames_written_out_of_time_order(tmp_path: Path, container: str) -> None:
+    """Each reader's order (MCAP: file order; bags: log time) is the one ``offset`` counts in,
+    whatever order the recorder wrote the frames."""
+    log = _write(tmp_path, container, n=12, image="png", late=frozenset({2, 7}))
+    refs = _refs(log.path, tmp_path)
+    by_stamp = dict(zip(log.stamps, log.expected, strict=True))
+    file_order = container.startswith("mcap")
+    stamps = [r["t_ns"] for r in sorted(refs, key=lambda r: r["offset"])]
+    assert (stamps != sorted(stamps)) == file_order
+    res = read_frames(refs)
+    _all_decoded(res, 12)
+    for r, got in zip(refs, res.frames, strict=True):
+        _same(got, by_stamp[r["t_ns"]], False)

@@ -96,6 +96,7 @@ class _Frame:
     step: int = 0
     bigendian: bool = False
     garbage: bool = False  # the whole message replaced by :data:`GARBAGE`
+    write_at: int = 0  # where in the file it goes, in log-time terms (0: its log time)
 
 
 #: A camera message that is no message at all (a CDR header, then 3 bytes).
@@ -107,8 +108,8 @@ def _ser(ser: Callable[[Any, str], Any], msg: Any, typ: str) -> bytes:
 
 
 def _frames(n: int, image: str, size: tuple[int, int], pad: int, corrupt: set[int],
-            quality: int, relabel: Mapping[int, str], garbage: set[int], noise: int
-            ) -> tuple[list[_Frame], list[np.ndarray | None]]:
+            quality: int, relabel: Mapping[int, str], garbage: set[int], noise: int,
+            late: set[int]) -> tuple[list[_Frame], list[np.ndarray | None]]:
     w, h = size
     out, expect = [], []
     rng = np.random.default_rng(0)
@@ -136,6 +137,8 @@ def _frames(n: int, image: str, size: tuple[int, int], pad: int, corrupt: set[in
             out[-1].fmt, exp = relabel[i], None
         if i in garbage:
             out[-1].garbage, exp = True, None
+        if i in late:  # written after the next camera frame (its log time unchanged)
+            out[-1].write_at = t + 3 * POSE_DT
         expect.append(exp)
     return out, expect
 
@@ -187,17 +190,18 @@ def _ros_events(frames: list[_Frame], ros1: bool, vanish_after: int | None
     """``(typestore, [(log time, topic, type, message)])`` in log-time order; a message is
     ``bytes`` where it is already serialised (a garbage one)."""
     ts = _typestore(ros1)
-    ev: list[tuple[int, str, str, Any]] = []
+    ev: list[tuple[int, int, str, str, Any]] = []  # write key first
     for k in range(2 * len(frames) + 2):
         t, msg = _odom(ts, k, ros1)
-        ev.append((t, "/odom", "nav_msgs/msg/Odometry", msg))
+        ev.append((t, t, "/odom", "nav_msgs/msg/Odometry", msg))
     for i, f in enumerate(frames):
         if vanish_after is not None and i >= vanish_after:
             break
         typ, msg = _ros_image(ts, f, ros1)
-        ev.append((f.log_time, CAM_TOPIC, typ, GARBAGE if f.garbage else msg))
+        ev.append((f.write_at or f.log_time, f.log_time, CAM_TOPIC, typ,
+                   GARBAGE if f.garbage else msg))
     ev.sort(key=lambda e: e[0])
-    return ts, ev
+    return ts, [e[1:] for e in ev]
 
 
 # --------------------------------------------------------------------------- containers
@@ -225,11 +229,12 @@ def _write_mcap_ros(path: Path, frames: list[_Frame], ros1: bool, chunk_size: in
 
 def _foxglove_dicts(frames: list[_Frame], vanish_after: int | None
                     ) -> list[tuple[int, str, dict[str, Any]]]:
-    """``(log time, topic, fields)`` of PoseInFrame poses and Foxglove camera messages."""
-    ev: list[tuple[int, str, dict[str, Any]]] = []
+    """``(log time, topic, fields)`` of PoseInFrame poses and Foxglove camera messages, in
+    file order."""
+    ev: list[tuple[int, int, str, dict[str, Any]]] = []  # write key first
     for k in range(2 * len(frames) + 2):
         t = T0 + k * POSE_DT
-        ev.append((t, "/ego/pose", {
+        ev.append((t, t, "/ego/pose", {
             "timestamp": t - 1_000, "frame_id": "map",
             "pose": {"position": {"x": 0.5 * k, "y": 0.0, "z": 0.0},
                      "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}}))
@@ -241,9 +246,9 @@ def _foxglove_dicts(frames: list[_Frame], vanish_after: int | None
             d["format"] = f.fmt
         else:
             d.update(width=f.width, height=f.height, encoding=f.fmt, step=f.step)
-        ev.append((f.log_time, CAM_TOPIC, d))
+        ev.append((f.write_at or f.log_time, f.log_time, CAM_TOPIC, d))
     ev.sort(key=lambda e: e[0])
-    return ev
+    return [e[1:] for e in ev]
 
 
 def _protobuf(topic: str, d: dict[str, Any]) -> Any:
@@ -352,7 +357,8 @@ def write_camera_log(path: str | Path, container: str, n: int = 20, image: str =
                      corrupt: frozenset[int] = frozenset(), quality: int = 95,
                      chunk_size: int = 64 * 1024, vanish_after: int | None = None,
                      relabel: Mapping[int, str] | None = None,
-                     garbage: frozenset[int] = frozenset(), noise: int = 0) -> CameraLog:
+                     garbage: frozenset[int] = frozenset(), noise: int = 0,
+                     late: frozenset[int] = frozenset()) -> CameraLog:
     """Write a log of ``n`` camera frames (see the module docstring).
 
     Args:
@@ -371,10 +377,12 @@ def write_camera_log(path: str | Path, container: str, n: int = 20, image: str =
         garbage: frame indices whose whole message is :data:`GARBAGE` (ROS containers).
         noise: add uniform grain of +-``noise`` levels (camera-like JPEG sizes; the frames are
             then no longer constant on 2x2 cells).
+        late: frame indices written after the next camera frame (log times out of order in
+            the file; ROS readers then differ from MCAP file order).
     """
     path = Path(path)
     frames, expect = _frames(n, image, size, pad, set(corrupt), quality, relabel or {},
-                             set(garbage), noise)
+                             set(garbage), noise, set(late))
     _WRITERS[container](path, frames, chunk_size, vanish_after)
     keep = len(frames) if vanish_after is None else min(vanish_after, len(frames))
     return CameraLog(path, [f.stamp for f in frames[:keep]], [f.log_time for f in frames[:keep]],
