@@ -278,7 +278,8 @@ def test_topic_on_two_channels_same_offsets_on_fast_and_library_paths(tmp_path: 
 
 # --------------------------------------------------------------------------- bags
 
-BAG_KINDS = ["ros1", "ros1-lz4", "ros1-bz2", "ros2", "ros2-mcap"]
+BAG_KINDS = ["ros1", "ros1-lz4", "ros1-bz2", "ros2", "ros2-mcap", "ros2-zstd-message",
+             "ros2-zstd-file"]
 
 
 @pytest.mark.parametrize("container", BAG_KINDS)

@@ -3,9 +3,9 @@
 :func:`write_camera_log` writes an ego pose topic (``/odom``, nav_msgs/Odometry, 20 Hz, driving
 straight) and one camera topic (10 Hz) in one container: ``mcap`` (ROS 2 CDR), ``mcap-ros1``,
 ``mcap-protobuf`` / ``mcap-json`` (Foxglove schemas), ``ros1`` (a .bag; ``ros1-lz4`` /
-``ros1-bz2`` with compressed chunks), ``ros2`` (rosbag2, sqlite3) or ``ros2-mcap`` (rosbag2,
-mcap storage). Frame ``i`` shows :func:`frame_pixels`; the function returns the pixels a
-reader must give back for each frame.
+``ros1-bz2`` with compressed chunks), ``ros2`` (rosbag2, sqlite3; ``ros2-zstd-message`` /
+``ros2-zstd-file`` compressed) or ``ros2-mcap`` (rosbag2, mcap storage). Frame ``i`` shows
+:func:`frame_pixels`; the function returns the pixels a reader must give back for each frame.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from anchortools.images import encode_image
 __all__ = ["CONTAINERS", "GARBAGE", "CameraLog", "encode_raw", "frame_pixels", "write_camera_log"]
 
 CONTAINERS = ("mcap", "mcap-ros1", "mcap-protobuf", "mcap-json", "ros1", "ros1-lz4", "ros1-bz2",
-              "ros2", "ros2-mcap")
+              "ros2", "ros2-mcap", "ros2-zstd-message", "ros2-zstd-file")
 T0 = 1_700_000_000_000_000_000
 POSE_DT = 50_000_000  # 20 Hz
 CAM_TOPIC = "/camera/front/image"
@@ -326,12 +326,16 @@ def _write_ros1(path: Path, frames: list[_Frame], chunk_size: int,
 
 
 def _write_ros2(path: Path, frames: list[_Frame], vanish_after: int | None,
-                storage: str) -> None:
+                storage: str, compression: str = "") -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
     ts, ev = _ros_events(frames, False, vanish_after)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    with Writer(path, version=8, storage_plugin=plugin) as w:
+    w = Writer(path, version=8, storage_plugin=plugin)
+    if compression:
+        w.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    with w:
         conns: dict[str, Any] = {}
         for t, topic, typ, msg in ev:
             if topic not in conns:
@@ -349,6 +353,8 @@ _WRITERS: dict[str, Callable[..., None]] = {
     "ros1-bz2": lambda p, f, c, v: _write_ros1(p, f, c, v, "bz2"),
     "ros2": lambda p, f, c, v: _write_ros2(p, f, v, "sqlite3"),
     "ros2-mcap": lambda p, f, c, v: _write_ros2(p, f, v, "mcap"),
+    "ros2-zstd-message": lambda p, f, c, v: _write_ros2(p, f, v, "sqlite3", "message"),
+    "ros2-zstd-file": lambda p, f, c, v: _write_ros2(p, f, v, "sqlite3", "file"),
 }
 
 
