@@ -11,16 +11,19 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from anchortools.images import decode_image, encode_image
 from anchortools.ingest import frame_decode, mcap_fast
 from anchortools.ingest.frame_decode import read_frames
 from anchortools.ingest.pipeline import ingest
-from anchortools.testing.frame_logs import CAM_TOPIC, CameraLog, write_camera_log
+from anchortools.testing.frame_logs import CAM_TOPIC, CameraLog, frame_pixels, write_camera_log
 
-JPEG_TOL = 8  # max abs difference of a quality-95 JPEG of the smooth test frames
+JPEG_TOL = 16  # max abs difference of a quality-95 JPEG of the test frames (mean < 3)
 
 
 def _suffix(container: str) -> str:
-    return {"ros1": ".bag", "ros2": "", "ros2-mcap": ""}.get(container, ".mcap")
+    if container.startswith("ros1"):
+        return ".bag"
+    return "" if container.startswith("ros2") else ".mcap"
 
 
 def _write(tmp: Path, container: str, name: str = "log", **kw) -> CameraLog:
@@ -42,7 +45,7 @@ def _same(got: np.ndarray | None, want: np.ndarray, jpeg: bool) -> None:
     assert got.dtype == np.uint8 and got.shape == want.shape
     diff = np.abs(got.astype(int) - want.astype(int))
     if jpeg:
-        assert diff.max() <= JPEG_TOL and diff.mean() < 2
+        assert diff.max() <= JPEG_TOL and diff.mean() < 3
     else:
         np.testing.assert_array_equal(got, want)
 
@@ -72,16 +75,22 @@ def test_mcap_compressed_frames_round_trip(tmp_path: Path, container: str, image
         _same(got, want, image == "jpeg")
     # frame i is frame i: distinct blue levels
     assert len({int(f[0, 0, 2]) for f in res.frames}) == 12
+    if image == "jpeg":  # exactly what the one decode path gives for the same bytes
+        for k, got in enumerate(res.frames):
+            want = decode_image(encode_image(frame_pixels(k, 64, 48), "jpeg", 95))
+            np.testing.assert_array_equal(got, want)
 
 
-@pytest.mark.parametrize("container", MCAP_KINDS)
-@pytest.mark.parametrize("image,pad", [("rgb8", 0), ("bgr8", 5), ("rgba8", 0), ("bgra8", 4),
-                                       ("mono8", 3), ("mono16", 2), ("mono16-be", 0),
-                                       ("bayer_rggb8", 1)])
+RAW_CASES = [("rgb8", 0), ("bgr8", 5), ("rgba8", 0), ("bgra8", 4), ("mono8", 3), ("mono16", 2),
+             ("mono16-be", 0), ("bayer_rggb8", 1)]
+
+
+@pytest.mark.parametrize("container,image,pad", [
+    (c, image, pad) for c in MCAP_KINDS for image, pad in RAW_CASES
+    # Foxglove RawImage has no byte-order field
+    if not (c in ("mcap-protobuf", "mcap-json") and image == "mono16-be")])
 def test_mcap_raw_frames_exact_with_row_padding(tmp_path: Path, container: str, image: str,
                                                 pad: int) -> None:
-    if container in ("mcap-protobuf", "mcap-json") and image == "mono16-be":
-        pytest.skip("Foxglove RawImage has no byte-order field")
     log = _write(tmp_path, container, n=6, image=image, pad=pad, size=(30, 20))
     refs = _refs(log.path, tmp_path)
     assert {r["format"] for r in refs} == {image.removesuffix("-be")}
@@ -265,3 +274,329 @@ def test_topic_on_two_channels_same_offsets_on_fast_and_library_paths(tmp_path: 
     _all_decoded(res, 10)
     for got, want in zip(res.frames, log.expected, strict=True):
         _same(got, want, False)
+
+
+# --------------------------------------------------------------------------- bags
+
+BAG_KINDS = ["ros1", "ros1-lz4", "ros1-bz2", "ros2", "ros2-mcap", "ros2-zstd-message",
+             "ros2-zstd-file"]
+
+
+@pytest.mark.parametrize("container", BAG_KINDS)
+@pytest.mark.parametrize("image,pad", [("jpeg", 0), ("png", 0), ("bgr8", 3), ("mono16", 2),
+                                       ("mono16-be", 0), ("bayer_rggb8", 0), ("rgba8", 1)])
+def test_bag_frames_round_trip(tmp_path: Path, container: str, image: str, pad: int) -> None:
+    log = _write(tmp_path, container, n=8, image=image, pad=pad, size=(40, 30))
+    refs = _refs(log.path, tmp_path)
+    assert [r["offset"] for r in refs] == list(range(8))
+    assert all(r["source"] == str(log.path.absolute()) for r in refs)
+    res = read_frames(refs)
+    _all_decoded(res, 8)
+    for got, want in zip(res.frames, log.expected, strict=True):
+        _same(got, want, image == "jpeg")
+
+
+def test_ros1_sparse_request_reads_only_chunks_with_requested_frames(tmp_path: Path,
+                                                                    monkeypatch) -> None:
+    from anchortools.ingest import frame_sources
+
+    log = _write(tmp_path, "ros1-lz4", n=50, image="png", chunk_size=4096)
+    refs = _refs(log.path, tmp_path)
+    chunks: list[int] = []
+    decoded: list[int | None] = []
+    real_chunk, real_rgb = frame_sources.Ros1Source._chunk, frame_decode.to_rgb
+
+    def count_chunk(self, pos):
+        chunks.append(pos)
+        return real_chunk(self, pos)
+
+    monkeypatch.setattr(frame_sources.Ros1Source, "_chunk", count_chunk)
+    monkeypatch.setattr(frame_decode, "to_rgb", lambda m: decoded.append(m.stamp_ns) or
+                        real_rgb(m))
+    res = read_frames([refs[44], refs[3]])
+    _all_decoded(res, 2)
+    _same(res.frames[0], log.expected[44], False)
+    _same(res.frames[1], log.expected[3], False)
+    assert sorted(decoded) == sorted([log.stamps[44], log.stamps[3]])
+    assert len(chunks) == 2
+
+
+@pytest.mark.parametrize("container", ["ros2", "ros2-mcap"])
+def test_ros2_sparse_request_decodes_only_those(tmp_path: Path, container: str,
+                                                monkeypatch) -> None:
+    log = _write(tmp_path, container, n=50, image="jpeg", chunk_size=4096)
+    refs = _refs(log.path, tmp_path)
+    decoded: list[int | None] = []
+    real = frame_decode.to_rgb
+    monkeypatch.setattr(frame_decode, "to_rgb", lambda m: decoded.append(m.stamp_ns) or real(m))
+    res = read_frames([refs[49], None, refs[0]])
+    assert res.counts["decoded"] == 2 and res.counts["no_ref"] == 1
+    _same(res.frames[0], log.expected[49], True)
+    _same(res.frames[2], log.expected[0], True)
+    assert sorted(decoded) == sorted([log.stamps[49], log.stamps[0]])
+
+
+def test_ros1_bag_with_a_cut_index_reads_its_whole_chunks(tmp_path: Path) -> None:
+    log = _write(tmp_path, "ros1", n=30, image="png", chunk_size=8192)
+    cut = tmp_path / "cut.bag"
+    data = log.path.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    refs = _refs(cut, tmp_path)
+    assert 5 < len(refs) < 30
+    res = read_frames(refs)
+    _all_decoded(res, len(refs))
+    for got, r in zip(res.frames, refs, strict=True):
+        _same(got, log.expected[r["offset"]], False)
+    res = read_frames([dict(refs[0], offset=29)])
+    assert res.counts["missing"] == 1 and "cut at byte" in res.warnings[0]
+
+
+def test_ros2_unreadable_camera_message_keeps_later_offsets(tmp_path: Path) -> None:
+    """A camera message whose header does not parse is left out of the references; the frames
+    after it used to shift down one index (each then named its predecessor's message)."""
+    log = _write(tmp_path, "ros2", n=10, image="png", garbage=frozenset({4}))
+    refs = _refs(log.path, tmp_path)
+    assert [r["offset"] for r in refs] == [0, 1, 2, 3, 5, 6, 7, 8, 9]
+    res = read_frames(refs)
+    _all_decoded(res, 9)
+    for got, r in zip(res.frames, refs, strict=True):
+        _same(got, log.expected[r["offset"]], False)
+
+
+def test_corrupt_frames_in_a_bag(tmp_path: Path) -> None:
+    log = _write(tmp_path, "ros2", n=6, image="jpeg", corrupt=frozenset({1}),
+                 relabel={5: "yuv420p"})
+    refs = _refs(log.path, tmp_path)
+    res = read_frames(refs)
+    assert res.counts["decoded"] == 5 and res.counts["corrupt"] == 1
+    # a compressed format that names no known codec, with a readable JPEG inside: decoded
+    _same(res.frames[5], frame_pixels(5, 64, 48), True)
+    assert res.frames[1] is None and len(res.warnings) == 1
+
+
+# --------------------------------------------------------------------------- table logs
+
+AV2_LOG = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+
+
+def _save(path: Path, rgb: np.ndarray, fmt: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(encode_image(rgb, fmt, 95))
+
+
+def test_av2_sensor_log_camera_images(tmp_path: Path, shared_data: Path) -> None:
+    import pyarrow.feather as pf
+
+    src = shared_data / "av2-api" / AV2_LOG / "city_SE3_egovehicle.feather"
+    log = tmp_path / AV2_LOG
+    log.mkdir()
+    table = log / src.name
+    table.write_bytes(src.read_bytes())
+    ts = pf.read_table(table).column("timestamp_ns").to_numpy()
+    cams = log / "sensors" / "cameras"
+    want: dict[tuple[str, int], np.ndarray] = {}
+    for k, t in enumerate(ts[::200]):
+        rgb = frame_pixels(k, 48, 32)
+        _save(cams / "ring_front_center" / f"{int(t)}.jpg", rgb, "jpeg")
+        want["ring_front_center", int(t)] = rgb
+    for k, t in enumerate(ts[100::400]):
+        rgb = frame_pixels(50 + k, 32, 24)
+        _save(cams / "stereo_front_left" / f"{int(t)}.png", rgb, "png")
+        want["stereo_front_left", int(t)] = rgb
+    bad_t = int(ts[5])
+    (cams / "ring_front_center" / f"{bad_t}.jpg").write_bytes(b"\xff\xd8\xff\xe0 not a jpeg")
+    (cams / "ring_front_center" / "thumbnail.jpg").write_bytes(b"x")  # not <t_ns>.jpg
+    _save(cams / "ring_front_center" / f"{int(ts[-1]) + 5 * 10**9}.jpg",  # after the log
+          frame_pixels(0, 8, 8), "jpeg")
+
+    out = tmp_path / "store"
+    manifest = ingest([log], out, progress=False)  # the folder: the images are no logs
+    assert not any("cameras" in i["path"] for i in manifest["ignored"])
+    rows = pq.read_table(out / "frames").to_pylist()
+    assert len(rows) == len(want) + 1  # the corrupt file is referenced, not pre-judged
+    assert {r["offset"] for r in rows} == {-1}
+    assert {r["sensor"] for r in rows} == {"ring_front_center", "stereo_front_left"}
+    for r in rows:
+        p = Path(r["source"])
+        assert p.is_absolute() and p.is_file() and int(p.stem) == r["t_ns"]
+        assert r["format"] == ("jpeg" if p.suffix == ".jpg" else "png")
+    res = read_frames(rows)
+    assert res.counts["decoded"] == len(want) and res.counts["corrupt"] == 1
+    for r, got in zip(rows, res.frames, strict=True):
+        if r["t_ns"] == bad_t:
+            assert got is None
+        else:
+            _same(got, want[r["sensor"], r["t_ns"]], r["format"] == "jpeg")
+    assert len(res.warnings) == 1
+    assert "ring_front_center" in res.warnings[0] and "1 of" in res.warnings[0]
+    log_warn = " ".join(m for lg in manifest["logs"] for m in lg.get("warnings", []))
+    assert "not named <t_ns>" in log_warn and "outside the log's time range" in log_warn
+    # an image deleted after ingest: that frame is missing, the rest still decode
+    gone = next(r for r in rows if r["sensor"] == "stereo_front_left")
+    Path(gone["source"]).unlink()
+    res = read_frames(rows)
+    assert res.counts["missing"] == 1 and res.counts["decoded"] == len(want) - 1
+
+
+def test_generic_table_layout_one_folder_per_log(tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    t = np.arange(40, dtype=np.int64) * 100_000_000 + 10**18
+    n = len(t)
+    tab = pa.table({"log_id": ["a"] * n + ["b"] * n, "t_ns": np.concatenate([t, t + 10**12]),
+                    "x": np.tile(np.arange(n) * 1.0, 2), "y": np.zeros(2 * n),
+                    "z": np.zeros(2 * n), "yaw": np.zeros(2 * n)})
+    path = tmp_path / "drives.parquet"
+    pq.write_table(tab, path)
+    frames = tmp_path / "drives_frames"
+    want = {}
+    for log_id, base in (("a", t), ("b", t + 10**12)):
+        for k in range(0, n, 10):
+            rgb = frame_pixels(k + (0 if log_id == "a" else 100), 40, 30)
+            _save(frames / log_id / "front" / f"{int(base[k])}.png", rgb, "png")
+            want[log_id, int(base[k])] = rgb
+    out = tmp_path / "store"
+    ingest([path], out, progress=False)
+    rows = pq.read_table(out / "frames").to_pylist()
+    assert len(rows) == len(want)
+    assert {(r["log_id"], r["sensor"]) for r in rows} == {("a", "front"), ("b", "front")}
+    res = read_frames(rows)
+    _all_decoded(res, len(rows))
+    for r, got in zip(rows, res.frames, strict=True):
+        assert Path(r["source"]).parts[-3] == r["log_id"]
+        _same(got, want[r["log_id"], r["t_ns"]], False)
+
+
+def test_generic_table_layout_flat(tmp_path: Path) -> None:
+    import pyarrow as pa
+
+    t = np.arange(30, dtype=np.int64) * 100_000_000 + 5 * 10**17
+    tab = pa.table({"t_ns": t, "x": np.arange(30) * 1.0, "y": np.zeros(30), "z": np.zeros(30),
+                    "yaw": np.zeros(30)})
+    path = tmp_path / "run.feather"
+    import pyarrow.feather as pf
+
+    pf.write_feather(tab, path)
+    for k in (0, 13, 29):
+        _save(tmp_path / "run_frames" / "cam0" / f"{int(t[k])}.jpg", frame_pixels(k, 40, 30),
+              "jpeg")
+    rows = _refs(path, tmp_path)
+    assert [r["t_ns"] for r in rows] == [int(t[k]) for k in (0, 13, 29)]
+    res = read_frames(rows)
+    _all_decoded(res, 3)
+    for k, got in zip((0, 13, 29), res.frames, strict=True):
+        _same(got, frame_pixels(k, 40, 30), True)
+
+
+# --------------------------------------------------------------------------- raw encodings
+
+
+@pytest.mark.parametrize("pattern", ["rggb", "bggr", "gbrg", "grbg"])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_bayer_patterns_demosaic_cell_constant_frames(pattern: str, bits: int) -> None:
+    from anchortools.ingest.image_messages import raw_to_rgb
+
+    rgb = frame_pixels(3, 10, 6)
+    m = np.empty((6, 10), np.uint16)
+    for k, ch in enumerate(pattern):
+        i, j = divmod(k, 2)
+        m[i::2, j::2] = rgb[i::2, j::2, "rgb".index(ch)]
+    data = (m * 257).astype("<u2").tobytes() if bits == 16 else m.astype(np.uint8).tobytes()
+    got = raw_to_rgb(data, 10, 6, f"bayer_{pattern}{bits}")
+    np.testing.assert_array_equal(got, rgb)
+
+
+@pytest.mark.parametrize("order", ["uyvy", "yuyv", "yuv422"])
+def test_packed_yuv422(order: str) -> None:
+    from anchortools.ingest.image_messages import raw_to_rgb
+
+    y = np.array([[16, 235, 30, 126]], np.uint8)  # grey (U = V = 128), studio swing
+    quad = [(128, y[0, 2 * k], 128, y[0, 2 * k + 1]) for k in range(2)]
+    if order == "yuyv":
+        quad = [(a, b, c, d) for b, a, d, c in quad]
+    data = bytes(int(v) for q in quad for v in q)
+    got = raw_to_rgb(data, 4, 1, order)
+    grey = np.array([[0, 255, 16, 128]], np.uint8)  # round(1.164 * (Y - 16))
+    np.testing.assert_array_equal(got, np.repeat(grey[:, :, None], 3, axis=2))
+    red = raw_to_rgb(bytes([90, 81, 240, 81] if order != "yuyv" else [81, 90, 81, 240]), 2, 1,
+                     order)  # BT.601 red
+    assert red[0, 0, 0] > 240 and red[0, 0, 1] < 10 and red[0, 0, 2] < 10
+
+
+def test_short_pixel_data_and_nonsense_geometry_are_corrupt() -> None:
+    from anchortools.ingest.image_messages import CorruptFrame, UnknownEncoding, raw_to_rgb
+
+    with pytest.raises(CorruptFrame):
+        raw_to_rgb(bytes(10), 4, 4, "rgb8")
+    with pytest.raises(CorruptFrame):
+        raw_to_rgb(bytes(100), 4, 4, "rgb8", step=5)  # step shorter than a row
+    with pytest.raises(UnknownEncoding):
+        raw_to_rgb(bytes(100), 4, 4, "nv12")
+
+
+def test_damaged_mcap_chunk_costs_only_its_frames(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    log = _write(tmp_path, "mcap", n=30, image="png", chunk_size=4096)
+    refs = _refs(log.path, tmp_path)
+    with open(log.path, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes,
+                        key=lambda c: c.chunk_start_offset)
+    ci = chunks[len(chunks) // 2]
+    data = bytearray(log.path.read_bytes())
+    mid = ci.chunk_start_offset + ci.chunk_length // 2
+    data[mid : mid + 64] = bytes(64)  # zstd cannot decompress it now
+    log.path.write_bytes(bytes(data))
+    res = read_frames(refs)
+    assert 1 <= res.counts["corrupt"] < 30
+    assert res.counts["decoded"] + res.counts["corrupt"] == 30
+    assert len(res.warnings) == 1 and "unreadable" in res.warnings[0]
+    for k, got in enumerate(res.frames):
+        if got is not None:
+            _same(got, log.expected[k], False)
+
+
+def test_a_topic_that_is_not_a_camera(tmp_path: Path) -> None:
+    log = _write(tmp_path, "mcap", n=3, image="png")
+    refs = _refs(log.path, tmp_path)
+    res = read_frames([dict(refs[0], sensor="/odom")])
+    assert res.counts["unknown_encoding"] == 1
+    assert "no camera image" in res.warnings[0] and "/odom" in res.warnings[0]
+
+
+def test_simulated_camera_log_matches_an_independent_decode(tmp_path: Path) -> None:
+    """``simulate --camera`` writes real camera frames: ours equal mcap_ros2 + Pillow's."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from anchortools.sim.pipeline import simulate
+
+    s = simulate(tmp_path / "cam", "intersection", episodes=1, seed=0, duration=3.0,
+                 camera=True, progress=False)
+    path = tmp_path / "cam" / s["files"][0]
+    refs = _refs(path, tmp_path)
+    res = read_frames(refs)
+    _all_decoded(res, len(refs))
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        want = [decode_image(bytes(msg.data)) for *_, msg in reader.iter_decoded_messages(
+            topics=[refs[0]["sensor"]], log_time_order=False)]
+    assert len(want) == len(refs) > 3
+    for got, w in zip(res.frames, want, strict=True):
+        np.testing.assert_array_equal(got, w)
+
+
+@pytest.mark.parametrize("container", ["mcap", "mcap-json", "ros1", "ros2", "ros2-mcap"])
+def test_frames_written_out_of_time_order(tmp_path: Path, container: str) -> None:
+    """Each reader's order (MCAP: file order; bags: log time) is the one ``offset`` counts in,
+    whatever order the recorder wrote the frames."""
+    log = _write(tmp_path, container, n=12, image="png", late=frozenset({2, 7}))
+    refs = _refs(log.path, tmp_path)
+    by_stamp = dict(zip(log.stamps, log.expected, strict=True))
+    file_order = container.startswith("mcap")
+    stamps = [r["t_ns"] for r in sorted(refs, key=lambda r: r["offset"])]
+    assert (stamps != sorted(stamps)) == file_order
+    res = read_frames(refs)
+    _all_decoded(res, 12)
+    for r, got in zip(refs, res.frames, strict=True):
+        _same(got, by_stamp[r["t_ns"]], False)

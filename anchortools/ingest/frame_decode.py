@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from anchortools.errors import one_line
 from anchortools.images import decode_image
 from anchortools.ingest.frame_sources import (
     FrameSource,
@@ -38,6 +39,7 @@ from anchortools.ingest.image_messages import (
     parse_ros_image,
     to_rgb,
 )
+from anchortools.ingest.messages import FRAME_TYPES
 
 __all__ = ["REASONS", "FrameRead", "read_frames"]
 
@@ -120,13 +122,26 @@ def read_frames(refs: Sequence[Mapping[str, Any] | None]) -> FrameRead:
     """
     out: list[np.ndarray | None] = [None] * len(refs)
     tally = _Tally()
+    groups, files = _group(refs, tally)
+    for source, sensors in groups.items():
+        _read_source(source, sensors, out, tally)
+    for sensor, items in files.items():
+        _read_files(sensor, items, out, tally)
+    n_ref = sum(r is not None for r in refs)
+    counts = {"requested": n_ref, "decoded": sum(f is not None for f in out),
+              "no_ref": len(refs) - n_ref}
+    counts.update({k: tally.counts.get(k, 0) for k in REASONS})
+    return FrameRead(out, tally.warnings(), counts)
+
+
+def _group(refs: Sequence[Mapping[str, Any] | None], tally: _Tally
+           ) -> tuple[dict[str, dict[str, list[_Ref]]], dict[str, list[_Ref]]]:
+    """``({source: {sensor: refs}}, {sensor: image-file refs})``; malformed ones are tallied."""
     groups: dict[str, dict[str, list[_Ref]]] = defaultdict(lambda: defaultdict(list))
     files: dict[str, list[_Ref]] = defaultdict(list)
-    n_ref = 0
     for i, r in enumerate(refs):
         if r is None:
             continue
-        n_ref += 1
         try:
             source, sensor, offset, t_ns = _parse_ref(r)
         except ValueError as err:
@@ -139,14 +154,7 @@ def read_frames(refs: Sequence[Mapping[str, Any] | None]) -> FrameRead:
         else:
             groups[source][sensor].append(_Ref(i, offset, t_ns))
             tally.asked[source, sensor] += 1
-    for source, sensors in groups.items():
-        _read_source(source, sensors, out, tally)
-    for sensor, items in files.items():
-        _read_files(sensor, items, out, tally)
-    counts = {"requested": n_ref, "decoded": sum(f is not None for f in out),
-              "no_ref": len(refs) - n_ref}
-    counts.update({k: tally.counts.get(k, 0) for k in REASONS})
-    return FrameRead(out, tally.warnings(), counts)
+    return groups, files
 
 
 # --------------------------------------------------------------------------- logs
@@ -157,9 +165,10 @@ def _read_source(source: str, sensors: Mapping[str, list[_Ref]],
     """Every requested frame of one log, the log opened once."""
     try:
         src = open_source(source)
-    except SourceError as err:
+    except Exception as err:  # SourceError, or a library's own error on a damaged file
+        why = str(err) if isinstance(err, SourceError) else _unreadable_source(err)
         for sensor, items in sensors.items():
-            tally.fail(source, sensor, "missing", str(err), len(items))
+            tally.fail(source, sensor, "missing", why, len(items))
         return
     try:
         for sensor, items in sensors.items():
@@ -181,8 +190,9 @@ def _read_topic(src: FrameSource, source: str, sensor: str, items: list[_Ref],
     except TopicMissing:
         tally.fail(source, sensor, "missing", "the topic is not in the log", len(items))
         return
-    except SourceError as err:
-        tally.fail(source, sensor, "missing", str(err), sum(
+    except Exception as err:  # the log is damaged past what its reader recovers from
+        why = str(err) if isinstance(err, SourceError) else _unreadable_source(err)
+        tally.fail(source, sensor, "missing", why, sum(
             len(v) for k, v in by_index.items() if k not in done))
         return
     total = src.totals.get(sensor, 0)
@@ -196,12 +206,24 @@ def _read_topic(src: FrameSource, source: str, sensor: str, items: list[_Ref],
         tally.fail(source, sensor, "missing", why, len(refs))
 
 
+def _unreadable_source(err: BaseException) -> str:
+    return f"the log cannot be read ({type(err).__name__}: {one_line(err, limit=200)})"
+
+
 def _message(raw: RawFrame) -> ImageMsg:
+    """The camera fields of one fetched message (CorruptFrame / UnknownEncoding if none)."""
+    if raw.error is not None:
+        raise CorruptFrame(raw.error)
+    if raw.ctype not in FRAME_TYPES:
+        raise UnknownEncoding(f"message type {raw.ctype or 'unknown'!r} is no camera image")
     if raw.encoding in ("cdr", "ros1"):
         return parse_ros_image(raw.payload, raw.ctype, cdr=raw.encoding == "cdr")
-    assert raw.decode is not None
+    if raw.decode is None:
+        raise UnknownEncoding(f"message encoding {raw.encoding!r}")
     try:
         msg = raw.decode(bytes(raw.payload))
+    except UnknownEncoding:
+        raise
     except Exception as err:  # any decoder's error: the message does not decode
         raise CorruptFrame(f"{raw.encoding} message does not decode ({type(err).__name__})"
                            ) from None

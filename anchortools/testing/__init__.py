@@ -1,3 +1,4 @@
 """Factories for tests and benchmarks (not used by the pipeline): synthetic stores and a
 codebook (:mod:`.stores`), synthetic anchors and model batches (:mod:`.batches`), camera
-frames added to a dataset folder (:mod:`.images`)."""
+frames added to a dataset folder (:mod:`.images`), logs with camera frames of known pixels
+(:mod:`.frame_logs`)."""

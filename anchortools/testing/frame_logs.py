@@ -2,9 +2,10 @@
 
 :func:`write_camera_log` writes an ego pose topic (``/odom``, nav_msgs/Odometry, 20 Hz, driving
 straight) and one camera topic (10 Hz) in one container: ``mcap`` (ROS 2 CDR), ``mcap-ros1``,
-``mcap-protobuf`` / ``mcap-json`` (Foxglove schemas), ``ros1`` (a .bag), ``ros2`` (rosbag2,
-sqlite3) or ``ros2-mcap`` (rosbag2, mcap storage). Frame ``i`` shows :func:`frame_pixels`;
-the function returns the pixels a reader must give back for each frame.
+``mcap-protobuf`` / ``mcap-json`` (Foxglove schemas), ``ros1`` (a .bag; ``ros1-lz4`` /
+``ros1-bz2`` with compressed chunks), ``ros2`` (rosbag2, sqlite3; ``ros2-zstd-message`` /
+``ros2-zstd-file`` compressed) or ``ros2-mcap`` (rosbag2, mcap storage). Frame ``i`` shows
+:func:`frame_pixels`; the function returns the pixels a reader must give back for each frame.
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ import numpy as np
 
 from anchortools.images import encode_image
 
-__all__ = ["CONTAINERS", "CameraLog", "encode_raw", "frame_pixels", "write_camera_log"]
+__all__ = ["CONTAINERS", "GARBAGE", "CameraLog", "encode_raw", "frame_pixels", "write_camera_log"]
 
-CONTAINERS = ("mcap", "mcap-ros1", "mcap-protobuf", "mcap-json", "ros1", "ros2", "ros2-mcap")
+CONTAINERS = ("mcap", "mcap-ros1", "mcap-protobuf", "mcap-json", "ros1", "ros1-lz4", "ros1-bz2",
+              "ros2", "ros2-mcap", "ros2-zstd-message", "ros2-zstd-file")
 T0 = 1_700_000_000_000_000_000
 POSE_DT = 50_000_000  # 20 Hz
 CAM_TOPIC = "/camera/front/image"
@@ -93,15 +95,29 @@ class _Frame:
     height: int = 0
     step: int = 0
     bigendian: bool = False
+    garbage: bool = False  # the whole message replaced by :data:`GARBAGE`
+    write_at: int = 0  # where in the file it goes, in log-time terms (0: its log time)
+
+
+#: A camera message that is no message at all (a CDR header, then 3 bytes).
+GARBAGE = b"\x00\x01\x00\x00\x07\x07\x07"
+
+
+def _ser(ser: Callable[[Any, str], Any], msg: Any, typ: str) -> bytes:
+    return msg if isinstance(msg, bytes) else bytes(ser(msg, typ))
 
 
 def _frames(n: int, image: str, size: tuple[int, int], pad: int, corrupt: set[int],
-            quality: int, relabel: Mapping[int, str]
-            ) -> tuple[list[_Frame], list[np.ndarray | None]]:
+            quality: int, relabel: Mapping[int, str], garbage: set[int], noise: int,
+            late: set[int]) -> tuple[list[_Frame], list[np.ndarray | None]]:
     w, h = size
     out, expect = [], []
+    rng = np.random.default_rng(0)
     for i in range(n):
         rgb = frame_pixels(i, w, h)
+        if noise:
+            grain = rng.integers(-noise, noise + 1, rgb.shape)
+            rgb = np.clip(rgb.astype(np.int16) + grain, 0, 255).astype(np.uint8)
         t = T0 + 2 * i * POSE_DT + 1_000
         stamp = t - 2_000_000
         if image in ("jpeg", "png"):
@@ -119,6 +135,10 @@ def _frames(n: int, image: str, size: tuple[int, int], pad: int, corrupt: set[in
             out.append(_Frame(stamp, t, False, enc, data, w, h, step, big))
         if i in relabel:
             out[-1].fmt, exp = relabel[i], None
+        if i in garbage:
+            out[-1].garbage, exp = True, None
+        if i in late:  # written after the next camera frame (its log time unchanged)
+            out[-1].write_at = t + 3 * POSE_DT
         expect.append(exp)
     return out, expect
 
@@ -167,19 +187,21 @@ def _ros_image(ts: Any, f: _Frame, ros1: bool) -> tuple[str, Any]:
 
 def _ros_events(frames: list[_Frame], ros1: bool, vanish_after: int | None
                 ) -> tuple[Any, list[tuple[int, str, str, Any]]]:
-    """``(typestore, [(log time, topic, type, message)])`` in log-time order."""
+    """``(typestore, [(log time, topic, type, message)])`` in log-time order; a message is
+    ``bytes`` where it is already serialised (a garbage one)."""
     ts = _typestore(ros1)
-    ev: list[tuple[int, str, str, Any]] = []
+    ev: list[tuple[int, int, str, str, Any]] = []  # write key first
     for k in range(2 * len(frames) + 2):
         t, msg = _odom(ts, k, ros1)
-        ev.append((t, "/odom", "nav_msgs/msg/Odometry", msg))
+        ev.append((t, t, "/odom", "nav_msgs/msg/Odometry", msg))
     for i, f in enumerate(frames):
         if vanish_after is not None and i >= vanish_after:
             break
         typ, msg = _ros_image(ts, f, ros1)
-        ev.append((f.log_time, CAM_TOPIC, typ, msg))
+        ev.append((f.write_at or f.log_time, f.log_time, CAM_TOPIC, typ,
+                   GARBAGE if f.garbage else msg))
     ev.sort(key=lambda e: e[0])
-    return ts, ev
+    return ts, [e[1:] for e in ev]
 
 
 # --------------------------------------------------------------------------- containers
@@ -201,17 +223,18 @@ def _write_mcap_ros(path: Path, frames: list[_Frame], ros1: bool, chunk_size: in
                 name = typ.replace("/msg/", "/") if ros1 else typ
                 sid = w.register_schema(name, "ros1msg" if ros1 else "ros2msg", text.encode())
                 chans[topic] = w.register_channel(topic, "ros1" if ros1 else "cdr", sid)
-            w.add_message(chans[topic], t, bytes(ser(msg, typ)), t)
+            w.add_message(chans[topic], t, _ser(ser, msg, typ), t)
         w.finish()
 
 
 def _foxglove_dicts(frames: list[_Frame], vanish_after: int | None
                     ) -> list[tuple[int, str, dict[str, Any]]]:
-    """``(log time, topic, fields)`` of PoseInFrame poses and Foxglove camera messages."""
-    ev: list[tuple[int, str, dict[str, Any]]] = []
+    """``(log time, topic, fields)`` of PoseInFrame poses and Foxglove camera messages, in
+    file order."""
+    ev: list[tuple[int, int, str, dict[str, Any]]] = []  # write key first
     for k in range(2 * len(frames) + 2):
         t = T0 + k * POSE_DT
-        ev.append((t, "/ego/pose", {
+        ev.append((t, t, "/ego/pose", {
             "timestamp": t - 1_000, "frame_id": "map",
             "pose": {"position": {"x": 0.5 * k, "y": 0.0, "z": 0.0},
                      "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}}))
@@ -223,9 +246,9 @@ def _foxglove_dicts(frames: list[_Frame], vanish_after: int | None
             d["format"] = f.fmt
         else:
             d.update(width=f.width, height=f.height, encoding=f.fmt, step=f.step)
-        ev.append((f.log_time, CAM_TOPIC, d))
+        ev.append((f.write_at or f.log_time, f.log_time, CAM_TOPIC, d))
     ev.sort(key=lambda e: e[0])
-    return ev
+    return [e[1:] for e in ev]
 
 
 def _protobuf(topic: str, d: dict[str, Any]) -> Any:
@@ -286,32 +309,38 @@ def _write_mcap_json(path: Path, frames: list[_Frame], chunk_size: int,
 
 
 def _write_ros1(path: Path, frames: list[_Frame], chunk_size: int,
-                vanish_after: int | None) -> None:
+                vanish_after: int | None, compression: str = "") -> None:
     from rosbags.rosbag1 import Writer
 
     ts, ev = _ros_events(frames, True, vanish_after)
     w = Writer(path)
     w.chunk_threshold = chunk_size
+    if compression:
+        w.set_compression(Writer.CompressionFormat[compression.upper()])
     with w:
         conns: dict[str, Any] = {}
         for t, topic, typ, msg in ev:
             if topic not in conns:
                 conns[topic] = w.add_connection(topic, typ, typestore=ts)
-            w.write(conns[topic], t, ts.serialize_ros1(msg, typ))
+            w.write(conns[topic], t, _ser(ts.serialize_ros1, msg, typ))
 
 
 def _write_ros2(path: Path, frames: list[_Frame], vanish_after: int | None,
-                storage: str) -> None:
+                storage: str, compression: str = "") -> None:
     from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 
     ts, ev = _ros_events(frames, False, vanish_after)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    with Writer(path, version=8, storage_plugin=plugin) as w:
+    w = Writer(path, version=8, storage_plugin=plugin)
+    if compression:
+        w.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    with w:
         conns: dict[str, Any] = {}
         for t, topic, typ, msg in ev:
             if topic not in conns:
                 conns[topic] = w.add_connection(topic, typ, typestore=ts)
-            w.write(conns[topic], t, ts.serialize_cdr(msg, typ))
+            w.write(conns[topic], t, _ser(ts.serialize_cdr, msg, typ))
 
 
 _WRITERS: dict[str, Callable[..., None]] = {
@@ -320,8 +349,12 @@ _WRITERS: dict[str, Callable[..., None]] = {
     "mcap-protobuf": _write_mcap_protobuf,
     "mcap-json": _write_mcap_json,
     "ros1": _write_ros1,
+    "ros1-lz4": lambda p, f, c, v: _write_ros1(p, f, c, v, "lz4"),
+    "ros1-bz2": lambda p, f, c, v: _write_ros1(p, f, c, v, "bz2"),
     "ros2": lambda p, f, c, v: _write_ros2(p, f, v, "sqlite3"),
     "ros2-mcap": lambda p, f, c, v: _write_ros2(p, f, v, "mcap"),
+    "ros2-zstd-message": lambda p, f, c, v: _write_ros2(p, f, v, "sqlite3", "message"),
+    "ros2-zstd-file": lambda p, f, c, v: _write_ros2(p, f, v, "sqlite3", "file"),
 }
 
 
@@ -329,7 +362,9 @@ def write_camera_log(path: str | Path, container: str, n: int = 20, image: str =
                      size: tuple[int, int] = (64, 48), *, pad: int = 0,
                      corrupt: frozenset[int] = frozenset(), quality: int = 95,
                      chunk_size: int = 64 * 1024, vanish_after: int | None = None,
-                     relabel: Mapping[int, str] | None = None) -> CameraLog:
+                     relabel: Mapping[int, str] | None = None,
+                     garbage: frozenset[int] = frozenset(), noise: int = 0,
+                     late: frozenset[int] = frozenset()) -> CameraLog:
     """Write a log of ``n`` camera frames (see the module docstring).
 
     Args:
@@ -345,9 +380,15 @@ def write_camera_log(path: str | Path, container: str, n: int = 20, image: str =
         vanish_after: the camera topic stops after this many frames (the poses go on).
         relabel: frame index -> the format / encoding written in its message instead (the
             pixels unchanged; the expected frame is then ``None``).
+        garbage: frame indices whose whole message is :data:`GARBAGE` (ROS containers).
+        noise: add uniform grain of +-``noise`` levels (camera-like JPEG sizes; the frames are
+            then no longer constant on 2x2 cells).
+        late: frame indices written after the next camera frame (log times out of order in
+            the file; ROS readers then differ from MCAP file order).
     """
     path = Path(path)
-    frames, expect = _frames(n, image, size, pad, set(corrupt), quality, relabel or {})
+    frames, expect = _frames(n, image, size, pad, set(corrupt), quality, relabel or {},
+                             set(garbage), noise, set(late))
     _WRITERS[container](path, frames, chunk_size, vanish_after)
     keep = len(frames) if vanish_after is None else min(vanish_after, len(frames))
     return CameraLog(path, [f.stamp for f in frames[:keep]], [f.log_time for f in frames[:keep]],
