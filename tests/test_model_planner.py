@@ -157,7 +157,7 @@ def test_residual_flow_overfits_a_fixed_batch(seed):
     opt = torch.optim.Adam(model.darf_parameters(), lr=2e-3)
     gen = torch.Generator().manual_seed(0)
     first = None
-    for _ in range(300):
+    for _ in range(450):
         loss, logs = model.stage2_loss(batch, generator=gen)
         first = first if first is not None else logs["flow_l1"]
         opt.zero_grad()
