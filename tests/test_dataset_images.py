@@ -205,3 +205,27 @@ def test_inspect_shows_the_frame(stores: dict[str, Path]) -> None:
     plain = describe(_build(stores, "insp_plain"), rows=0, plot=stores["root"] / "plain.png")
     with Image.open(plain["plot"]) as im:
         assert w > im.size[0]  # the image panels widen the figure
+
+
+def test_a_patch_run_drives_with_the_logged_camera(stores: dict[str, Path]) -> None:
+    """train --vision patch on the images, then drive: the live frames come from the camera the
+    simulated logs recorded (found through run -> dataset -> log store -> sim manifest)."""
+    import torch
+
+    from anchortools.drive.planners import RunPlanner
+
+    torch.set_num_threads(1)
+    ds = _build(stores, "drive_ds", "--images", "--image-size", "64x64")
+    run = stores["root"] / "drive_run"
+    _ok(["train", str(ds), "-o", str(run), "--vision", "patch", "--scene", "none", "--hidden",
+         "32", "--stage1-epochs", "1", "--stage2-epochs", "1", "--batch-size", "64"])
+    planner = RunPlanner(str(run))
+    assert planner.image_spec is not None and planner.image_spec.size == (64, 64)
+    assert planner.camera_how.startswith("the simulated logs' camera"), planner.camera_how
+    out = stores["root"] / "drive_out"
+    _ok(["drive", str(run), "-o", str(out), "--episodes", "1", "--workers", "1",
+         "--time-limit", "3"])
+    report = json.loads((out / "metrics.json").read_text())
+    assert report["drivers"]["drive_run"]["episodes"] == 1
+    assert report["drivers"]["drive_run"]["planner"] == "run"
+    assert not [w for w in report.get("warnings", []) if "default camera" in w]
