@@ -94,12 +94,12 @@ def main() -> None:
     with torch.inference_mode():
         for i in range(args.warmup + args.frames):
             t0 = time.perf_counter()
-            model.predict(batch, generator=gen)
+            pred = model.predict(batch, generator=gen)
             if dev.type == "cuda":
                 torch.cuda.synchronize(dev)
             wall = time.perf_counter() - t0
             if i >= args.warmup:
-                tm = model.timings
+                tm = pred.timings
                 parts["decision"].append(tm["backbone"] + tm["decision"])
                 parts["darf"].append(tm["darf"])
                 parts["total"].append(wall)

@@ -93,8 +93,8 @@ def test_prediction_shapes_and_selection(decision, flow):
         assert torch.equal(pred.topm_ids, torch.arange(K).expand(8, K))
     else:
         assert torch.equal(pred.topm_ids, pred.anchor_logits.topk(3, dim=1).indices)
-    assert set(model.timings) == {"backbone", "decision", "darf"}
-    assert all(v >= 0 for v in model.timings.values())
+    assert set(pred.timings) == {"backbone", "decision", "darf"}
+    assert all(v >= 0 for v in pred.timings.values())
     again = model.predict(batch, generator=torch.Generator().manual_seed(0))
     other = model.predict(batch, flow_steps=3, generator=torch.Generator().manual_seed(1))
     assert torch.equal(again.candidates, pred.candidates)

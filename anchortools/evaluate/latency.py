@@ -10,7 +10,7 @@ import numpy as np
 
 __all__ = ["PARTS", "frame_latency", "throughput"]
 
-#: The parts the model times itself (``AnchorVLA.timings``).
+#: The parts the model times itself (``Prediction.timings``).
 PARTS = ("backbone", "decision", "darf")
 
 
@@ -41,12 +41,12 @@ def frame_latency(
             b = move_batch(trained.processor(default_collate([dataset[i % n]])), dev)
             sync()
             t0 = time.perf_counter()
-            model.predict(b, flow_steps=flow_steps)
+            pred = model.predict(b, flow_steps=flow_steps)
             sync()
             wall = time.perf_counter() - t0
             if i < warmup:
                 continue
-            timings = dict(getattr(model, "timings", {}) or {})
+            timings = pred.timings
             for p in PARTS:
                 if p in timings:
                     rec[p].append(float(timings[p]))

@@ -195,7 +195,6 @@ class AnchorVLA(nn.Module):
                          anchor_state=c.darf_anchor_state, ego_film=c.darf_ego_film)
         self.flow_norm = self._flow_norm(c)
         self._tp_id = tokenizer.token_id(TARGET_POINT_TOKEN)
-        self.timings: dict[str, float] = {}
 
     @staticmethod
     def _flow_norm(c: ModelConfig) -> fm.FlowNorm:
@@ -563,9 +562,9 @@ class AnchorVLA(nn.Module):
         same backbone pass (DARF's sample spread without generating the answer again).
         ``flow_steps``, ``noise_scale`` and ``selection`` override the config's for this call.
         With ``reason_first`` (and an LM loss to have taught it) the answer is generated first
-        and the decision reads the control token after it. Fills :attr:`timings` and
-        ``Prediction.timings`` (seconds in ``backbone`` — generation included —, ``decision``,
-        ``darf``)."""
+        and the decision reads the control token after it. ``Prediction.timings`` holds the
+        seconds in ``backbone`` — generation included —, ``decision``,
+        ``darf``; the device synchronised at each boundary)."""
         c = self.config
         steps = c.flow_steps if flow_steps is None else int(flow_steps)
         noise = c.noise_scale if noise_scale is None else float(noise_scale)
@@ -618,7 +617,7 @@ class AnchorVLA(nn.Module):
         traj = cands[torch.arange(b, device=self.device), chosen]
         self._sync()
         t3 = time.perf_counter()
-        self.timings = {"backbone": t1 - t0, "decision": t2 - t1, "darf": t3 - t2}
+        timings = {"backbone": t1 - t0, "decision": t2 - t1, "darf": t3 - t2}
         return Prediction(anchor_logits=logits, topm_ids=topm, candidates=cands,
                           confidence=conf, trajectory=traj, chosen=chosen, answers=texts,
-                          timings=dict(self.timings), samples=samples)
+                          timings=timings, samples=samples)
