@@ -9,8 +9,9 @@
 # Usage: pipelines/vision.sh OUT [--size small|full]
 #   --size small: a few minutes (tiny corpus and model; what the tests run);
 #   --size full: the quickstart's corpus (96 episodes of 40 s) and the default model.
-#   env: IMAGE_SIZE (224x224), SEED (0), WORKERS (2), DRIVE_EPISODES, STAGE1_EPOCHS,
-#        STAGE2_EPOCHS, HIDDEN, VARIANTS (name:vision:scene list).
+#   env: IMAGE_SIZE (224x224), SEED (0), WORKERS (2: simulate, ingest, drive), LANES (1: runs
+#        trained one by one; 3: side by side), DRIVE_EPISODES, STAGE1_EPOCHS, STAGE2_EPOCHS,
+#        HIDDEN, VARIANTS (name:vision:scene list).
 # Re-running resumes: complete stages and reports are skipped, a partial run resumes.
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
@@ -50,20 +51,41 @@ stage "$OUT/sim" anchortools simulate -o "$OUT/sim" --scenario all "${SIM[@]}" -
 stage "$OUT/logs" anchortools ingest "$OUT/sim" -o "$OUT/logs" --workers "$WORKERS"
 run_from_logs "$OUT/logs"
 
-REPORTS=()
-for v in $VARIANTS; do
-  IFS=: read -r name vision scene <<<"$v"
-  run="$OUT/runs/$name"
+train_one() {  # name vision scene
+  local run="$OUT/runs/$1"
   if [ -f "$run/manifest.json" ] && grep -q '"complete": true' "$run/manifest.json"; then
-    echo "== $name: complete, skipped"
+    echo "== $1: complete, skipped"
   elif [ -d "$run" ]; then
-    echo "== $name: resume"
+    echo "== $1: resume"
     anchortools train "$OUT/dataset" -o "$run" --resume
   else
-    echo "== $name: train --vision $vision --scene $scene"
-    anchortools train "$OUT/dataset" -o "$run" --vision "$vision" --scene "$scene" \
-      --seed "$SEED" "${TRAIN[@]}"
+    echo "== $1: train --vision $2 --scene $3"
+    anchortools train "$OUT/dataset" -o "$run" --vision "$2" --scene "$3" --seed "$SEED" \
+      "${TRAIN[@]}"
   fi
+}
+
+# the runs train side by side with LANES > 1 (each on cores / LANES threads), one by one else
+LANES=${LANES:-1}
+CORES=$(nproc 2>/dev/null || echo 2)
+THREADS=$(( CORES / LANES > 0 ? CORES / LANES : 1 ))
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-$THREADS} MKL_NUM_THREADS=${OMP_NUM_THREADS:-$THREADS}
+pids=()
+for v in $VARIANTS; do
+  IFS=: read -r name vision scene <<<"$v"
+  if [ "$LANES" -gt 1 ]; then
+    train_one "$name" "$vision" "$scene" > "$OUT/runs/$name.train.log" 2>&1 &
+    pids+=($!)
+  else
+    train_one "$name" "$vision" "$scene"
+  fi
+done
+for p in "${pids[@]}"; do wait "$p"; done
+
+REPORTS=()
+for v in $VARIANTS; do
+  IFS=: read -r name _ _ <<<"$v"
+  run="$OUT/runs/$name"
   stage "$run.eval" anchortools eval "$run" --dataset "$OUT/dataset" --split test -o "$run.eval"
   stage "$run.drive" anchortools drive "$run" -o "$run.drive" --episodes "$DRIVE" \
     --workers "$WORKERS" "${DRIVE_LIMIT[@]}"
