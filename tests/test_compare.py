@@ -158,6 +158,10 @@ def test_variant_names_ignore_the_seed_and_name_what_differs() -> None:
     other = {**base, "lr": 5e-4}
     assert variant_of(other, [base, other]) == "query / full (lr=0.0005)"
     assert variant_of(base, [base, other]) == "query / full (lr=0.001)"
+    # what the vision reads is a variant; the frame size the dataset fixes is not
+    cam = {**base, "model": {**base["model"], "vision": "patch", "scene": "none",
+                             "image_size": [224, 224]}}
+    assert variant_of(cam, [base, cam]) == "query / full (scene=none, vision=patch)"
 
 
 def test_bad_reports_are_one_line_errors(grid: dict, tmp_path: Path) -> None:

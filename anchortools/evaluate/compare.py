@@ -34,7 +34,8 @@ _NOT_VARIANT = {"seed", "device", "stage1_epochs", "stage2_epochs", "stage1_from
 #: Resolved model settings that the trainer fits or the data fixes, per run: not a variant.
 _FITTED = {"flow_center", "flow_scale", "flow_basis", "candidate_temperature", "noise_scale",
            "selection", "num_anchors", "steps", "history_steps", "max_agents",
-           "agent_features", "dt", "residual_scale", "full_scale", "hf_path"}
+           "agent_features", "dt", "residual_scale", "full_scale", "hf_path",
+           "image_size", "history_frames", "vision_path"}
 
 
 def _with_resolved_model(train: dict[str, Any], resolved: dict[str, Any]) -> dict[str, Any]:
@@ -72,7 +73,8 @@ class Report:
 def _flat(train_params: dict[str, Any]) -> dict[str, Any]:
     model = dict(train_params.get("model") or {})
     flat = {k: v for k, v in train_params.items() if k not in _NOT_VARIANT and k != "model"}
-    flat.update({k: v for k, v in model.items() if k not in ("decision", "flow")})
+    flat.update({k: v for k, v in model.items()
+                 if k not in ("decision", "flow") and k not in _FITTED})
     return flat
 
 
