@@ -1,0 +1,388 @@
+"""End to end: the ``anchortools`` commands as whole processes vs a user's own script.
+
+What a user measures is the command, not the kernel: start-up imports, reading the store,
+hashing the inputs for the manifest, the kernel (and numba's compile, unless cached), writing
+Parquet, plots and the manifest. This benchmark times each command as a subprocess beside the
+script a user would write to get the same result (also a subprocess: read the same input with
+polars / the mcap library, call scikit-learn / numpy / mcap_ros2, write the result), alternately,
+``--repeat`` times, and prints the medians and the ratio (user's script / command).
+
+- ``build-codebook``: a sample store of ``--n`` samples (the project's format, futures from
+  :func:`anchortools.anchors.synthetic.ego_futures`, 20 logs); the command with its defaults
+  (``-k 100``, train logs) against polars + ``KMeans(100, n_init=1)`` on the same train rows.
+  Both inertias are recomputed in float64 on those rows.
+- ``soft-targets``: the same store and the command's codebook; against polars + the plain-numpy
+  per-waypoint top-8 (float32, argpartition, softmax), written as one Parquet file.
+- ``ingest``: a ROS 2 MCAP of ``--size-gb`` (Odometry at 100 Hz + 40 kB images in the same
+  zstd chunks, as ``benchmarks/ingest.py`` writes it); against ``mcap_ros2`` decoded iteration
+  of the odometry, written as a poses Parquet file.
+
+Run: ``python benchmarks/cli_e2e.py [--n 1000000] [--size-gb 0.8] [--repeat 3]
+[--only codebook,soft_targets,ingest] [--workdir DIR] [--keep]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+WORKS = ("codebook", "soft_targets", "ingest")
+N_LOGS = 20
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+
+
+def write_sample_store(folder: Path, n: int, steps: int = 10, dt: float = 0.25) -> None:
+    """A sample store of ``n`` samples in ``N_LOGS`` logs (normalize's format and split)."""
+    import pyarrow as pa
+
+    from anchortools.anchors.synthetic import ego_futures
+    from anchortools.normalize.split import assign_log_splits, split_counts
+    from anchortools.schema import samples_schema
+    from anchortools.store import write_manifest, write_partition
+
+    history_steps, path_points = 4, 20
+    schema = samples_schema(history_steps, steps, path_points)
+    fut = ego_futures(n, steps=steps, dt=dt, seed=1).reshape(n, -1)
+    logs = [f"log{i:03d}" for i in range(N_LOGS)]
+    splits, _ = assign_log_splits(logs)
+    bounds = np.linspace(0, n, N_LOGS + 1).astype(int)
+
+    def fsl(a: np.ndarray, width: int) -> pa.Array:
+        return pa.FixedSizeListArray.from_arrays(
+            pa.array(np.ascontiguousarray(a, np.float32).reshape(-1)), width)
+
+    for li, log in enumerate(logs):
+        a, b = bounds[li], bounds[li + 1]
+        m = b - a
+        f = fut[a:b]
+        speed = np.hypot(f[:, 0], f[:, 1]) / dt
+        table = pa.table(
+            {
+                "sample_id": pa.array([f"{log}_{i:07d}" for i in range(m)], pa.string()),
+                "log_id": pa.array([log] * m, pa.string()),
+                "segment": np.zeros(m, np.int32),
+                "t0_ns": (np.arange(m, dtype=np.int64) * 100_000_000 + 10**18),
+                "history": fsl(-f[:, : 2 * history_steps][:, ::-1], 2 * history_steps),
+                "future": fsl(f, 2 * steps),
+                "path": fsl(np.tile(np.arange(2 * path_points, dtype=np.float32), (m, 1)),
+                            2 * path_points),
+                "speed": speed.astype(np.float32),
+                "accel": np.zeros(m, np.float32),
+                "yaw_rate": np.zeros(m, np.float32),
+                "target_point": fsl(np.tile([[20.0, 0.0]], (m, 1)), 2),
+                "target_point_next": fsl(np.tile([[45.0, 0.0]], (m, 1)), 2),
+                "command": np.full(m, 4, np.int8),
+                "nav_source": pa.array(["driven"] * m, pa.string()),
+                "split": pa.array([splits[log]] * m, pa.string()),
+            },
+            schema=schema,
+        )
+        write_partition(folder, "samples", log, table)
+    spec = {"steps": steps, "dt": dt, "history_steps": history_steps,
+            "path_points": path_points, "preset": "synthetic"}
+    split = {"by": "log", "seed": 0, "fractions": {"train": 0.8, "val": 0.1, "test": 0.1},
+             "logs": splits, "counts": split_counts(splits)}
+    write_manifest(folder, "samples", spec=spec, counts={"samples": n}, split=split)
+
+
+def write_mcap(path: Path, size_gb: float) -> dict[str, int]:
+    """A ROS 2 MCAP as ``benchmarks/ingest.py`` writes it (Odometry @100 Hz + 40 kB images @10
+    Hz, zstd chunks of 1 MiB), without the rosbag2 copy."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from ingest import IMAGE, IMAGE_BYTES, IMAGE_HZ, ODOM, ODOM_HZ, T0_NS, _trajectory
+    from mcap.writer import CompressionType, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    per_second = ODOM_HZ * 730 + IMAGE_HZ * (IMAGE_BYTES + 80)
+    seconds = math.ceil(size_gb * 1e9 / per_second * 1.18)
+    n_odom = seconds * ODOM_HZ
+    traj = _trajectory(n_odom)
+    rng = np.random.default_rng(0)
+    pool = [rng.integers(0, 256, IMAGE_BYTES, dtype=np.uint8) for _ in range(48)]
+    odom_def, _ = ts.generate_msgdef("nav_msgs/msg/Odometry", ros_version=2)
+    img_def, _ = ts.generate_msgdef("sensor_msgs/msg/CompressedImage", ros_version=2)
+    cov = np.zeros(36)
+    cov[[0, 7, 14, 21, 28, 35]] = [0.01, 0.01, 1e-3, 1e-3, 1e-3, 0.02]
+    Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
+    G = "geometry_msgs/msg/"
+    with open(path, "wb") as fh:
+        w = Writer(fh, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
+        w.start(profile="ros2", library="anchortools-benchmark")
+        s_odom = w.register_schema("nav_msgs/msg/Odometry", "ros2msg", odom_def.encode())
+        s_img = w.register_schema("sensor_msgs/msg/CompressedImage", "ros2msg", img_def.encode())
+        c_odom = w.register_channel(ODOM, "cdr", s_odom)
+        c_img = w.register_channel(IMAGE, "cdr", s_img)
+        step = ODOM_HZ // IMAGE_HZ
+        for i in range(n_odom):
+            log_t = T0_NS + i * (10**9 // ODOM_HZ) + 1_500_000
+            stamp = log_t - 1_500_000
+            half = traj["yaw"][i] / 2
+            msg = T["nav_msgs/msg/Odometry"](
+                Header(Time(stamp // 10**9, stamp % 10**9), "odom"), "base_link",
+                T[G + "PoseWithCovariance"](T[G + "Pose"](
+                    T[G + "Point"](traj["x"][i], traj["y"][i], traj["z"][i]),
+                    T[G + "Quaternion"](0.0, 0.0, math.sin(half), math.cos(half))), cov),
+                T[G + "TwistWithCovariance"](T[G + "Twist"](
+                    T[G + "Vector3"](traj["speed"][i], 0.0, 0.0),
+                    T[G + "Vector3"](0.0, 0.0, traj["yaw_rate"][i])), cov),
+            )
+            data = bytes(ts.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
+            w.add_message(c_odom, log_t, data, log_t, sequence=i)
+            if i % step == 0:
+                j = i // step
+                img = T["sensor_msgs/msg/CompressedImage"](
+                    Header(Time(stamp // 10**9, stamp % 10**9), "camera"), "jpeg",
+                    pool[j % len(pool)])
+                raw = bytes(ts.serialize_cdr(img, "sensor_msgs/msg/CompressedImage"))
+                w.add_message(c_img, log_t + 3_000_000, raw, log_t + 3_000_000, sequence=j)
+        w.finish()
+    return {"odom": n_odom, "images": n_odom // step}
+
+
+# ---------------------------------------------------------------------------------------------
+# The user's scripts (each run as ``python SCRIPT ARGS...``)
+
+USER_CODEBOOK = '''
+import sys
+import numpy as np, polars as pl
+from sklearn.cluster import KMeans
+store, out, k = sys.argv[1], sys.argv[2], int(sys.argv[3])
+df = pl.read_parquet(f"{store}/samples/**/*.parquet", columns=["future", "split"],
+                     hive_partitioning=False)
+df = df.filter(pl.col("split") == "train")
+x = df["future"].to_numpy().astype(np.float32, copy=False).reshape(len(df), -1)
+km = KMeans(n_clusters=k, n_init=1, random_state=0).fit(x)
+np.save(out, km.cluster_centers_.astype(np.float32).reshape(k, -1, 2))
+'''
+
+USER_SOFT_TARGETS = '''
+import sys
+import numpy as np, polars as pl
+store, anchors_npy, out = sys.argv[1:4]
+top_n, gamma = int(sys.argv[4]), float(sys.argv[5])
+df = pl.read_parquet(f"{store}/samples/**/*.parquet", columns=["sample_id", "future"],
+                     hive_partitioning=False)
+anchors = np.load(anchors_npy).astype(np.float32)
+k, t = anchors.shape[:2]
+traj = df["future"].to_numpy().astype(np.float32, copy=False).reshape(len(df), t, 2)
+ax, ay = anchors[:, :, 0].T.copy(), anchors[:, :, 1].T.copy()
+n = len(traj)
+ids = np.empty((n, top_n), np.int16)
+w = np.empty((n, top_n), np.float32)
+dist = np.empty((n, top_n), np.float32)
+for i0 in range(0, n, 8192):
+    x = traj[i0:i0 + 8192]
+    d = np.zeros((len(x), k), np.float32)
+    for s in range(t):
+        dx = x[:, s, 0, None] - ax[s]
+        dy = x[:, s, 1, None] - ay[s]
+        d += np.sqrt(dx * dx + dy * dy)
+    d /= t
+    part = np.argpartition(d, top_n - 1, axis=1)[:, :top_n]
+    pd_ = np.take_along_axis(d, part, axis=1)
+    o = np.argsort(pd_, axis=1)
+    part, pd_ = np.take_along_axis(part, o, 1), np.take_along_axis(pd_, o, 1)
+    e = np.exp(-(pd_ - pd_[:, :1]) / gamma)
+    ids[i0:i0 + 8192], dist[i0:i0 + 8192] = part, pd_
+    w[i0:i0 + 8192] = e / e.sum(axis=1, keepdims=True)
+pl.DataFrame({"sample_id": df["sample_id"], "anchor_id": ids[:, 0], "anchor_dist": dist[:, 0],
+              "topn_ids": ids, "topn_weights": w}).write_parquet(out)
+'''
+
+USER_INGEST = '''
+import math, sys
+import numpy as np, polars as pl
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+src, out = sys.argv[1], sys.argv[2]
+t, x, y, z, yaw, sp = [], [], [], [], [], []
+with open(src, "rb") as fh:
+    reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+    for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/odom"]):
+        st = msg.header.stamp
+        t.append(st.sec * 1_000_000_000 + st.nanosec)
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        x.append(p.x); y.append(p.y); z.append(p.z)
+        yaw.append(math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y * q.y + q.z * q.z)))
+        v = msg.twist.twist.linear
+        sp.append(math.sqrt(v.x * v.x + v.y * v.y + v.z * v.z))
+pl.DataFrame({"t_ns": np.array(t, np.int64), "x": x, "y": y, "z": z, "yaw": yaw,
+              "speed": np.array(sp, np.float32)}).write_parquet(out, compression="zstd")
+'''
+
+
+# ---------------------------------------------------------------------------------------------
+# Running
+
+
+def _loadavg() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env.setdefault("ANCHORTOOLS_PROGRESS_EVERY", "0")
+    return env
+
+
+def _run(cmd: list[str]) -> float:
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    if res.returncode:
+        raise SystemExit(f"failed ({res.returncode}): {' '.join(cmd)}\n{res.stderr[-3000:]}")
+    return dt
+
+
+def _anchortools(*args: str) -> list[str]:
+    return [sys.executable, "-m", "anchortools.cli.main", *args]
+
+
+def _fit_rows(store: Path) -> np.ndarray:
+    """The rows build-codebook fits by default (train logs), float32 (N, 2T)."""
+    from anchortools.anchors.io import fit_selection, read_futures
+
+    logs, _, _ = fit_selection(store, "train")
+    fut = read_futures(store, logs=logs)
+    return fut.traj.reshape(len(fut), -1)
+
+
+def _inertia(x: np.ndarray, anchors: np.ndarray) -> float:
+    from anchortools.anchors.kmeans import assign
+
+    return float(assign(x, anchors.reshape(len(anchors), -1))[1].sum())
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir():
+        shutil.rmtree(p)
+    else:
+        p.unlink(missing_ok=True)
+
+
+def _compare(name: str, ours: list[str], theirs: list[str], repeat: int,
+             outputs: tuple[Path, Path]) -> tuple[float, float]:
+    """Alternate the command and the user's script ``repeat`` times (each removing its own
+    output first); print and return the median wall times."""
+    t_ours: list[float] = []
+    t_theirs: list[float] = []
+    for r in range(repeat):
+        order = [(ours, t_ours, outputs[0]), (theirs, t_theirs, outputs[1])]
+        if r % 2:
+            order.reverse()  # alternate which goes first
+        for cmd, acc, out in order:
+            _remove(out)
+            acc.append(_run(cmd))
+    mo, mt = statistics.median(t_ours), statistics.median(t_theirs)
+    print(f"{name:14s} command {mo:7.2f} s  user's script {mt:7.2f} s  ratio {mt / mo:5.2f}x"
+          f"   (command {', '.join(f'{v:.2f}' for v in t_ours)}; user "
+          f"{', '.join(f'{v:.2f}' for v in t_theirs)})", flush=True)
+    return mo, mt
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=1_000_000, help="samples in the sample store")
+    ap.add_argument("--size-gb", type=float, default=0.8, help="size of the MCAP for ingest")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--k", type=int, default=100)
+    ap.add_argument("--top-n", type=int, default=8)
+    ap.add_argument("--only", default=",".join(WORKS),
+                    help=f"comma-separated subset of {','.join(WORKS)}")
+    ap.add_argument("--workdir", type=Path, default=None)
+    ap.add_argument("--keep", action="store_true", help="keep the generated inputs")
+    args = ap.parse_args(argv)
+    only = [w.strip() for w in args.only.split(",") if w.strip()]
+    unknown = set(only) - set(WORKS)
+    if unknown:
+        ap.error(f"--only: unknown {sorted(unknown)}")
+
+    work = Path(tempfile.mkdtemp(prefix="cli_e2e_", dir=args.workdir))
+    print(f"load average {_loadavg()}, "
+          f"{os.cpu_count()} CPUs, workdir {work}", flush=True)
+    scripts = {}
+    for name, text in (("codebook", USER_CODEBOOK), ("soft_targets", USER_SOFT_TARGETS),
+                       ("ingest", USER_INGEST)):
+        scripts[name] = work / f"user_{name}.py"
+        scripts[name].write_text(text)
+    results: dict[str, dict[str, float]] = {}
+    try:
+        store = work / "samples"
+        if {"codebook", "soft_targets"} & set(only):
+            t0 = time.perf_counter()
+            write_sample_store(store, args.n)
+            print(f"sample store: {args.n:,} samples in {N_LOGS} logs "
+                  f"({time.perf_counter() - t0:.1f} s to write)", flush=True)
+            # a warm-up run of each command, untimed: numba's on-disk cache is then filled as
+            # it is for any user after their first run
+            _run(_anchortools("build-codebook", str(store), "-o", str(work / "cb0"),
+                              "-k", str(args.k)))
+        if "codebook" in only:
+            cb, user_npy = work / "cb", work / "user_anchors.npy"
+            mo, mt = _compare(
+                "build-codebook",
+                _anchortools("build-codebook", str(store), "-o", str(cb), "-k", str(args.k)),
+                [sys.executable, str(scripts["codebook"]), str(store), str(user_npy),
+                 str(args.k)],
+                args.repeat, (cb, user_npy))
+            x = _fit_rows(store)
+            i_ours = _inertia(x, np.load(cb / "anchors.npy"))
+            i_user = _inertia(x, np.load(user_npy))
+            print(f"{'':14s} inertia ratio (command / KMeans) {i_ours / i_user:.5f}", flush=True)
+            results["codebook"] = {"command_s": mo, "user_s": mt, "ratio": mt / mo,
+                                   "inertia_ratio": i_ours / i_user}
+        if "soft_targets" in only:
+            tg, user_pq = work / "targets", work / "user_targets.parquet"
+            mo, mt = _compare(
+                "soft-targets",
+                _anchortools("soft-targets", str(store), "--codebook", str(work / "cb0"),
+                             "-o", str(tg), "--top-n", str(args.top_n)),
+                [sys.executable, str(scripts["soft_targets"]), str(store),
+                 str(work / "cb0" / "anchors.npy"), str(user_pq), str(args.top_n), "0.5"],
+                args.repeat, (tg, user_pq))
+            results["soft_targets"] = {"command_s": mo, "user_s": mt, "ratio": mt / mo}
+        if "ingest" in only:
+            mc = work / "drive.mcap"
+            t0 = time.perf_counter()
+            counts = write_mcap(mc, args.size_gb)
+            print(f"MCAP: {mc.stat().st_size / 1e9:.2f} GB, {counts['odom']:,} Odometry + "
+                  f"{counts['images']:,} images ({time.perf_counter() - t0:.1f} s to write)",
+                  flush=True)
+            logs, user_pq = work / "logs", work / "user_poses.parquet"
+            _run(_anchortools("ingest", str(mc), "-o", str(work / "logs0")))  # warm-up
+            mo, mt = _compare(
+                "ingest", _anchortools("ingest", str(mc), "-o", str(logs)),
+                [sys.executable, str(scripts["ingest"]), str(mc), str(user_pq)],
+                args.repeat, (logs, user_pq))
+            results["ingest"] = {"command_s": mo, "user_s": mt, "ratio": mt / mo}
+        print(f"load average {_loadavg()}")
+        print(json.dumps(results))
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)
+        else:
+            print(f"kept {work}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
