@@ -6,6 +6,7 @@ Each module in :data:`COMMANDS` defines ``register(app: typer.Typer) -> None``.
 from __future__ import annotations
 
 import importlib
+import sys
 from typing import Annotated, Any
 
 import typer
@@ -31,28 +32,39 @@ COMMANDS: tuple[str, ...] = (
     "compare",
 )
 
-app = typer.Typer(
-    name="anchortools",
-    help=(
-        "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
-        "The stages form a DAG; each reads the folders of earlier ones and writes one folder "
-        "(-o):\n\n"
-        "\b\n"
-        "  (simulate ->) ingest -> normalize -> build-codebook\n"
-        "  normalize + build-codebook -> soft-targets | residual-stats | make-dataset "
-        "(+ ingest's logs)\n"
-        "  make-dataset (+ residual-stats) -> train -> eval | drive -> compare\n\n"
-        "inspect describes any store. Each command's --help has an example; --json "
-        "prints a machine-readable summary (an error as {\"error\": ...})."
-    ),
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    # click's own help layout: it honours the context's width (below) and prints the examples
-    # (``\b`` blocks) as written, never wrapped, at any terminal width
-    rich_markup_mode=None,
-    context_settings={"max_content_width": HELP_WIDTH},
+#: The root's ``--help`` text.
+HELP = (
+    "Driving logs to decision-anchored VLA planners (AnchorVLA).\n\n"
+    "The stages form a DAG; each reads the folders of earlier ones and writes one folder "
+    "(-o):\n\n"
+    "\b\n"
+    "  (simulate ->) ingest -> normalize -> build-codebook\n"
+    "  normalize + build-codebook -> soft-targets | residual-stats | make-dataset "
+    "(+ ingest's logs)\n"
+    "  make-dataset (+ residual-stats) -> train -> eval | drive -> compare\n\n"
+    "inspect describes any store. Each command's --help has an example; --json "
+    "prints a machine-readable summary (an error as {\"error\": ...})."
 )
+
+
+def build_app(commands: tuple[str, ...] = COMMANDS) -> typer.Typer:
+    """The root app with the command modules ``commands`` (all of :data:`COMMANDS` by
+    default) registered."""
+    root = typer.Typer(
+        name="anchortools",
+        help=HELP,
+        no_args_is_help=True,
+        add_completion=False,
+        pretty_exceptions_enable=False,
+        # click's own help layout: it honours the context's width (below) and prints the
+        # examples (``\b`` blocks) as written, never wrapped, at any terminal width
+        rich_markup_mode=None,
+        context_settings={"max_content_width": HELP_WIDTH},
+    )
+    root.callback()(_root)
+    for name in commands:
+        importlib.import_module(f"anchortools.cli.{name}").register(root)
+    return root
 
 
 def _version(value: bool) -> None:
@@ -61,7 +73,6 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.callback()
 def _root(
     version: Annotated[
         bool,
@@ -72,14 +83,36 @@ def _root(
     """anchortools: driving logs to decision-anchored VLA planners."""
 
 
-for _name in COMMANDS:
-    importlib.import_module(f"anchortools.cli.{_name}").register(app)
+_APP: typer.Typer | None = None
 
 
-def cli() -> Any:
-    """The root command as click runs it: flags show no ``<bool>`` type in ``--help`` (an on/off
-    switch takes no value)."""
-    cmd = typer.main.get_command(app)
+def __getattr__(name: str) -> Any:
+    # ``app`` (every command) is built on first use: ``main`` builds only the command it runs
+    global _APP
+    if name == "app":
+        if _APP is None:
+            _APP = build_app()
+        return _APP
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _app_for(argv: list[str]) -> typer.Typer:
+    """The app ``main`` runs for ``argv``: only the named command's module when the first
+    argument names one (start-up then imports one command, not twelve), else every command
+    (the root's ``--help``, ``--version``, a misspelt command's suggestions)."""
+    first = argv[0] if argv else ""
+    module = first.replace("-", "_")
+    if module in COMMANDS and not first.startswith("-"):
+        lean = build_app((module,))
+        if any(c.name == first for c in lean.registered_commands):
+            return lean
+    return __getattr__("app")  # type: ignore[no-any-return]
+
+
+def cli(root: typer.Typer | None = None) -> Any:
+    """The root command as click runs it (``root``: default every command): flags show no
+    ``<bool>`` type in ``--help`` (an on/off switch takes no value)."""
+    cmd = typer.main.get_command(root if root is not None else __getattr__("app"))
     stack = [cmd]
     while stack:
         c = stack.pop()
@@ -103,7 +136,7 @@ def _bare_help(make: Any) -> Any:
 
 def main() -> None:
     """Console-script entry point."""
-    cli()()
+    cli(_app_for(sys.argv[1:]))()
 
 
 if __name__ == "__main__":
