@@ -17,8 +17,6 @@ import time
 from collections.abc import Iterable, Iterator
 from typing import Any, TextIO
 
-from tqdm.auto import tqdm
-
 __all__ = ["EVERY_ENV", "LineProgress", "progress_bar"]
 
 #: Environment variable: seconds between progress lines off a terminal.
@@ -133,8 +131,10 @@ def progress_bar(iterable: Iterable[Any] | None = None, *, total: int | None = N
     ``stream`` (default stderr) is a terminal, else :class:`LineProgress` lines.
     """
     stream = stream or sys.stderr
+    if enabled is not False and not _is_tty(stream):
+        return LineProgress(iterable, total=total, desc=desc, unit=unit, stream=stream)
+    from tqdm.auto import tqdm  # only where a bar is drawn (or disabled): ~0.1 s to import
+
     if enabled is False:
         return tqdm(iterable, total=total, desc=desc, unit=unit, disable=True)
-    if _is_tty(stream):
-        return tqdm(iterable, total=total, desc=desc, unit=unit, leave=leave, file=stream)
-    return LineProgress(iterable, total=total, desc=desc, unit=unit, stream=stream)
+    return tqdm(iterable, total=total, desc=desc, unit=unit, leave=leave, file=stream)
