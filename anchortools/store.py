@@ -36,6 +36,7 @@ __all__ = [
     "KINDS",
     "LOG_ID_TYPE",
     "STORE_KINDS",
+    "Background",
     "OutputDir",
     "OutputLock",
     "check_not_input",
@@ -92,6 +93,34 @@ def file_sha256(path: str | Path) -> str:
     h = hashlib.sha256()
     _feed(path, h.update)
     return h.hexdigest()
+
+
+class Background:
+    """``fn(*args)`` started now in a daemon thread; :meth:`result` waits for it and returns
+    its value (or raises its exception).
+
+    For work a stage needs only at the end and that releases the GIL, e.g. hashing its inputs
+    (``hashlib`` and ``xxhash`` do) while the stage reads and computes.
+    """
+
+    def __init__(self, fn: Callable[..., Any], *args: Any) -> None:
+        self._out: list[Any] = []
+        self._err: list[BaseException] = []
+
+        def run() -> None:
+            try:
+                self._out.append(fn(*args))
+            except BaseException as err:  # handed to the caller of result()
+                self._err.append(err)
+
+        self._thread = threading.Thread(target=run, daemon=True)
+        self._thread.start()
+
+    def result(self) -> Any:
+        self._thread.join()
+        if self._err:
+            raise self._err[0]
+        return self._out[0]
 
 
 def file_digest(path: str | Path) -> str:
@@ -568,13 +597,22 @@ def read_parquet(
 
 
 def write_partition(
-    folder: str | Path, table_name: str, log_id: str, table: pa.Table, part: int = 0
+    folder: str | Path, table_name: str, log_id: str, table: pa.Table, part: int = 0,
+    *, dictionary: Iterable[str] | None = None,
 ) -> Path:
-    """Write one log's rows of a table as ``TABLE/log_id=ID/part-N.parquet``."""
+    """Write one log's rows of a table as ``TABLE/log_id=ID/part-N.parquet``.
+
+    ``dictionary``: the columns to dictionary-encode (default: Parquet's rule, every column
+    until its dictionary grows too large). Naming only the repetitive ones (``log_id``) spares
+    the writer building dictionaries for columns of distinct values (ids, weights): about 40 %
+    of the write time of a soft-target table, and a smaller file.
+    """
     d = Path(folder) / table_name / f"log_id={log_id}"
     d.mkdir(parents=True, exist_ok=True)
     path = d / f"part-{part}.parquet"
-    pq.write_table(with_log_id(table, log_id), path, compression="zstd")
+    use_dictionary: bool | list[str] = True if dictionary is None else list(dictionary)
+    pq.write_table(with_log_id(table, log_id), path, compression="zstd",
+                   use_dictionary=use_dictionary)
     return path
 
 
