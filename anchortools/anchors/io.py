@@ -8,6 +8,7 @@ The sample store is ``normalize``'s output: ``manifest.json`` (kind ``"samples"`
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,21 +16,28 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from anchortools.errors import InputError
 from anchortools.store import file_sha256, read_manifest, read_parquet
 
 __all__ = [
     "FIT_SPLITS",
+    "FutureTable",
     "Futures",
     "check_spec_match",
     "fit_selection",
     "iter_future_chunks",
+    "read_future_table",
     "read_futures",
     "sample_files",
     "samples_spec",
     "store_inputs",
 ]
+
+
+#: Sample files read at once by :func:`read_futures`.
+READ_THREADS = 4
 
 
 @dataclass
@@ -180,6 +188,66 @@ def iter_future_chunks(
         yield _future_array(table, f, steps), ids, f
 
 
+@dataclass
+class FutureTable:
+    """The futures of a sample store with their ids kept as Arrow columns (no Python strings:
+    what the stages that only pass the ids through use).
+
+    Attributes:
+        traj: ``(N, T, 2)`` float32, ego frame (x forward, y left), metres.
+        sample_ids: ``(N,)`` Arrow strings.
+        log_ids: ``(N,)`` Arrow strings.
+        spec: the store's trajectory spec. manifest: its whole ``manifest.json``.
+    """
+
+    traj: np.ndarray
+    sample_ids: pa.ChunkedArray
+    log_ids: pa.ChunkedArray
+    spec: dict[str, Any]
+    manifest: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.traj.shape[0])
+
+
+def read_future_table(folder: str | Path, logs: set[str] | None = None) -> FutureTable:
+    """:func:`read_futures` with the ids as Arrow string columns.
+
+    Raises:
+        InputError: as :func:`read_futures`.
+    """
+    spec, manifest = samples_spec(folder)
+    steps = int(spec["steps"])
+    keep = None if logs is None else pa.array(sorted(logs), pa.string())
+
+    def read(f: Path) -> tuple[np.ndarray, pa.ChunkedArray, pa.ChunkedArray]:
+        table = _read_file(f, steps, ["sample_id", "log_id", "future"])
+        if keep is not None:
+            table = table.filter(pc.is_in(table.column("log_id"), value_set=keep))
+        return _future_array(table, f, steps), table.column("sample_id"), table.column("log_id")
+
+    # files in parallel, results in file order: a file's decode is one thread per column, so
+    # a store of many files reads faster with several open at once (Arrow releases the GIL)
+    files = sample_files(folder)
+    with cf.ThreadPoolExecutor(max(1, min(READ_THREADS, len(files)))) as ex:
+        parts = list(ex.map(read, files))
+    trajs = [p[0] for p in parts]
+    sids = [p[1] for p in parts]
+    lids = [p[2] for p in parts]
+    traj = np.concatenate(trajs) if trajs else np.zeros((0, steps, 2), np.float32)
+    sample_ids = pa.chunked_array([c for s in sids for c in s.chunks], pa.string())
+    # Arrow's hash kernel, not a sort of N Python strings
+    if len(pc.unique(sample_ids)) != len(sample_ids):
+        raise InputError(Path(folder) / "samples", "duplicate sample_id values")
+    return FutureTable(
+        traj=np.ascontiguousarray(traj, dtype=np.float32),
+        sample_ids=sample_ids,
+        log_ids=pa.chunked_array([c for s in lids for c in s.chunks], pa.string()),
+        spec=spec,
+        manifest=manifest,
+    )
+
+
 def read_futures(folder: str | Path, logs: set[str] | None = None) -> Futures:
     """Read every sample's future of a sample store (only those of ``logs`` when given).
 
@@ -187,28 +255,20 @@ def read_futures(folder: str | Path, logs: set[str] | None = None) -> Futures:
         InputError: not a sample store, no parquet files, a ``future`` column of the wrong size,
             null or non-finite values, or duplicate ``sample_id`` values.
     """
-    spec, manifest = samples_spec(folder)
-    steps = int(spec["steps"])
-    trajs, sids, lids = [], [], []
-    for f in sample_files(folder):
-        table = _read_file(f, steps, ["sample_id", "log_id", "future"])
-        if logs is not None:
-            lid = table.column("log_id").to_numpy(zero_copy_only=False).astype(str)
-            table = table.filter(pa.array(np.isin(lid, sorted(logs))))
-        trajs.append(_future_array(table, f, steps))
-        sids.append(table.column("sample_id").to_numpy(zero_copy_only=False))
-        lids.append(table.column("log_id").to_numpy(zero_copy_only=False))
-    traj = np.concatenate(trajs) if trajs else np.zeros((0, steps, 2), np.float32)
-    sample_ids = np.concatenate(sids).astype(object)
-    if len(np.unique(sample_ids)) != len(sample_ids):
-        raise InputError(Path(folder) / "samples", "duplicate sample_id values")
+    ft = read_future_table(folder, logs)
     return Futures(
-        traj=np.ascontiguousarray(traj, dtype=np.float32),
-        sample_ids=sample_ids,
-        log_ids=np.concatenate(lids).astype(object),
-        spec=spec,
-        manifest=manifest,
+        traj=ft.traj,
+        sample_ids=_objects(ft.sample_ids),
+        log_ids=_objects(ft.log_ids),
+        spec=ft.spec,
+        manifest=ft.manifest,
     )
+
+
+def _objects(col: pa.ChunkedArray) -> np.ndarray:
+    """``(N,)`` object array of the column's Python strings."""
+    return np.asarray(col.to_numpy(zero_copy_only=False), dtype=object) if len(col) else (
+        np.zeros(0, object))
 
 
 def check_spec_match(
