@@ -16,6 +16,7 @@ results. Ties in distance are broken by the lower anchor id, in both.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -27,7 +28,7 @@ import pyarrow as pa
 from anchortools.defaults import DEFAULT_GAMMA, DEFAULT_TOP_N
 from anchortools.errors import InputError
 from anchortools.schema import targets_schema
-from anchortools.store import OutputDir, safe_id, write_manifest, write_partition
+from anchortools.store import Background, OutputDir, safe_id, write_manifest, write_partition
 
 __all__ = [
     "DEFAULT_GAMMA",
@@ -39,6 +40,10 @@ __all__ = [
     "nearest_anchor",
     "paper_distance",
 ]
+
+#: Partitions the ``soft-targets`` stage writes at once.
+WRITE_THREADS = 4
+
 
 class SoftTargets(NamedTuple):
     """Soft anchor targets of N trajectories.
@@ -313,7 +318,12 @@ def build_soft_targets(
             outside ``[1, K]`` or ``gamma <= 0``. Nothing is written then.
     """
     from anchortools.anchors.codebook import load_codebook
-    from anchortools.anchors.io import check_spec_match, read_futures, samples_spec, store_inputs
+    from anchortools.anchors.io import (
+        check_spec_match,
+        read_future_table,
+        samples_spec,
+        store_inputs,
+    )
 
     spec, _ = samples_spec(samples)
     cb = load_codebook(codebook)
@@ -324,7 +334,9 @@ def build_soft_targets(
         raise InputError(samples, f"--gamma must be a finite number of metres > 0, got {gamma}")
     # refuse a bad -o before the work
     OutputDir(out, overwrite=overwrite, inputs=[samples, codebook], kind="targets")
-    fut = read_futures(samples)
+    # the manifest's input hashes, computed while the stage reads and computes
+    samples_hash = Background(store_inputs, samples)
+    fut = read_future_table(samples)
     schema = targets_schema(top_n)
     st_parts, chunk = [], 65536
     for i in range(0, len(fut), chunk):
@@ -334,23 +346,32 @@ def build_soft_targets(
     st = _empty(top_n)
     if st_parts:
         st = SoftTargets(*(np.concatenate(f) for f in zip(*st_parts, strict=True)))
-    logs = _unique_in_order(fut.log_ids)
+    # group the rows by log, logs in order of first appearance (dictionary codes are)
+    enc = fut.log_ids.combine_chunks().dictionary_encode()
+    codes = enc.indices.to_numpy(zero_copy_only=False)
+    logs = enc.dictionary.to_pylist()
+
+    def write(c: int, log: Any, tmp: Path) -> None:
+        rows = np.flatnonzero(codes == c)
+        table = pa.table(
+            {
+                "sample_id": fut.sample_ids.take(pa.array(rows)),
+                "anchor_id": pa.array(st.anchor_id[rows], pa.int16()),
+                "anchor_dist": pa.array(st.anchor_dist[rows], pa.float32()),
+                "topn_ids": pa.FixedSizeListArray.from_arrays(
+                    pa.array(st.topn_ids[rows].ravel(), pa.int16()), top_n),
+                "topn_weights": pa.FixedSizeListArray.from_arrays(
+                    pa.array(st.topn_weights[rows].ravel(), pa.float32()), top_n),
+            },
+            schema=schema,
+        )
+        write_partition(tmp, "targets", safe_id(str(log)), table, dictionary=["log_id"])
+
     with OutputDir(out, overwrite=overwrite, inputs=[samples, codebook], kind="targets") as tmp:
-        for log in logs:
-            m = fut.log_ids == log
-            table = pa.table(
-                {
-                    "sample_id": pa.array(fut.sample_ids[m].tolist(), pa.string()),
-                    "anchor_id": pa.array(st.anchor_id[m], pa.int16()),
-                    "anchor_dist": pa.array(st.anchor_dist[m], pa.float32()),
-                    "topn_ids": pa.FixedSizeListArray.from_arrays(
-                        pa.array(st.topn_ids[m].ravel(), pa.int16()), top_n),
-                    "topn_weights": pa.FixedSizeListArray.from_arrays(
-                        pa.array(st.topn_weights[m].ravel(), pa.float32()), top_n),
-                },
-                schema=schema,
-            )
-            write_partition(tmp, "targets", safe_id(str(log)), table)
+        # one Parquet writer is one thread: the logs' partitions are written side by side
+        with cf.ThreadPoolExecutor(max(1, min(WRITE_THREADS, len(logs)))) as ex:
+            for done in [ex.submit(write, c, log, tmp) for c, log in enumerate(logs)]:
+                done.result()
         dist = st.anchor_dist.astype(np.float64)
         summary_stats = {
             "nearest_dist_mean": float(dist.mean()) if len(dist) else 0.0,
@@ -364,7 +385,7 @@ def build_soft_targets(
             gamma=gamma,
             distance="paper: 1/T sum_t ||tau_t - a_t||_2 (m)",
             codebook_sha256=cb.sha256,
-            inputs={"samples": store_inputs(samples),
+            inputs={"samples": samples_hash.result(),
                     "codebook": {"path": str(Path(codebook).absolute()),
                                  "anchors_sha256": cb.sha256}},
             spec=spec,
@@ -381,11 +402,3 @@ def build_soft_targets(
         "codebook_sha256": cb.sha256,
         **summary_stats,
     }
-
-
-def _unique_in_order(values: np.ndarray) -> list[Any]:
-    """Unique values in order of first appearance."""
-    seen: dict[Any, None] = {}
-    for v in values.tolist():
-        seen.setdefault(v, None)
-    return list(seen)
