@@ -19,13 +19,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from anchortools.anchors import kmeans as _km
 from anchortools.anchors import labels as _labels
+from anchortools.anchors import plots as _plots
 from anchortools.anchors.io import (
     fit_selection,
     iter_future_chunks,
-    read_futures,
+    read_future_table,
     samples_spec,
     store_inputs,
 )
@@ -33,6 +36,7 @@ from anchortools.anchors.soft_targets import nearest_anchor
 from anchortools.errors import InputError
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import (
+    Background,
     OutputDir,
     file_sha256,
     load_npy,
@@ -347,15 +351,20 @@ def build_codebook(
         raise InputError(samples, f"K must be positive, got {k}")
     # guard the output folder before the expensive work
     OutputDir(out, overwrite=overwrite, inputs=[samples, init_from], kind="codebook")
+    # the manifest's input hashes and the plots' import, while the stage reads and computes
+    samples_hash = Background(store_inputs, samples)
+    _plots.prefetch()
     fit_logs, fit_record, fit_warnings = fit_selection(samples, fit_split)
     est = AnchorCodebook(n_anchors=k, method=method, seed=seed, n_init=n_init,
                          max_iter=max_iter, tol=tol, init=init)
     warnings: list[str] = list(fit_warnings)
     held_cov: dict[str, float] | None = None
     if method == "lloyd":
-        everything = read_futures(samples)
+        everything = read_future_table(samples)
         mask = (np.ones(len(everything), bool) if fit_logs is None
-                else np.isin(everything.log_ids.astype(str), sorted(fit_logs)))
+                else pc.is_in(everything.log_ids, value_set=pa.array(sorted(fit_logs),
+                                                                     pa.string()))
+                .to_numpy(zero_copy_only=False).astype(bool, copy=False))
         fut_traj = np.ascontiguousarray(everything.traj[mask])
         n = len(fut_traj)
         if n < k:
@@ -434,21 +443,19 @@ def build_codebook(
         "init_from": None if init_from is None else {"path": str(Path(init_from).absolute()),
                                                      "anchors_sha256": init_sha},
     }
-    from anchortools.anchors.plots import plot_coverage, plot_fan
-
     with OutputDir(out, overwrite=overwrite, inputs=[samples, init_from], kind="codebook") as tmp:
         np.save(tmp / "anchors.npy", est.anchors_.astype(np.float32))
         info["anchors_sha256"] = file_sha256(tmp / "anchors.npy")
         (tmp / "codebook.json").write_text(json.dumps(info, indent=2) + "\n")
-        plot_fan(est.anchors_, labels, tmp / "fan.png",
+        _plots.plot_fan(est.anchors_, labels, tmp / "fan.png",
                  title=f"K={k} anchors, {steps} x {dt:g} s (ego frame, x forward)")
-        plot_coverage(dist, tmp / "coverage.png")
+        _plots.plot_coverage(dist, tmp / "coverage.png")
         write_manifest(
             tmp, "codebook",
             parameters={"k": k, "seed": seed, "n_init": n_init, "max_iter": max_iter,
                         "method": method, "tol": tol, "fit_split": fit_split,
                         "init_from": None if init_from is None else str(init_from)},
-            inputs={"samples": store_inputs(samples)},
+            inputs={"samples": samples_hash.result()},
             spec=spec,
             anchors_sha256=info["anchors_sha256"],
             fit=fit_record,

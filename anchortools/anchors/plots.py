@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import threading
 from pathlib import Path
 
 import numpy as np
 
 from anchortools.anchors.labels import LABELS
 
-__all__ = ["label_colour", "plot_coverage", "plot_fan", "plot_residual_hist"]
+__all__ = ["label_colour", "plot_coverage", "plot_fan", "plot_residual_hist", "prefetch"]
 
 _COLOURS = {
     "stop": "#d62728",
@@ -28,7 +30,29 @@ def label_colour(label: str) -> str:
     return _COLOURS.get(label, "k")
 
 
+_prefetching: threading.Thread | None = None
+
+
+def prefetch() -> None:
+    """Start importing matplotlib in a daemon thread, so that a stage which plots at the end
+    has it ready: the import costs a second or two of CPU, which then overlaps the stage's
+    reading and numeric work (numpy, numba and Arrow release the GIL) instead of following
+    it. Safe to call more than once; a failed import is left for the plot to raise."""
+    global _prefetching
+    if _prefetching is not None:
+        return
+
+    def load() -> None:
+        with contextlib.suppress(Exception):  # the plotting call imports again and raises
+            _plt()
+
+    _prefetching = threading.Thread(target=load, name="matplotlib-import", daemon=True)
+    _prefetching.start()
+
+
 def _plt():
+    if _prefetching is not None and _prefetching is not threading.current_thread():
+        _prefetching.join()
     import matplotlib
 
     matplotlib.use("Agg", force=True)
