@@ -202,7 +202,21 @@ def kmeans_plusplus(
     """Greedy k-means++ seeding (Arthur & Vassilvitskii; scikit-learn's greedy variant).
 
     Returns ``(k, D)`` float32 centres chosen among the rows of ``x``.
+
+    BLAS runs on one thread here: each step's product is small (``2 + log K`` candidates
+    against the sample), and a BLAS thread pool costs more in hand-offs than it computes,
+    several times more on a busy machine. The results are the same bits (a GEMM splits its
+    output, not its sums, across threads).
     """
+    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
+
+    with threadpool_limits(1, user_api="blas"):
+        return _kmeans_plusplus(x, k, rng, n_local_trials)
+
+
+def _kmeans_plusplus(
+    x: np.ndarray, k: int, rng: np.random.Generator, n_local_trials: int | None
+) -> np.ndarray:
     x64 = np.asarray(x, dtype=np.float64)
     n = len(x64)
     if n_local_trials is None:
