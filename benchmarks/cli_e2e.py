@@ -33,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -237,16 +238,17 @@ def _loadavg() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
 
-def _env() -> dict[str, str]:
+def _env(root: Path) -> dict[str, str]:
     env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
     env.setdefault("ANCHORTOOLS_PROGRESS_EVERY", "0")
     return env
 
 
-def _run(cmd: list[str]) -> float:
+def _run(cmd: list[str], root: Path = ROOT) -> float:
+    """Wall seconds of ``cmd`` as a subprocess, with ``root``'s anchortools importable."""
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, env=_env(), capture_output=True, text=True)
+    res = subprocess.run(cmd, env=_env(root), capture_output=True, text=True)
     dt = time.perf_counter() - t0
     if res.returncode:
         raise SystemExit(f"failed ({res.returncode}): {' '.join(cmd)}\n{res.stderr[-3000:]}")
@@ -279,24 +281,27 @@ def _remove(p: Path) -> None:
         p.unlink(missing_ok=True)
 
 
-def _compare(name: str, ours: list[str], theirs: list[str], repeat: int,
-             outputs: tuple[Path, Path]) -> tuple[float, float]:
-    """Alternate the command and the user's script ``repeat`` times (each removing its own
-    output first); print and return the median wall times."""
-    t_ours: list[float] = []
-    t_theirs: list[float] = []
+#: One contender: (label, argv given its output path, output path, anchortools checkout).
+Contender = tuple[str, Callable[[Path], list[str]], Path, Path]
+
+
+def _compare(name: str, contenders: list[Contender], repeat: int) -> dict[str, float]:
+    """Run the contenders in turn ``repeat`` times, rotating which goes first (each removes its
+    own output before it runs); print the medians and each one's ratio to the user's script
+    (the last contender); return the medians by label."""
+    times: dict[str, list[float]] = {c[0]: [] for c in contenders}
     for r in range(repeat):
-        order = [(ours, t_ours, outputs[0]), (theirs, t_theirs, outputs[1])]
-        if r % 2:
-            order.reverse()  # alternate which goes first
-        for cmd, acc, out in order:
+        shift = r % len(contenders)
+        for label, argv, out, root in contenders[shift:] + contenders[:shift]:
             _remove(out)
-            acc.append(_run(cmd))
-    mo, mt = statistics.median(t_ours), statistics.median(t_theirs)
-    print(f"{name:14s} command {mo:7.2f} s  user's script {mt:7.2f} s  ratio {mt / mo:5.2f}x"
-          f"   (command {', '.join(f'{v:.2f}' for v in t_ours)}; user "
-          f"{', '.join(f'{v:.2f}' for v in t_theirs)})", flush=True)
-    return mo, mt
+            times[label].append(_run(argv(out), root))
+    med = {label: statistics.median(v) for label, v in times.items()}
+    user = contenders[-1][0]
+    for label, v in times.items():
+        ratio = "" if label == user else f"  user's / this {med[user] / med[label]:5.2f}x"
+        print(f"{name:14s} {label:18s} {med[label]:7.2f} s{ratio}   "
+              f"(runs: {', '.join(f'{t:.2f}' for t in v)})", flush=True)
+    return med
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -310,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"comma-separated subset of {','.join(WORKS)}")
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true", help="keep the generated inputs")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="another anchortools checkout whose commands run alongside (before "
+                         "and after a change, in one run)")
     args = ap.parse_args(argv)
     only = [w.strip() for w in args.only.split(",") if w.strip()]
     unknown = set(only) - set(WORKS)
@@ -325,6 +333,22 @@ def main(argv: list[str] | None = None) -> int:
         scripts[name] = work / f"user_{name}.py"
         scripts[name].write_text(text)
     results: dict[str, dict[str, float]] = {}
+    # the command from this checkout and (--baseline) from another, then the user's script
+    roots = [("command", ROOT)] + ([("baseline command", args.baseline.absolute())]
+                                   if args.baseline else [])
+
+    def commands(name: str, argv: Callable[[Path], list[str]]) -> list[Contender]:
+        return [(label, argv, work / f"{name}_{i}", root)
+                for i, (label, root) in enumerate(roots)]
+
+    def user(name: str, argv: Callable[[Path], list[str]], suffix: str) -> Contender:
+        return ("user's script", argv, work / f"{name}_user{suffix}", ROOT)
+
+    def record(name: str, med: dict[str, float], **extra: float) -> None:
+        u = med["user's script"]
+        results[name] = {**{f"{k} s": v for k, v in med.items()},
+                         **{f"ratio ({k})": u / v for k, v in med.items() if v != u}, **extra}
+
     try:
         store = work / "samples"
         if {"codebook", "soft_targets"} & set(only):
@@ -332,34 +356,35 @@ def main(argv: list[str] | None = None) -> int:
             write_sample_store(store, args.n)
             print(f"sample store: {args.n:,} samples in {N_LOGS} logs "
                   f"({time.perf_counter() - t0:.1f} s to write)", flush=True)
-            # a warm-up run of each command, untimed: numba's on-disk cache is then filled as
-            # it is for any user after their first run
-            _run(_anchortools("build-codebook", str(store), "-o", str(work / "cb0"),
-                              "-k", str(args.k)))
+            # an untimed warm-up run from each checkout: numba's on-disk cache is then filled,
+            # as it is for a user after their first run
+            for _label, root in roots:
+                _run(_anchortools("build-codebook", str(store), "-o", str(work / "cb0"),
+                                  "-k", str(args.k), "--overwrite"), root)
         if "codebook" in only:
-            cb, user_npy = work / "cb", work / "user_anchors.npy"
-            mo, mt = _compare(
-                "build-codebook",
-                _anchortools("build-codebook", str(store), "-o", str(cb), "-k", str(args.k)),
-                [sys.executable, str(scripts["codebook"]), str(store), str(user_npy),
-                 str(args.k)],
-                args.repeat, (cb, user_npy))
+            cmd = commands("codebook", lambda out: _anchortools(
+                "build-codebook", str(store), "-o", str(out), "-k", str(args.k)))
+            usr = user("codebook", lambda out: [
+                sys.executable, str(scripts["codebook"]), str(store), str(out), str(args.k)],
+                ".npy")
+            med = _compare("build-codebook", [*cmd, usr], args.repeat)
             x = _fit_rows(store)
-            i_ours = _inertia(x, np.load(cb / "anchors.npy"))
-            i_user = _inertia(x, np.load(user_npy))
-            print(f"{'':14s} inertia ratio (command / KMeans) {i_ours / i_user:.5f}", flush=True)
-            results["codebook"] = {"command_s": mo, "user_s": mt, "ratio": mt / mo,
-                                   "inertia_ratio": i_ours / i_user}
+            i_user = _inertia(x, np.load(usr[2]))
+            extra = {}
+            for label, _argv, out, _root in cmd:
+                ratio = _inertia(x, np.load(out / "anchors.npy")) / i_user
+                extra[f"inertia ratio ({label})"] = ratio
+                print(f"{'':14s} inertia {label} / KMeans(n_init=1) {ratio:.5f}", flush=True)
+            record("codebook", med, **extra)
         if "soft_targets" in only:
-            tg, user_pq = work / "targets", work / "user_targets.parquet"
-            mo, mt = _compare(
-                "soft-targets",
-                _anchortools("soft-targets", str(store), "--codebook", str(work / "cb0"),
-                             "-o", str(tg), "--top-n", str(args.top_n)),
-                [sys.executable, str(scripts["soft_targets"]), str(store),
-                 str(work / "cb0" / "anchors.npy"), str(user_pq), str(args.top_n), "0.5"],
-                args.repeat, (tg, user_pq))
-            results["soft_targets"] = {"command_s": mo, "user_s": mt, "ratio": mt / mo}
+            cmd = commands("targets", lambda out: _anchortools(
+                "soft-targets", str(store), "--codebook", str(work / "cb0"), "-o", str(out),
+                "--top-n", str(args.top_n)))
+            usr = user("targets", lambda out: [
+                sys.executable, str(scripts["soft_targets"]), str(store),
+                str(work / "cb0" / "anchors.npy"), str(out), str(args.top_n), "0.5"],
+                ".parquet")
+            record("soft_targets", _compare("soft-targets", [*cmd, usr], args.repeat))
         if "ingest" in only:
             mc = work / "drive.mcap"
             t0 = time.perf_counter()
@@ -367,15 +392,15 @@ def main(argv: list[str] | None = None) -> int:
             print(f"MCAP: {mc.stat().st_size / 1e9:.2f} GB, {counts['odom']:,} Odometry + "
                   f"{counts['images']:,} images ({time.perf_counter() - t0:.1f} s to write)",
                   flush=True)
-            logs, user_pq = work / "logs", work / "user_poses.parquet"
-            _run(_anchortools("ingest", str(mc), "-o", str(work / "logs0")))  # warm-up
-            mo, mt = _compare(
-                "ingest", _anchortools("ingest", str(mc), "-o", str(logs)),
-                [sys.executable, str(scripts["ingest"]), str(mc), str(user_pq)],
-                args.repeat, (logs, user_pq))
-            results["ingest"] = {"command_s": mo, "user_s": mt, "ratio": mt / mo}
+            for _label, root in roots:  # warm-up (page cache, numba cache)
+                _run(_anchortools("ingest", str(mc), "-o", str(work / "logs0"), "--overwrite"),
+                     root)
+            cmd = commands("logs", lambda out: _anchortools("ingest", str(mc), "-o", str(out)))
+            usr = user("logs", lambda out: [sys.executable, str(scripts["ingest"]), str(mc),
+                                            str(out)], ".parquet")
+            record("ingest", _compare("ingest", [*cmd, usr], args.repeat))
         print(f"load average {_loadavg()}")
-        print(json.dumps(results))
+        print(json.dumps(results, indent=1))
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
