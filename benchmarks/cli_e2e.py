@@ -5,7 +5,8 @@ hashing the inputs for the manifest, the kernel (and numba's compile, unless cac
 Parquet, plots and the manifest. This benchmark times each command as a subprocess beside the
 script a user would write to get the same result (also a subprocess: read the same input with
 polars / the mcap library, call scikit-learn / numpy / mcap_ros2, write the result), alternately,
-``--repeat`` times, and prints the medians and the ratio (user's script / command).
+``--repeat`` times, and prints the medians (wall and CPU seconds) and the wall-time ratio
+(user's script / command).
 
 - ``build-codebook``: a sample store of ``--n`` samples (the project's format, futures from
   :func:`anchortools.anchors.synthetic.ego_futures`, 20 logs); the command with its defaults
@@ -27,6 +28,7 @@ import argparse
 import json
 import math
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -245,14 +247,17 @@ def _env(root: Path) -> dict[str, str]:
     return env
 
 
-def _run(cmd: list[str], root: Path = ROOT) -> float:
-    """Wall seconds of ``cmd`` as a subprocess, with ``root``'s anchortools importable."""
+def _run(cmd: list[str], root: Path = ROOT) -> tuple[float, float]:
+    """``(wall, CPU)`` seconds of ``cmd`` as a subprocess, with ``root``'s anchortools
+    importable. CPU time (user + system, all threads) is what a busy machine inflates least."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     res = subprocess.run(cmd, env=_env(root), capture_output=True, text=True)
     dt = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if res.returncode:
         raise SystemExit(f"failed ({res.returncode}): {' '.join(cmd)}\n{res.stderr[-3000:]}")
-    return dt
+    return dt, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
 
 def _anchortools(*args: str) -> list[str]:
@@ -287,21 +292,23 @@ Contender = tuple[str, Callable[[Path], list[str]], Path, Path]
 
 def _compare(name: str, contenders: list[Contender], repeat: int) -> dict[str, float]:
     """Run the contenders in turn ``repeat`` times, rotating which goes first (each removes its
-    own output before it runs); print the medians and each one's ratio to the user's script
-    (the last contender); return the medians by label."""
-    times: dict[str, list[float]] = {c[0]: [] for c in contenders}
+    own output before it runs); print the median wall and CPU seconds and each one's wall-time
+    ratio to the user's script (the last contender); return the medians by label (CPU ones
+    under ``"LABEL cpu"``)."""
+    times: dict[str, list[tuple[float, float]]] = {c[0]: [] for c in contenders}
     for r in range(repeat):
         shift = r % len(contenders)
         for label, argv, out, root in contenders[shift:] + contenders[:shift]:
             _remove(out)
             times[label].append(_run(argv(out), root))
-    med = {label: statistics.median(v) for label, v in times.items()}
+    med = {label: statistics.median(w for w, _ in v) for label, v in times.items()}
+    cpu = {f"{label} cpu": statistics.median(c for _, c in v) for label, v in times.items()}
     user = contenders[-1][0]
     for label, v in times.items():
         ratio = "" if label == user else f"  user's / this {med[user] / med[label]:5.2f}x"
-        print(f"{name:14s} {label:18s} {med[label]:7.2f} s{ratio}   "
-              f"(runs: {', '.join(f'{t:.2f}' for t in v)})", flush=True)
-    return med
+        print(f"{name:14s} {label:18s} {med[label]:7.2f} s wall, {cpu[label + ' cpu']:7.2f} s "
+              f"CPU{ratio}   (wall: {', '.join(f'{w:.2f}' for w, _ in v)})", flush=True)
+    return {**med, **cpu}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -347,7 +354,8 @@ def main(argv: list[str] | None = None) -> int:
     def record(name: str, med: dict[str, float], **extra: float) -> None:
         u = med["user's script"]
         results[name] = {**{f"{k} s": v for k, v in med.items()},
-                         **{f"ratio ({k})": u / v for k, v in med.items() if v != u}, **extra}
+                         **{f"ratio ({k})": u / v for k, v in med.items()
+                            if not k.endswith(" cpu") and k != "user's script"}, **extra}
 
     try:
         store = work / "samples"
