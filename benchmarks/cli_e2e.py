@@ -252,7 +252,8 @@ def _run(cmd: list[str], root: Path = ROOT) -> tuple[float, float]:
     importable. CPU time (user + system, all threads) is what a busy machine inflates least."""
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    res = subprocess.run(cmd, env=_env(root), capture_output=True, text=True)
+    # run in the checkout: ``python -m`` puts the working directory first on sys.path
+    res = subprocess.run(cmd, env=_env(root), cwd=root, capture_output=True, text=True)
     dt = time.perf_counter() - t0
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if res.returncode:
@@ -331,7 +332,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"--only: unknown {sorted(unknown)}")
 
-    work = Path(tempfile.mkdtemp(prefix="cli_e2e_", dir=args.workdir))
+    work = Path(tempfile.mkdtemp(prefix="cli_e2e_", dir=args.workdir)).absolute()
     print(f"load average {_loadavg()}, "
           f"{os.cpu_count()} CPUs, workdir {work}", flush=True)
     scripts = {}
@@ -357,6 +358,11 @@ def main(argv: list[str] | None = None) -> int:
                          **{f"ratio ({k})": u / v for k, v in med.items()
                             if not k.endswith(" cpu") and k != "user's script"}, **extra}
 
+    for label, root in roots:  # which code each label runs
+        where = subprocess.run(
+            [sys.executable, "-c", "import anchortools; print(anchortools.__file__)"],
+            env=_env(root), cwd=root, capture_output=True, text=True)
+        print(f"{label}: {where.stdout.strip()}", flush=True)
     try:
         store = work / "samples"
         if {"codebook", "soft_targets"} & set(only):
