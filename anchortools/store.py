@@ -100,7 +100,8 @@ class Background:
     its value (or raises its exception).
 
     For work a stage needs only at the end and that releases the GIL, e.g. hashing its inputs
-    (``hashlib`` and ``xxhash`` do) while the stage reads and computes.
+    (``hashlib`` and ``xxhash`` do) while the stage reads and computes. As a context manager,
+    leaving the block waits for the thread.
     """
 
     def __init__(self, fn: Callable[..., Any], *args: Any) -> None:
@@ -115,6 +116,12 @@ class Background:
 
         self._thread = threading.Thread(target=run, daemon=True)
         self._thread.start()
+
+    def __enter__(self) -> Background:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._thread.join()  # done, whichever way the block ends (its errors: result())
 
     def result(self) -> Any:
         self._thread.join()

@@ -33,6 +33,7 @@ from anchortools.anchors.io import (
     store_inputs,
 )
 from anchortools.anchors.soft_targets import nearest_anchor
+from anchortools.anchors.soft_targets import warm_up as warm_up_soft
 from anchortools.errors import InputError
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import (
@@ -305,6 +306,11 @@ def _label_thresholds() -> dict[str, float]:
     }
 
 
+def _warm_up(d: int, k: int) -> None:
+    _km.warm_up(d, k)
+    warm_up_soft(np.zeros((k, d // 2, 2), np.float32))
+
+
 def build_codebook(
     samples: str | Path,
     out: str | Path,
@@ -351,7 +357,7 @@ def build_codebook(
         raise InputError(samples, f"K must be positive, got {k}")
     # guard the output folder before the expensive work
     OutputDir(out, overwrite=overwrite, inputs=[samples, init_from], kind="codebook")
-    # the manifest's input hashes and the plots' import, while the stage reads and computes
+    # while the stage reads and computes: the manifest's input hashes and the plots' import
     samples_hash = Background(store_inputs, samples)
     _plots.prefetch()
     fit_logs, fit_record, fit_warnings = fit_selection(samples, fit_split)
@@ -360,7 +366,9 @@ def build_codebook(
     warnings: list[str] = list(fit_warnings)
     held_cov: dict[str, float] | None = None
     if method == "lloyd":
-        everything = read_future_table(samples)
+        # the kernels' load while Arrow reads (a failed load is left to the fit to raise)
+        with Background(_warm_up, 2 * steps, k):
+            everything = read_future_table(samples)
         mask = (np.ones(len(everything), bool) if fit_logs is None
                 else pc.is_in(everything.log_ids, value_set=pa.array(sorted(fit_logs),
                                                                      pa.string()))

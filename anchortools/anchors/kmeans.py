@@ -30,6 +30,7 @@ __all__ = [
     "kmeans",
     "kmeans_plusplus",
     "lloyd",
+    "warm_up",
 ]
 
 _CHUNK = 2048  # points per chunk of a pass (fixed, so the sums never depend on thread count)
@@ -194,6 +195,13 @@ def assign(x: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     h = _Hamerly(x, len(c))
     h.step(c)
     return h.labels, h.sqdist(c)
+
+
+def warm_up(d: int, k: int) -> None:
+    """Load (or compile) the kernels :func:`lloyd` and :func:`assign` run for ``d``-dimensional
+    points, on ``k`` dummy points (see :func:`anchortools.anchors.soft_targets.warm_up`)."""
+    x = np.arange(k * d, dtype=np.float32).reshape(k, d)
+    assign(x, x)
 
 
 def kmeans_plusplus(

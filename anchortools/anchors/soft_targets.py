@@ -39,6 +39,7 @@ __all__ = [
     "compute_soft_targets_numpy",
     "nearest_anchor",
     "paper_distance",
+    "warm_up",
 ]
 
 #: Partitions the ``soft-targets`` stage writes at once.
@@ -293,6 +294,15 @@ def compute_soft_targets(
     )
 
 
+def warm_up(anchors: np.ndarray, top_n: int = 1) -> None:
+    """Load (or compile) the kernel :func:`compute_soft_targets` runs for ``anchors``, on one
+    dummy trajectory. In a fresh process that costs about a second, mostly Python under the
+    GIL (numba's cache load and threading layer); a stage runs it in a thread while Arrow
+    reads its input, and waits for it before its first real call."""
+    anchors = np.asarray(anchors)
+    compute_soft_targets(np.zeros((1, *anchors.shape[1:]), np.float32), anchors, top_n, 1.0)
+
+
 def nearest_anchor(traj: np.ndarray, anchors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(anchor_id int16 (N,), anchor_dist float32 (N,))`` under the paper's distance."""
     st = compute_soft_targets(traj, anchors, top_n=1, gamma=1.0)
@@ -334,9 +344,10 @@ def build_soft_targets(
         raise InputError(samples, f"--gamma must be a finite number of metres > 0, got {gamma}")
     # refuse a bad -o before the work
     OutputDir(out, overwrite=overwrite, inputs=[samples, codebook], kind="targets")
-    # the manifest's input hashes, computed while the stage reads and computes
+    # while Arrow reads: the manifest's input hashes, and the kernel's load
     samples_hash = Background(store_inputs, samples)
-    fut = read_future_table(samples)
+    with Background(warm_up, cb.anchors, top_n):  # a failed load is left to the call to raise
+        fut = read_future_table(samples)
     schema = targets_schema(top_n)
     st_parts, chunk = [], 65536
     for i in range(0, len(fut), chunk):
