@@ -61,7 +61,9 @@ def write_sample_store(folder: Path, n: int, steps: int = 10, dt: float = 0.25) 
 
     history_steps, path_points = 4, 20
     schema = samples_schema(history_steps, steps, path_points)
-    fut = ego_futures(n, steps=steps, dt=dt, seed=1).reshape(n, -1)
+    traj = ego_futures(n, steps=steps, dt=dt, seed=1)
+    assert isinstance(traj, np.ndarray)
+    fut = traj.reshape(n, -1)
     logs = [f"log{i:03d}" for i in range(N_LOGS)]
     splits, _ = assign_log_splits(logs)
     bounds = np.linspace(0, n, N_LOGS + 1).astype(int)
