@@ -30,6 +30,7 @@ __all__ = [
     "kmeans",
     "kmeans_plusplus",
     "lloyd",
+    "warm_up",
 ]
 
 _CHUNK = 2048  # points per chunk of a pass (fixed, so the sums never depend on thread count)
@@ -196,13 +197,34 @@ def assign(x: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return h.labels, h.sqdist(c)
 
 
+def warm_up(d: int, k: int) -> None:
+    """Load (or compile) the kernels :func:`lloyd` and :func:`assign` run for ``d``-dimensional
+    points, on ``k`` dummy points (see :func:`anchortools.anchors.soft_targets.warm_up`)."""
+    x = np.arange(k * d, dtype=np.float32).reshape(k, d)
+    assign(x, x)
+
+
 def kmeans_plusplus(
     x: np.ndarray, k: int, rng: np.random.Generator, n_local_trials: int | None = None
 ) -> np.ndarray:
     """Greedy k-means++ seeding (Arthur & Vassilvitskii; scikit-learn's greedy variant).
 
     Returns ``(k, D)`` float32 centres chosen among the rows of ``x``.
+
+    BLAS runs on one thread here: each step's product is small (``2 + log K`` candidates
+    against the sample), and a BLAS thread pool costs more in hand-offs than it computes,
+    several times more on a busy machine. The results are the same bits (a GEMM splits its
+    output, not its sums, across threads).
     """
+    from threadpoolctl import threadpool_limits  # type: ignore[import-untyped]
+
+    with threadpool_limits(1, user_api="blas"):
+        return _kmeans_plusplus(x, k, rng, n_local_trials)
+
+
+def _kmeans_plusplus(
+    x: np.ndarray, k: int, rng: np.random.Generator, n_local_trials: int | None
+) -> np.ndarray:
     x64 = np.asarray(x, dtype=np.float64)
     n = len(x64)
     if n_local_trials is None:
