@@ -92,6 +92,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--vision", choices=("none", "patch"), default="none",
+                    help="patch: the small convolutional stem reads the dataset's frames "
+                    "(a dataset made with make-dataset --images)")
+    ap.add_argument("--scene", choices=("agents", "none"), default="agents")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -99,17 +103,21 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=args.batch_size,
-                          tune_inference=False)
+                          tune_inference=False,
+                          model={"vision": args.vision, "scene": args.scene})
         train(args.dataset, None, run, cfg, progress=False)
         epochs = json.loads((run / "manifest.json").read_text())["epochs"]
         trained = load_run(run)
-    rows = len(AnchorDataset(args.dataset, "train"))
+    images = args.vision != "none"
+    rows = len(AnchorDataset(args.dataset, "train", images=images))
     ours = {e["stage"]: rows / e["wall_s"] for e in epochs}
     model = trained.model
-    loader = DataLoader(AnchorDataset(args.dataset, "train"), batch_size=args.batch_size,
+    loader = DataLoader(AnchorDataset(args.dataset, "train", images=images),
+                        batch_size=args.batch_size,
                         shuffle=True, generator=torch.Generator().manual_seed(0))
     batch = next(iter(loader))
-    print(f"{rows} train rows, batch {args.batch_size}, {args.threads} threads; "
+    print(f"{rows} train rows, batch {args.batch_size}, {args.threads} threads, vision "
+          f"{args.vision}, scene {args.scene}; "
           f"float32 matmul (1024^3) {peak:.1f} GFLOP/s")
     print("| stage | trainer samples/s | plain loop samples/s | ratio | GFLOP per sample "
           "| trainer share of matmul peak |")
