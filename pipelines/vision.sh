@@ -92,5 +92,8 @@ for v in $VARIANTS; do
   REPORTS+=("$run.eval" "$run.drive")
 done
 stage "$OUT/compare" anchortools compare "${REPORTS[@]}" -o "$OUT/compare"
+NAMES=$(for v in $VARIANTS; do printf '%s,' "${v%%:*}"; done)
+python "$HERE/vision_report.py" "$OUT" --runs "${NAMES%,}" > "$OUT/closed_loop.md"
 echo
 echo "table: $OUT/compare/summary.md"
+echo "episode ends, DS against constant velocity: $OUT/closed_loop.md"
