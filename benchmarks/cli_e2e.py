@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import resource
 import shutil
@@ -110,56 +109,9 @@ def write_mcap(path: Path, size_gb: float) -> dict[str, int]:
     """A ROS 2 MCAP as ``benchmarks/ingest.py`` writes it (Odometry @100 Hz + 40 kB images @10
     Hz, zstd chunks of 1 MiB), without the rosbag2 copy."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from ingest import IMAGE, IMAGE_BYTES, IMAGE_HZ, ODOM, ODOM_HZ, T0_NS, _trajectory
-    from mcap.writer import CompressionType, Writer
-    from rosbags.typesys import Stores, get_typestore
+    from ingest import write_logs
 
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    T = ts.types
-    per_second = ODOM_HZ * 730 + IMAGE_HZ * (IMAGE_BYTES + 80)
-    seconds = math.ceil(size_gb * 1e9 / per_second * 1.18)
-    n_odom = seconds * ODOM_HZ
-    traj = _trajectory(n_odom)
-    rng = np.random.default_rng(0)
-    pool = [rng.integers(0, 256, IMAGE_BYTES, dtype=np.uint8) for _ in range(48)]
-    odom_def, _ = ts.generate_msgdef("nav_msgs/msg/Odometry", ros_version=2)
-    img_def, _ = ts.generate_msgdef("sensor_msgs/msg/CompressedImage", ros_version=2)
-    cov = np.zeros(36)
-    cov[[0, 7, 14, 21, 28, 35]] = [0.01, 0.01, 1e-3, 1e-3, 1e-3, 0.02]
-    Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
-    G = "geometry_msgs/msg/"
-    with open(path, "wb") as fh:
-        w = Writer(fh, chunk_size=1024 * 1024, compression=CompressionType.ZSTD)
-        w.start(profile="ros2", library="anchortools-benchmark")
-        s_odom = w.register_schema("nav_msgs/msg/Odometry", "ros2msg", odom_def.encode())
-        s_img = w.register_schema("sensor_msgs/msg/CompressedImage", "ros2msg", img_def.encode())
-        c_odom = w.register_channel(ODOM, "cdr", s_odom)
-        c_img = w.register_channel(IMAGE, "cdr", s_img)
-        step = ODOM_HZ // IMAGE_HZ
-        for i in range(n_odom):
-            log_t = T0_NS + i * (10**9 // ODOM_HZ) + 1_500_000
-            stamp = log_t - 1_500_000
-            half = traj["yaw"][i] / 2
-            msg = T["nav_msgs/msg/Odometry"](
-                Header(Time(stamp // 10**9, stamp % 10**9), "odom"), "base_link",
-                T[G + "PoseWithCovariance"](T[G + "Pose"](
-                    T[G + "Point"](traj["x"][i], traj["y"][i], traj["z"][i]),
-                    T[G + "Quaternion"](0.0, 0.0, math.sin(half), math.cos(half))), cov),
-                T[G + "TwistWithCovariance"](T[G + "Twist"](
-                    T[G + "Vector3"](traj["speed"][i], 0.0, 0.0),
-                    T[G + "Vector3"](0.0, 0.0, traj["yaw_rate"][i])), cov),
-            )
-            data = bytes(ts.serialize_cdr(msg, "nav_msgs/msg/Odometry"))
-            w.add_message(c_odom, log_t, data, log_t, sequence=i)
-            if i % step == 0:
-                j = i // step
-                img = T["sensor_msgs/msg/CompressedImage"](
-                    Header(Time(stamp // 10**9, stamp % 10**9), "camera"), "jpeg",
-                    pool[j % len(pool)])
-                raw = bytes(ts.serialize_cdr(img, "sensor_msgs/msg/CompressedImage"))
-                w.add_message(c_img, log_t + 3_000_000, raw, log_t + 3_000_000, sequence=j)
-        w.finish()
-    return {"odom": n_odom, "images": n_odom // step}
+    return write_logs(path, None, size_gb)
 
 
 # ---------------------------------------------------------------------------------------------

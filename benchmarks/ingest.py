@@ -55,8 +55,11 @@ def _trajectory(n: int) -> dict[str, np.ndarray]:
     return {"x": x, "y": y, "z": z, "yaw": yaw, "speed": speed, "yaw_rate": yaw_rate}
 
 
-def write_logs(mcap_path: Path, bag_path: Path, size_gb: float) -> dict[str, int]:
-    """Write the MCAP and the rosbag2 (sqlite3) bag with the same serialised messages."""
+def write_logs(mcap_path: Path, bag_path: Path | None, size_gb: float) -> dict[str, int]:
+    """Write the MCAP and (unless ``bag_path`` is None) the rosbag2 (sqlite3) bag with the same
+    serialised messages."""
+    import contextlib
+
     from mcap.writer import CompressionType, Writer
     from rosbags.rosbag2 import Writer as BagWriter
     from rosbags.typesys import Stores, get_typestore
@@ -108,23 +111,28 @@ def write_logs(mcap_path: Path, bag_path: Path, size_gb: float) -> dict[str, int
         s_img = w.register_schema("sensor_msgs/msg/CompressedImage", "ros2msg", img_def.encode())
         c_odom = w.register_channel(ODOM, "cdr", s_odom)
         c_img = w.register_channel(IMAGE, "cdr", s_img)
-        with BagWriter(bag_path, version=8) as bag:
-            b_odom = bag.add_connection(ODOM, "nav_msgs/msg/Odometry", typestore=ts)
-            b_img = bag.add_connection(IMAGE, "sensor_msgs/msg/CompressedImage", typestore=ts)
+        with (BagWriter(bag_path, version=8) if bag_path is not None
+              else contextlib.nullcontext()) as bag:
+            if bag is not None:
+                b_odom = bag.add_connection(ODOM, "nav_msgs/msg/Odometry", typestore=ts)
+                b_img = bag.add_connection(IMAGE, "sensor_msgs/msg/CompressedImage",
+                                           typestore=ts)
             step = ODOM_HZ // IMAGE_HZ
             for i in range(n_odom):
                 log_t = T0_NS + i * (10**9 // ODOM_HZ) + 1_500_000  # 1.5 ms after the stamp
                 stamp = log_t - 1_500_000
                 data = bytes(ts.serialize_cdr(odom_msg(i, stamp), "nav_msgs/msg/Odometry"))
                 w.add_message(c_odom, log_t, data, log_t, sequence=i)
-                bag.write(b_odom, log_t, data)
+                if bag is not None:
+                    bag.write(b_odom, log_t, data)
                 if i % step == 0:
                     j = i // step
                     img = bytes(
                         ts.serialize_cdr(image_msg(j, stamp), "sensor_msgs/msg/CompressedImage")
                     )
                     w.add_message(c_img, log_t + 3_000_000, img, log_t + 3_000_000, sequence=j)
-                    bag.write(b_img, log_t + 3_000_000, img)
+                    if bag is not None:
+                        bag.write(b_img, log_t + 3_000_000, img)
         w.finish()
     return {"odom": n_odom, "images": n_odom // (ODOM_HZ // IMAGE_HZ)}
 
