@@ -165,7 +165,7 @@ def test_hugging_face_opens_the_image_column(stores: dict[str, Path]) -> None:
     [
         (["--images", "--image-size", "4x4"], "8 to 4096"),
         (["--images", "--crop", "0.5,0,0.2,1"], "left < right"),
-        (["--images", "--augment", "shift"], "not supported"),
+        (["--images", "--augment", "shift"], "needs the top-down ego view"),
     ],
 )
 def test_bad_image_options_fail_cleanly(stores: dict[str, Path], extra: list[str],
@@ -229,3 +229,64 @@ def test_a_patch_run_drives_with_the_logged_camera(stores: dict[str, Path]) -> N
     assert report["drivers"]["drive_run"]["episodes"] == 1
     assert report["drivers"]["drive_run"]["planner"] == "run"
     assert not [w for w in report.get("warnings", []) if "default camera" in w]
+
+
+@pytest.fixture(scope="module")
+def sim_only(stores: dict[str, Path]) -> dict[str, Path]:
+    """A log store of the simulated episode alone (its camera recorded by simulate)."""
+    r = stores["root"]
+    _ok(["simulate", "-o", str(r / "sim_rb"), "--scenario", "roundabout", "--episodes", "1",
+         "--duration", "25", "--camera"])
+    _ok(["ingest", str(r / "sim_rb"), "-o", str(r / "logs_sim")])
+    _ok(["normalize", str(r / "logs_sim"), "-o", str(r / "samples_sim"), "--split",
+         "1,0,0"])
+    _ok(["build-codebook", str(r / "samples_sim"), "-o", str(r / "cb_sim"), "-k", "8",
+         "--n-init", "1"])
+    return {"logs": r / "logs_sim", "samples": r / "samples_sim", "codebook": r / "cb_sim",
+            "sim": r / "sim_rb"}
+
+
+def _rigid(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, float]:
+    """``delta, psi`` with ``q = R(-psi) (p - delta)`` (least squares, Kabsch in 2-D)."""
+    pc, qc = p - p.mean(0), q - q.mean(0)
+    psi = float(np.arctan2((qc[:, 0] * pc[:, 1] - qc[:, 1] * pc[:, 0]).sum(),
+                           (qc * pc).sum()))
+    c, s = np.cos(psi), np.sin(psi)
+    rot = np.array([[c, -s], [s, c]])
+    return p.mean(0) - rot @ q.mean(0), psi
+
+
+def test_recovery_rows_see_their_frame_from_the_shifted_ego(sim_only: dict[str, Path],
+                                                           stores: dict[str, Path]) -> None:
+    from anchortools.dataset.frame_shift import shift_topdown
+    from anchortools.images import ImageSpec, decode_image, materialise
+
+    out = stores["root"] / "shift_img"
+    _ok(["make-dataset", str(sim_only["samples"]), "--codebook", str(sim_only["codebook"]),
+         "--logs", str(sim_only["logs"]), "-o", str(out), "--mix", "driving=1", "--images",
+         "--image-size", "160x160", "--image-format", "png", "--augment", "shift",
+         "--shift-fraction", "1"])
+    rows = _rows(out)
+    by_id = {r["sample_id"]: r for r in rows}
+    shifted = [r for r in rows if r["sample_id"].endswith("~shift")]
+    assert shifted
+    frames = _mcap_frames(sim_only["sim"])
+    spec = ImageSpec(size=(160, 160), format="png")
+    checked = 0
+    for r in shifted:
+        base = by_id[r["sample_id"].removesuffix("~shift")]
+        assert r["frame_ref"] == base["frame_ref"]
+        p = np.asarray(base["path"], np.float64).reshape(-1, 2)
+        q = np.asarray(r["path"], np.float64).reshape(-1, 2)
+        delta, psi = _rigid(p, q)
+        if np.hypot(*delta) < 0.2:
+            continue
+        src = frames[r["frame_ref"]["t_ns"]]
+        want = decode_image(materialise(shift_topdown(src, delta, psi, 4.0, (160.0, 240.0)),
+                                        spec))
+        got = decode_image(r["image"]["bytes"])
+        assert np.abs(got.astype(int) - want.astype(int)).mean() < 1.0
+        unshifted = decode_image(base["image"]["bytes"])
+        assert np.abs(got.astype(int) - unshifted.astype(int)).mean() > 0.2
+        checked += 1
+    assert checked >= 3

@@ -40,6 +40,7 @@ __all__ = [
     "draw_shifts",
     "recovery_offsets",
     "shift_agents",
+    "shift_origin",
     "shift_window",
 ]
 
@@ -115,6 +116,12 @@ def _normals(future: np.ndarray) -> np.ndarray:
     return out
 
 
+def shift_origin(future: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``(N, 2)`` the shifted ego's origin in the old ego frame: ``d`` metres along the left
+    normal of the expert's path at t0."""
+    return _normals(np.asarray(future, np.float64))[:, 0] * np.asarray(d, np.float64)[:, None]
+
+
 def recovery_offsets(d: np.ndarray, psi: np.ndarray, speed: np.ndarray, times: np.ndarray,
                      recover_s: float) -> np.ndarray:
     """``(N, T)`` lateral offsets ``e(t)``: the cubic Hermite with ``e(0) = d``,
@@ -161,7 +168,7 @@ def shift_window(
     d = np.asarray(d, np.float64)
     psi = np.asarray(psi, np.float64)
     normals = _normals(future)
-    delta = normals[:, 0] * d[:, None]
+    delta = shift_origin(future, d)
     times = np.arange(1, t + 1) * float(dt)
     tau = float(recover_s) if recover_s is not None else t * float(dt)
     e = recovery_offsets(d, psi, speed, times, tau)

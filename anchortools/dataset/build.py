@@ -17,7 +17,7 @@ import math
 from collections import Counter
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
@@ -26,11 +26,24 @@ from anchortools.anchors.codebook import load_codebook
 from anchortools.anchors.io import check_spec_match, samples_spec
 from anchortools.anchors.soft_targets import DEFAULT_GAMMA, DEFAULT_TOP_N, compute_soft_targets
 from anchortools.dataset import prompts as P
-from anchortools.dataset.augment import ShiftConfig, draw_shifts, shift_agents, shift_window
+from anchortools.dataset.augment import (
+    ShiftConfig,
+    draw_shifts,
+    shift_agents,
+    shift_origin,
+    shift_window,
+)
 from anchortools.dataset.commentary import commentary_texts, driving_facts
 from anchortools.dataset.dream import Limits
+from anchortools.dataset.frame_shift import log_store_camera
 from anchortools.dataset.frames import FRAMES, to_frame
-from anchortools.dataset.images import ImageOptions, ImageStats, attach_images, image_fields
+from anchortools.dataset.images import (
+    FrameShift,
+    ImageOptions,
+    ImageStats,
+    attach_images,
+    image_fields,
+)
 from anchortools.dataset.inputs import (
     AGENT_COLUMNS,
     FRAME_COLUMNS,
@@ -60,6 +73,9 @@ from anchortools.store import (
     read_manifest,
     write_manifest,
 )
+
+if TYPE_CHECKING:
+    from anchortools.sim.camera import CameraSpec
 
 __all__ = [
     "DEFAULT_MIX",
@@ -361,8 +377,9 @@ def _shifted_rows(
     speed_limit: float,
     rs: RowSettings,
     cfg: ShiftConfig,
-) -> pa.Table | None:
-    """One log's recovery rows (None when no sample is picked)."""
+) -> tuple[pa.Table, np.ndarray, np.ndarray] | None:
+    """One log's recovery rows, with each one's new ego origin ``delta`` ``(N, 2)`` in the old
+    ego frame and its turn ``psi`` ``(N,)`` (None when no sample is picked)."""
     sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
     keys = sample_keys(sids, rs.seed)
     speed = finite_column(table, "speed", files[0])
@@ -375,19 +392,23 @@ def _shifted_rows(
     col = sub.schema.get_field_index("sample_id")
     sub = sub.set_column(col, sub.schema.field(col),
                          pa.array([f"{s}{SHIFT_SUFFIX}" for s in sids[idx]], pa.string()))
-    return _build_log(log, sub, files, scene_src, speed_limit, rs,
+    steps = int(rs.spec["steps"])
+    future = vector_column(sub, "future", 2 * steps, files[0]).reshape(len(idx), steps, 2)
+    rows = _build_log(log, sub, files, scene_src, speed_limit, rs,
                       shift=(d[idx], psi[idx], cfg.recover_s))
+    return rows, shift_origin(future, d[idx]), psi[idx]
 
 
 def _with_images(part: pa.Table, scene_src: LogScene | None, opts: ImageOptions,
-                 stats: ImageStats, warnings: list[str]) -> pa.Table:
+                 stats: ImageStats, warnings: list[str], shift: FrameShift | None = None
+                 ) -> pa.Table:
     """``part`` with its image columns (:func:`~anchortools.dataset.images.attach_images`)."""
     hist: list[list[dict[str, Any] | None]] | None = None
     if opts.history_frames:
         t0 = part.column("t0_ns").to_numpy()
         hist = (scene_src.frame_history_refs(t0, opts.history_frames) if scene_src is not None
                 else [[None] * opts.history_frames for _ in range(part.num_rows)])
-    return attach_images(part, hist, opts, stats, warnings)
+    return attach_images(part, hist, opts, stats, warnings, shift)
 
 
 def _augment_info(cfg: ShiftConfig | None, rows: int | None) -> dict[str, Any] | None:
@@ -469,9 +490,6 @@ def make_dataset(
     if images is not None and logs_dir is None:
         raise InputError(out_dir, "--images needs --logs (the log store whose frames/ table "
                          "references the camera frames)")
-    if images is not None and augment is not None:
-        raise InputError(out_dir, "--images with --augment shift is not supported yet (the "
-                         "recovery rows would need their camera frame shifted too)")
     if max_agents < 0:
         raise InputError(out_dir, f"max_agents must be >= 0, got {max_agents}")
     if not (np.isfinite(gamma) and gamma > 0):
@@ -501,6 +519,7 @@ def make_dataset(
     fr = split_record.get("fractions") or {}
     split = [float(fr.get(s, 0.0)) for s in SPLITS] if isinstance(fr, dict) else [0.0] * 3
     logs_path = Path(logs_dir) if logs_dir is not None else None
+    camera: CameraSpec | None = None  # the top-down camera recovery rows' frames are shifted in
     parts: dict[str, dict[str, list[Path]]] = {}
     inputs: dict[str, Any] = {
         "samples": {
@@ -529,6 +548,13 @@ def make_dataset(
         if images is not None and not parts["frames"]:
             raise InputError(logs_path, "--images: the log store has no frames/ table (no log "
                              "had a camera topic when it was ingested)")
+        if images is not None and augment is not None:
+            camera, how = log_store_camera(logs_path)
+            if camera is None or camera.view != "ego":
+                why = how if camera is None else "its frames are the world view"
+                raise InputError(logs_path, "--images with --augment shift needs the top-down "
+                                 "ego view of simulate --camera, to shift the frames with the "
+                                 f"rows ({why})")
         missing = sorted(set(groups) - set(parts["poses"]))
         if missing:
             warnings.append(
@@ -574,16 +600,19 @@ def make_dataset(
                 limit = (log_speed_limits_kmh or {}).get(log, speed_limit_kmh) / 3.6
                 rows = _build_log(log, table, groups[log], scene_src, limit, settings)
                 sp = assignment[log]
-                parts_out = [rows]
+                parts_out: list[tuple[pa.Table, FrameShift | None]] = [(rows, None)]
                 if augment is not None and sp == "train":
                     extra = _shifted_rows(log, table, groups[log], scene_src, limit,
                                           settings, augment)
                     if extra is not None:
-                        n_shifted += extra.num_rows
-                        parts_out.append(extra)
-                for part in parts_out:  # the log's rows, then its recovery rows
+                        n_shifted += extra[0].num_rows
+                        fs = (FrameShift(extra[1], extra[2], camera.px_per_m, camera.ego_pixel)
+                              if camera is not None else None)
+                        parts_out.append((extra[0], fs))
+                for part, fshift in parts_out:  # the log's rows, then its recovery rows
                     if images is not None:
-                        part = _with_images(part, scene_src, images, img_stats, warnings)
+                        part = _with_images(part, scene_src, images, img_stats, warnings,
+                                            fshift)
                     writer.write(sp, to_frame(part, frame))
                     for col in ("kind", "instruction_type", "safe", "dream_mode", "nav_source"):
                         vals = part.column(col).to_pylist()

@@ -28,7 +28,8 @@ import pyarrow as pa
 from anchortools.defaults import MISSING_IMAGE
 from anchortools.images import IMAGE_FORMATS, IMAGE_STRUCT, ImageSpec, blank, materialise
 
-__all__ = ["MISSING_IMAGE", "ImageOptions", "ImageStats", "attach_images", "image_fields"]
+__all__ = ["MISSING_IMAGE", "FrameShift", "ImageOptions", "ImageStats", "attach_images",
+           "image_fields"]
 
 
 @dataclass(frozen=True)
@@ -96,9 +97,27 @@ def _key(ref: dict[str, Any]) -> tuple[str, str, int, int]:
     return (str(ref["source"]), str(ref["sensor"]), int(ref["offset"]), int(ref["t_ns"]))
 
 
-def _encode_all(refs: list[dict[str, Any] | None], opts: ImageOptions, stats: ImageStats,
-                warnings: list[str]) -> dict[tuple[str, str, int, int], bytes]:
-    """Decode each distinct referenced frame once and materialise it (None refs skipped)."""
+@dataclass(frozen=True)
+class FrameShift:
+    """Recovery rows' camera shift (:mod:`anchortools.dataset.frame_shift`): per row the new
+    ego origin ``delta`` ``(N, 2)`` (forward, left metres in the old ego frame) and turn ``psi``
+    ``(N,)``, and the top-down frames' scale and ego pixel."""
+
+    delta: np.ndarray
+    psi: np.ndarray
+    px_per_m: float
+    ego_pixel: tuple[float, float]
+
+    def apply(self, i: int, img: np.ndarray) -> np.ndarray:
+        from anchortools.dataset.frame_shift import shift_topdown
+
+        return shift_topdown(img, self.delta[i], float(self.psi[i]), self.px_per_m,
+                             self.ego_pixel)
+
+
+def _decode_all(refs: list[dict[str, Any] | None], stats: ImageStats,
+                warnings: list[str]) -> dict[tuple[str, str, int, int], np.ndarray]:
+    """Decode each distinct referenced frame once (None refs skipped)."""
     from anchortools.ingest.frame_decode import read_frames
 
     uniq: dict[tuple[str, str, int, int], dict[str, Any]] = {}
@@ -111,10 +130,7 @@ def _encode_all(refs: list[dict[str, Any] | None], opts: ImageOptions, stats: Im
     got = read_frames([uniq[k] for k in keys])
     warnings.extend(got.warnings)
     stats.decode.update(got.counts)
-    out: dict[tuple[str, str, int, int], bytes] = {}
-    for k, img in zip(keys, got.frames, strict=True):
-        if img is not None:
-            out[k] = materialise(img, opts.spec)
+    out = {k: img for k, img in zip(keys, got.frames, strict=True) if img is not None}
     stats.frames_decoded += len(out)
     return out
 
@@ -125,6 +141,7 @@ def attach_images(
     opts: ImageOptions,
     stats: ImageStats,
     warnings: list[str],
+    shift: FrameShift | None = None,
 ) -> pa.Table:
     """``rows`` (one log's, with their ``frame_ref``) with the image columns appended; rows
     without a readable frame dropped or blanked as ``opts.on_missing`` says.
@@ -136,11 +153,27 @@ def attach_images(
         opts: the settings.
         stats: updated in place.
         warnings: decode warnings are appended (one line each, with counts).
+        shift: recovery rows: every frame of row ``i`` (and its history) is seen from that
+            row's shifted ego (``shift.apply``) before it is materialised.
     """
     refs: list[dict[str, Any] | None] = rows.column("frame_ref").to_pylist()
     hist = history or [[] for _ in refs]
-    enc = _encode_all([*refs, *(r for h in hist for r in h)], opts, stats, warnings)
-    cur = [enc.get(_key(r)) if r is not None else None for r in refs]
+    raw = _decode_all([*refs, *(r for h in hist for r in h)], stats, warnings)
+    shared: dict[tuple[str, str, int, int], bytes] = {}
+
+    def encoded(i: int, r: dict[str, Any] | None) -> bytes | None:
+        """Row ``i``'s frame ``r``, materialised (once per frame unless the row is shifted)."""
+        img = raw.get(_key(r)) if r is not None else None
+        if img is None or r is None:
+            return None
+        if shift is not None:
+            return materialise(shift.apply(i, img), opts.spec)
+        k = _key(r)
+        if k not in shared:
+            shared[k] = materialise(img, opts.spec)
+        return shared[k]
+
+    cur = [encoded(i, r) for i, r in enumerate(refs)]
     missing = np.array([c is None for c in cur], bool)
     keep = ~missing if opts.on_missing == "drop" else np.ones(len(cur), bool)
     stats.dropped += int((missing & ~keep).sum())
@@ -158,7 +191,7 @@ def attach_images(
         items: list[dict[str, Any] | None] = []
         for i in idx:
             for r in hist[i]:
-                b = enc.get(_key(r)) if r is not None else None
+                b = encoded(int(i), r)
                 if b is None:
                     stats.history_missing += 1
                 items.append(None if b is None else {"bytes": b, "path": None})
