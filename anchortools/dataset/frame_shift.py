@@ -34,6 +34,20 @@ __all__ = ["EGO_RGB", "ego_mask", "log_store_camera", "shift_topdown"]
 EGO_RGB = (50, 200, 0)
 
 
+def _dilate(mask: np.ndarray, steps: int = 1, diagonal: bool = False) -> np.ndarray:
+    """``mask`` grown by ``steps`` pixels (4-neighbours; with ``diagonal`` 8-neighbours)."""
+    out = mask.copy()
+    for _ in range(steps):
+        grown = out.copy()
+        grown[1:] |= out[:-1]
+        grown[:-1] |= out[1:]
+        src = grown if diagonal else out
+        grown[:, 1:] |= src[:, :-1]
+        grown[:, :-1] |= src[:, 1:]
+        out = grown
+    return out
+
+
 def ego_mask(img: np.ndarray, ego_pixel: tuple[float, float], radius_px: float) -> np.ndarray:
     """Pixels of the ego's box: green like :data:`EGO_RGB` within ``radius_px`` of the ego's
     pixel, with a one-pixel rim (the box's outline, and JPEG's blur of its edge)."""
@@ -43,15 +57,7 @@ def ego_mask(img: np.ndarray, ego_pixel: tuple[float, float], radius_px: float) 
     h, w = green.shape
     vv, uu = np.mgrid[0:h, 0:w]
     near = np.hypot(uu + 0.5 - ego_pixel[0], vv + 0.5 - ego_pixel[1]) <= radius_px
-    core = green & near
-    if not core.any():
-        return core
-    rim = core.copy()
-    rim[1:] |= core[:-1]
-    rim[:-1] |= core[1:]
-    rim[:, 1:] |= rim[:, :-1].copy()
-    rim[:, :-1] |= rim[:, 1:].copy()
-    return rim
+    return _dilate(green & near, 1, diagonal=True)
 
 
 def _background(img: np.ndarray, mask: np.ndarray) -> tuple[int, int, int]:
@@ -59,15 +65,7 @@ def _background(img: np.ndarray, mask: np.ndarray) -> tuple[int, int, int]:
     if not mask.any():
         flat = img.reshape(-1, 3)
         return tuple(int(c) for c in np.median(flat, axis=0))  # type: ignore[return-value]
-    ring = mask.copy()
-    for _ in range(3):
-        grown = ring.copy()
-        grown[1:] |= ring[:-1]
-        grown[:-1] |= ring[1:]
-        grown[:, 1:] |= ring[:, :-1]
-        grown[:, :-1] |= ring[:, 1:]
-        ring = grown
-    ring &= ~mask
+    ring = _dilate(mask, 3) & ~mask
     return tuple(int(c) for c in np.median(img[ring], axis=0))  # type: ignore[return-value]
 
 

@@ -184,9 +184,10 @@ def attach_images(
     data = [c if c is not None else blank_bytes for c in (cur[i] for i in idx)]
     cells = [{"bytes": b, "path": None} for b in data]
     stats.bytes += sum(len(b) for b in data)
+    fields = image_fields(opts)
     out = rows.take(pa.array(idx, pa.int64())) if len(idx) < rows.num_rows else rows
-    out = out.append_column(image_fields(opts)[0], pa.array(cells, IMAGE_STRUCT))
-    out = out.append_column(image_fields(opts)[1], pa.array(missing[idx], pa.bool_()))
+    out = out.append_column(fields[0], pa.array(cells, IMAGE_STRUCT))
+    out = out.append_column(fields[1], pa.array(missing[idx], pa.bool_()))
     if opts.history_frames:
         items: list[dict[str, Any] | None] = []
         for i in idx:
@@ -197,5 +198,5 @@ def attach_images(
                 items.append(None if b is None else {"bytes": b, "path": None})
         flat = pa.array(items, IMAGE_STRUCT)
         lists = pa.FixedSizeListArray.from_arrays(flat, opts.history_frames)
-        out = out.append_column(image_fields(opts)[2], lists)
+        out = out.append_column(fields[2], lists)
     return out
