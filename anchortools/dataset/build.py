@@ -38,6 +38,7 @@ from anchortools.dataset.dream import Limits
 from anchortools.dataset.frame_shift import log_store_camera
 from anchortools.dataset.frames import FRAMES, to_frame
 from anchortools.dataset.images import (
+    FrameCache,
     FrameShift,
     ImageOptions,
     ImageStats,
@@ -400,15 +401,15 @@ def _shifted_rows(
 
 
 def _with_images(part: pa.Table, scene_src: LogScene | None, opts: ImageOptions,
-                 stats: ImageStats, warnings: list[str], shift: FrameShift | None = None
-                 ) -> pa.Table:
+                 stats: ImageStats, warnings: list[str], shift: FrameShift | None = None,
+                 cache: FrameCache | None = None) -> pa.Table:
     """``part`` with its image columns (:func:`~anchortools.dataset.images.attach_images`)."""
     hist: list[list[dict[str, Any] | None]] | None = None
     if opts.history_frames:
         t0 = part.column("t0_ns").to_numpy()
         hist = (scene_src.frame_history_refs(t0, opts.history_frames) if scene_src is not None
                 else [[None] * opts.history_frames for _ in range(part.num_rows)])
-    return attach_images(part, hist, opts, stats, warnings, shift)
+    return attach_images(part, hist, opts, stats, warnings, shift, cache)
 
 
 def _augment_info(cfg: ShiftConfig | None, rows: int | None) -> dict[str, Any] | None:
@@ -609,10 +610,11 @@ def make_dataset(
                         fs = (FrameShift(extra[1], extra[2], camera.px_per_m, camera.ego_pixel)
                               if camera is not None else None)
                         parts_out.append((extra[0], fs))
+                frames_seen: FrameCache = {}  # the log's decoded frames, for all its parts
                 for part, fshift in parts_out:  # the log's rows, then its recovery rows
                     if images is not None:
                         part = _with_images(part, scene_src, images, img_stats, warnings,
-                                            fshift)
+                                            fshift, frames_seen)
                     writer.write(sp, to_frame(part, frame))
                     for col in ("kind", "instruction_type", "safe", "dream_mode", "nav_source"):
                         vals = part.column(col).to_pylist()

@@ -115,24 +115,29 @@ class FrameShift:
                              self.ego_pixel)
 
 
-def _decode_all(refs: list[dict[str, Any] | None], stats: ImageStats,
-                warnings: list[str]) -> dict[tuple[str, str, int, int], np.ndarray]:
-    """Decode each distinct referenced frame once (None refs skipped)."""
+#: Decoded frames by reference key; None where a frame could not be read.
+FrameCache = dict[tuple[str, str, int, int], "np.ndarray | None"]
+
+
+def _decode_all(refs: list[dict[str, Any] | None], stats: ImageStats, warnings: list[str],
+                cache: FrameCache) -> FrameCache:
+    """Decode each distinct referenced frame that ``cache`` does not hold yet, once (None refs
+    skipped), into ``cache``; returns it."""
     from anchortools.ingest.frame_decode import read_frames
 
     uniq: dict[tuple[str, str, int, int], dict[str, Any]] = {}
     for r in refs:
-        if r is not None:
+        if r is not None and _key(r) not in cache:
             uniq.setdefault(_key(r), r)
     if not uniq:
-        return {}
+        return cache
     keys = list(uniq)
     got = read_frames([uniq[k] for k in keys])
     warnings.extend(got.warnings)
     stats.decode.update(got.counts)
-    out = {k: img for k, img in zip(keys, got.frames, strict=True) if img is not None}
-    stats.frames_decoded += len(out)
-    return out
+    cache.update(zip(keys, got.frames, strict=True))
+    stats.frames_decoded += sum(img is not None for img in got.frames)
+    return cache
 
 
 def attach_images(
@@ -142,6 +147,7 @@ def attach_images(
     stats: ImageStats,
     warnings: list[str],
     shift: FrameShift | None = None,
+    cache: FrameCache | None = None,
 ) -> pa.Table:
     """``rows`` (one log's, with their ``frame_ref``) with the image columns appended; rows
     without a readable frame dropped or blanked as ``opts.on_missing`` says.
@@ -155,10 +161,13 @@ def attach_images(
         warnings: decode warnings are appended (one line each, with counts).
         shift: recovery rows: every frame of row ``i`` (and its history) is seen from that
             row's shifted ego (``shift.apply``) before it is materialised.
+        cache: decoded frames shared by the calls of one log (its rows, then its recovery
+            rows, decode each frame once); filled in place.
     """
     refs: list[dict[str, Any] | None] = rows.column("frame_ref").to_pylist()
     hist = history or [[] for _ in refs]
-    raw = _decode_all([*refs, *(r for h in hist for r in h)], stats, warnings)
+    raw = _decode_all([*refs, *(r for h in hist for r in h)], stats, warnings,
+                      {} if cache is None else cache)
     shared: dict[tuple[str, str, int, int], bytes] = {}
 
     def encoded(i: int, r: dict[str, Any] | None) -> bytes | None:
