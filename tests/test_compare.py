@@ -229,3 +229,34 @@ def test_runs_of_the_same_flags_from_code_with_other_defaults_are_told_apart(
     assert set(m["variants"]) == {"ar / residual (flow_space=coordinate)",
                                   "ar / residual (flow_space=principal)"}
     assert m["variants"]["ar / residual (flow_space=principal)"]["seeds"] == [0, 1]
+
+
+def test_runs_on_datasets_built_otherwise_are_other_variants(grid: dict, tmp_path: Path
+                                                             ) -> None:
+    """Two runs of the same flags, one on a dataset with recovery rows: the dataset's build
+    parameters (read from the dataset the run's manifest names) tell them apart."""
+    import shutil
+
+    root = grid["root"]
+    shutil.copytree(root / "ds", tmp_path / "ds_shift")
+    man = json.loads((tmp_path / "ds_shift" / "manifest.json").read_text())
+    assert man["parameters"]["augment"] is None
+    man["parameters"]["augment"] = {"kind": "shift", "lateral_m": 1.0}
+    man["parameters"]["seed"] = 7  # a per-seed dataset is not a variant
+    (tmp_path / "ds_shift" / "manifest.json").write_text(json.dumps(man))
+    shutil.copytree(root / "res_s1", tmp_path / "res_s1")
+    run_man = json.loads((tmp_path / "res_s1" / "manifest.json").read_text())
+    run_man["inputs"]["dataset"]["path"] = str(tmp_path / "ds_shift")
+    (tmp_path / "res_s1" / "manifest.json").write_text(json.dumps(run_man))
+    shutil.copytree(root / "res_s1.eval", tmp_path / "res_s1.eval")
+    ev_man = json.loads((tmp_path / "res_s1.eval" / "manifest.json").read_text())
+    ev_man["inputs"]["run"]["path"] = str(tmp_path / "res_s1")
+    (tmp_path / "res_s1.eval" / "manifest.json").write_text(json.dumps(ev_man))
+
+    out = compare([root / "res_s0.eval", tmp_path / "res_s1.eval"], tmp_path / "cmp")
+    names = set(out["variants"])
+    assert names == {"ar / residual (data.augment=none)",
+                     "ar / residual (data.augment=shift)"}, names
+    # the same two runs on one dataset are one variant over two seeds
+    out = compare([root / "res_s0.eval", root / "res_s1.eval"], tmp_path / "cmp1")
+    assert len(out["variants"]) == 1

@@ -36,6 +36,39 @@ _FITTED = {"flow_center", "flow_scale", "flow_basis", "candidate_temperature", "
            "selection", "num_anchors", "steps", "history_steps", "max_agents",
            "agent_features", "dt", "residual_scale", "full_scale", "hf_path",
            "image_size", "history_frames", "vision_path"}
+#: Dataset build parameters that do not make a different variant (a per-seed dataset, the
+#: files' sizes).
+_NOT_DATA_VARIANT = {"seed", "rows_per_part"}
+
+
+def _flat_dict(d: dict[str, Any], prefix: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            out.update(_flat_dict(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _dataset_params(run: Path, run_manifest: dict[str, Any]) -> dict[str, Any]:
+    """The build parameters of the dataset a run was trained on (its ``manifest.json``,
+    ``parameters``), flattened to ``augment.kind``-style keys, or ``{}`` where the dataset
+    is no longer where the run says (then the runs are told apart by training settings only).
+    A relative path is read from the run folder's parent first, then the working directory."""
+    path = ((run_manifest.get("inputs") or {}).get("dataset") or {}).get("path")
+    if not path:
+        return {}
+    cands = [Path(path)] if Path(path).is_absolute() else [run.parent / path, Path(path)]
+    for cand in cands:
+        try:
+            manifest = read_json(cand / "manifest.json", "dataset")
+        except InputError:
+            continue
+        params = {k: v for k, v in (manifest.get("parameters") or {}).items()
+                  if k not in _NOT_DATA_VARIANT}
+        return _flat_dict(params, "")
+    return {}
 
 
 def _with_resolved_model(train: dict[str, Any], resolved: dict[str, Any]) -> dict[str, Any]:
@@ -75,21 +108,53 @@ def _flat(train_params: dict[str, Any]) -> dict[str, Any]:
     flat = {k: v for k, v in train_params.items() if k not in _NOT_VARIANT and k != "model"}
     flat.update({k: v for k, v in model.items()
                  if k not in ("decision", "flow") and k not in _FITTED})
+    data = flat.pop("data", None) or {}
+    flat.update({f"data.{k}": v for k, v in data.items()})
     return flat
 
 
 def variant_of(train_params: dict[str, Any], others: Sequence[dict[str, Any]] = ()) -> str:
     """The variant name of a run from its manifest's ``parameters.train``: decision and flow,
     then every other setting (the seed, device and epoch counts excepted) whose value differs
-    among ``others`` (the training parameters of the runs compared with it)."""
+    among ``others`` (the training parameters of the runs compared with it). ``data`` in the
+    parameters holds the run's dataset build parameters (``load_report`` adds them): a setting
+    there that differs appears as ``data.KEY=VALUE``, e.g. ``data.augment.kind=shift``."""
     model = dict(train_params.get("model") or {})
     name = f"{model.get('decision') or 'ar'} / {model.get('flow') or 'residual'}"
     mine = _flat(train_params)
     flats = [_flat(o) for o in others]
     keys = sorted({k for f in [mine, *flats] for k in f})
-    extra = [f"{k}={mine.get(k)}" for k in keys
-             if any(f.get(k) != mine.get(k) for f in flats)]
+    differ = [k for k in keys if any(f.get(k) != mine.get(k) for f in flats)]
+    extra = [f"{k}={mine.get(k)}" for k in differ if not k.startswith("data.")]
+    extra += _data_names(mine, flats, [k for k in differ if k.startswith("data.")])
     return name + (f" ({', '.join(extra)})" if extra else "")
+
+
+def _data_names(mine: dict[str, Any], flats: list[dict[str, Any]], differ: list[str]
+                ) -> list[str]:
+    """Name the dataset settings that differ: an option one dataset was built without and
+    another with (``augment``, ``images``) reads ``data.augment=none`` against
+    ``data.augment=shift`` (its ``kind``, else ``on``), followed by the option's own fields that
+    differ among the datasets built with it."""
+    out: list[str] = []
+    groups: dict[str, list[str]] = {}
+    for k in differ:
+        groups.setdefault(k.split(".")[1], []).append(k)
+    for group, ks in groups.items():
+        top = f"data.{group}"
+        nested = [k for k in ks if k != top]
+        if not nested:  # a plain setting (mix, top_n, ...)
+            out.append(f"{top}={mine.get(top)}")
+            continue
+        if top in mine and mine[top] is None:
+            out.append(f"{top}=none")
+            continue
+        with_it = [f for f in flats if not (top in f and f[top] is None)]
+        if any(top in f and f[top] is None for f in flats):
+            out.append(f"{top}={mine.get(top + '.kind', 'on')}")
+        out += [f"{k}={mine.get(k)}" for k in nested
+                if any(f.get(k) != mine.get(k) for f in with_it)]
+    return out
 
 
 def _driver_of(manifest: dict[str, Any]) -> str:
@@ -127,9 +192,13 @@ def load_report(path: str | Path) -> Report:
     if kind not in ("eval", "drive"):
         raise InputError(path / "manifest.json", f"kind is {kind!r}, expected eval or drive")
     run = _run_of(path, manifest, kind)
-    run_params = ({} if run is None else
-                  read_json(run / "manifest.json", "run").get("parameters", {}))
+    run_manifest = {} if run is None else read_json(run / "manifest.json", "run")
+    run_params = run_manifest.get("parameters", {})
     params = _with_resolved_model(run_params.get("train", {}), run_params.get("model") or {})
+    if run is not None:
+        data = _dataset_params(run, run_manifest)
+        if data:
+            params = {**params, "data": data}
     metrics = read_json(path / "metrics.json", versioned=True)
     rep = Report(path=path, kind=kind, run=run, variant=variant_of(params),
                  seed=int(params.get("seed", 0)), metrics=metrics, params=params)
