@@ -22,13 +22,7 @@ from anchortools.train.config import TrainConfig
 
 K, T, H, A = 8, 6, 3, 2
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _setup(decision="ar", **kw):

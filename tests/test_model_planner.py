@@ -14,13 +14,7 @@ from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 K, T, H, A = 8, 6, 3, 2
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: one thread avoids oversubscription on a loaded 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _setup(decision="ar", flow="residual", b=8, seed=4, **kw):

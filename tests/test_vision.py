@@ -29,12 +29,7 @@ K, T, H, A = 8, 6, 3, 2
 SIZE = 64  # 2 x 2 patch tokens per frame
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _model(vision="patch", scene="agents", history_frames=1, b=6, seed=3, **kw):

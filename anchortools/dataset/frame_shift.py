@@ -18,10 +18,9 @@ pixels about the ego, exact wherever the old frame saw the ground:
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -111,31 +110,22 @@ def shift_topdown(
     return warped
 
 
-def _json(path: Path) -> dict[str, Any]:
-    try:
-        out = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-    return out if isinstance(out, dict) else {}
-
-
 def log_store_camera(logs_dir: Path) -> tuple[CameraSpec | None, str]:
     """The simulated camera the log store's frames were rendered with, from the ``sim_logs``
     manifests of the folders its inputs came from: ``(spec, how)``; ``spec`` is None (``how``
     says why) when an input is not a simulated log with a recorded camera, or two differ."""
+    from anchortools.provenance import log_store_sources
     from anchortools.sim.camera import CameraSpec
 
-    man = _json(Path(logs_dir) / "manifest.json")
+    sources, how = log_store_sources([Path(logs_dir)])
+    if sources is None:
+        return None, how
     found: set[CameraSpec] = set()
-    for rec in man.get("inputs") or []:
-        src = Path(str(rec.get("path", "")))
-        folder = src if src.is_dir() else src.parent
-        sim = _json(folder / "manifest.json")
-        cam = (sim.get("parameters") or {}).get("camera_spec") if sim.get("kind") == "sim_logs" \
-            else None
+    for src in sources:
+        cam = ((src.manifest or {}).get("parameters") or {}).get("camera_spec")
         if not cam:
-            return None, f"{src} is not a simulated log with a recorded camera"
+            return None, f"{src.files[0]} is not a simulated log with a recorded camera"
         found.add(CameraSpec.from_dict(cam))
     if len(found) != 1:
         return None, f"the log store's inputs hold {len(found)} different cameras"
-    return found.pop(), f"the camera of {len(man.get('inputs') or [])} simulated log(s)"
+    return found.pop(), f"the camera of the simulated logs of {how}"

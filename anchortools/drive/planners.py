@@ -19,7 +19,6 @@ Importing this module does not import highway-env or torch; :func:`install_drive
 from __future__ import annotations
 
 import functools
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from anchortools.errors import InputError
+from anchortools.provenance import log_store_sources, read_json_or_none
 
 if TYPE_CHECKING:
     from anchortools.images import ImageSpec
@@ -108,13 +108,6 @@ def install_driver(scene: Any, kind: str) -> None:
 # -- runs ---------------------------------------------------------------------------------------
 
 
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def _dataset_dir(run_dir: Path) -> Path:
     from anchortools.store import read_manifest
 
@@ -156,42 +149,23 @@ def _training_sim_logs(run_dir: str | Path
     the ingested inputs.
     """
     d = _dataset_dir(Path(run_dir))
-    dm = _read_json(d / "manifest.json") or {}
+    dm = read_json_or_none(d / "manifest.json") or {}
     inputs = dm.get("inputs") or {}
     log_dirs: list[Path] = []
     if (inputs.get("logs") or {}).get("path"):
         log_dirs.append(Path(inputs["logs"]["path"]))
     sp = (inputs.get("samples") or {}).get("path")
     if sp:
-        sm = _read_json(Path(sp) / "manifest.json") or {}
+        sm = read_json_or_none(Path(sp) / "manifest.json") or {}
         ld = (sm.get("inputs") or {}).get("logs_dir")
         if ld:
             log_dirs.append(Path(ld))
     if not log_dirs:
         return None, f"{d / 'manifest.json'} names no log store"
-    files: set[Path] = set()
-    for ld in dict.fromkeys(log_dirs):
-        lm = _read_json(ld / "manifest.json")
-        if lm is None:
-            return None, f"log store {ld} is missing"
-        for rec in lm.get("inputs") or []:
-            if isinstance(rec, dict) and rec.get("path"):
-                files.add(Path(rec["path"]))
-    missing = sorted(str(f) for f in files if not f.exists())
-    if missing:  # e.g. paths recorded relative to another working directory
-        return None, (f"{len(missing)} of the log store's {len(files)} inputs are not found "
-                      f"from here (e.g. {missing[0]})")
-    sim_dirs = {f.parent for f in files} | {f for f in files if f.is_dir()}
-    names = {f.name for f in files}
-    out = []
-    for sd in sorted(sim_dirs):
-        sim = _read_json(sd / "manifest.json")
-        if not sim or sim.get("kind") != "sim_logs":
-            continue
-        eps = [ep for ep in sim.get("episodes") or []
-               if ep.get("file") in names or sd in files]
-        out.append((sim, eps))
-    return out, f"{len(files)} ingested input(s)"
+    sources, how = log_store_sources(log_dirs)
+    if sources is None:
+        return None, how
+    return [(src.manifest, src.episodes) for src in sources if src.manifest is not None], how
 
 
 def training_seeds(run_dir: str | Path) -> tuple[set[int] | None, str]:
