@@ -438,6 +438,43 @@ def test_av2_sensor_log_camera_images(tmp_path: Path, shared_data: Path) -> None
     assert res.counts["missing"] == 1 and res.counts["decoded"] == len(want) - 1
 
 
+def test_av2_sensor_log_folder_with_lidar_calibration_and_map(tmp_path: Path,
+                                                              shared_data: Path) -> None:
+    """A whole Argoverse 2 sensor log as it is downloaded: its lidar sweeps, calibration, map and
+    annotations are Feather / JSON files that are not logs; ingesting the folder takes the poses
+    and the camera frames, passes the rest over with one warning, and fails on nothing."""
+    import pyarrow as pa
+    import pyarrow.feather as pf
+
+    src = shared_data / "av2-api" / AV2_LOG / "city_SE3_egovehicle.feather"
+    log = tmp_path / "logs" / AV2_LOG
+    log.mkdir(parents=True)
+    (log / src.name).write_bytes(src.read_bytes())
+    t0 = int(pf.read_table(log / src.name).column("timestamp_ns")[10].as_py())
+    _save(log / "sensors" / "cameras" / "ring_front_center" / f"{t0}.jpg",
+          frame_pixels(1, 16, 16), "jpeg")
+    (log / "sensors" / "lidar").mkdir(parents=True)
+    sweep = pa.table({"x": [1.0], "y": [2.0], "z": [0.5], "intensity": pa.array([3], pa.uint8()),
+                      "laser_number": pa.array([0], pa.uint8()), "offset_ns": [0]})
+    pf.write_feather(sweep, log / "sensors" / "lidar" / f"{t0}.feather")
+    (log / "calibration").mkdir()
+    pf.write_feather(pa.table({"sensor_name": ["ring_front_center"], "qw": [1.0]}),
+                     log / "calibration" / "egovehicle_SE3_sensor.feather")
+    (log / "map").mkdir()
+    (log / "map" / "log_map_archive_x.json").write_text("{}")
+    pf.write_feather(pa.table({"timestamp_ns": [t0], "track_uuid": ["a"]}),
+                     log / "annotations.feather")
+
+    manifest = ingest([tmp_path / "logs"], tmp_path / "store", progress=False)
+    assert [i["path"] for i in manifest["inputs"]] == [str(log / src.name)]
+    passed = {Path(i["path"]).name for i in manifest["ignored"]
+              if i["reason"].startswith("Argoverse 2")}
+    assert passed == {"sensors", "calibration", "map", "annotations.feather"}
+    assert sum("Argoverse 2 log" in w for w in manifest["warnings"]) == 1
+    frames = pq.read_table(tmp_path / "store" / "frames").to_pylist()
+    assert [(r["sensor"], r["t_ns"]) for r in frames] == [("ring_front_center", t0)]
+
+
 def test_generic_table_layout_one_folder_per_log(tmp_path: Path) -> None:
     import pyarrow as pa
 

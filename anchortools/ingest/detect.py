@@ -101,6 +101,16 @@ def _is_sidecar(p: Path) -> bool:
     return _is_ros2_bag_dir(parent) or any(_is_comma_segment(a) for a in p.parents[:3])
 
 
+#: An Argoverse 2 sensor log is a folder holding its ego poses in this file.
+AV2_POSES = "city_SE3_egovehicle.feather"
+#: What else an Argoverse 2 sensor log folder holds that is not a log of its own: lidar sweeps
+#: and camera images (``sensors/``; the images are read as the log's frames), the sensors'
+#: calibration, the map, the 3D cuboid annotations (not read).
+AV2_SENSOR_DATA = frozenset({"sensors", "calibration", "map", "annotations.feather"})
+#: The reason find_logs records for them.
+AV2_PASSED = "Argoverse 2 sensor data, calibration, map or annotations (not a log)"
+
+
 def find_logs(
     path: str | Path,
     passed: list[tuple[Path, str]] | None = None,
@@ -111,8 +121,9 @@ def find_logs(
     Files found while searching a folder that are not logs are yielded with format ``None`` so
     the caller can list them as ignored; files that cannot even be sniffed (empty, a Git LFS
     pointer) come with the ``problem``. A bag folder or comma2k19 segment is one unit.
-    Hidden entries (names starting with ``.``) and folders already searched (symbolic-link
-    loops such as ``ln -s . again``) are not entered; they are appended to ``passed`` as
+    Hidden entries (names starting with ``.``), folders already searched (symbolic-link
+    loops such as ``ln -s . again``) and the sensor data beside an Argoverse 2 log's poses
+    (:data:`AV2_SENSOR_DATA`) are not entered; they are appended to ``passed`` as
     ``(path, reason)``.
     """
     p = Path(path)
@@ -132,10 +143,15 @@ def find_logs(
         children = sorted(p.iterdir())
     except OSError as err:
         raise InputError(p, f"cannot list the folder: {err.strerror or err}") from None
+    av2 = (p / AV2_POSES).is_file()
     for child in children:
         if child.name.startswith("."):
             if passed is not None:
                 passed.append((child, "hidden"))
+            continue
+        if av2 and child.name in AV2_SENSOR_DATA:
+            if passed is not None:
+                passed.append((child, AV2_PASSED))
             continue
         if child.is_dir():
             yield from find_logs(child, passed, seen)

@@ -24,7 +24,7 @@ import pyarrow as pa
 from anchortools.errors import InputError
 from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.clean import CleanOptions, clean_agents, clean_poses
-from anchortools.ingest.detect import FORMATS, find_logs, sniff_format
+from anchortools.ingest.detect import AV2_PASSED, FORMATS, find_logs, sniff_format
 from anchortools.ingest.registry import reader_for
 from anchortools.progress import progress_bar
 from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA, ROUTES_SCHEMA
@@ -111,6 +111,12 @@ def _ignored_summary(ignored: list[dict[str, str]]) -> list[str]:
         out.append(f"did not re-enter {len(loops)} folder(s) already searched "
                    f"(symbolic-link loops?): {', '.join(loops[:3])}" + (", ..." if len(loops) > 3
                                                                        else ""))
+    av2 = [i["path"] for i in ignored if i["reason"] == AV2_PASSED]
+    if av2:
+        logs = sorted({str(Path(a).parent) for a in av2})
+        out.append(f"passed over the sensor data of {len(logs)} Argoverse 2 log(s) "
+                   f"({', '.join(sorted({Path(a).name for a in av2}))}): not logs; the camera "
+                   "images are the log's frames")
     return out
 
 
