@@ -207,6 +207,22 @@ def test_topic_vanishing_mid_log_and_stale_indexes(tmp_path: Path) -> None:
     assert "2 of 4" in res.warnings[0] and "past the topic's 5 messages" in res.warnings[0]
 
 
+@pytest.mark.parametrize("container", ["mcap-protobuf", "ros2-mcap"])
+def test_a_log_cut_before_the_topic_is_reported_as_cut(tmp_path: Path, container: str) -> None:
+    """Cut inside the chunk that holds the camera's channel record: every frame is missing
+    because the log is cut there, which the warning says, not that the topic is absent."""
+    log = _write(tmp_path, container, n=12, image="jpeg")
+    refs = _refs(log.path, tmp_path)
+    target = log.path if log.path.is_file() else next(log.path.glob("*.mcap"))
+    data = target.read_bytes()
+    target.write_bytes(data[: len(data) * 6 // 10])
+    res = read_frames(refs)
+    assert res.counts["missing"] == len(refs) and res.counts["decoded"] == 0
+    assert len(res.warnings) == 1
+    assert "past the end of the file" in res.warnings[0], res.warnings
+    assert "not in the log" not in res.warnings[0]
+
+
 def test_missing_source_topic_and_mismatched_frame(tmp_path: Path) -> None:
     log = _write(tmp_path, "mcap", n=4, image="png")
     refs = _refs(log.path, tmp_path)

@@ -219,6 +219,9 @@ class McapSource(FrameSource):
         except _Damaged as err:
             self.damage[topic] = str(err)
         if not any(ch.topic == topic for ch in channels.values()):
+            if topic in self.damage:  # cut or damaged before the topic's channel record
+                raise SourceError(f"the topic's channel is not in the part of the log that "
+                                  f"can be read ({self.damage[topic]})")
             raise TopicMissing(topic)
         self.totals[topic] = k
 
