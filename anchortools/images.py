@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from anchortools.defaults import IMAGE_ENCODINGS
+from anchortools.defaults import DEFAULT_IMAGE_QUALITY, DEFAULT_IMAGE_SIZE, IMAGE_ENCODINGS
 
 __all__ = [
     "IMAGE_FORMATS",
@@ -63,6 +63,10 @@ def parse_crop(text: str) -> tuple[float, float, float, float]:
     if not (0.0 <= left < right <= 1.0 and 0.0 <= top < bottom <= 1.0):
         raise ValueError(f"crop {text!r}: need 0 <= left < right <= 1 and 0 <= top < bottom <= 1")
     return left, top, right, bottom
+
+
+#: The stored frame size of :class:`ImageSpec` by default (``make-dataset --image-size``'s).
+_DEFAULT_SIZE = parse_size(DEFAULT_IMAGE_SIZE)
 
 
 def _as_rgb(arr: np.ndarray) -> np.ndarray:
@@ -148,10 +152,10 @@ class ImageSpec:
         quality: the JPEG quality.
     """
 
-    size: tuple[int, int] = (224, 224)
+    size: tuple[int, int] = _DEFAULT_SIZE
     crop: tuple[float, float, float, float] | None = None
-    format: str = "jpeg"
-    quality: int = 90
+    format: str = IMAGE_ENCODINGS[0]
+    quality: int = DEFAULT_IMAGE_QUALITY
 
     def as_dict(self) -> dict[str, object]:
         return {"size": list(self.size), "crop": None if self.crop is None else list(self.crop),
@@ -159,12 +163,13 @@ class ImageSpec:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ImageSpec:
-        size = d.get("size") or [224, 224]
+        size = d.get("size") or list(_DEFAULT_SIZE)
         crop = d.get("crop")
         return cls(size=(int(size[0]), int(size[1])),
                    crop=None if crop is None else (float(crop[0]), float(crop[1]),
                                                    float(crop[2]), float(crop[3])),
-                   format=str(d.get("format", "jpeg")), quality=int(d.get("quality", 90)))
+                   format=str(d.get("format", IMAGE_ENCODINGS[0])),
+                   quality=int(d.get("quality", DEFAULT_IMAGE_QUALITY)))
 
 
 def materialise(arr: np.ndarray, spec: ImageSpec) -> bytes:

@@ -57,7 +57,7 @@ def test_default_values_are_the_stages() -> None:
     from anchortools.anchors.codebook import build_codebook
     from anchortools.anchors.residuals import build_residual_stats
     from anchortools.anchors.soft_targets import build_soft_targets
-    from anchortools.dataset.build import make_dataset
+    from anchortools.dataset.build import DatasetConfig, make_dataset
     from anchortools.drive.pipeline import drive
     from anchortools.evaluate.compare import compare
     from anchortools.evaluate.run import evaluate
@@ -70,10 +70,12 @@ def test_default_values_are_the_stages() -> None:
     assert _default(build_residual_stats, "min_count") == d.DEFAULT_MIN_COUNT
     assert _default(build_soft_targets, "top_n") == d.DEFAULT_TOP_N
     assert _default(build_soft_targets, "gamma") == d.DEFAULT_GAMMA
+    ds = DatasetConfig()
     for name, value in (("max_agents", d.DEFAULT_MAX_AGENTS), ("top_n", d.DEFAULT_TOP_N),
                         ("gamma", d.DEFAULT_GAMMA), ("frame", d.DEFAULT_FRAME),
                         ("speed_limit_kmh", d.DEFAULT_SPEED_LIMIT_KMH)):
-        assert _default(make_dataset, name) == value, name
+        assert getattr(ds, name) == value, name
+    assert _default(make_dataset, "config") is None  # no config: DatasetConfig()
     for name, value in (("split", d.DEFAULT_EVAL_SPLIT), ("flow_steps", d.DEFAULT_FLOW_STEPS),
                         ("batch_size", d.DEFAULT_EVAL_BATCH_SIZE), ("device", d.DEFAULT_DEVICE),
                         ("spread_samples", d.DEFAULT_SPREAD_SAMPLES),

@@ -9,20 +9,16 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from anchortools.cli.common import Overwrite, choices, emit, guarded
+from anchortools.dataset.config import DEFAULTS, DatasetConfig, mix_weights
 from anchortools.defaults import (
     AUGMENTATIONS,
-    DEFAULT_FRAME,
-    DEFAULT_GAMMA,
     DEFAULT_HISTORY_FRAMES,
     DEFAULT_IMAGE_QUALITY,
     DEFAULT_IMAGE_SIZE,
-    DEFAULT_MAX_AGENTS,
     DEFAULT_ON_MISSING_IMAGE,
     DEFAULT_SHIFT_FRACTION,
     DEFAULT_SHIFT_MAX_DEG,
     DEFAULT_SHIFT_MAX_M,
-    DEFAULT_SPEED_LIMIT_KMH,
-    DEFAULT_TOP_N,
     EXPORT_FRAMES,
     IMAGE_ENCODINGS,
     MISSING_IMAGE,
@@ -80,20 +76,25 @@ def make_dataset_cmd(
             "default: driving data 0.5 split a third each, dream 0.5)."
         ),
     ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of every per-row choice.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of every per-row choice.")] = DEFAULTS.seed,
     max_agents: Annotated[
         int, typer.Option(min=0, help="Nearest agents kept per row.")
-    ] = DEFAULT_MAX_AGENTS,
+    ] = DEFAULTS.max_agents,
     top_n: Annotated[
         int, typer.Option(min=1, help="Anchors sharing the soft target.")
-    ] = DEFAULT_TOP_N,
-    gamma: Annotated[float, typer.Option(help="Soft-target temperature, metres.")] = DEFAULT_GAMMA,
+    ] = DEFAULTS.top_n,
+    gamma: Annotated[
+        float, typer.Option(help="Soft-target temperature, metres.")
+    ] = DEFAULTS.gamma,
     speed_limit: Annotated[
         float, typer.Option(help="A dream faster than this (km/h) is unsafe.")
-    ] = DEFAULT_SPEED_LIMIT_KMH,
+    ] = DEFAULTS.speed_limit_kmh,
+    rows_per_part: Annotated[
+        int, typer.Option(min=1, help="Rows per Parquet file of a split.")
+    ] = DEFAULTS.rows_per_part,
     frame: Annotated[
         Frame, typer.Option(help="Export frame: rep103 (x forward, y left) or carla (y right).")
-    ] = Frame(DEFAULT_FRAME),
+    ] = Frame(DEFAULTS.frame),
     augment: Annotated[
         Augment | None,
         typer.Option(
@@ -168,24 +169,24 @@ def make_dataset_cmd(
         img = guarded(lambda: _image_options(image_size, crop, image_format.value, image_quality,
                                              history_frames, on_missing_image.value),
                       as_json=as_json)
+
+    def config() -> DatasetConfig:
+        try:
+            weights = DEFAULTS.mix if mix is None else mix_weights(mix)
+        except ValueError as err:
+            raise InputError(output, f"--mix: {err}") from None
+        try:
+            return DatasetConfig(mix=weights, seed=seed,
+                                 max_agents=max_agents, top_n=top_n, gamma=gamma,
+                                 speed_limit_kmh=speed_limit, rows_per_part=rows_per_part,
+                                 frame=frame.value, augment=shift, images=img)
+        except ValueError as err:
+            raise InputError(output, str(err)) from None
+
+    cfg = guarded(config, as_json=as_json)
     info = guarded(
-        lambda: make_dataset(
-            samples,
-            codebook,
-            output,
-            logs_dir=logs,
-            mix=mix,
-            seed=seed,
-            max_agents=max_agents,
-            top_n=top_n,
-            gamma=gamma,
-            speed_limit_kmh=speed_limit,
-            frame=frame.value,
-            overwrite=overwrite,
-            progress=not as_json,
-            augment=shift,
-            images=img,
-        ),
+        lambda: make_dataset(samples, codebook, output, cfg, logs_dir=logs, overwrite=overwrite,
+                             progress=not as_json),
         as_json=as_json,
     )
     sp = info["splits"]

@@ -4,18 +4,17 @@ Reads a sample store (``normalize``'s output), a codebook (``build-codebook``) a
 a log store (``ingest``) for the scene (agents, camera frames). Writes ``info.json``,
 ``manifest.json`` and ``{train,val,test}/part-N.parquet`` (:func:`row_schema`).
 
-This module builds the rows; its neighbours hold the other jobs: :mod:`.row_schema` (the
-columns), :mod:`.inputs` (the sample and log parts read and checked) and :mod:`.writer` (the
-split part files).
+This module builds the rows (one builder per kind, :data:`ROW_BUILDERS`); its neighbours hold
+the other jobs: :mod:`.config` (:class:`DatasetConfig`, every option of a build),
+:mod:`.row_schema` (the columns), :mod:`.inputs` (the sample and log parts read and checked)
+and :mod:`.writer` (the split part files).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from collections import Counter
-from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -24,7 +23,7 @@ import pyarrow as pa
 
 from anchortools.anchors.codebook import load_codebook
 from anchortools.anchors.io import check_spec_match, samples_spec
-from anchortools.anchors.soft_targets import DEFAULT_GAMMA, DEFAULT_TOP_N, compute_soft_targets
+from anchortools.anchors.soft_targets import compute_soft_targets
 from anchortools.dataset import prompts as P
 from anchortools.dataset.augment import (
     ShiftConfig,
@@ -34,9 +33,10 @@ from anchortools.dataset.augment import (
     shift_window,
 )
 from anchortools.dataset.commentary import commentary_texts, driving_facts
+from anchortools.dataset.config import DEFAULT_MIX, KINDS, DatasetConfig, parse_mix
 from anchortools.dataset.dream import Limits
 from anchortools.dataset.frame_shift import log_store_camera
-from anchortools.dataset.frames import FRAMES, to_frame
+from anchortools.dataset.frames import to_frame
 from anchortools.dataset.images import (
     FrameCache,
     FrameShift,
@@ -58,7 +58,7 @@ from anchortools.dataset.inputs import (
 )
 from anchortools.dataset.instructions import make_dreams
 from anchortools.dataset.row_schema import MODEL_COLUMNS, NULLABLE_COLUMNS, row_schema
-from anchortools.dataset.safety import DEFAULT_SPEED_LIMIT_KMH, REFUSALS
+from anchortools.dataset.safety import REFUSALS
 from anchortools.dataset.scene import AGENT_FEATURES, CATEGORIES, LogScene, empty_scene
 from anchortools.dataset.seeding import sample_keys, uniform
 from anchortools.dataset.split import SPLITS, sample_store_split
@@ -83,50 +83,17 @@ __all__ = [
     "KINDS",
     "MODEL_COLUMNS",
     "NULLABLE_COLUMNS",
+    "DatasetConfig",
     "make_dataset",
     "parse_mix",
     "row_schema",
 ]
 
-KINDS: tuple[str, ...] = ("driving", "commentary", "vqa", "dream")
-#: SimLingo's mix: driving data : dream = 0.5 : 0.5; plain / commentary / VQA a third each.
-DEFAULT_MIX: dict[str, float] = {
-    "driving": 1 / 6,
-    "commentary": 1 / 6,
-    "vqa": 1 / 6,
-    "dream": 1 / 2,
-}
 #: Draw streams of :func:`~anchortools.dataset.seeding.uniform` (fixed: rows are reproducible).
 _S_KIND, _S_NAV, _S_MODE, _S_COMM, _S_VQA, _S_DREAM = 1, 2, 3, 10, 20, 100
 _S_SHIFT_PICK, _S_SHIFT_LAT, _S_SHIFT_YAW = 200, 201, 202
 #: sample-id suffix of a recovery row (``--augment shift``)
 SHIFT_SUFFIX = "~shift"
-
-
-def parse_mix(text: str | Mapping[str, float] | None) -> dict[str, float]:
-    """``"driving=1,commentary=1,vqa=1,dream=3"`` -> normalised weights of :data:`KINDS`.
-
-    Kinds left out get weight 0. Raises ValueError on an unknown kind, a negative weight or a
-    zero total.
-    """
-    if text is None:
-        return dict(DEFAULT_MIX)
-    if isinstance(text, str):
-        items: dict[str, float] = {}
-        for part in filter(None, (p.strip() for p in text.split(","))):
-            if "=" not in part:
-                raise ValueError(f"mix entry {part!r} is not KIND=WEIGHT")
-            k, v = part.split("=", 1)
-            items[k.strip()] = float(v)
-    else:
-        items = {k: float(v) for k, v in text.items()}
-    bad = set(items) - set(KINDS)
-    if bad:
-        raise ValueError(f"unknown kind(s) in mix: {sorted(bad)} (known: {', '.join(KINDS)})")
-    if any(not math.isfinite(v) or v < 0 for v in items.values()) or sum(items.values()) <= 0:
-        raise ValueError(f"mix weights must be non-negative with a positive sum, got {items}")
-    total = sum(items.values())
-    return {k: items.get(k, 0.0) / total for k in KINDS}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -434,20 +401,12 @@ def make_dataset(
     samples_dir: str | Path,
     codebook_dir: str | Path,
     out_dir: str | Path,
+    config: DatasetConfig | None = None,
+    *,
     logs_dir: str | Path | None = None,
-    mix: str | Mapping[str, float] | None = None,
-    seed: int = 0,
-    max_agents: int = 16,
-    top_n: int = DEFAULT_TOP_N,
-    gamma: float = DEFAULT_GAMMA,
-    speed_limit_kmh: float = DEFAULT_SPEED_LIMIT_KMH,
-    log_speed_limits_kmh: Mapping[str, float] | None = None,
-    rows_per_part: int = 100_000,
-    frame: str = "rep103",
     overwrite: bool = False,
     progress: bool = False,
-    augment: ShiftConfig | None = None,
-    images: ImageOptions | None = None,
+    **options: Any,
 ) -> dict[str, Any]:
     """Build a dataset folder; return its ``info.json`` content.
 
@@ -455,49 +414,39 @@ def make_dataset(
         samples_dir: sample store (kind ``samples``).
         codebook_dir: codebook folder (``anchors.npy``, ``codebook.json``).
         out_dir: output folder (written atomically).
+        config: every option of the build (:class:`DatasetConfig`; default its defaults).
+            ``info.json`` records it, resolved, under ``config``.
         logs_dir: optional log store for agents and camera frames.
-        mix: kind weights (``"driving=1,commentary=1,vqa=1,dream=3"``); default SimLingo's.
-        seed: every random choice of a row depends only on ``(seed, sample_id)``.
-        max_agents: agents per row (nearest first, padded).
-        top_n, gamma: soft targets (the paper's N and temperature in metres).
-        speed_limit_kmh: a dream above this speed is unsafe; ``log_speed_limits_kmh`` overrides
-            it per log.
-        rows_per_part: rows per Parquet file.
-        frame: export frame of the rows' ego-frame geometry: ``rep103`` (x forward, y left,
-            the toolkit's own) or ``carla`` (y to the right, as SimLingo and CARLA); see
-            :mod:`anchortools.dataset.frames`.
+        overwrite: replace an earlier dataset at ``out_dir``.
         progress: show progress on stderr (samples done; a bar on a terminal, else a line every
             few seconds: :mod:`anchortools.progress`).
-        augment: recovery rows (SimLingo's shift augmentation, :mod:`anchortools.dataset.augment`):
-            in the train split only, a share of the moving samples get one extra ``driving`` row
-            whose ego is shifted and turned, its label recovering onto the expert's path. Their
-            sample ids end in :data:`SHIFT_SUFFIX`.
-        images: materialise each row's camera frame (and its previous ones) into the row
-            (:mod:`anchortools.dataset.images`); needs ``logs_dir`` with a ``frames`` table.
+        **options: :class:`DatasetConfig` fields that replace ``config``'s
+            (``make_dataset(s, c, o, seed=3, mix="driving=1")``).
+
+    With ``config.augment``, recovery rows (SimLingo's shift augmentation,
+    :mod:`anchortools.dataset.augment`): in the train split only, a share of the moving samples
+    get one extra ``driving`` row whose ego is shifted and turned, its label recovering onto
+    the expert's path; their sample ids end in :data:`SHIFT_SUFFIX`. With ``config.images``,
+    each row's camera frame (and its previous ones) goes into the row
+    (:mod:`anchortools.dataset.images`); it needs ``logs_dir`` with a ``frames`` table.
 
     Raises:
         InputError: bad stores, mismatched trajectory specs, bad options.
+        TypeError: an ``options`` key that is not a :class:`DatasetConfig` field.
     """
     samples_dir, codebook_dir = Path(samples_dir), Path(codebook_dir)
     inputs_in = [samples_dir, codebook_dir, logs_dir]
     # refuse a bad -o before the work
     OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset")
-    if frame not in FRAMES:
-        raise InputError(out_dir, f"unknown --frame {frame!r} (one of {', '.join(FRAMES)})")
     try:
-        weights = parse_mix(mix)
+        cfg = dataclasses.replace(config or DatasetConfig(), **options)
     except ValueError as err:
-        raise InputError(out_dir, f"--mix: {err}") from None
+        raise InputError(out_dir, str(err)) from None
+    weights, seed, max_agents, top_n = cfg.weights, cfg.seed, cfg.max_agents, cfg.top_n
+    gamma, frame, augment, images = cfg.gamma, cfg.frame, cfg.augment, cfg.images
     if images is not None and logs_dir is None:
         raise InputError(out_dir, "--images needs --logs (the log store whose frames/ table "
                          "references the camera frames)")
-    if max_agents < 0:
-        raise InputError(out_dir, f"max_agents must be >= 0, got {max_agents}")
-    if not (np.isfinite(gamma) and gamma > 0):
-        raise InputError(out_dir, f"--gamma must be a finite number of metres > 0, got {gamma}")
-    if not (np.isfinite(speed_limit_kmh) and speed_limit_kmh > 0):
-        raise InputError(out_dir, f"--speed-limit must be finite and > 0 km/h, got "
-                         f"{speed_limit_kmh}")
     spec, s_manifest = samples_spec(samples_dir)
     codebook = load_codebook(codebook_dir)
     anchors, cb_meta = codebook.anchors, codebook.info
@@ -580,7 +529,7 @@ def make_dataset(
     }
     n_scene = n_frames = n_shifted = 0
     with OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset") as tmp:
-        writer = SplitWriter(tmp, out_schema, rows_per_part)
+        writer = SplitWriter(tmp, out_schema, cfg.rows_per_part)
         bar = progress_bar(total=sum(counts.values()), unit="sample", desc="make-dataset",
                            enabled=progress)
         try:
@@ -598,7 +547,7 @@ def make_dataset(
                         if parts["frames"].get(log) else None,
                         logs_path,
                     )
-                limit = (log_speed_limits_kmh or {}).get(log, speed_limit_kmh) / 3.6
+                limit = cfg.speed_limit_for(log) / 3.6
                 rows = _build_log(log, table, groups[log], scene_src, limit, settings)
                 sp = assignment[log]
                 parts_out: list[tuple[pa.Table, FrameShift | None]] = [(rows, None)]
@@ -665,12 +614,13 @@ def make_dataset(
             "frame": frame,
             "agent_features": list(AGENT_FEATURES),
             "agent_categories": list(CATEGORIES),
-            "speed_limit_kmh": float(speed_limit_kmh),
+            "speed_limit_kmh": cfg.speed_limit_kmh,
             "rows_with_scene": int(n_scene),
             "rows_with_frame": int(n_frames),
             "augment": _augment_info(augment, n_shifted),
             "images": None if images is None else {**images.as_dict(), **img_stats.as_dict()},
             "columns": [f.name for f in out_schema],
+            "config": cfg.to_dict(),
             "warnings": warnings,
         }
         (tmp / "info.json").write_text(json.dumps(info, indent=2) + "\n")
@@ -681,15 +631,8 @@ def make_dataset(
             parameters={
                 "mix": weights,
                 "split": list(split),
-                "seed": seed,
-                "max_agents": max_agents,
-                "top_n": top_n,
-                "gamma": gamma,
-                "speed_limit_kmh": speed_limit_kmh,
-                "log_speed_limits_kmh": dict(log_speed_limits_kmh or {}),
-                "rows_per_part": rows_per_part,
+                **{k: v for k, v in cfg.to_dict().items() if k != "mix"},
                 "augment": _augment_info(augment, None),
-                "images": None if images is None else images.as_dict(),
             },
             inputs=inputs,
             counts={"rows": info["rows"], **{s: split_info[s]["rows"] for s in SPLITS}},

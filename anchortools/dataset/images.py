@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from anchortools.defaults import MISSING_IMAGE
+from anchortools.defaults import DEFAULT_HISTORY_FRAMES, DEFAULT_ON_MISSING_IMAGE, MISSING_IMAGE
 from anchortools.images import IMAGE_FORMATS, IMAGE_STRUCT, ImageSpec, blank, materialise
 
 __all__ = ["MISSING_IMAGE", "FrameShift", "ImageOptions", "ImageStats", "attach_images",
@@ -43,8 +43,8 @@ class ImageOptions:
     """
 
     spec: ImageSpec = field(default_factory=ImageSpec)
-    history_frames: int = 0
-    on_missing: str = "drop"
+    history_frames: int = DEFAULT_HISTORY_FRAMES
+    on_missing: str = DEFAULT_ON_MISSING_IMAGE
 
     def __post_init__(self) -> None:
         if self.on_missing not in MISSING_IMAGE:
@@ -60,6 +60,14 @@ class ImageOptions:
     def as_dict(self) -> dict[str, Any]:
         return {**self.spec.as_dict(), "history_frames": int(self.history_frames),
                 "on_missing": self.on_missing}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ImageOptions:
+        """The options :meth:`as_dict` wrote (``info.json``'s ``images`` and ``config.images``;
+        its counts are ignored)."""
+        return cls(spec=ImageSpec.from_dict(d),
+                   history_frames=int(d.get("history_frames", DEFAULT_HISTORY_FRAMES)),
+                   on_missing=str(d.get("on_missing", DEFAULT_ON_MISSING_IMAGE)))
 
 
 def image_fields(opts: ImageOptions) -> list[pa.Field]:
