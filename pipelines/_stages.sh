@@ -19,10 +19,9 @@ run_from_logs() {
   # shellcheck disable=SC2086
   stage "$OUT/samples" anchortools normalize "$logs" -o "$OUT/samples" --workers "$WORKERS" ${NORMALIZE_ARGS:-}
   stage "$OUT/codebook" anchortools build-codebook "$OUT/samples" -o "$OUT/codebook" -k "$K"
-  stage "$OUT/targets" anchortools soft-targets "$OUT/samples" --codebook "$OUT/codebook" -o "$OUT/targets"
   stage "$OUT/residuals" anchortools residual-stats "$OUT/samples" --codebook "$OUT/codebook" -o "$OUT/residuals"
   # shellcheck disable=SC2086
-  stage "$OUT/dataset" anchortools make-dataset "$OUT/samples" --codebook "$OUT/codebook" --logs "$logs" -o "$OUT/dataset" ${DATASET_ARGS:-}
+  stage "$OUT/dataset" anchortools make-dataset "$OUT/samples" --codebook "$OUT/codebook" --residuals "$OUT/residuals" --logs "$logs" -o "$OUT/dataset" ${DATASET_ARGS:-}
   echo
   echo "codebook plot:  $OUT/codebook/fan.png"
   echo "coverage plot:  $OUT/codebook/coverage.png"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The pipeline on your own driving logs (any format `anchortools ingest` reads):
-#   ingest -> normalize -> build-codebook -> soft-targets -> residual-stats -> make-dataset
+#   ingest -> normalize -> build-codebook -> residual-stats -> make-dataset
 # Usage: pipelines/own_logs.sh INPUT_DIR [OUT]   (env: K, WORKERS, ON_ERROR=fail|skip)
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The whole pipeline on sample logs made by a traffic simulator (highway-env):
-#   simulate -> ingest -> normalize -> build-codebook -> soft-targets -> residual-stats
+#   simulate -> ingest -> normalize -> build-codebook -> residual-stats
 #   -> make-dataset -> train -> eval (open loop, test split) -> drive (closed loop, held-out seeds)
 # Usage: pipelines/quickstart.sh [OUT]   (env: EPISODES, DURATION, K, WORKERS, SEED, PRESET, CAMERA,
 #   TRAIN, STAGE1_EPOCHS, STAGE2_EPOCHS, HIDDEN, DRIVE_EPISODES)

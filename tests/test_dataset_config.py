@@ -141,3 +141,38 @@ def test_info_config_rebuilds_the_dataset(tmp_path: Path) -> None:
     plain = make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "plain",
                          logs_dir=tmp_path / "logs")
     assert plain["config"] == DatasetConfig().to_dict() != info["config"]
+
+
+def test_the_dataset_carries_the_residual_scales_train_reads(tmp_path: Path) -> None:
+    """make-dataset --residuals puts residual-stats' flow scales into info.json; a run's
+    inputs read them from the dataset alone, and --residuals still overrides them."""
+    from anchortools.anchors.residuals import build_residual_stats
+    from anchortools.train.inputs import read_inputs
+
+    write_synthetic_stores(tmp_path, n_logs=4, duration_s=14.0, sample_every=4, seed=1)
+    write_synthetic_codebook(tmp_path / "cb", k=24)
+    build_residual_stats(tmp_path / "samples", tmp_path / "cb", tmp_path / "res")
+    scales = json.loads((tmp_path / "res" / "residuals.json").read_text())["scales"]
+    res = CliRunner().invoke(app, [
+        "make-dataset", str(tmp_path / "samples"), "--codebook", str(tmp_path / "cb"),
+        "--residuals", str(tmp_path / "res"), "-o", str(tmp_path / "ds"), "--json"])
+    assert res.exit_code == 0, res.output
+    info = json.loads((tmp_path / "ds" / "info.json").read_text())
+    jsonschema.validate(info, json.loads(SCHEMA.read_text()))
+    assert info["residuals"]["scales"] == {k: scales[k] for k in ("residual_std", "full_std")}
+    manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert manifest["inputs"]["residuals"]["path"] == str(tmp_path / "res" / "residuals.json")
+    # the folder moved away: the dataset alone gives the scales
+    (tmp_path / "res").rename(tmp_path / "res_moved")
+    shape = read_inputs(tmp_path / "ds").model_shape()
+    assert (shape["residual_scale"], shape["full_scale"]) == (scales["residual_std"],
+                                                              scales["full_std"])
+    # without --residuals: no scales (a run's default of 1)
+    make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "plain")
+    assert "residual_scale" not in read_inputs(tmp_path / "plain").model_shape()
+    # residuals of another codebook are refused, naming the file
+    write_synthetic_codebook(tmp_path / "cb2", k=12)
+    with pytest.raises(InputError, match="another codebook"):
+        make_dataset(tmp_path / "samples", tmp_path / "cb2", tmp_path / "x",
+                     residuals_dir=tmp_path / "res_moved")
+    assert not (tmp_path / "x").exists()

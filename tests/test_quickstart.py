@@ -14,7 +14,9 @@ import pytest
 from nbclient import NotebookClient
 
 REPO = Path(__file__).resolve().parents[1]
-STAGES = ["sim", "logs", "samples", "codebook", "targets", "residuals", "dataset"]
+#: (soft-targets is an export for other trainers: make-dataset labels its rows itself, so the
+#: quickstart writes no targets/)
+STAGES = ["sim", "logs", "samples", "codebook", "residuals", "dataset"]
 #: The model stages the quickstart ends with (tiny settings in the test).
 MODEL_STAGES = ["run", "eval", "drive"]
 TINY_TRAIN = {"STAGE1_EPOCHS": "1", "STAGE2_EPOCHS": "1", "HIDDEN": "32", "DRIVE_EPISODES": "2"}

@@ -69,6 +69,11 @@ def make_dataset_cmd(
     logs: Annotated[
         Path | None, typer.Option("--logs", help="Log store (ingest) for agents and camera frames.")
     ] = None,
+    residuals: Annotated[
+        Path | None,
+        typer.Option(help="residual-stats folder of the same codebook: its flow scales go into "
+                          "the dataset, so train needs no other folder."),
+    ] = None,
     mix: Annotated[
         str | None,
         typer.Option(
@@ -154,6 +159,7 @@ def make_dataset_cmd(
 
     \b
         anchortools make-dataset out/samples --codebook out/codebook --logs out/logs -o out/dataset
+        anchortools make-dataset out/samples --codebook out/cb --residuals out/res -o out/ds
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --mix driving=1,dream=1
         anchortools make-dataset out/samples --codebook out/cb -o out/ds --augment shift
         anchortools make-dataset out/samples --codebook out/cb --logs out/logs -o out/ds --images
@@ -185,7 +191,8 @@ def make_dataset_cmd(
 
     cfg = guarded(config, as_json=as_json)
     info = guarded(
-        lambda: make_dataset(samples, codebook, output, cfg, logs_dir=logs, overwrite=overwrite,
+        lambda: make_dataset(samples, codebook, output, cfg, logs_dir=logs,
+                             residuals_dir=residuals, overwrite=overwrite,
                              progress=not as_json),
         as_json=as_json,
     )

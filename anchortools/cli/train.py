@@ -89,7 +89,8 @@ def train_cmd(
     ] = None,
     residuals: Annotated[
         Path | None,
-        typer.Option(help="residual-stats folder (flow scales); default scales 1."),
+        typer.Option(help="residual-stats folder (flow scales); default: the scales the "
+                          "dataset carries (make-dataset --residuals), else 1."),
     ] = None,
     decision: Annotated[
         Decision | None, typer.Option(help=f"DAAR head (default {DEFAULT_DECISION}).")

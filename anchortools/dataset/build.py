@@ -53,6 +53,7 @@ from anchortools.dataset.inputs import (
     finite_column,
     log_partitions,
     read_parts,
+    read_residual_scales,
     sample_groups,
     vector_column,
 )
@@ -404,6 +405,7 @@ def make_dataset(
     config: DatasetConfig | None = None,
     *,
     logs_dir: str | Path | None = None,
+    residuals_dir: str | Path | None = None,
     overwrite: bool = False,
     progress: bool = False,
     **options: Any,
@@ -417,6 +419,9 @@ def make_dataset(
         config: every option of the build (:class:`DatasetConfig`; default its defaults).
             ``info.json`` records it, resolved, under ``config``.
         logs_dir: optional log store for agents and camera frames.
+        residuals_dir: optional ``residual-stats`` output (for the same codebook): its flow
+            scales go into ``info.json`` (``residuals``), so that training needs no other
+            folder.
         overwrite: replace an earlier dataset at ``out_dir``.
         progress: show progress on stderr (samples done; a bar on a terminal, else a line every
             few seconds: :mod:`anchortools.progress`).
@@ -435,7 +440,7 @@ def make_dataset(
         TypeError: an ``options`` key that is not a :class:`DatasetConfig` field.
     """
     samples_dir, codebook_dir = Path(samples_dir), Path(codebook_dir)
-    inputs_in = [samples_dir, codebook_dir, logs_dir]
+    inputs_in = [samples_dir, codebook_dir, logs_dir, residuals_dir]
     # refuse a bad -o before the work
     OutputDir(out_dir, overwrite=overwrite, inputs=inputs_in, kind="dataset")
     try:
@@ -459,6 +464,8 @@ def make_dataset(
         )
     if not 1 <= top_n <= anchors.shape[0]:
         raise InputError(codebook_dir, f"top_n={top_n} is outside [1, K={anchors.shape[0]}]")
+    residuals = (read_residual_scales(residuals_dir, codebook.sha256)
+                 if residuals_dir is not None else None)
     steps = int(spec["steps"])
     hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
     groups = sample_groups(samples_dir)
@@ -483,6 +490,8 @@ def make_dataset(
             "anchors_sha256": file_sha256(codebook_dir / "anchors.npy"),
         },
     }
+    if residuals is not None:
+        inputs["residuals"] = {k: residuals[k] for k in ("path", "residuals_json_sha256")}
     if logs_path is not None:
         read_manifest(logs_path, kind="log_store")
         parts = {t: log_partitions(logs_path, t) for t in ("poses", "agents", "frames")}
@@ -604,6 +613,7 @@ def make_dataset(
                 "safety": P.SAFETY_TOKEN,
                 "instruction_following": P.INSTRUCTION_FOLLOWING_TOKEN,
             },
+            "residuals": residuals,
             "mix": weights,
             "seed": int(seed),
             "split_fractions": dict(zip(SPLITS, (float(x) for x in split), strict=True)),

@@ -3,14 +3,16 @@ partitions, and the finite numeric columns the rows need (a bad one refused, nam
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from anchortools.errors import InputError, squash
 from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA
-from anchortools.store import read_parquet
+from anchortools.store import file_sha256, read_json, read_manifest, read_parquet
 
 __all__ = [
     "AGENT_COLUMNS",
@@ -20,6 +22,7 @@ __all__ = [
     "finite_column",
     "log_partitions",
     "read_parts",
+    "read_residual_scales",
     "sample_groups",
     "vector_column",
 ]
@@ -54,6 +57,39 @@ def log_partitions(logs_dir: Path, table: str) -> dict[str, list[Path]]:
         if d.is_dir() and d.name.startswith("log_id="):
             out[d.name.split("=", 1)[1]] = sorted(d.rglob("*.parquet"))
     return out
+
+
+#: The residual-stats scales a dataset carries (``info.json`` ``residuals.scales``) and a run
+#: uses to scale its flow targets.
+RESIDUAL_SCALES = ("residual_std", "full_std")
+
+
+def read_residual_scales(path: str | Path, codebook_sha256: str) -> dict[str, Any]:
+    """A ``residual-stats`` output (its folder or its ``residuals.json``), checked: made for
+    the codebook ``codebook_sha256``, with positive finite :data:`RESIDUAL_SCALES`.
+
+    Returns ``{"path", "residuals_json_sha256", "codebook_sha256", "scales"}`` (the scales
+    :data:`RESIDUAL_SCALES` only), what ``info.json`` records under ``residuals``.
+
+    Raises:
+        InputError: no residuals.json, another kind, another codebook, or no positive scales.
+    """
+    file = Path(path) / "residuals.json" if Path(path).is_dir() else Path(path)
+    if not file.is_file():
+        raise InputError(path, "no residuals.json (a residual-stats output folder)")
+    read_manifest(file.parent, kind="residuals")
+    res = read_json(file, kind="residuals")
+    if res.get("codebook_sha256") != codebook_sha256:
+        raise InputError(file, "residual statistics were computed for another codebook")
+    scales = res.get("scales")
+    if not isinstance(scales, dict) or not all(
+        isinstance(scales.get(k), (int, float)) and math.isfinite(scales[k]) and scales[k] > 0
+        for k in RESIDUAL_SCALES
+    ):
+        raise InputError(file, "residuals.json has no positive scales.residual_std / full_std")
+    return {"path": str(file.absolute()), "residuals_json_sha256": file_sha256(file),
+            "codebook_sha256": codebook_sha256,
+            "scales": {k: float(scales[k]) for k in RESIDUAL_SCALES}}
 
 
 #: Columns of the inputs every row is made from (a part lacking one is refused, naming it).

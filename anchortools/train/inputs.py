@@ -6,7 +6,6 @@ flow scales); the anchors come back in the dataset's export frame (mirrored for 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,9 +14,10 @@ import numpy as np
 
 from anchortools.anchors.codebook import load_codebook
 from anchortools.dataset.frames import points_to_frame
+from anchortools.dataset.inputs import read_residual_scales
 from anchortools.dataset.reader import read_info
 from anchortools.errors import InputError
-from anchortools.store import file_sha256, read_json, read_manifest
+from anchortools.store import file_sha256
 
 __all__ = ["RunInputs", "read_inputs"]
 
@@ -85,17 +85,15 @@ class RunInputs:
         return d
 
 
-def _residuals_file(path: Path) -> Path:
-    return path / "residuals.json" if path.is_dir() else path
-
-
 def read_inputs(
     dataset_dir: str | Path, codebook_dir: str | Path | None = None,
     residuals: str | Path | None = None
 ) -> RunInputs:
     """Read the dataset info, the codebook (by default the copy the dataset carries,
-    ``DATASET/codebook/``) and (optionally) ``residuals.json``, and check that they belong
-    together (same codebook, same steps and dt).
+    ``DATASET/codebook/``) and the residual scales (by default those the dataset carries,
+    ``info.json`` ``residuals``, where it was made with ``make-dataset --residuals``; else
+    ``residuals``' ``residuals.json``; else none), and check that they belong together (same
+    codebook, same steps and dt).
 
     Raises:
         InputError: a missing or unreadable input, or inputs built from different codebooks
@@ -122,22 +120,10 @@ def read_inputs(
     if anchors.shape[1] != int(spec["steps"]):
         raise InputError(codebook_dir, f"anchors have {anchors.shape[1]} steps, the dataset "
                          f"{spec['steps']}")
-    res, res_path = None, None
-    if residuals is not None:
-        res_path = _residuals_file(Path(residuals))
-        if not res_path.is_file():
-            raise InputError(residuals, "no residuals.json (a residual-stats output folder)")
-        read_manifest(res_path.parent, kind="residuals")
-        res = read_json(res_path, kind="residuals")
-        if res.get("codebook_sha256") != cb.sha256:
-            raise InputError(res_path, "residual statistics were computed for another codebook")
-        scales = res.get("scales")
-        if not isinstance(scales, dict) or not all(
-            isinstance(scales.get(k), (int, float)) and math.isfinite(scales[k]) and scales[k] > 0
-            for k in ("residual_std", "full_std")
-        ):
-            raise InputError(res_path, "residuals.json has no positive scales.residual_std / "
-                             "full_std")
+    res, res_path = info.get("residuals"), None  # the scales the dataset carries, if any
+    if residuals is not None:  # --residuals overrides them
+        res = read_residual_scales(residuals, cb.sha256)
+        res_path = Path(res["path"])
     labels = list(info["codebook"].get("labels") or cb.labels)
     return RunInputs(
         dataset_dir=dataset_dir.absolute(),
