@@ -330,8 +330,6 @@ def test_ros1_bag_with_other_suffix(shared_data: Path, tmp_path: Path) -> None:
 
 
 def test_cli_ingest_end_to_end(shared_data: Path, tmp_path: Path) -> None:
-    pytest.importorskip("anchortools.ingest.pipeline")
-    pytest.importorskip("anchortools.cli.ingest")
     import json
 
     import pyarrow.parquet as pq

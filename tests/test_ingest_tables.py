@@ -13,6 +13,7 @@ import pyarrow.feather as pf
 import pyarrow.parquet as pq
 import pymap3d as pm
 import pytest
+from conftest import SHARED_DATA as DATA  # ../shared/data, or ANCHORTOOLS_SHARED_DATA
 from scipy.spatial.transform import Rotation
 
 from anchortools.errors import InputError
@@ -20,7 +21,6 @@ from anchortools.ingest import table_reader
 from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.table_reader import read_comma2k19, read_kitti, read_table_file
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 AV2_SCEN = (
     DATA
     / "av2-api/0a1e6f0a-1817-4a98-b02e-db8c9327d151"
@@ -33,8 +33,8 @@ KITTI = DATA / "evo/KITTI_00_gt.txt"
 KITTI_TIMES = DATA / "evo/KITTI_00_gt_times.txt"
 COMMA = DATA / "comma2k19/b0c9d2329ad1606b_2018-08-02--08-34-47/40"
 
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason="shared real-data folder not present")
-pytestmark = needs_data
+#: the real logs are required: a missing folder fails (naming it), as everywhere in the suite
+pytestmark = pytest.mark.usefixtures("shared_data")
 
 OPT = IngestOptions()
 

@@ -291,7 +291,8 @@ def test_library_entry_returns_the_manifest_and_reads_partition_without_log_id(
 
 
 def test_through_ingest_on_real_logs(tmp_path: Path, shared_data: Path) -> None:
-    ingest_mod = pytest.importorskip("anchortools.ingest.pipeline")
+    from anchortools.ingest import pipeline as ingest_mod
+
     src = tmp_path / "kitti"
     src.mkdir()
     for name in ("KITTI_00_gt.txt", "KITTI_00_gt_times.txt"):

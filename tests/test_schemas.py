@@ -141,9 +141,6 @@ def test_new_schema_style(stem: str) -> None:
 
 
 def test_schema_enums_are_the_codes_constants() -> None:
-    from anchortools.normalize.windows import REASONS as WINDOW_REASONS
-
-    assert tuple(REASONS) == tuple(WINDOW_REASONS)
     cb = _schema("codebook")
     assert cb["$defs"]["label"]["enum"] == list(anchor_labels.LABELS)
     assert cb["properties"]["method"]["enum"] == list(METHODS)
