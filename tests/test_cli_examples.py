@@ -133,3 +133,43 @@ def test_every_option_the_docs_name_exists(doc: str, command: str, option: str) 
     names = {o for p in ROOT.commands[command].params
              for o in (*p.opts, *getattr(p, "secondary_opts", ()))}
     assert option in names, f"{doc}: anchortools {command} has no {option}"
+
+
+#: where a --help example may read from outside the examples: the real logs and your own
+EXTERNAL = ("../shared/data", "my_logs")
+#: Path parameters that name what a command writes
+WRITTEN = ("output", "plot")
+
+
+def _help_examples() -> list[list[str]]:
+    out = []
+    for command in COMMANDS:
+        doc = ROOT.commands[command].help or ""
+        out += _commands_in(doc.split("Example:", 1)[1])
+    return out
+
+
+def _paths(args: list[str]) -> tuple[set[str], set[str]]:
+    """(folders read, folders written) by one example, from its parsed Path parameters."""
+    name, rest = args[0], args[1:]
+    params = ROOT.commands[name].make_context(name, rest).params
+    read, written = set(), set()
+    for key, value in params.items():
+        for v in value if isinstance(value, (list, tuple)) else [value]:
+            if isinstance(v, Path):
+                (written if key in WRITTEN else read).add(v.as_posix().rstrip("/"))
+    return read, written
+
+
+def test_help_examples_chain() -> None:
+    """Copied in order (simulate, ingest, normalize, ... compare), the --help examples run:
+    every folder an example reads is one another example writes (or the real logs, or your own;
+    a file inside a written folder counts as written, as train's --config RUN/config.json)."""
+    examples = _help_examples()
+    parsed = [_paths(a) for a in examples]
+    written = set().union(*(w for _, w in parsed))
+    assert {"out/logs", "out/samples", "out/codebook", "out/dataset", "out/run"} <= written
+    for args, (read, _) in zip(examples, parsed, strict=True):
+        for r in read:
+            ok = any(r == w or r.startswith(w + "/") for w in (*EXTERNAL, *written))
+            assert ok, f"anchortools {' '.join(args)}: reads {r}, which no --help example writes"

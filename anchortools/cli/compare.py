@@ -33,7 +33,7 @@ def compare_cmd(
     Example:
 
     \b
-        anchortools compare runs/*.eval runs/*.drive -o out/compare
+        anchortools compare out/report out/drive -o out/compare
     """
     from anchortools.evaluate.compare import compare
 

@@ -159,10 +159,14 @@ def make_dataset_cmd(
 
     \b
         anchortools make-dataset out/samples --codebook out/codebook --logs out/logs -o out/dataset
-        anchortools make-dataset out/samples --codebook out/cb --residuals out/res -o out/ds
-        anchortools make-dataset out/samples --codebook out/cb -o out/ds --mix driving=1,dream=1
-        anchortools make-dataset out/samples --codebook out/cb -o out/ds --augment shift
-        anchortools make-dataset out/samples --codebook out/cb --logs out/logs -o out/ds --images
+        anchortools make-dataset out/samples --codebook out/codebook --residuals out/residuals \
+            -o out/dataset-res
+        anchortools make-dataset out/samples --codebook out/codebook -o out/dataset-mix \
+            --mix driving=1,dream=1
+        anchortools make-dataset out/samples --codebook out/codebook -o out/dataset-shift \
+            --augment shift
+        anchortools make-dataset out/samples --codebook out/codebook --logs out/logs \
+            -o out/dataset-img --images
     """
     from anchortools.dataset.build import make_dataset
 

@@ -47,7 +47,7 @@ def register(app: typer.Typer) -> None:
     @app.command("normalize")
     def normalize_cmd(
         logs: Annotated[Path, typer.Argument(help="Log store folder (from `anchortools ingest`).")],
-        out: Annotated[Path, typer.Option("-o", "--output", "--out",
+        output: Annotated[Path, typer.Option("-o", "--output", "--out",
                                           help="Sample store folder to write.")],
         preset: Annotated[
             Preset, typer.Option(help="Starting spec: 10 x 0.25 s or 8 x 0.5 s.")
@@ -108,7 +108,7 @@ def register(app: typer.Typer) -> None:
         Example:
 
         \b
-            anchortools normalize logs/ -o samples/ --preset navsim --stride 1.0 --json
+            anchortools normalize out/logs -o out/samples --preset navsim --stride 1.0 --json
         """
         from anchortools.normalize import from_preset, normalize
 
@@ -142,12 +142,13 @@ def register(app: typer.Typer) -> None:
             fractions = parse_split(split)
         except ValueError as err:
             raise fail(f"--split: {err}", as_json=as_json) from None
-        manifest = guarded(lambda: normalize(logs, out, spec, workers=workers, overwrite=overwrite,
-                                             split=fractions, split_seed=split_seed),
+        manifest = guarded(lambda: normalize(logs, output, spec, workers=workers,
+                                             overwrite=overwrite, split=fractions,
+                                             split_seed=split_seed),
                            as_json=as_json)
         summary = {
             "spec": manifest["spec"],
             "counts": manifest["counts"],
             "warnings": manifest["warnings"],
         }
-        emit(summary, as_json, _human(manifest, out), output=out)
+        emit(summary, as_json, _human(manifest, output), output=output)

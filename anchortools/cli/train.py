@@ -214,7 +214,7 @@ def train_cmd(
     \b
         anchortools train out/dataset -o out/run --stage1-epochs 2 --stage2-epochs 2
         anchortools train out/dataset -o out/run2 --config out/run/config.json --seed 1
-        anchortools train out/ds-img -o out/run-cam --vision patch --scene none
+        anchortools train out/dataset-img -o out/run-cam --vision patch --scene none
         torchrun --nproc_per_node 4 "$(which anchortools)" train out/dataset \\
             -o out/run --device cuda
     """
