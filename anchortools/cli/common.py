@@ -15,7 +15,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
-from anchortools.errors import AnchortoolsError, InputError, Interrupted
+from anchortools.errors import AnchortoolsError, InputError, Interrupted, squash
 
 __all__ = [
     "EXIT_BAD_INPUT",
@@ -51,7 +51,7 @@ def fail(message: str, code: int = EXIT_BAD_INPUT, *, as_json: bool = False) -> 
     ``as_json`` (the command's ``--json``) stdout also gets one document
     ``{"error": {"message", "exit_code"}}`` so a pipeline reading stdout sees the failure as
     JSON too."""
-    text = " ".join(message.split())
+    text = squash(message)
     typer.echo(f"error: {text}", err=True)
     if as_json:
         sys.stdout.write(json.dumps({"error": {"message": text, "exit_code": code}}) + "\n")
