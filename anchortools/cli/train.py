@@ -89,7 +89,8 @@ def train_cmd(
     ] = None,
     residuals: Annotated[
         Path | None,
-        typer.Option(help="residual-stats folder (flow scales); default scales 1."),
+        typer.Option(help="residual-stats folder (flow scales); default: the scales the "
+                          "dataset carries (make-dataset --residuals), else 1."),
     ] = None,
     decision: Annotated[
         Decision | None, typer.Option(help=f"DAAR head (default {DEFAULT_DECISION}).")
@@ -213,7 +214,7 @@ def train_cmd(
     \b
         anchortools train out/dataset -o out/run --stage1-epochs 2 --stage2-epochs 2
         anchortools train out/dataset -o out/run2 --config out/run/config.json --seed 1
-        anchortools train out/ds-img -o out/run-cam --vision patch --scene none
+        anchortools train out/dataset-img -o out/run-cam --vision patch --scene none
         torchrun --nproc_per_node 4 "$(which anchortools)" train out/dataset \\
             -o out/run --device cuda
     """
