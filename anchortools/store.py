@@ -39,12 +39,15 @@ __all__ = [
     "Background",
     "OutputDir",
     "OutputLock",
+    "arrow_from_numpy",
+    "arrow_strings",
     "check_not_input",
     "check_output",
     "clean_stale",
     "file_digest",
     "file_sha256",
     "load_npy",
+    "numpy_from_arrow",
     "parquet_rows",
     "parquet_schema",
     "plain_log_id",
@@ -586,6 +589,53 @@ def parquet_rows(path: str | Path) -> int:
         raise InputError(path, f"unreadable Parquet file: {one_line(err)}") from None
 
 
+# numpy <-> Arrow through buffers. pyarrow's own conversions (``pa.array``, ``to_numpy``, even
+# zero-copy) import pandas on first use (0.3-0.4 s of CPU a process); a stage that only moves
+# fixed-width columns and strings needs none of it.
+
+_NP_ARROW: dict[np.dtype[Any], pa.DataType] = {
+    np.dtype(t): f() for t, f in (
+        (np.int8, pa.int8), (np.int16, pa.int16), (np.int32, pa.int32), (np.int64, pa.int64),
+        (np.uint8, pa.uint8), (np.uint16, pa.uint16), (np.uint32, pa.uint32),
+        (np.uint64, pa.uint64), (np.float32, pa.float32), (np.float64, pa.float64))
+}
+_ARROW_NP = {t: d for d, t in _NP_ARROW.items()}
+
+
+def arrow_from_numpy(a: np.ndarray) -> pa.Array:
+    """A 1-D numeric numpy array as an Arrow array (its buffer shared, no nulls)."""
+    a = np.ascontiguousarray(a)
+    if a.ndim != 1 or a.dtype not in _NP_ARROW:
+        raise TypeError(f"a 1-D array of a fixed-width number type, got {a.dtype} {a.shape}")
+    return pa.Array.from_buffers(_NP_ARROW[a.dtype], len(a), [None, pa.py_buffer(a)])
+
+
+def numpy_from_arrow(arr: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """An Arrow array as numpy: a view of its buffer for a fixed-width number type without
+    nulls (chunks joined), pyarrow's ``to_numpy`` for anything else."""
+    dtype = _ARROW_NP.get(arr.type)
+    if isinstance(arr, pa.ChunkedArray):
+        if dtype is not None and arr.num_chunks != 1:  # (combine_chunks of none: pa.array)
+            return (np.concatenate([numpy_from_arrow(c) for c in arr.chunks])
+                    if arr.num_chunks else np.zeros(0, dtype))
+        arr = arr.chunk(0) if arr.num_chunks == 1 else arr.combine_chunks()
+    if dtype is None or arr.null_count:
+        return np.asarray(arr.to_numpy(zero_copy_only=False))
+    buf = arr.buffers()[1]
+    if buf is None or not len(arr):
+        return np.zeros(0, dtype)
+    return np.frombuffer(buf, dtype, count=len(arr), offset=arr.offset * dtype.itemsize)
+
+
+def arrow_strings(values: Iterable[str]) -> pa.Array:
+    """Python strings as an Arrow ``string`` array."""
+    data = [v.encode() for v in values]
+    offsets = np.zeros(len(data) + 1, np.int32)
+    offsets[1:] = np.cumsum(np.fromiter(map(len, data), np.int64, len(data)))
+    return pa.Array.from_buffers(pa.string(), len(data),
+                                 [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))])
+
+
 def read_parquet(
     path: str | Path, columns: Iterable[str] | None = None, *, required: Iterable[str] = ()
 ) -> pa.Table:
@@ -598,7 +648,10 @@ def read_parquet(
     cols = list(columns) if columns is not None else None
     parquet_schema(path, [*(cols or []), *required])
     try:
-        return plain_log_id(pq.read_table(path, columns=cols, partitioning=None))
+        # ParquetFile, not read_table: read_table goes through pyarrow.dataset, whose import
+        # imports pandas (0.3-0.9 s), for a single file it reads the same way
+        with pq.ParquetFile(path, pre_buffer=True) as pf:
+            return plain_log_id(pf.read(columns=cols))
     except (OSError, pa.ArrowException) as err:
         raise InputError(path, f"unreadable Parquet file: {one_line(err)}") from None
 
@@ -645,8 +698,8 @@ def with_log_id(table: pa.Table, log_id: str) -> pa.Table:
         i = table.column_names.index("log_id")
         field = table.schema.field(i).with_type(LOG_ID_TYPE)
         return table.set_column(i, field, plain.cast(LOG_ID_TYPE))
-    ids = pa.DictionaryArray.from_arrays(pa.array([0] * table.num_rows, pa.int32()),
-                                         pa.array([log_id]))
+    ids = pa.DictionaryArray.from_arrays(arrow_from_numpy(np.zeros(table.num_rows, np.int32)),
+                                         arrow_strings([log_id]))
     return table.add_column(0, pa.field("log_id", LOG_ID_TYPE, nullable=False), ids)
 
 

@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from anchortools.errors import InputError
-from anchortools.store import file_sha256, read_manifest, read_parquet
+from anchortools.store import file_sha256, numpy_from_arrow, read_manifest, read_parquet
 
 __all__ = [
     "FIT_SPLITS",
@@ -152,7 +152,7 @@ def _future_array(table: pa.Table, path: Path, steps: int) -> np.ndarray:
     flat = col.flatten()
     if flat.null_count:
         raise InputError(path, "column 'future' has null values")
-    arr = flat.to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
+    arr = numpy_from_arrow(flat).astype(np.float32, copy=False)
     arr = arr.reshape(len(table), steps, 2)
     bad = ~np.isfinite(arr).all(axis=(1, 2))
     if bad.any():

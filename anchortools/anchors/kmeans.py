@@ -18,7 +18,11 @@ thread scheduling.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
+import threading
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numba
 import numpy as np
@@ -30,10 +34,45 @@ __all__ = [
     "kmeans",
     "kmeans_plusplus",
     "lloyd",
+    "parallel_map",
     "warm_up",
 ]
 
 _CHUNK = 2048  # points per chunk of a pass (fixed, so the sums never depend on thread count)
+_TASK_CHUNKS = 16  # chunks per kernel call of a pass (the calls run on the threads)
+
+_POOL: cf.ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+T = TypeVar("T")
+
+
+def parallel_map(
+    fn: Callable[[int], T], items: range, each: Callable[[T], object] | None = None
+) -> list[T]:
+    """``[fn(i) for i in items]``, run on ``numba.config.NUMBA_NUM_THREADS`` threads of one
+    process-wide pool (serially when there is one thread or one item); ``each(result)`` is
+    called in the calling thread as the results come, in order.
+
+    For the serial kernels, which release the GIL: a stage calls them on slices side by side.
+    (``parallel=True`` kernels do the same work, but loading them from numba's cache costs a
+    fresh process 0.2-0.3 s more, and their calls are no faster.)
+    """
+    global _POOL
+    threads = max(1, int(numba.config.NUMBA_NUM_THREADS))
+    if threads == 1 or len(items) <= 1:
+        results: Iterable[T] = map(fn, items)
+    else:
+        with _POOL_LOCK:
+            if _POOL is None:
+                _POOL = cf.ThreadPoolExecutor(threads, thread_name_prefix="anchortools-kernel")
+        results = _POOL.map(fn, items)
+    out = []
+    for r in results:
+        out.append(r)
+        if each is not None:
+            each(r)
+    return out
 
 
 @dataclass
@@ -59,10 +98,11 @@ class KMeansResult:
     history: list[float] | None = None
 
 
-@numba.njit(parallel=True, cache=True)
+@numba.njit(nogil=True, cache=True)
 def _hamerly_pass(x, c, ct, half_sep, pmove, pmax, pmax2, rmax, first,
-                  labels, upper, lower, sums, counts, chunk):  # pragma: no cover (jit)
-    """One Lloyd assignment with Hamerly's bounds, plus per-chunk centre sums.
+                  labels, upper, lower, sums, counts, chunk, ch0, ch1):  # pragma: no cover (jit)
+    """One Lloyd assignment with Hamerly's bounds, plus per-chunk centre sums, of the chunks
+    ``ch0:ch1`` (one thread's share; no GIL held).
 
     ``upper[i]`` bounds the distance to the assigned centre from above, ``lower[i]`` the
     distance to every other centre from below. A point is rescanned (all K distances) only
@@ -70,10 +110,9 @@ def _hamerly_pass(x, c, ct, half_sep, pmove, pmax, pmax2, rmax, first,
     """
     n, d = x.shape
     k = c.shape[0]
-    nchunks = sums.shape[0]
-    changed = np.zeros(nchunks, np.int64)
-    scanned = np.zeros(nchunks, np.int64)
-    for ch in numba.prange(nchunks):
+    changed = 0
+    scanned = 0
+    for ch in range(ch0, ch1):
         acc = np.empty(k, np.float64)
         for j in range(k):
             counts[ch, j] = 0
@@ -125,16 +164,16 @@ def _hamerly_pass(x, c, ct, half_sep, pmove, pmax, pmax2, rmax, first,
             counts[ch, a] += 1
             for q in range(d):
                 sums[ch, a, q] += x[i, q]
-        changed[ch] = nch
-        scanned[ch] = nsc
-    return changed.sum(), scanned.sum()
+        changed += nch
+        scanned += nsc
+    return changed, scanned
 
 
-@numba.njit(parallel=True, cache=True)
-def _sqdist_to(x, c, labels, out):  # pragma: no cover (jit)
-    """Exact float64 squared distance of each point to its assigned centre."""
-    n, d = x.shape
-    for i in numba.prange(n):
+@numba.njit(nogil=True, cache=True)
+def _sqdist_to(x, c, labels, out, i0, i1):  # pragma: no cover (jit)
+    """Exact float64 squared distance of points ``i0:i1`` to their assigned centre."""
+    d = x.shape[1]
+    for i in range(i0, i1):
         a = labels[i]
         dd = 0.0
         for q in range(d):
@@ -169,10 +208,16 @@ class _Hamerly:
         rmax = int(order[0])
         pmax = float(self.pmove[rmax])
         pmax2 = float(self.pmove[order[1]]) if k > 1 else 0.0
-        changed, _ = _hamerly_pass(
-            self.x, c, np.ascontiguousarray(c.T), half_sep, self.pmove, pmax, pmax2, rmax,
-            self.first, self.labels, self.upper, self.lower, self.sums, self.counts, _CHUNK,
-        )
+        ct = np.ascontiguousarray(c.T)
+        nchunks = len(self.sums)
+
+        def part(ch0: int) -> int:
+            return int(_hamerly_pass(
+                self.x, c, ct, half_sep, self.pmove, pmax, pmax2, rmax, self.first,
+                self.labels, self.upper, self.lower, self.sums, self.counts, _CHUNK, ch0,
+                min(nchunks, ch0 + _TASK_CHUNKS))[0])
+
+        changed = sum(parallel_map(part, range(0, nchunks, _TASK_CHUNKS)))
         self.first = False
         return int(changed), self.sums.sum(axis=0), self.counts.sum(axis=0)
 
@@ -181,8 +226,12 @@ class _Hamerly:
         self.pmove = np.sqrt(((np.asarray(new, np.float64) - old) ** 2).sum(axis=1))
 
     def sqdist(self, centers: np.ndarray) -> np.ndarray:
-        out = np.empty(len(self.x), np.float64)
-        _sqdist_to(self.x, np.ascontiguousarray(centers, np.float64), self.labels, out)
+        n = len(self.x)
+        out = np.empty(n, np.float64)
+        c = np.ascontiguousarray(centers, np.float64)
+        step = _CHUNK * _TASK_CHUNKS
+        parallel_map(lambda i0: _sqdist_to(self.x, c, self.labels, out, i0, min(n, i0 + step)),
+                     range(0, n, step))
         return out
 
 

@@ -25,10 +25,19 @@ import numba
 import numpy as np
 import pyarrow as pa
 
+from anchortools.anchors.kmeans import parallel_map
 from anchortools.defaults import DEFAULT_GAMMA, DEFAULT_TOP_N
 from anchortools.errors import InputError
 from anchortools.schema import targets_schema
-from anchortools.store import Background, OutputDir, safe_id, write_manifest, write_partition
+from anchortools.store import (
+    Background,
+    OutputDir,
+    arrow_from_numpy,
+    numpy_from_arrow,
+    safe_id,
+    write_manifest,
+    write_partition,
+)
 
 __all__ = [
     "DEFAULT_GAMMA",
@@ -179,71 +188,70 @@ def _insert(cd, ci, m, dv, iv):  # pragma: no cover (jit)
     return m + 1 if m < cap else m
 
 
-@numba.njit(parallel=True, cache=True, fastmath=True)
-def _soft_kernel(traj, a_t, a64, top_n, inv_gamma, ids_out, w_out, d_out):  # pragma: no cover
-    n, t = traj.shape[0], traj.shape[1]
+@numba.njit(nogil=True, cache=True, fastmath=True)
+def _soft_kernel(traj, a_t, a64, top_n, inv_gamma, ids_out, w_out, d_out,
+                 i0, i1):  # pragma: no cover (jit)
+    """Rows ``i0:i1`` of the soft targets (one thread's share; no GIL held)."""
+    t = traj.shape[1]
     k = a_t.shape[2]
     n_cand = min(k, top_n + 1)
-    block = 64
-    nblocks = (n + block - 1) // block
-    for b in numba.prange(nblocks):
-        acc = np.empty(k, np.float32)
-        c32 = np.empty(n_cand, np.float32)
-        sc = np.empty(n_cand, np.int64)
-        cd = np.empty(top_n, np.float64)
-        ci = np.empty(top_n, np.int64)
-        wt = np.empty(top_n, np.float64)
-        for i in range(b * block, min(n, (b + 1) * block)):
-            # pass 1, float32 and SIMD over the anchors: screen the n_cand nearest
-            acc[:] = 0.0
-            for s in range(t):
-                x = traj[i, s, 0]
-                y = traj[i, s, 1]
-                ax = a_t[s, 0]
-                ay = a_t[s, 1]
-                for j in range(k):
-                    dx = x - ax[j]
-                    dy = y - ay[j]
-                    acc[j] += np.sqrt(dx * dx + dy * dy)
-            m = 0
-            thr = np.float32(np.inf)
+    acc = np.empty(k, np.float32)
+    c32 = np.empty(n_cand, np.float32)
+    sc = np.empty(n_cand, np.int64)
+    cd = np.empty(top_n, np.float64)
+    ci = np.empty(top_n, np.int64)
+    wt = np.empty(top_n, np.float64)
+    for i in range(i0, i1):
+        # pass 1, float32 and SIMD over the anchors: screen the n_cand nearest
+        acc[:] = 0.0
+        for s in range(t):
+            x = traj[i, s, 0]
+            y = traj[i, s, 1]
+            ax = a_t[s, 0]
+            ay = a_t[s, 1]
             for j in range(k):
-                dj = acc[j]
-                if dj >= thr:
-                    continue
-                p = m if m < n_cand else n_cand - 1
-                while p > 0 and c32[p - 1] > dj:
-                    if p < n_cand:
-                        c32[p] = c32[p - 1]
-                        sc[p] = sc[p - 1]
-                    p -= 1
-                c32[p] = dj
-                sc[p] = j
-                if m < n_cand:
-                    m += 1
-                if m == n_cand:
-                    thr = c32[n_cand - 1]
-            # pass 2: exact float64 distances of the top_n screened, sorted by (distance, id)
-            m = 0
-            for r in range(top_n):
-                m = _insert(cd, ci, m, _exact_sum(traj, i, a64, sc[r]), sc[r])
-            # exact unless an unscreened anchor could be within float32 error of the n-th:
-            # then recompute all K in float64 (rare: near-ties)
-            if n_cand == top_n + 1:
-                bound = np.float64(c32[n_cand - 1]) * (1.0 - 1e-5) - 1e-6
-                if cd[top_n - 1] >= bound:
-                    m = 0
-                    for j in range(k):
-                        m = _insert(cd, ci, m, _exact_sum(traj, i, a64, j), j)
-            d0 = cd[0]
-            tot = 0.0
-            for r in range(top_n):
-                wt[r] = np.exp(-(cd[r] - d0) * inv_gamma)
-                tot += wt[r]
-            for r in range(top_n):
-                ids_out[i, r] = ci[r]
-                d_out[i, r] = cd[r] / t
-                w_out[i, r] = wt[r] / tot
+                dx = x - ax[j]
+                dy = y - ay[j]
+                acc[j] += np.sqrt(dx * dx + dy * dy)
+        m = 0
+        thr = np.float32(np.inf)
+        for j in range(k):
+            dj = acc[j]
+            if dj >= thr:
+                continue
+            p = m if m < n_cand else n_cand - 1
+            while p > 0 and c32[p - 1] > dj:
+                if p < n_cand:
+                    c32[p] = c32[p - 1]
+                    sc[p] = sc[p - 1]
+                p -= 1
+            c32[p] = dj
+            sc[p] = j
+            if m < n_cand:
+                m += 1
+            if m == n_cand:
+                thr = c32[n_cand - 1]
+        # pass 2: exact float64 distances of the top_n screened, sorted by (distance, id)
+        m = 0
+        for r in range(top_n):
+            m = _insert(cd, ci, m, _exact_sum(traj, i, a64, sc[r]), sc[r])
+        # exact unless an unscreened anchor could be within float32 error of the n-th:
+        # then recompute all K in float64 (rare: near-ties)
+        if n_cand == top_n + 1:
+            bound = np.float64(c32[n_cand - 1]) * (1.0 - 1e-5) - 1e-6
+            if cd[top_n - 1] >= bound:
+                m = 0
+                for j in range(k):
+                    m = _insert(cd, ci, m, _exact_sum(traj, i, a64, j), j)
+        d0 = cd[0]
+        tot = 0.0
+        for r in range(top_n):
+            wt[r] = np.exp(-(cd[r] - d0) * inv_gamma)
+            tot += wt[r]
+        for r in range(top_n):
+            ids_out[i, r] = ci[r]
+            d_out[i, r] = cd[r] / t
+            w_out[i, r] = wt[r] / tot
 
 
 def compute_soft_targets(
@@ -274,24 +282,40 @@ def compute_soft_targets(
     n = traj.shape[0]
     if n == 0:
         return _empty(top_n)
-    # Pass 1 screens the top_n + 1 nearest in float32 with the anchors as (T, 2, K) (SIMD over
-    # contiguous k); pass 2 recomputes the top_n exactly in float64 and sorts them by (d, id),
-    # falling back to all K in float64 when the screening gap is within float32 error.
-    a64 = np.ascontiguousarray(anchors, dtype=np.float64)
-    a_t = np.ascontiguousarray(np.transpose(a64, (1, 2, 0)).astype(np.float32))
-    t = traj.shape[1]
-    ids = np.empty((n, top_n), np.int64)
+    ids = np.empty((n, top_n), np.int16)
     w = np.empty((n, top_n), np.float32)
     d = np.empty((n, top_n), np.float32)
-    # the kernel works on sums; gamma applies to the mean distance (sum / T)
-    _soft_kernel(traj, a_t, a64, top_n, 1.0 / (gamma * t), ids, w, d)
-    return SoftTargets(
-        anchor_id=ids[:, 0].astype(np.int16),
-        anchor_dist=d[:, 0].copy(),
-        topn_ids=ids.astype(np.int16),
-        topn_weights=w,
-        topn_dist=d,
-    )
+    _soft_into(traj, anchors, top_n, gamma, ids, w, d)
+    return SoftTargets(anchor_id=ids[:, 0].copy(), anchor_dist=d[:, 0].copy(), topn_ids=ids,
+                       topn_weights=w, topn_dist=d)
+
+
+#: Rows of one kernel call.
+_ROWS = 8192
+
+
+def _soft_into(
+    traj: np.ndarray, anchors: np.ndarray, top_n: int, gamma: float, ids: np.ndarray,
+    w: np.ndarray, d: np.ndarray, progress: Callable[[int], None] | None = None,
+) -> None:
+    """Fill ``ids`` (N, top_n) int16, ``w`` and ``d`` (N, top_n) float32 with the soft targets
+    of ``traj`` (C-contiguous float32, checked by the caller), ``_ROWS`` rows a kernel call,
+    the calls on :func:`~anchortools.anchors.kmeans.parallel_map`'s threads. Pass 1 screens the
+    ``top_n + 1`` nearest in float32 with the anchors as (T, 2, K) (SIMD over contiguous k);
+    pass 2 recomputes the ``top_n`` exactly in float64 and sorts them by (d, id), falling
+    back to all K in float64 when the screening gap is within float32 error.
+    """
+    a64 = np.ascontiguousarray(anchors, dtype=np.float64)
+    a_t = np.ascontiguousarray(np.transpose(a64, (1, 2, 0)).astype(np.float32))
+    n, t = traj.shape[:2]
+    inv = 1.0 / (gamma * t)  # the kernel works on sums; gamma applies to the mean (sum / T)
+
+    def rows(i0: int) -> int:
+        i1 = min(n, i0 + _ROWS)
+        _soft_kernel(traj, a_t, a64, top_n, inv, ids, w, d, i0, i1)
+        return i1 - i0
+
+    parallel_map(rows, range(0, n, _ROWS), progress)
 
 
 def warm_up(anchors: np.ndarray, top_n: int = 1) -> None:
@@ -349,30 +373,30 @@ def build_soft_targets(
     with Background(warm_up, cb.anchors, top_n):  # a failed load is left to the call to raise
         fut = read_future_table(samples)
     schema = targets_schema(top_n)
-    st_parts, chunk = [], 65536
-    for i in range(0, len(fut), chunk):
-        st_parts.append(compute_soft_targets(fut.traj[i : i + chunk], cb.anchors, top_n, gamma))
-        if progress is not None:
-            progress(min(chunk, len(fut) - i))
-    st = _empty(top_n)
-    if st_parts:
-        st = SoftTargets(*(np.concatenate(f) for f in zip(*st_parts, strict=True)))
-    # group the rows by log, logs in order of first appearance (dictionary codes are)
+    n = len(fut)
+    ids, w = np.empty((n, top_n), np.int16), np.empty((n, top_n), np.float32)
+    d = np.empty((n, top_n), np.float32)
+    if n:
+        _soft_into(fut.traj, cb.anchors, top_n, gamma, ids, w, d, progress)
+    st = SoftTargets(ids[:, 0], d[:, 0], ids, w, d)
+    # group the rows by log, logs in order of first appearance (dictionary codes are);
+    # numpy and Arrow meet through buffers (pyarrow's conversions import pandas)
     enc = fut.log_ids.combine_chunks().dictionary_encode()
-    codes = enc.indices.to_numpy(zero_copy_only=False)
+    codes = numpy_from_arrow(enc.indices)
     logs = enc.dictionary.to_pylist()
+
+    def fsl(a: np.ndarray) -> pa.Array:
+        return pa.FixedSizeListArray.from_arrays(arrow_from_numpy(a.ravel()), top_n)
 
     def write(c: int, log: Any, tmp: Path) -> None:
         rows = np.flatnonzero(codes == c)
         table = pa.table(
             {
-                "sample_id": fut.sample_ids.take(pa.array(rows)),
-                "anchor_id": pa.array(st.anchor_id[rows], pa.int16()),
-                "anchor_dist": pa.array(st.anchor_dist[rows], pa.float32()),
-                "topn_ids": pa.FixedSizeListArray.from_arrays(
-                    pa.array(st.topn_ids[rows].ravel(), pa.int16()), top_n),
-                "topn_weights": pa.FixedSizeListArray.from_arrays(
-                    pa.array(st.topn_weights[rows].ravel(), pa.float32()), top_n),
+                "sample_id": fut.sample_ids.take(arrow_from_numpy(rows)),
+                "anchor_id": arrow_from_numpy(st.anchor_id[rows]),
+                "anchor_dist": arrow_from_numpy(st.anchor_dist[rows]),
+                "topn_ids": fsl(st.topn_ids[rows]),
+                "topn_weights": fsl(st.topn_weights[rows]),
             },
             schema=schema,
         )
