@@ -39,8 +39,10 @@ from anchortools.schema import FORMAT_VERSION
 from anchortools.store import (
     Background,
     OutputDir,
+    arrow_strings,
     file_sha256,
     load_npy,
+    numpy_from_arrow,
     parquet_rows,
     read_json,
     read_manifest,
@@ -365,14 +367,25 @@ def build_codebook(
                          max_iter=max_iter, tol=tol, init=init)
     warnings: list[str] = list(fit_warnings)
     held_cov: dict[str, float] | None = None
+    labels: list[str] = []
+
+    def draw_fan() -> Background:
+        """Label the anchors and draw fan.png (to memory) in a thread, while the nearest
+        anchors of every sample are found (numba, no GIL)."""
+        labels.extend(_labels.label_anchors(est.anchors_, dt))
+        title = f"K={k} anchors, {steps} x {dt:g} s (ego frame, x forward)"
+        return Background(_plots.png_bytes,
+                          lambda f: _plots.plot_fan(est.anchors_, labels, f, title=title))
+
     if method == "lloyd":
         # the kernels' load while Arrow reads (a failed load is left to the fit to raise)
         with Background(_warm_up, 2 * steps, k):
             everything = read_future_table(samples)
+        # (numpy and Arrow meet through buffers: pyarrow's conversions import pandas)
         mask = (np.ones(len(everything), bool) if fit_logs is None
-                else pc.is_in(everything.log_ids, value_set=pa.array(sorted(fit_logs),
-                                                                     pa.string()))
-                .to_numpy(zero_copy_only=False).astype(bool, copy=False))
+                else numpy_from_arrow(pc.cast(pc.is_in(everything.log_ids,
+                                                       value_set=arrow_strings(sorted(fit_logs))),
+                                              pa.uint8())).astype(bool))
         fut_traj = np.ascontiguousarray(everything.traj[mask])
         n = len(fut_traj)
         if n < k:
@@ -381,6 +394,7 @@ def build_codebook(
             est.fit(fut_traj, progress=progress)
         except ValueError as err:
             raise InputError(samples, str(err)) from None
+        fan = draw_fan()
         anchor_id, dist = nearest_anchor(fut_traj, est.anchors_)
         if (~mask).any():
             held_cov = coverage_stats(nearest_anchor(everything.traj[~mask], est.anchors_)[1])
@@ -401,6 +415,7 @@ def build_codebook(
             est.fit_chunks(chunks, n, steps, progress=progress)
         except ValueError as err:
             raise InputError(samples, str(err)) from None
+        fan = draw_fan()
         ids, ds = [], []
         for traj in chunks():
             a, d = nearest_anchor(traj, est.anchors_)
@@ -411,7 +426,6 @@ def build_codebook(
         warnings.append(f"k-means stopped at max_iter={est.n_iter_} before converging")
     if est.n_reseeded_:
         warnings.append(f"{est.n_reseeded_} empty clusters were re-seeded")
-    labels = _labels.label_anchors(est.anchors_, dt)
     nearest_counts = np.bincount(anchor_id.astype(np.int64), minlength=k)
     if (nearest_counts == 0).any():
         warnings.append(f"{int((nearest_counts == 0).sum())} anchors are nobody's nearest "
@@ -455,8 +469,7 @@ def build_codebook(
         np.save(tmp / "anchors.npy", est.anchors_.astype(np.float32))
         info["anchors_sha256"] = file_sha256(tmp / "anchors.npy")
         (tmp / "codebook.json").write_text(json.dumps(info, indent=2) + "\n")
-        _plots.plot_fan(est.anchors_, labels, tmp / "fan.png",
-                 title=f"K={k} anchors, {steps} x {dt:g} s (ego frame, x forward)")
+        (tmp / "fan.png").write_bytes(fan.result())
         _plots.plot_coverage(dist, tmp / "coverage.png")
         write_manifest(
             tmp, "codebook",

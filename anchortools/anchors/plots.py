@@ -3,14 +3,24 @@
 from __future__ import annotations
 
 import contextlib
+import io
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from anchortools.anchors.labels import LABELS
 
-__all__ = ["label_colour", "plot_coverage", "plot_fan", "plot_residual_hist", "prefetch"]
+__all__ = [
+    "label_colour",
+    "plot_coverage",
+    "plot_fan",
+    "plot_residual_hist",
+    "png_bytes",
+    "prefetch",
+]
 
 _COLOURS = {
     "stop": "#d62728",
@@ -61,7 +71,16 @@ def _plt():
     return plt
 
 
-def plot_fan(anchors: np.ndarray, labels: list[str], path: str | Path, title: str = "") -> None:
+def png_bytes(draw: Callable[[BinaryIO], None]) -> bytes:
+    """The PNG file ``draw(file)`` writes (e.g. ``lambda f: plot_fan(anchors, labels, f)``), as
+    bytes: a figure drawn in a thread before its output folder is opened."""
+    buf = io.BytesIO()
+    draw(buf)
+    return buf.getvalue()
+
+
+def plot_fan(anchors: np.ndarray, labels: list[str], path: str | Path | BinaryIO,
+             title: str = "") -> None:
     """All anchors in the ego frame, x forward drawn up, y left drawn left, coloured by label."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 8), dpi=110)
