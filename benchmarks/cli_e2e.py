@@ -19,7 +19,7 @@ polars / the mcap library, call scikit-learn / numpy / mcap_ros2, write the resu
   of the odometry, written as a poses Parquet file.
 
 Run: ``python benchmarks/cli_e2e.py [--n 1000000] [--size-gb 0.8] [--repeat 3]
-[--only codebook,soft_targets,ingest] [--workdir DIR] [--keep]``
+[--only codebook,soft_targets,ingest] [--baseline OTHER_CHECKOUT] [--workdir DIR] [--keep]``
 """
 
 from __future__ import annotations
@@ -260,7 +260,9 @@ def _compare(name: str, contenders: list[Contender], repeat: int) -> dict[str, f
     cpu = {f"{label} cpu": statistics.median(c for _, c in v) for label, v in times.items()}
     user = contenders[-1][0]
     for label, v in times.items():
-        ratio = "" if label == user else f"  user's / this {med[user] / med[label]:5.2f}x"
+        ratio = "" if label == user else (
+            f"  user's / this {med[user] / med[label]:5.2f}x wall, "
+            f"{cpu[user + ' cpu'] / cpu[label + ' cpu']:5.2f}x CPU")
         print(f"{name:14s} {label:18s} {med[label]:7.2f} s wall, {cpu[label + ' cpu']:7.2f} s "
               f"CPU{ratio}   (wall: {', '.join(f'{w:.2f}' for w, _ in v)})", flush=True)
     return {**med, **cpu}
@@ -274,14 +276,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--k", type=int, default=100)
     ap.add_argument("--top-n", type=int, default=8)
     ap.add_argument("--only", default=",".join(WORKS),
-                    help=f"comma-separated subset of {','.join(WORKS)}")
+                    help=f"comma-separated subset of {','.join(WORKS)} (or the command names "
+                         "build-codebook, soft-targets)")
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true", help="keep the generated inputs")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another anchortools checkout whose commands run alongside (before "
                          "and after a change, in one run)")
     args = ap.parse_args(argv)
-    only = [w.strip() for w in args.only.split(",") if w.strip()]
+    aliases = {"build-codebook": "codebook", "soft-targets": "soft_targets"}
+    only = [aliases.get(w.strip(), w.strip()) for w in args.only.split(",") if w.strip()]
     unknown = set(only) - set(WORKS)
     if unknown:
         ap.error(f"--only: unknown {sorted(unknown)}")
@@ -310,7 +314,10 @@ def main(argv: list[str] | None = None) -> int:
         u = med["user's script"]
         results[name] = {**{f"{k} s": v for k, v in med.items()},
                          **{f"ratio ({k})": u / v for k, v in med.items()
-                            if not k.endswith(" cpu") and k != "user's script"}, **extra}
+                            if not k.endswith(" cpu") and k != "user's script"},
+                         **{f"CPU ratio ({k[:-4]})": med["user's script cpu"] / v
+                            for k, v in med.items()
+                            if k.endswith(" cpu") and k != "user's script cpu"}, **extra}
 
     for label, root in roots:  # which code each label runs
         where = subprocess.run(

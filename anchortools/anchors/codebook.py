@@ -72,7 +72,8 @@ class AnchorCodebook:
         n_init: k-means++ + warm-start runs, the best kept (ignored with ``init``).
         max_iter: full-data Lloyd iterations at most (``lloyd``), passes over the data
             (``minibatch``).
-        tol: Lloyd stops when at most ``tol * N`` points change cluster in an iteration.
+        tol: Lloyd stops when at most ``tol * N`` points change cluster in an iteration, or
+            the centres' squared shift is at most ``tol`` times the data's mean variance.
         init: optional ``(K, T, 2)`` initial anchors (refit an existing codebook).
         init_sample: points the k-means++ seeding sees.
         warm_sample: points of the warm-start Lloyd.
@@ -93,7 +94,7 @@ class AnchorCodebook:
         seed: int = 0,
         n_init: int = 12,
         max_iter: int | None = None,
-        tol: float = 1e-4,
+        tol: float = _km.DEFAULT_TOL,
         init: np.ndarray | None = None,
         init_sample: int = 20_000,
         warm_sample: int = 50_000,
@@ -322,7 +323,7 @@ def build_codebook(
     max_iter: int | None = None,
     method: str = "lloyd",
     init_from: str | Path | None = None,
-    tol: float = 1e-4,
+    tol: float = _km.DEFAULT_TOL,
     overwrite: bool = False,
     progress: Callable[[int], None] | None = None,
     fit_split: str = "train",

@@ -28,6 +28,7 @@ import numba
 import numpy as np
 
 __all__ = [
+    "DEFAULT_TOL",
     "KMeansResult",
     "assign",
     "has_at_least_distinct",
@@ -37,6 +38,15 @@ __all__ = [
     "parallel_map",
     "warm_up",
 ]
+
+#: Stopping tolerance of :func:`kmeans`: at most ``tol * N`` points change cluster in an
+#: iteration, or the centres' squared shift is at most ``tol`` times the data's mean
+#: per-feature variance (scikit-learn's tolerance). On 800k ego futures, K=100, seed 0, 1e-5
+#: runs 289 full iterations instead of 92 for 0.17 % less inertia at 1.6x the k-means time:
+#: the late iterations still rescan ~20k boundary points each. What separates the result from
+#: another k-means++ run's is which local optimum the init falls in (+-0.4 % between seeds,
+#: scikit-learn's included), not where the iterations stop (docs/benchmarks.md).
+DEFAULT_TOL = 1e-4
 
 _CHUNK = 2048  # points per chunk of a pass (fixed, so the sums never depend on thread count)
 _TASK_CHUNKS = 16  # chunks per kernel call of a pass (the calls run on the threads)
@@ -59,7 +69,7 @@ def parallel_map(
     fresh process 0.2-0.3 s more, and their calls are no faster.)
     """
     global _POOL
-    threads = max(1, int(numba.config.NUMBA_NUM_THREADS))
+    threads = max(1, int(numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
     if threads == 1 or len(items) <= 1:
         results: Iterable[T] = map(fn, items)
     else:
@@ -384,7 +394,7 @@ def kmeans(
     seed: int = 0,
     n_init: int = 12,
     max_iter: int = 300,
-    tol: float = 1e-4,
+    tol: float = DEFAULT_TOL,
     init: np.ndarray | None = None,
     init_sample: int = 20_000,
     warm_sample: int = 50_000,
@@ -400,7 +410,8 @@ def kmeans(
         n_init: independent k-means++ + warm-start runs; the one with the lowest warm-start
             inertia is refined on all points. Ignored when ``init`` is given.
         max_iter: full-data Lloyd iterations at most.
-        tol: stop when at most ``tol * N`` points change cluster in an iteration.
+        tol: stop when at most ``tol * N`` points change cluster in an iteration, or the
+            centres' squared shift is at most ``tol`` times the data's mean variance.
         init: ``(k, D)`` initial centres (e.g. an existing codebook); skips seeding.
         init_sample: points the k-means++ seeding sees.
         warm_sample: points of the warm-start Lloyd (0 disables the warm start).
