@@ -6,7 +6,7 @@ The recipe (see docs/anchors.md):
    ``init_sample`` points, once per init;
 2. a warm start: Lloyd iterations on a larger subsample (``warm_sample`` points) until its
    assignments settle; the init with the lowest subsample inertia wins;
-3. full Lloyd iterations on all points, each one parallel pass over fixed chunks
+3. full Lloyd iterations on all points, each one pass over fixed chunks in threads
    (assignment with Hamerly's upper/lower bounds, so that only points whose bounds cannot prove
    their cluster are rescanned; per-chunk centre sums), until at most ``tol * N`` points
    change cluster (or ``max_iter``). The assignments are exactly Lloyd's.

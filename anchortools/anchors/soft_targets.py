@@ -8,10 +8,11 @@ Distance between a trajectory and an anchor is the paper's (Eq. "anchor distance
 k-means minimises). The target puts weight ``exp(-d/gamma)`` on each of the ``top_n`` nearest
 anchors, renormalised over those ``top_n``; every other anchor gets 0.
 
-:func:`compute_soft_targets` is the fast path (a numba kernel, parallel over trajectories:
-float32 screening of the N + 1 nearest, float64 re-ranking, an all-K float64 fallback on
-near-ties); :func:`compute_soft_targets_numpy` is the plain-numpy reference with the same
-results. Ties in distance are broken by the lower anchor id, in both.
+:func:`compute_soft_targets` is the fast path (a numba kernel that releases the GIL, run on
+slices of the trajectories in threads: float32 screening of the N + 1 nearest, float64
+re-ranking, an all-K float64 fallback on near-ties); :func:`compute_soft_targets_numpy` is the
+plain-numpy reference with the same results. Ties in distance are broken by the lower anchor
+id, in both.
 """
 
 from __future__ import annotations
