@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 import pytest
 from sklearn.cluster import KMeans
@@ -61,6 +62,21 @@ def test_same_seed_bit_identical_different_seed_differs():
     assert a.centers.tobytes() == b.centers.tobytes()
     assert a.inertia == b.inertia
     assert a.centers.tobytes() != c.centers.tobytes()
+
+
+def test_threaded_passes_are_bit_identical_to_one_thread(monkeypatch):
+    # enough points for several kernel calls per pass (the calls run on the thread pool)
+    x, _ = _blobs(n=3 * km._CHUNK * km._TASK_CHUNKS + 123, k=10, d=5, seed=8, spread=1.5)
+    init = x[np.random.default_rng(0).choice(len(x), 10, replace=False)]
+    many = km.lloyd(x, init, max_iter=50, tol=0.0)
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 1)
+    one = km.lloyd(x, init, max_iter=50, tol=0.0)
+    np.testing.assert_array_equal(many.centers, one.centers)
+    np.testing.assert_array_equal(many.labels, one.labels)
+    assert many.inertia == one.inertia and many.n_iter == one.n_iter
+    d2 = ((x[:, None, :].astype(np.float64) - many.centers[None].astype(np.float64)) ** 2).sum(-1)
+    np.testing.assert_array_equal(many.labels, d2.argmin(1))
+    assert np.isclose(many.inertia, d2.min(1).sum(), rtol=1e-9)
 
 
 def test_empty_cluster_is_reseeded_with_farthest_point():

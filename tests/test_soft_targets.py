@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numba
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -49,6 +50,20 @@ def test_matches_float64_reference(top_n, gamma):
     assert np.allclose(st.topn_weights.astype(np.float64).sum(1), 1.0, atol=1e-6)
     assert (np.diff(st.topn_dist, axis=1) >= 0).all()
     assert (np.diff(st.topn_weights, axis=1) <= 1e-7).all()
+
+
+def test_threaded_slices_match_reference_and_one_thread(monkeypatch):
+    # more rows than one kernel call: the slices run on the thread pool
+    traj, anchors = _data(n=2 * stm._ROWS + 77, k=40, seed=9)
+    st = compute_soft_targets(traj, anchors, top_n=6, gamma=0.4)
+    ids, dist, w, _ = _ref(traj, anchors, 6, 0.4)
+    np.testing.assert_array_equal(st.topn_ids, ids)
+    assert np.abs(st.topn_dist - dist).max() <= 1e-5
+    assert np.abs(st.topn_weights - w).max() <= 1e-6
+    monkeypatch.setattr(numba.config, "NUMBA_NUM_THREADS", 1)
+    one = compute_soft_targets(traj, anchors, top_n=6, gamma=0.4)
+    for a, b in zip(st, one, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_numpy_reference_agrees_with_kernel():
@@ -116,6 +131,22 @@ def store(tmp_path_factory):
     write_sample_store(root / "samples", traj, dt=0.25, n_logs=3)
     build_codebook(root / "samples", root / "codebook", k=30, seed=0)
     return root, traj
+
+
+def test_stage_does_not_import_pandas(store, tmp_path):
+    """soft-targets moves numpy and Arrow through buffers: no pandas import (0.3-0.4 s)."""
+    import subprocess
+    import sys
+
+    root, _ = store
+    code = (f"import sys\nfrom anchortools.anchors.soft_targets import build_soft_targets\n"
+            f"build_soft_targets({str(root / 'samples')!r}, {str(root / 'codebook')!r}, "
+            f"{str(tmp_path / 't')!r})\nprint('pandas' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "False"
+    assert sorted(p.parent.name for p in (tmp_path / "t" / "targets").rglob("*.parquet")) == [
+        "log_id=log000", "log_id=log001", "log_id=log002"]
 
 
 def test_cli_writes_targets(store):

@@ -45,3 +45,58 @@ def test_safe_id() -> None:
         == "b0c9d2329ad1606b_2018-08-02--08-34-47_40"
     )
     assert safe_id("..") == "log"
+
+
+def test_numpy_arrow_buffers_round_trip() -> None:
+    import numpy as np
+    import pyarrow as pa
+
+    from anchortools.store import arrow_from_numpy, arrow_strings, numpy_from_arrow
+
+    for dtype in (np.int8, np.int16, np.int32, np.int64, np.uint16, np.float32, np.float64):
+        a = (np.arange(11) * 3 - 7).astype(dtype)
+        arr = arrow_from_numpy(a)
+        assert arr.type == pa.from_numpy_dtype(dtype) and arr.to_pylist() == a.tolist()
+        np.testing.assert_array_equal(numpy_from_arrow(arr), a)
+        # a slice keeps its offset; chunks are joined in order
+        np.testing.assert_array_equal(numpy_from_arrow(arr.slice(3, 5)), a[3:8])
+        chunked = pa.chunked_array([arr.slice(0, 4), arr.slice(6)])
+        np.testing.assert_array_equal(numpy_from_arrow(chunked), np.r_[a[:4], a[6:]])
+    assert numpy_from_arrow(pa.chunked_array([], pa.float32())).dtype == np.float32
+    assert len(numpy_from_arrow(arrow_from_numpy(np.zeros(0, np.int16)))) == 0
+    # strided input is copied contiguous, a 2-D or object array refused
+    np.testing.assert_array_equal(numpy_from_arrow(arrow_from_numpy(np.arange(10)[::3])),
+                                  [0, 3, 6, 9])
+    with pytest.raises(TypeError):
+        arrow_from_numpy(np.zeros((2, 2)))
+    # nulls and other types fall back to pyarrow's own conversion
+    with_null = pa.array([1.0, None, 3.0], pa.float64())
+    assert np.isnan(numpy_from_arrow(with_null)[1])
+    assert numpy_from_arrow(pa.array(["a", "b"])).tolist() == ["a", "b"]
+    words = ["log000", "", "héllo", "x" * 300]
+    assert arrow_strings(words).to_pylist() == words and arrow_strings([]).to_pylist() == []
+
+
+def test_read_and_write_partitions_without_pandas(tmp_path) -> None:
+    """The Parquet path of the stages (write a partition, read it back, move columns to numpy)
+    never imports pandas: pyarrow's conversions would, at 0.3-0.4 s a process."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys
+import numpy as np, pyarrow as pa
+from anchortools.store import (arrow_from_numpy, arrow_strings, numpy_from_arrow,
+                               read_parquet, write_partition)
+t = pa.table({{"sample_id": arrow_strings(["a", "b", "c"]),
+               "v": arrow_from_numpy(np.array([1.5, 2.5, 3.5], np.float32))}})
+p = write_partition({str(tmp_path)!r}, "t", "log1", t)
+back = read_parquet(p, ["sample_id", "v", "log_id"])
+assert back.column("log_id").type == pa.string(), back.schema
+assert numpy_from_arrow(back.column("v")).tolist() == [1.5, 2.5, 3.5]
+assert back.column("sample_id").to_pylist() == ["a", "b", "c"]
+print("pandas" in sys.modules)
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "False"
