@@ -74,7 +74,9 @@ def ingest_cmd(
     max_gap: Annotated[
         float, typer.Option(help="Split a log where a step exceeds max(this, 5x median step), s.")
     ] = DEFAULT_MAX_GAP_S,
-    workers: Annotated[int, typer.Option(min=1, help="Parallel processes (one log each).")] = 1,
+    workers: Annotated[int, typer.Option(
+        min=1, help="Parallel processes: one input each, or one MCAP's chunks split between "
+                    "them (same store as 1).")] = 1,
     on_error: Annotated[
         OnError, typer.Option(help="fail: stop at bad input; skip: record it and go on.")
     ] = OnError.fail,

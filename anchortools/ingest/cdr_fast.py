@@ -20,7 +20,9 @@ total size ...): the caller then decodes that batch the slow way. Otherwise a di
 one row per message:
 
 - ``stamp_ns`` int64 (header stamp), ``frame_id`` / ``child_frame_id``: the most common string
-  (``child_frame_id`` only for Odometry / TransformStamped);
+  (``child_frame_id`` only for Odometry / TransformStamped); ``uniform`` (bool): every message
+  of the batch has these same strings (and CDR byte order), so the batch's split into smaller
+  batches would give the same strings;
 - poses: ``x y z qx qy qz qw`` float64; Odometry adds ``vx vy vz`` (twist.twist.linear);
 - ``sensor_msgs/msg/NavSatFix``: ``status`` int8, ``latitude longitude altitude`` float64.
 
@@ -107,6 +109,7 @@ class _Walker:
         self.cdr = cdr
         self.e = ">" if big else "<"
         self._cache: dict[int, np.ndarray] = {}
+        self.mixed = False  # a string differed between messages
         # uniform batch (equal sizes, back to back): a 2-D view, fields read as column slices
         self.mat: np.ndarray | None = None
         n = len(base)
@@ -189,6 +192,7 @@ class _Walker:
         if same.all():
             best = bytes(mat[0])
         else:  # rare: several frame ids in one batch; the most common one
+            self.mixed = True
             rows, counts = np.unique(mat.view(np.dtype((np.void, width)))[:, 0],
                                      return_counts=True)
             best = bytes(rows[int(np.argmax(counts))])
@@ -243,6 +247,7 @@ def _run(
             out = _decode(walker, layout)
         except _Bad:
             return None
+        out["uniform"] = not walker.mixed
         return out if np.all(walker.pos == full) else None
     if np.any(ln < 4):
         return None
@@ -263,6 +268,7 @@ def _run(
         pad = full[sel] - 4 - walker.pos
         if np.any(pad < 0) or np.any(pad > 7):
             return None
+        out["uniform"] = not walker.mixed
         parts.append((sel, out))
     if len(parts) == 1:
         return parts[0][1]
@@ -275,6 +281,7 @@ def _run(
             merged[key] = col
         else:
             merged[key] = val
+    merged["uniform"] = False  # both byte orders: the strings are those of the little-endian part
     return merged
 
 

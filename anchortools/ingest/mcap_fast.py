@@ -226,6 +226,7 @@ def iter_channel_batches(
     prefix: dict[int, int] | None = None,
     batch_bytes: int = 2 << 20,
     expected_counts: dict[int, int] | None = None,
+    chunks: Sequence[ChunkIndex] | None = None,
 ) -> Iterator[Batch]:
     """Yield batches of the raw payloads of ``channel_ids``, chunk by chunk, in file order.
 
@@ -239,6 +240,8 @@ def iter_channel_batches(
         batch_bytes: flush a channel's batch once it holds this many payload bytes.
         expected_counts: per channel, the message count the file's statistics record states;
             a different total raises :class:`FastPathError` (at the end).
+        chunks: read only these chunk indexes (a contiguous part of :func:`plan_chunks`'s
+            list, in file order) instead of every chunk holding the channels.
 
     Raises:
         FastPathError: anything in the file disagrees with its indexes.
@@ -246,7 +249,8 @@ def iter_channel_batches(
     prefix = prefix or {}
     fh.seek(0, io.SEEK_END)
     file_size = fh.tell()
-    chunks = plan_chunks(summary, channel_ids)
+    if chunks is None:
+        chunks = plan_chunks(summary, channel_ids)
     accs = {ch: _Acc(ch, prefix.get(ch)) for ch in channel_ids}
     seen = dict.fromkeys(channel_ids, 0)
     for ci in chunks:

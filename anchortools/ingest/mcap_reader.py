@@ -25,9 +25,14 @@ Memory stays bounded by one chunk plus the output columns, whatever the file siz
 
 from __future__ import annotations
 
+import itertools
 import json
+import multiprocessing as mp
+import sys
+import warnings
 from collections import Counter, defaultdict
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -36,7 +41,7 @@ import numpy as np
 from anchortools.errors import InputError, one_line
 from anchortools.ingest import cdr_fast
 from anchortools.ingest.base import IngestOptions, RawLog
-from anchortools.ingest.mcap_fast import FastPathError, iter_channel_batches
+from anchortools.ingest.mcap_fast import FastPathError, iter_channel_batches, plan_chunks
 from anchortools.ingest.messages import IMAGE_TYPES, LogAssembler, canonical_type
 from anchortools.store import safe_id
 
@@ -280,52 +285,181 @@ def _fast_plan(log: _Log) -> tuple[dict[int, str], dict[int, str]]:
     return pose, frames
 
 
-def _read_fast(fh: BinaryIO, summary: Any, log: _Log) -> set[str]:
-    """Fetch and decode the fast channels; return the topics done. All or nothing.
+#: ``--workers N`` on one file: the fast path splits the chunks it reads into N contiguous
+#: ranges, one forked process each, when they hold at least this many bytes ...
+PARALLEL_MIN_BYTES = 64 << 20
+#: ... and at least this many chunks a process.
+PARALLEL_MIN_CHUNKS = 4
+
+
+#: ``{channel: (canonical type, message encoding, topic)}`` of the channels the fast path reads.
+_Fast = dict[int, tuple[str, str, str]]
+
+
+@dataclass
+class _Staged:
+    """What the fast path read from a run of chunks, before it is given to the assembler."""
+
+    pose: list[tuple[int, dict[str, Any], np.ndarray]] = field(default_factory=list)
+    """``(channel, columns, log times)`` per decoded batch, in read order."""
+    frames: list[tuple[int, int, int, int, int, str]] = field(default_factory=list)
+    """``(chunk offset, record offset, channel, log time, header stamp, format)`` per frame."""
+    seen: Counter[int] = field(default_factory=Counter)
+    """Messages read per channel."""
+    strings: dict[int, set[tuple[str, str]]] = field(default_factory=dict)
+    """Per pose channel, the ``(frame_id, child_frame_id)`` of its batches."""
+    uniform: bool = True
+    """Every batch had one frame id (and one CDR byte order) for all its messages."""
+
+
+def _stage(fh: BinaryIO, summary: Any, pose: _Fast, frames: _Fast, *,
+           chunks: list[Any] | None = None, expected: dict[int, int] | None = None) -> _Staged:
+    """Fetch and decode the fast channels of ``chunks`` (default: every chunk that holds
+    them).
 
     Raises:
         FastPathError: anything disagrees (the caller reads these topics the library way).
     """
-    pose, frames = _fast_plan(log)
-    if not pose and not frames:
-        return set()
+    staged = _Staged()
     channels = sorted(pose) + sorted(frames)
-    expected = dict(summary.statistics.channel_message_counts) if summary.statistics else None
-    staged_pose: list[tuple[str, dict[str, Any], np.ndarray]] = []
-    staged_frames: list[tuple[int, int, str, int, int, str]] = []
     prefix = dict.fromkeys(frames, _IMAGE_PREFIX)
     for batch in iter_channel_batches(fh, summary, channels, prefix=prefix,
-                                      expected_counts=expected):
-        ch = log.channels[batch.channel_id]
-        if batch.channel_id in pose:
-            ct = pose[batch.channel_id]
-            dec = cdr_fast.decode_pose_cdr if ch.message_encoding == "cdr" else \
-                cdr_fast.decode_pose_ros1
+                                      expected_counts=expected, chunks=chunks):
+        cid = batch.channel_id
+        staged.seen[cid] += len(batch)
+        if cid in pose:
+            ct, enc, topic = pose[cid]
+            dec = cdr_fast.decode_pose_cdr if enc == "cdr" else cdr_fast.decode_pose_ros1
             cols = dec(batch.payloads(), ct, full_lengths=batch.full_lengths)
             if cols is None:
-                raise FastPathError(f"{ch.topic}: a batch failed the {ct} layout check")
-            staged_pose.append((ch.topic, cols, batch.log_time))
+                raise FastPathError(f"{topic}: a batch failed the {ct} layout check")
+            staged.uniform &= bool(cols.get("uniform", False))
+            staged.strings.setdefault(cid, set()).add(
+                (cols.get("frame_id", ""), cols.get("child_frame_id", "")))
+            staged.pose.append((cid, cols, batch.log_time))
         else:
-            ct = frames[batch.channel_id]
+            ct, enc, topic = frames[cid]
             view = memoryview(batch.buf)
             where = zip(batch.chunk_offset.tolist(), batch.record_offset.tolist(), strict=True)
             for (chunk, rec), off, n, t in zip(where, batch.offsets.tolist(),
                                                batch.lengths.tolist(), batch.log_time.tolist(),
                                                strict=True):
-                peek = cdr_fast.peek_image(bytes(view[off : off + n]), ct,
-                                           cdr=ch.message_encoding == "cdr")
+                peek = cdr_fast.peek_image(bytes(view[off : off + n]), ct, cdr=enc == "cdr")
                 if peek is None:
-                    raise FastPathError(f"{ch.topic}: an image header did not parse")
-                staged_frames.append((chunk, rec, ch.topic, t, peek[0], peek[1]))
+                    raise FastPathError(f"{topic}: an image header did not parse")
+                staged.frames.append((chunk, rec, cid, t, peek[0], peek[1]))
+    return staged
+
+
+def _stage_range(path: str, chunks: list[Any], pose: _Fast, frames: _Fast) -> _Staged:
+    """:func:`_stage` of one range of chunks, in a worker process (opens the file itself)."""
+    with open(path, "rb") as fh:
+        return _stage(fh, None, pose, frames, chunks=chunks)
+
+
+def _ranges(chunks: list[Any], workers: int) -> list[list[Any]]:
+    """``chunks`` (file order) cut into at most ``workers`` contiguous runs of about equal
+    bytes; one run where the file is small (:data:`PARALLEL_MIN_BYTES`,
+    :data:`PARALLEL_MIN_CHUNKS`)."""
+    sizes = np.array([c.chunk_length + c.message_index_length for c in chunks], np.int64)
+    total = int(sizes.sum())
+    n = min(workers, len(chunks) // PARALLEL_MIN_CHUNKS)
+    if n < 2 or total < PARALLEL_MIN_BYTES:
+        return [chunks]
+    ends = np.cumsum(sizes)
+    cuts = np.searchsorted(ends, total * np.arange(1, n) / n, side="left") + 1
+    bounds = [0, *sorted(set(int(c) for c in cuts)), len(chunks)]
+    return [chunks[a:b] for a, b in itertools.pairwise(bounds) if b > a]
+
+
+def _can_fork() -> bool:
+    return sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods()
+
+
+def _stage_parallel(path: Path, ranges: list[list[Any]], pose: _Fast,
+                    frames: _Fast) -> _Staged | None:
+    """:func:`_stage` of each range in its own forked process, merged in chunk order; ``None``
+    where any range failed or the merge could differ from one sequential read (the caller
+    then reads sequentially, which gives exactly the sequential result, errors included)."""
+    from anchortools.workers import process_pool
+
+    # The workers are forked: no imports to pay, but they must not import a module another
+    # thread of this process may be importing (its lock would never be released there), so
+    # every module they use is imported here first.
+    compressions = {c.compression for r in ranges for c in r}
+    if "zstd" in compressions:
+        import zstandard  # noqa: F401
+    if "lz4" in compressions:
+        import lz4.frame  # noqa: F401
+    parts: list[_Staged] = []
+    try:
+        with warnings.catch_warnings():
+            # Python >= 3.12 warns that fork() in a threaded process may deadlock the child;
+            # the children run only the code above, whose modules are all imported
+            warnings.simplefilter("ignore", DeprecationWarning)
+            pool = process_pool(len(ranges), "fork")
+            futs = [pool.submit(_stage_range, str(path), r, pose, frames) for r in ranges]
+        try:
+            parts = [f.result() for f in futs]
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+    except Exception:  # a range failed (damage, a layout check, a dead worker): read again
+        return None
+    out = _Staged()
+    for part in parts:
+        out.pose += part.pose
+        out.frames += part.frames
+        out.seen.update(part.seen)
+        out.uniform &= part.uniform
+        for cid, names in part.strings.items():
+            out.strings.setdefault(cid, set()).update(names)
+    # One frame id per pose channel, same in every batch: then how the batches are cut does
+    # not change what the assembler counts.
+    if not out.uniform or any(len(v) > 1 for v in out.strings.values()):
+        return None
+    return out
+
+
+def _read_fast(fh: BinaryIO, summary: Any, log: _Log, workers: int = 1) -> set[str]:
+    """Fetch and decode the fast channels; return the topics done. All or nothing.
+
+    ``workers > 1``: the chunks are read by that many forked processes, each a contiguous
+    range, and merged in chunk order (the same result as one process).
+
+    Raises:
+        FastPathError: anything disagrees (the caller reads these topics the library way).
+    """
+    pose_types, frame_types = _fast_plan(log)
+    if not pose_types and not frame_types:
+        return set()
+    pose = {c: (t, log.channels[c].message_encoding, log.channels[c].topic)
+            for c, t in pose_types.items()}
+    frames = {c: (t, log.channels[c].message_encoding, log.channels[c].topic)
+              for c, t in frame_types.items()}
+    channels = sorted(pose) + sorted(frames)
+    expected = dict(summary.statistics.channel_message_counts) if summary.statistics else None
+    staged: _Staged | None = None
+    # a pose topic of several channels takes its batches in read order, which the ranges
+    # would change: such files are read by one process
+    one_channel = all(len(log.topic_channels[log.channels[c].topic]) == 1 for c in pose)
+    if workers > 1 and one_channel and _can_fork():
+        ranges = _ranges(plan_chunks(summary, channels), workers)
+        if len(ranges) > 1:
+            staged = _stage_parallel(log.path, ranges, pose, frames)
+            if staged is not None and expected is not None and any(
+                    expected.get(c, n) != n for c, n in staged.seen.items()):
+                staged = None  # the sequential read raises the mismatch
+    if staged is None:
+        staged = _stage(fh, summary, pose, frames, expected=expected)
     # A topic split over several channels comes channel by channel (read order; the pipeline
     # sorts by time). Frames are added in file order, as the library path adds them: their
     # index within the topic is the locator ``frame_decode`` finds them by.
-    for topic, cols, log_t in staged_pose:
-        log.asm.add_decoded(topic, cols, log_t)
+    for cid, cols, log_t in staged.pose:
+        log.asm.add_decoded(log.channels[cid].topic, cols, log_t)
         log.stats["vectorised"] += len(log_t)
-    staged_frames.sort(key=lambda f: (f[0], f[1]))
-    for _chunk, _rec, topic, t, stamp, fmt in staged_frames:
-        log.asm.add_frame(topic, t, stamp, fmt)
+    staged.frames.sort(key=lambda f: (f[0], f[1]))
+    for _chunk, _rec, cid, t, stamp, fmt in staged.frames:
+        log.asm.add_frame(log.channels[cid].topic, t, stamp, fmt)
         log.stats["frames_peeked"] += 1
     return {log.channels[c].topic for c in channels}
 
@@ -478,10 +612,15 @@ def _scenario(fh: BinaryIO, summary: Any) -> dict[str, str]:
     return {}
 
 
-def read_mcap(path: Path, options: IngestOptions, *, fast: bool = True) -> Iterator[RawLog]:
+def read_mcap(path: Path, options: IngestOptions, *, fast: bool = True,
+              workers: int = 1) -> Iterator[RawLog]:
     """Read one MCAP file: one :class:`RawLog` (see the module docstring).
 
     ``fast=False`` skips the fast path (every topic through the mcap library's decoders).
+    ``workers > 1``: the fast path's chunks are read by that many forked processes, each a
+    contiguous range of chunks, merged in chunk order: the same log as ``workers=1``, warnings
+    included (Linux only, and files of at least :data:`PARALLEL_MIN_BYTES`; otherwise, or
+    where a range fails, one process reads the file).
 
     Raises:
         InputError: empty or not MCAP, nothing readable before damage, no pose source (the
@@ -517,7 +656,7 @@ def read_mcap(path: Path, options: IngestOptions, *, fast: bool = True) -> Itera
                 path_used = "library"
                 if summary.chunk_indexes and fast:
                     try:
-                        done = _read_fast(fh, summary, log)
+                        done = _read_fast(fh, summary, log, workers)
                         path_used = "fast" if done else "library"
                     except FastPathError as err:
                         container["fast_path_refused"] = str(err)

@@ -11,9 +11,10 @@ over machines (Ray, Dask) and write the results with :func:`write_log_tables`.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import functools
 import os
 import threading
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -25,7 +26,7 @@ from anchortools.errors import InputError
 from anchortools.ingest.base import IngestOptions, RawLog
 from anchortools.ingest.clean import CleanOptions, clean_agents, clean_poses
 from anchortools.ingest.detect import FORMATS, find_logs, sniff_format
-from anchortools.ingest.registry import reader_for
+from anchortools.ingest.registry import CHUNK_PARALLEL, reader_for
 from anchortools.progress import progress_bar
 from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA, ROUTES_SCHEMA
 from anchortools.store import OutputDir, file_digest, safe_id, write_manifest, write_partition
@@ -209,8 +210,12 @@ def ingest_unit(
     fmt: str,
     options: IngestOptions | None = None,
     clean: CleanOptions | None = None,
+    workers: int = 1,
 ) -> tuple[list[LogTables], dict[str, Any]]:
     """Read, check and clean every log in one input (a file or a bag/segment folder).
+
+    ``workers > 1``: a format in :data:`~anchortools.ingest.registry.CHUNK_PARALLEL` (MCAP)
+    splits the file between that many processes (the same logs as one process).
 
     Returns:
         The cleaned logs and the input's record (path, format, size, content hash).
@@ -224,7 +229,9 @@ def ingest_unit(
     digest: dict[str, str] = {}
     hasher = threading.Thread(target=lambda: digest.setdefault("hash", file_digest(path)))
     hasher.start()  # hashing overlaps with decoding (hashlib releases the GIL)
-    reader = reader_for(fmt, path)
+    reader: Callable[..., Iterator[RawLog]] = reader_for(fmt, path)
+    if workers > 1 and fmt in CHUNK_PARALLEL:
+        reader = functools.partial(reader, workers=workers)
     out: list[LogTables] = []
     try:
         for raw in reader(path, options):
@@ -338,7 +345,9 @@ def ingest(
         fmt: ``auto`` (by content) or a format name forced for every input.
         options: reader options (topic, clock, table mapping, preset).
         clean: cleaning thresholds.
-        workers: processes reading inputs in parallel (one input per task).
+        workers: processes reading inputs in parallel (one input per task); a single input
+            of a format that can (MCAP) is split between them (chunk ranges, merged in order:
+            the same store as one process).
         on_error: ``fail`` stops at the first bad input and writes nothing; ``skip`` writes the
             readable logs and lists each skipped input with its reason in the manifest.
         overwrite: replace an existing ``out``.
@@ -381,7 +390,7 @@ def ingest(
             for i, (path, f) in enumerate(units):
                 bar.set_postfix_str(path.name, refresh=False)
                 try:
-                    handle(i, ingest_unit(path, f, options, clean))
+                    handle(i, ingest_unit(path, f, options, clean, workers))
                 except InputError as err:
                     record_error(i, err)
                 bar.update()

@@ -9,7 +9,7 @@ from pathlib import Path
 from anchortools.errors import InputError
 from anchortools.ingest.base import ReadFn
 
-__all__ = ["READERS", "reader_for"]
+__all__ = ["CHUNK_PARALLEL", "READERS", "reader_for"]
 
 #: ``format -> "module:function"``; every function follows :class:`~anchortools.ingest.base.ReadFn`.
 READERS: dict[str, str] = {
@@ -22,6 +22,9 @@ READERS: dict[str, str] = {
     "kitti": "anchortools.ingest.pose_files:read_kitti",
     "comma2k19": "anchortools.ingest.pose_files:read_comma2k19",
 }
+
+#: Formats whose reader splits one file between worker processes (a ``workers`` keyword).
+CHUNK_PARALLEL: frozenset[str] = frozenset({"mcap"})
 
 
 def reader_for(fmt: str, path: str | Path) -> ReadFn:
