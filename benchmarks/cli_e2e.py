@@ -16,10 +16,12 @@ polars / the mcap library, call scikit-learn / numpy / mcap_ros2, write the resu
   per-waypoint top-8 (float32, argpartition, softmax), written as one Parquet file.
 - ``ingest``: a ROS 2 MCAP of ``--size-gb`` (Odometry at 100 Hz + 40 kB images in the same
   zstd chunks, as ``benchmarks/ingest.py`` writes it); against ``mcap_ros2`` decoded iteration
-  of the odometry, written as a poses Parquet file.
+  of the odometry, written as a poses Parquet file. The command runs with its default (one
+  process) and with ``--workers N`` (``--ingest-workers``, default 2: the file's chunks split
+  between N processes) in the same rotation; their stores are compared byte for byte.
 
 Run: ``python benchmarks/cli_e2e.py [--n 1000000] [--size-gb 0.8] [--repeat 3]
-[--only codebook,soft_targets,ingest] [--workdir DIR] [--keep]``
+[--only codebook,soft_targets,ingest] [--ingest-workers 2] [--workdir DIR] [--keep]``
 """
 
 from __future__ import annotations
@@ -234,6 +236,14 @@ def _inertia(x: np.ndarray, anchors: np.ndarray) -> float:
     return float(assign(x, anchors.reshape(len(anchors), -1))[1].sum())
 
 
+def _same_store(a: Path, b: Path) -> bool:
+    """Whether two log stores hold the same Parquet files, byte for byte."""
+    files_a = {p.relative_to(a): p for p in a.rglob("*.parquet")}
+    files_b = {p.relative_to(b): p for p in b.rglob("*.parquet")}
+    return bool(files_a) and files_a.keys() == files_b.keys() and all(
+        files_a[k].read_bytes() == files_b[k].read_bytes() for k in files_a)
+
+
 def _remove(p: Path) -> None:
     if p.is_dir():
         shutil.rmtree(p)
@@ -277,6 +287,9 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"comma-separated subset of {','.join(WORKS)}")
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--keep", action="store_true", help="keep the generated inputs")
+    ap.add_argument("--ingest-workers", type=lambda t: [int(w) for w in t.split(",")],
+                    default=[2], help="also time `ingest --workers N` for these N (comma-"
+                                      "separated; 1 or empty for none)")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="another anchortools checkout whose commands run alongside (before "
                          "and after a change, in one run)")
@@ -364,9 +377,22 @@ def main(argv: list[str] | None = None) -> int:
                 _run(_anchortools("ingest", str(mc), "-o", str(work / "logs0"), "--overwrite"),
                      root)
             cmd = commands("logs", lambda out: _anchortools("ingest", str(mc), "-o", str(out)))
+            # the same command with --workers N: the file's chunks split between N processes
+            par = [(f"command --workers {w}", lambda out, w=w: _anchortools(
+                "ingest", str(mc), "-o", str(out), "--workers", str(w)),
+                work / f"logs_w{w}", ROOT) for w in args.ingest_workers if w > 1]
             usr = user("logs", lambda out: [sys.executable, str(scripts["ingest"]), str(mc),
                                             str(out)], ".parquet")
-            record("ingest", _compare("ingest", [*cmd, usr], args.repeat))
+            med = _compare("ingest", [*cmd, *par, usr], args.repeat)
+            extra = {}
+            for label, _argv, out, _root in par:
+                same = _same_store(cmd[0][2], out)
+                extra[f"speed-up ({label})"] = med["command"] / med[label]
+                extra[f"CPU ratio ({label})"] = med[label + " cpu"] / med["command cpu"]
+                print(f"{'':14s} {label}: {extra[f'speed-up ({label})']:.2f}x the wall time "
+                      f"of one process, {extra[f'CPU ratio ({label})']:.2f}x its CPU; "
+                      f"store identical: {same}", flush=True)
+            record("ingest", med, **extra)
         print(f"load average {_loadavg()}")
         print(json.dumps(results, indent=1))
     finally:

@@ -303,7 +303,8 @@ def decode_pose_ros1(
     return _run(payloads, canonical_type, cdr=False, full_lengths=full_lengths)
 
 
-def peek_image(raw: bytes, canonical_type: str, cdr: bool) -> tuple[int, str] | None:
+def peek_image(raw: bytes | memoryview, canonical_type: str, cdr: bool
+               ) -> tuple[int, str] | None:
     """``(header stamp ns, format)`` of one Image / CompressedImage without touching pixels.
 
     ``format`` is CompressedImage ``format`` or Image ``encoding``; ``None`` if unparsable.

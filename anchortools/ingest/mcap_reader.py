@@ -344,7 +344,7 @@ def _stage(fh: BinaryIO, summary: Any, pose: _Fast, frames: _Fast, *,
             for (chunk, rec), off, n, t in zip(where, batch.offsets.tolist(),
                                                batch.lengths.tolist(), batch.log_time.tolist(),
                                                strict=True):
-                peek = cdr_fast.peek_image(bytes(view[off : off + n]), ct, cdr=enc == "cdr")
+                peek = cdr_fast.peek_image(view[off : off + n], ct, cdr=enc == "cdr")
                 if peek is None:
                     raise FastPathError(f"{topic}: an image header did not parse")
                 staged.frames.append((chunk, rec, cid, t, peek[0], peek[1]))
