@@ -115,18 +115,59 @@ def _ignored_summary(ignored: list[dict[str, str]]) -> list[str]:
     return out
 
 
+# The tables are built from their buffers: ``pa.array`` (and ``pa.scalar``) import pandas on
+# their first call, to ask whether the values are pandas objects, which costs 0.2-0.9 s of a
+# command that reads a large log in about a second. The arrays are the same.
+
+
+_NUMPY = {pa.int32(): "int32", pa.int64(): "int64", pa.float32(): "float32",
+          pa.float64(): "float64"}
+
+
+def _numeric(values: Any, dtype: str, mask: np.ndarray | None = None) -> pa.Array:
+    """A numeric Arrow array of ``values`` as numpy ``dtype``; ``mask`` (True: null)."""
+    a = np.ascontiguousarray(values, dtype=np.dtype(dtype))
+    typ = pa.from_numpy_dtype(a.dtype)
+    if mask is None or not mask.any():
+        return pa.Array.from_buffers(typ, len(a), [None, pa.py_buffer(a)], null_count=0)
+    valid = np.packbits(~np.asarray(mask, bool), bitorder="little")
+    return pa.Array.from_buffers(typ, len(a), [pa.py_buffer(valid), pa.py_buffer(a)],
+                                 null_count=int(np.count_nonzero(mask)))
+
+
+def _strings(values: Sequence[str]) -> pa.Array:
+    """An Arrow string array of ``values``."""
+    data = [v.encode("utf-8") for v in values]
+    off = np.zeros(len(data) + 1, np.int64)
+    np.cumsum([len(d) for d in data], out=off[1:])
+    if off[-1] >= 2**31 - 1:  # more than a string array's int32 offsets hold
+        return pa.array(values, pa.string())
+    return pa.Array.from_buffers(pa.string(), len(data), [
+        None, pa.py_buffer(off.astype(np.int32)), pa.py_buffer(b"".join(data))], null_count=0)
+
+
+def _repeated(value: str, n: int) -> pa.Array:
+    """An Arrow string array of ``value`` ``n`` times."""
+    raw = value.encode("utf-8")
+    if len(raw) * n >= 2**31 - 1:
+        return pa.array([value] * n, pa.string())
+    off = np.arange(n + 1, dtype=np.int32) * np.int32(len(raw))
+    return pa.Array.from_buffers(pa.string(), n, [None, pa.py_buffer(off),
+                                                  pa.py_buffer(raw * n)], null_count=0)
+
+
 def _poses_table(log_id: str, result: Any, speed: np.ndarray) -> pa.Table:
     p = result.poses
     return pa.Table.from_arrays(
         [
-            pa.repeat(pa.scalar(log_id, pa.string()), len(p)),
-            pa.array(result.segment, pa.int32()),
-            pa.array(p.t_ns, pa.int64()),
-            pa.array(p.x),
-            pa.array(p.y),
-            pa.array(p.z),
-            pa.array(p.yaw),
-            pa.array(speed, pa.float32(), mask=~np.isfinite(speed)),
+            _repeated(log_id, len(p)),
+            _numeric(result.segment, "int32"),
+            _numeric(p.t_ns, "int64"),
+            _numeric(p.x, "float64"),
+            _numeric(p.y, "float64"),
+            _numeric(p.z, "float64"),
+            _numeric(p.yaw, "float64"),
+            _numeric(speed, "float32", mask=~np.isfinite(speed)),
         ],
         schema=POSES_SCHEMA,
     )
@@ -136,15 +177,15 @@ def _agents_table(log_id: str, raw: RawLog) -> tuple[pa.Table | None, dict[str, 
     if raw.agents is None or len(raw.agents) == 0:
         return None, None
     a, counts = clean_agents(raw.agents)
-    cols: list[pa.Array] = [pa.repeat(pa.scalar(log_id, pa.string()), len(a))]
+    cols: list[pa.Array] = [_repeated(log_id, len(a))]
     for name in AGENTS_SCHEMA.names[1:]:
         v = getattr(a, name)
         if name in ("agent_id", "category"):
-            cols.append(pa.array(v.tolist(), pa.string()))
+            cols.append(_strings([str(x) for x in v.tolist()]))
         elif v.dtype == np.float32:
-            cols.append(pa.array(v, pa.float32(), mask=~np.isfinite(v)))
+            cols.append(_numeric(v, "float32", mask=~np.isfinite(v)))
         else:
-            cols.append(pa.array(v))
+            cols.append(_numeric(v, _NUMPY[AGENTS_SCHEMA.field(name).type]))
     return pa.Table.from_arrays(cols, schema=AGENTS_SCHEMA), counts
 
 
@@ -157,13 +198,12 @@ def _frames_table(log_id: str, raw: RawLog) -> pa.Table | None:
     own = str(Path(raw.source).absolute())
     return pa.Table.from_arrays(
         [
-            pa.array([log_id] * n, pa.string()),
-            pa.array(np.asarray(f.t_ns, np.int64)[order]),
-            pa.array([f.sensor[i] for i in order], pa.string()),
-            pa.array([own] * n if f.source is None else [f.source[i] for i in order],
-                     pa.string()),
-            pa.array([f.format[i] for i in order], pa.string()),
-            pa.array(np.asarray(f.offset, np.int64)[order]),
+            _repeated(log_id, n),
+            _numeric(np.asarray(f.t_ns, np.int64)[order], "int64"),
+            _strings([f.sensor[i] for i in order]),
+            _repeated(own, n) if f.source is None else _strings([f.source[i] for i in order]),
+            _strings([f.format[i] for i in order]),
+            _numeric(np.asarray(f.offset, np.int64)[order], "int64"),
         ],
         schema=FRAMES_SCHEMA,
     )
@@ -175,12 +215,12 @@ def _routes_table(log_id: str, raw: RawLog) -> pa.Table | None:
         return None
     return pa.Table.from_arrays(
         [
-            pa.repeat(pa.scalar(log_id, pa.string()), len(r)),
-            pa.array(r.t_ns, pa.int64()),
-            pa.array(r.seq, pa.int32()),
-            pa.array(r.point, pa.int32()),
-            pa.array(r.x, pa.float64()),
-            pa.array(r.y, pa.float64()),
+            _repeated(log_id, len(r)),
+            _numeric(r.t_ns, "int64"),
+            _numeric(r.seq, "int32"),
+            _numeric(r.point, "int32"),
+            _numeric(r.x, "float64"),
+            _numeric(r.y, "float64"),
         ],
         schema=ROUTES_SCHEMA,
     )
@@ -314,7 +354,7 @@ def _rename(log: LogTables, new_id: str) -> LogTables:
     def relabel(t: pa.Table | None) -> pa.Table | None:
         if t is None:
             return None
-        return t.set_column(0, "log_id", pa.array([new_id] * t.num_rows, pa.string()))
+        return t.set_column(0, "log_id", _repeated(new_id, t.num_rows))
 
     log.record["log_id"] = new_id
     log.record.setdefault("warnings", []).append(f"log id {log.log_id!r} was taken; renamed")
