@@ -13,6 +13,12 @@ Three ways through a file, chosen from what the file offers:
    (:func:`~anchortools.ingest.cdr_fast.decode_pose_cdr`); camera frames are only peeked at
    (stamp and format), never decoded. The other wanted topics (TF, agents, protobuf / JSON
    poses) go through the mcap library's indexed reader and its decoder factories.
+   ``workers=N``: the chunks the fast path reads are cut into N contiguous ranges of about
+   equal bytes, each read and decoded by a forked process (no imports to pay) into columns and
+   frame references, merged in chunk order. Anything that could make the result differ from
+   one process (a range that fails, a pose topic over several channels or with changing frame
+   ids, counts that disagree with the statistics) reads the file again in one process, so the
+   log, its warnings and the path taken are those of ``workers=1``.
 2. **library** (indexed, but the fast path refused: a layout check failed, an index disagrees
    with the data ...): every wanted topic through the mcap library's indexed reader.
 3. **stream** (no usable summary: an unindexed or truncated file): the records are streamed
@@ -25,6 +31,7 @@ Memory stays bounded by one chunk plus the output columns, whatever the file siz
 
 from __future__ import annotations
 
+import importlib
 import itertools
 import json
 import multiprocessing as mp
@@ -141,13 +148,18 @@ def _summary(fh: BinaryIO, size: int) -> tuple[Any, str]:
 class _Decoders:
     """Per-channel message decoders from the mcap decoder factories (JSON by ``json.loads``)."""
 
-    def __init__(self) -> None:
-        from mcap_protobuf.decoder import DecoderFactory as ProtobufFactory
-        from mcap_ros1.decoder import DecoderFactory as Ros1Factory
-        from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+    #: The factories, tried in this order; each imported on first need (a ROS 2 log never
+    #: imports the ROS 1 and protobuf decoders, ~30 ms).
+    _FACTORIES = ("mcap_ros2.decoder", "mcap_ros1.decoder", "mcap_protobuf.decoder")
 
-        self._factories = [Ros2Factory(), Ros1Factory(), ProtobufFactory()]
+    def __init__(self) -> None:
+        self._factories: dict[str, Any] = {}
         self._cache: dict[int, Callable[[bytes], Any]] = {}
+
+    def _factory(self, module: str) -> Any:
+        if module not in self._factories:
+            self._factories[module] = importlib.import_module(module).DecoderFactory()
+        return self._factories[module]
 
     def get(self, path: Path, channel: Any, schema: Any) -> Callable[[bytes], Any]:
         """The decoder of ``channel``; InputError naming the topic and encoding if none."""
@@ -159,9 +171,9 @@ class _Decoders:
             dec = json.loads
         else:
             err: BaseException | None = None
-            for factory in self._factories:
+            for module in self._FACTORIES:
                 try:
-                    dec = factory.decoder_for(enc, schema)
+                    dec = self._factory(module).decoder_for(enc, schema)
                 except Exception as e:  # a schema the factory cannot parse
                     err = e
                     dec = None
