@@ -240,14 +240,17 @@ def _chunks(p: Path) -> list:
                       key=lambda c: c.chunk_start_offset)
 
 
-def test_damaged_chunk_gives_the_same_warnings(nav2_odom, tmp_path, small_files_parallel) -> None:
+@pytest.mark.parametrize("where", [0.25, 0.75])
+def test_damaged_chunk_gives_the_same_warnings(nav2_odom, tmp_path, small_files_parallel,
+                                               where) -> None:
     good = tmp_path / "good.mcap"
     _write(good, nav2_odom)
     chunks = _chunks(good)
     data = bytearray(good.read_bytes())
-    # garble the start of the zstd frame of a chunk in the second half (the second worker's
-    # range): opcode, length, start/end times, size, crc, "zstd", records length, then the frame
-    c = chunks[3 * len(chunks) // 4]
+    # garble the start of the zstd frame of a chunk in the first range (read by the calling
+    # process) or the second (a worker): opcode, length, start/end times, size, crc, "zstd",
+    # records length, then the frame
+    c = chunks[int(where * len(chunks))]
     records = c.chunk_start_offset + 9 + 8 + 8 + 8 + 4 + 4 + 4 + 8
     assert data[records:records + 4] == b"\x28\xb5\x2f\xfd"  # zstd magic
     data[records:records + 64] = bytes(64)

@@ -14,8 +14,8 @@ Three ways through a file, chosen from what the file offers:
    (stamp and format), never decoded. The other wanted topics (TF, agents, protobuf / JSON
    poses) go through the mcap library's indexed reader and its decoder factories.
    ``workers=N``: the chunks the fast path reads are cut into N contiguous ranges of about
-   equal bytes, each read and decoded by a forked process (no imports to pay) into columns and
-   frame references, merged in chunk order. Anything that could make the result differ from
+   equal bytes, the first read and decoded here, each other one by a forked process (no
+   imports to pay), into columns and frame references, merged in chunk order. Anything that could make the result differ from
    one process (a range that fails, a pose topic over several channels or with changing frame
    ids, counts that disagree with the statistics) reads the file again in one process, so the
    log, its warnings and the path taken are those of ``workers=1``.
@@ -390,7 +390,8 @@ def _can_fork() -> bool:
 
 def _stage_parallel(path: Path, ranges: list[list[Any]], pose: _Fast,
                     frames: _Fast) -> _Staged | None:
-    """:func:`_stage` of each range in its own forked process, merged in chunk order; ``None``
+    """:func:`_stage` of each range (the first in this process, each other one in a forked
+    process), merged in chunk order; ``None``
     where any range failed or the merge could differ from one sequential read (the caller
     then reads sequentially, which gives exactly the sequential result, errors included)."""
     from anchortools.workers import process_pool
@@ -409,10 +410,11 @@ def _stage_parallel(path: Path, ranges: list[list[Any]], pose: _Fast,
             # Python >= 3.12 warns that fork() in a threaded process may deadlock the child;
             # the children run only the code above, whose modules are all imported
             warnings.simplefilter("ignore", DeprecationWarning)
-            pool = process_pool(len(ranges), "fork")
-            futs = [pool.submit(_stage_range, str(path), r, pose, frames) for r in ranges]
-        try:
-            parts = [f.result() for f in futs]
+            pool = process_pool(len(ranges) - 1, "fork")
+            futs = [pool.submit(_stage_range, str(path), r, pose, frames) for r in ranges[1:]]
+        try:  # the first range is read here, while the workers read theirs
+            parts = [_stage_range(str(path), ranges[0], pose, frames)]
+            parts += [f.result() for f in futs]
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
     except Exception:  # a range failed (damage, a layout check, a dead worker): read again
