@@ -15,9 +15,10 @@ Three ways through a file, chosen from what the file offers:
    poses) go through the mcap library's indexed reader and its decoder factories.
    ``workers=N``: the chunks the fast path reads are cut into N contiguous ranges of about
    equal bytes, the first read and decoded here, each other one by a forked process (no
-   imports to pay), into columns and frame references, merged in chunk order. Anything that could make the result differ from
-   one process (a range that fails, a pose topic over several channels or with changing frame
-   ids, counts that disagree with the statistics) reads the file again in one process, so the
+   imports to pay), into columns and frame references, merged in chunk order. Anything that
+   could make the result differ from one process (a range that fails, a pose topic over
+   several channels or with changing frame ids, counts that disagree with the statistics)
+   reads the file again in one process, so the
    log, its warnings and the path taken are those of ``workers=1``.
 2. **library** (indexed, but the fast path refused: a layout check failed, an index disagrees
    with the data ...): every wanted topic through the mcap library's indexed reader.
