@@ -18,8 +18,8 @@ Three ways through a file, chosen from what the file offers:
    imports to pay), into columns and frame references, merged in chunk order. Anything that
    could make the result differ from one process (a range that fails, a pose topic over
    several channels or with changing frame ids, counts that disagree with the statistics)
-   reads the file again in one process, so the
-   log, its warnings and the path taken are those of ``workers=1``.
+   reads the file again in one process, so the log, its warnings and the path taken are
+   those of ``workers=1``.
 2. **library** (indexed, but the fast path refused: a layout check failed, an index disagrees
    with the data ...): every wanted topic through the mcap library's indexed reader.
 3. **stream** (no usable summary: an unindexed or truncated file): the records are streamed
