@@ -70,4 +70,4 @@ def load_tokenizer_and_lm(run_dir: Path, model_cfg: Any, from_run: bool = True
         return tok, lm
     from anchortools.model.tokenizer import load_tokenizer
 
-    return load_tokenizer(run_dir / "tokenizer.json"), None
+    return load_tokenizer(run_dir / "tokenizer.json", int(model_cfg.num_anchors)), None
