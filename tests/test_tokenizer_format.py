@@ -7,23 +7,22 @@ from __future__ import annotations
 import json
 import random
 import re
+import shutil
 from pathlib import Path
 
-import numpy as np
 import pyarrow.parquet as pq
 import pytest
+import tokenizers
 import torch
 
-tokenizers = pytest.importorskip("tokenizers")
-
-from anchortools.dataset.build import make_dataset  # noqa: E402
-from anchortools.dataset.prompts import anchor_suffix, special_tokens  # noqa: E402
-from anchortools.errors import InputError  # noqa: E402
-from anchortools.model.run import load_run  # noqa: E402
-from anchortools.model.tokenizer import Tokenizer, build_tokenizer, load_tokenizer  # noqa: E402
-from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores  # noqa: E402
-from anchortools.train.config import TrainConfig  # noqa: E402
-from anchortools.train.loop import train  # noqa: E402
+from anchortools.dataset.build import make_dataset
+from anchortools.dataset.prompts import anchor_suffix, special_tokens
+from anchortools.errors import InputError
+from anchortools.model.run import load_run
+from anchortools.model.tokenizer import Tokenizer, build_tokenizer, load_tokenizer
+from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
+from anchortools.train.config import TrainConfig
+from anchortools.train.loop import train
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -102,9 +101,7 @@ def test_transformers_loads_the_file_with_the_same_ids(setup: dict) -> None:
 
 def test_a_run_written_before_loads_with_the_same_tokenizer(setup: dict, tmp_path: Path) -> None:
     """A run whose tokenizer.json is the old ``{"num_anchors", "vocab"}`` file still loads, with
-    the same vocabulary, ids and predictions; only the new file is the ``tokenizers`` format."""
-    import shutil
-
+    the same vocabulary, ids and weights; only the new file is the ``tokenizers`` format."""
     old = tmp_path / "old"
     shutil.copytree(setup["run"], old)
     new = load_run(setup["run"])
@@ -145,7 +142,7 @@ def test_random_texts_get_the_same_ids() -> None:
                 "speed", "left", "m/s", "<SAFETY>", "<pad>", "<unk>", "\u200b", "-"]
     texts = ["".join(rng.choice(alphabet) for _ in range(rng.randint(0, 30)))
              for _ in range(3000)]
-    tok = build_tokenizer(texts[:1000] + [anchor_suffix(3)], K)  # the rest has unknown pieces
+    tok = build_tokenizer([*texts[:1000], anchor_suffix(3)], K)  # the rest has unknown pieces
     hf = tok.to_tokenizers()
     assert [e.ids for e in map(hf.encode, texts)] == [tok.encode(t) for t in texts]
     assert any(tok.unk_id in tok.encode(t) for t in texts[1000:])
@@ -180,11 +177,11 @@ def test_saved_file_round_trips_and_refuses_other_tokenizers(tmp_path: Path) -> 
             "added special tokens")
     p = tmp_path / "neither.json"
     p.write_text(json.dumps({"hello": 1}))
-    with pytest.raises(InputError, match="not a tokenizer file.*retrain"):
+    with pytest.raises(InputError, match=r"not a tokenizer file.*retrain"):
         load_tokenizer(p)
     # the old file: same vocabulary and ids
     old = tmp_path / "old.json"
     old.write_text(json.dumps({"num_anchors": K, "vocab": tok.vocab}))
     assert load_tokenizer(old, K).vocab == tok.vocab
-    assert np.array_equal(load_tokenizer(old).encode("speed 53 <ANCHOR> <anchor_2>"),
-                          tok.encode("speed 53 <ANCHOR> <anchor_2>"))
+    assert load_tokenizer(old).encode("speed 53 <ANCHOR> <anchor_2>") == tok.encode(
+        "speed 53 <ANCHOR> <anchor_2>")
