@@ -50,6 +50,8 @@ __all__ = [
     "numpy_from_arrow",
     "parquet_rows",
     "parquet_schema",
+    "partition_log",
+    "parts_sha256",
     "plain_log_id",
     "read_json",
     "read_manifest",
@@ -58,6 +60,8 @@ __all__ = [
     "safe_id",
     "sibling_name",
     "stale_siblings",
+    "table_logs",
+    "table_parts",
     "with_log_id",
     "write_manifest",
     "write_partition",
@@ -716,13 +720,101 @@ def plain_log_id(table: pa.Table) -> pa.Table:
                             table.column(i).cast(pa.string()))
 
 
+def _part_key(rel: Path) -> tuple[tuple[int, str] | tuple[int, int], ...]:
+    """Sort key of a part file's path inside its table: by partition, then file name, numbers
+    compared as numbers (``part-2`` before ``part-10``)."""
+    return tuple((0, int(tok)) if tok.isdigit() else (1, tok)
+                 for tok in re.split(r"(\d+)", rel.as_posix()) if tok)
+
+
+def table_parts(folder: str | Path, table_name: str, *, optional: bool = False) -> list[Path]:
+    """Every part file of a store's table, ``TABLE/**/*.parquet`` (Hive ``log_id=ID/``
+    partitions or not), in order: by partition, then file name (``part-2`` before
+    ``part-10``). Files and folders whose names start with ``.`` or ``_`` (a writer's
+    temporary files, ``_SUCCESS``, ``_metadata``) are not parts, as for pyarrow's dataset
+    discovery.
+
+    The one way every stage finds a table's files.
+
+    Args:
+        optional: a table the store may lack: no folder (or no part) gives ``[]``.
+
+    Raises:
+        InputError: naming the table's folder, when it is missing or holds no part file (and
+            not ``optional``), or when it is a file.
+    """
+    root = Path(folder) / table_name
+    if root.exists() and not root.is_dir():
+        raise InputError(root, f"the {table_name!r} table is a file, not a folder")
+    files = [] if not root.is_dir() else [
+        f for f in root.rglob("*.parquet")
+        if f.is_file() and not any(c[:1] in "._" for c in f.relative_to(root).parts)
+    ]
+    if not files and not optional:
+        raise InputError(root, f"the store has no {table_name!r} table" if not root.is_dir()
+                         else f"the {table_name!r} table holds no part file "
+                              f"({table_name}/**/*.parquet)")
+    return sorted(files, key=lambda f: _part_key(f.relative_to(root)))
+
+
+def partition_log(path: Path) -> str | None:
+    """The ``log_id`` of the nearest ``log_id=ID`` folder above a part file (None outside)."""
+    for d in path.parents:
+        if d.name.startswith("log_id="):
+            return d.name.split("=", 1)[1]
+    return None
+
+
+def table_logs(
+    folder: str | Path, table_name: str, *, optional: bool = False
+) -> dict[str, list[Path]]:
+    """``{log_id: [part, ...]}`` of a store's table (:func:`table_parts`, grouped by log; logs
+    in the order of their first part, each log's parts in file-name order).
+
+    Every log may have any number of parts; a reader reads them in this order. A part outside
+    ``log_id=ID/`` must hold the rows of one log (its ``log_id`` column says which).
+
+    Raises:
+        InputError: as :func:`table_parts`; a part outside ``log_id=ID/`` with no ``log_id``
+            column or several logs, naming that file.
+    """
+    root = Path(folder) / table_name
+    groups: dict[str, list[Path]] = {}
+    for f in table_parts(folder, table_name, optional=optional):
+        log = partition_log(f.relative_to(root))
+        if log is None:
+            vals = read_parquet(f, ["log_id"]).column("log_id").unique().to_pylist()
+            if len(vals) != 1:
+                raise InputError(f, f"a {table_name} file outside log_id=ID/ must hold one log, "
+                                 f"holds {len(vals)}")
+            log = str(vals[0])
+        groups.setdefault(log, []).append(f)
+    return groups
+
+
+def parts_sha256(root: str | Path, files: Iterable[str | Path]) -> str:
+    """SHA-256 of part files in the given order, each prefixed by its path relative to
+    ``root`` (:func:`file_sha256` of a folder that holds only those files)."""
+    h = hashlib.sha256()
+    for f in files:
+        h.update(str(Path(f).relative_to(root)).encode() + b"\0")
+        with open(f, "rb") as fh:
+            while block := fh.read(1 << 22):
+                h.update(block)
+    return h.hexdigest()
+
+
 def read_table(
     folder: str | Path, table_name: str, columns: Iterable[str] | None = None
 ) -> pa.Table:
-    """Read every ``TABLE/**/*.parquet`` file of a store as one Arrow table (empty if none)."""
-    files = sorted((Path(folder) / table_name).rglob("*.parquet"))
-    if not files:
-        raise InputError(folder, f"store has no {table_name!r} table")
+    """Read every part of a store's table (:func:`table_parts`, in that order) as one Arrow
+    table.
+
+    Raises:
+        InputError: no such table or no part (naming its folder), an unreadable part, or parts
+            whose columns differ.
+    """
+    files = table_parts(folder, table_name)
     cols = list(columns) if columns is not None else None
     tables = [read_parquet(f, cols) for f in files]
     try:

@@ -29,6 +29,7 @@ from anchortools.anchors.io import (
     fit_selection,
     iter_future_chunks,
     read_future_table,
+    sample_files,
     samples_spec,
     store_inputs,
 )
@@ -400,7 +401,7 @@ def build_codebook(
         if (~mask).any():
             held_cov = coverage_stats(nearest_anchor(everything.traj[~mask], est.anchors_)[1])
     else:
-        files = sorted((samples / "samples").rglob("*.parquet"))
+        files = sample_files(samples)
         if fit_logs is None:
             n = sum(parquet_rows(f) for f in files)
         else:

@@ -19,7 +19,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from anchortools.errors import InputError
-from anchortools.store import file_sha256, numpy_from_arrow, read_manifest, read_parquet
+from anchortools.store import (
+    file_sha256,
+    numpy_from_arrow,
+    read_manifest,
+    read_parquet,
+    table_parts,
+)
 
 __all__ = [
     "FIT_SPLITS",
@@ -123,11 +129,9 @@ def fit_selection(
 
 
 def sample_files(folder: str | Path) -> list[Path]:
-    """The store's ``samples/**/*.parquet`` files, sorted (raises InputError if none)."""
-    files = sorted((Path(folder) / "samples").rglob("*.parquet"))
-    if not files:
-        raise InputError(folder, "sample store has no samples/**/*.parquet files")
-    return files
+    """The store's ``samples`` part files in order (:func:`anchortools.store.table_parts`;
+    raises InputError if none)."""
+    return table_parts(folder, "samples")
 
 
 def store_inputs(folder: str | Path, table: str = "samples") -> dict[str, Any]:

@@ -12,7 +12,7 @@ import pyarrow as pa
 
 from anchortools.errors import InputError, squash
 from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA
-from anchortools.store import file_sha256, read_json, read_manifest, read_parquet
+from anchortools.store import file_sha256, read_json, read_manifest, read_parquet, table_logs
 
 __all__ = [
     "AGENT_COLUMNS",
@@ -29,34 +29,14 @@ __all__ = [
 
 
 def sample_groups(samples_dir: Path) -> dict[str, list[Path]]:
-    """``{log_id: [parquet part, ...]}`` of a sample store (a part outside ``log_id=ID/`` must
-    hold one log)."""
-    files = sorted((samples_dir / "samples").rglob("*.parquet"))
-    if not files:
-        raise InputError(samples_dir, "sample store has no samples/**/*.parquet files")
-    groups: dict[str, list[Path]] = {}
-    for f in files:
-        name = f.parent.name
-        log = name.split("=", 1)[1] if name.startswith("log_id=") else None
-        if log is None:
-            vals = read_parquet(f, ["log_id"]).column("log_id").unique().to_pylist()
-            if len(vals) != 1:
-                raise InputError(f, "samples file outside log_id=ID/ must hold one log")
-            log = str(vals[0])
-        groups.setdefault(log, []).append(f)
-    return groups
+    """``{log_id: [parquet part, ...]}`` of a sample store (:func:`anchortools.store.table_logs`).
+    """
+    return table_logs(samples_dir, "samples")
 
 
 def log_partitions(logs_dir: Path, table: str) -> dict[str, list[Path]]:
     """``{log_id: [parquet part, ...]}`` of one table of a log store (empty if it has none)."""
-    out: dict[str, list[Path]] = {}
-    root = logs_dir / table
-    if not root.is_dir():
-        return out
-    for d in sorted(root.iterdir()):
-        if d.is_dir() and d.name.startswith("log_id="):
-            out[d.name.split("=", 1)[1]] = sorted(d.rglob("*.parquet"))
-    return out
+    return table_logs(logs_dir, table, optional=True)
 
 
 #: The residual-stats scales a dataset carries (``info.json`` ``residuals.scales``) and a run

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from anchortools.errors import InputError
+from anchortools.errors import InputError, one_line
 from anchortools.normalize.nav import Route, SegmentNav, build_route, segment_nav
 from anchortools.normalize.route_nav import RouteNav, prepare_route, route_nav_batch
 from anchortools.normalize.smooth import smooth_xy
@@ -29,8 +29,10 @@ from anchortools.schema import samples_schema
 from anchortools.store import (
     OutputDir,
     file_sha256,
+    parts_sha256,
     read_manifest,
     read_parquet,
+    table_logs,
     write_manifest,
     write_partition,
 )
@@ -357,20 +359,13 @@ def _add_counts(total: dict[str, Any], part: dict[str, Any]) -> None:
             total[k] += v
 
 
-def _log_partitions(logs_dir: Path, manifest: dict[str, Any]) -> tuple[dict[str, Path], list[str]]:
-    """``{log_id: poses part file}`` of a log store, and warnings."""
+def _log_partitions(
+    logs_dir: Path, manifest: dict[str, Any]
+) -> tuple[dict[str, list[Path]], list[str]]:
+    """``{log_id: [poses part, ...]}`` of a log store (:func:`anchortools.store.table_logs`),
+    and warnings."""
     warnings: list[str] = []
-    found: dict[str, Path] = {}
-    poses_dir = logs_dir / "poses"
-    if not poses_dir.is_dir():
-        raise InputError(logs_dir, "log store has no poses/ table")
-    for d in sorted(poses_dir.glob("log_id=*")):
-        files = sorted(d.glob("*.parquet"))
-        if not files:
-            continue
-        if len(files) > 1:
-            raise InputError(d, f"expected one part file per log, found {len(files)}")
-        found[d.name.split("=", 1)[1]] = files[0]
+    found = table_logs(logs_dir, "poses")
     listed = [rec.get("log_id") for rec in manifest.get("logs", []) if isinstance(rec, dict)]
     listed_set = {x for x in listed if isinstance(x, str)}
     if listed_set:
@@ -378,12 +373,29 @@ def _log_partitions(logs_dir: Path, manifest: dict[str, Any]) -> tuple[dict[str,
             warnings.append(f"log {lid} is listed in the manifest but has no poses partition")
         for lid in sorted(set(found) - listed_set):
             warnings.append(f"log {lid} has a poses partition but is not listed in the manifest")
-    if not found:
-        raise InputError(poses_dir, "log store has no poses partitions (poses/log_id=ID/*.parquet)")
     return found, warnings
 
 
-def _read_part(path: str, log_id: str, what: str) -> pa.Table:
+def _read_log(paths: list[str], log_id: str) -> pa.Table:
+    """One log's parts of a table, read in order as one table."""
+    tables = [_read_part(p, log_id) for p in paths]
+    try:
+        return pa.concat_tables(tables)
+    except pa.ArrowException as err:
+        raise InputError(paths[-1], f"columns differ from {Path(paths[0]).name}'s: "
+                         f"{one_line(err)}") from None
+
+
+def _inputs_entry(logs_dir: Path, parts: list[Path]) -> dict[str, str]:
+    """A log's table in the manifest's ``inputs``: its one part file and that file's SHA-256,
+    or its partition folder and the SHA-256 of its parts (:func:`parts_sha256`)."""
+    if len(parts) == 1:
+        return {"path": str(parts[0].relative_to(logs_dir)), "sha256": file_sha256(parts[0])}
+    folder = parts[0].parent
+    return {"path": str(folder.relative_to(logs_dir)), "sha256": parts_sha256(folder, parts)}
+
+
+def _read_part(path: str, log_id: str) -> pa.Table:
     table = read_parquet(path)
     if "log_id" not in table.column_names:  # Hive partition column dropped by the writer
         table = table.append_column("log_id", pa.array([log_id] * table.num_rows, pa.string()))
@@ -395,35 +407,24 @@ def _read_part(path: str, log_id: str, what: str) -> pa.Table:
 
 def _run_one(
     log_id: str,
-    path: str,
+    paths: list[str],
     spec: TrajectorySpec,
-    routes_path: str | None = None,
+    routes_paths: list[str] | None = None,
     split: str = "train",
 ) -> tuple[str, pa.Table, dict[str, Any]]:
-    table = _read_part(path, log_id, "poses")
+    table = _read_log(paths, log_id)
     routes = None
-    if routes_path is not None:
-        routes = _read_part(routes_path, log_id, "routes")
+    if routes_paths:
+        routes = _read_log(routes_paths, log_id)
         missing = [c for c in ("t_ns", "seq", "point", "x", "y") if c not in routes.column_names]
         if missing:
-            raise InputError(routes_path, f"routes partition lacks column(s) {missing}")
+            raise InputError(routes_paths[0], f"routes partition lacks column(s) {missing}")
     try:
         out, counts = normalize_log(table, spec, routes=routes, split=split)
-    except ValueError as err:
-        raise InputError(path, str(err)) from None
+    except ValueError as err:  # (a log's parts read in file-name order: the log's first part)
+        raise InputError(paths[0] if len(paths) == 1 else Path(paths[0]).parent,
+                         str(err)) from None
     return log_id, out, counts
-
-
-def _route_partitions(logs_dir: Path) -> dict[str, Path]:
-    """``{log_id: routes part file}`` of a log store (empty when it has no routes/ table)."""
-    found: dict[str, Path] = {}
-    for d in sorted((logs_dir / "routes").glob("log_id=*")):
-        files = sorted(d.glob("*.parquet"))
-        if len(files) > 1:
-            raise InputError(d, f"expected one part file per log, found {len(files)}")
-        if files:
-            found[d.name.split("=", 1)[1]] = files[0]
-    return found
 
 
 def normalize(
@@ -470,7 +471,7 @@ def normalize(
     OutputDir(out_dir, overwrite=overwrite, inputs=[logs_dir], kind="samples")
     manifest_in = read_manifest(logs_dir, kind="log_store")
     parts, warnings = _log_partitions(logs_dir, manifest_in)
-    route_parts = _route_partitions(logs_dir)
+    route_parts = table_logs(logs_dir, "routes", optional=True)
     records = {r.get("log_id"): r for r in manifest_in.get("logs", []) if isinstance(r, dict)}
     groups = {lid: (records.get(lid) or {}).get("scenario") for lid in parts}
     try:
@@ -481,19 +482,14 @@ def normalize(
     inputs = {
         "logs_dir": str(logs_dir.absolute()),
         "manifest_sha256": file_sha256(logs_dir / "manifest.json"),
-        "poses": {
-            lid: {"path": str(p.relative_to(logs_dir)), "sha256": file_sha256(p)}
-            for lid, p in parts.items()
-        },
-        "routes": {
-            lid: {"path": str(p.relative_to(logs_dir)), "sha256": file_sha256(p)}
-            for lid, p in route_parts.items()
-        },
+        "poses": {lid: _inputs_entry(logs_dir, p) for lid, p in parts.items()},
+        "routes": {lid: _inputs_entry(logs_dir, p) for lid, p in route_parts.items()},
     }
 
     def job(lid: str) -> tuple[Any, ...]:
         rp = route_parts.get(lid)
-        return lid, str(parts[lid]), spec, None if rp is None else str(rp), assignment[lid]
+        return (lid, [str(p) for p in parts[lid]], spec,
+                None if rp is None else [str(p) for p in rp], assignment[lid])
 
     results: dict[str, tuple[pa.Table, dict[str, Any]]] = {}
     bar = progress_bar(total=len(parts), desc="normalize", unit="log", enabled=progress)
