@@ -489,6 +489,26 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+#: The command that writes each kind of folder (what to rerun for a folder of an older format).
+_WRITER = {"sim_logs": "simulate", "log_store": "ingest", "samples": "normalize",
+           "codebook": "build-codebook", "targets": "soft-targets", "residuals": "residual-stats",
+           "dataset": "make-dataset", "run": "train", "checkpoint_state": "train",
+           "run_codebook": "train", "eval": "eval", "drive": "drive", "compare": "compare"}
+
+
+def _version_message(version: object, kind: object) -> str:
+    """Why a ``format_version`` is refused; an older one says to rebuild the folder."""
+    if (isinstance(version, int) and not isinstance(version, bool)
+            and 1 <= version < FORMAT_VERSION):
+        cmd = _WRITER.get(kind) if isinstance(kind, str) else None
+        how = f"anchortools {cmd}" if cmd else "the command that wrote it"
+        return (f"format_version {version} is older than this anchortools (it reads "
+                f"format_version {FORMAT_VERSION}: trajectories are nested (T, 2) lists since "
+                f"2); rebuild the folder with {how}")
+    return (f"format_version {version!r} is not known to this anchortools "
+            f"(it reads format_version {FORMAT_VERSION})")
+
+
 def read_json(
     path: str | Path, kind: str | None = None, *, versioned: bool = True
 ) -> dict[str, Any]:
@@ -513,11 +533,7 @@ def read_json(
         if version is None:
             raise CompatibilityError(path, "has no format_version (not an anchortools file?)")
         if version != FORMAT_VERSION or isinstance(version, bool):
-            raise CompatibilityError(
-                path,
-                f"format_version {version!r} is not known to this anchortools "
-                f"(it reads format_version {FORMAT_VERSION})",
-            )
+            raise CompatibilityError(path, _version_message(version, data.get("kind")))
     if kind is not None and data.get("kind") != kind:
         raise InputError(path, f"kind is {data.get('kind')!r}, expected {kind!r}")
     return data

@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from anchortools.cli.main import app
 from anchortools.dataset.build import make_dataset
 from anchortools.evaluate.compare import compare, paired_bootstrap, variant_of
+from anchortools.schema import FORMAT_VERSION
 from anchortools.store import write_manifest
 from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
 from anchortools.train.config import TrainConfig
@@ -40,7 +41,8 @@ def _drive_report(path: Path, run: Path, ds: list[float], success: list[bool]) -
             "expert": {"episodes": n, "ds": {"mean": 1.0}, "sr": {"rate": 1.0},
                        "efficiency": {"mean": 95.0}, "comfort": {"mean": 0.8},
                        "abilities": {"Merging": {"rate": 1.0}}}}
-    (path / "metrics.json").write_text(json.dumps({"format_version": 1, "drivers": runs}))
+    (path / "metrics.json").write_text(json.dumps({"format_version": FORMAT_VERSION,
+                                                     "drivers": runs}))
     rows = [{"driver": d, "index": i, "seed": 1000 + i, "ds": v if d == "run" else 1.0,
              "success": s if d == "run" else True, "efficiency": 100.0, "comfort": 0.9,
              "ability": "Merging"} for d in ("run", "expert")

@@ -18,6 +18,7 @@ from anchortools.cli.main import app
 from anchortools.drive.episode import Task, drive_episode, plan_drive_episodes
 from anchortools.drive.planners import DriverSpec
 from anchortools.errors import InputError
+from anchortools.schema import FORMAT_VERSION
 
 pytest.importorskip("highway_env", reason="the sim extra (highway-env) is not installed")
 torch = pytest.importorskip("torch", reason="the train extra (torch) is not installed")
@@ -320,11 +321,11 @@ def test_training_seeds_are_refused(tiny_run, tmp_path):
     logs.mkdir()
     (sim / "merge_0001.mcap").write_bytes(b"")
     (sim / "manifest.json").write_text(json.dumps({
-        "format_version": 1, "kind": "sim_logs",
+        "format_version": FORMAT_VERSION, "kind": "sim_logs",
         "episodes": [{"file": "merge_0001.mcap", "seed": seed0}, {"file": "x.mcap", "seed": 5}],
     }))
     (logs / "manifest.json").write_text(json.dumps({
-        "format_version": 1, "kind": "log_store",
+        "format_version": FORMAT_VERSION, "kind": "log_store",
         "inputs": [{"path": str(sim / "merge_0001.mcap")}],
     }))
     run = _copy_run_with_dataset(tiny_run, tmp_path, dataset_manifest={"logs": {"path": str(logs)}})

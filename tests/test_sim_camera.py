@@ -13,6 +13,7 @@ import pytest
 
 pytest.importorskip("highway_env", reason="the sim extra (highway-env) is not installed")
 
+from anchortools.schema import FORMAT_VERSION
 from anchortools.sim.camera import CAMERA_VIEWS, CameraSpec, render_camera
 from anchortools.sim.pipeline import require_simulator
 
@@ -478,15 +479,17 @@ def _chain(tmp: Path, sim_manifest: dict, name: str = "ep.mcap") -> Path:
     for d in (sim, logs, ds, run):
         d.mkdir(parents=True)
     (sim / name).write_bytes(b"")
-    (sim / "manifest.json").write_text(json.dumps({"format_version": 1, "kind": "sim_logs",
-                                                   **sim_manifest}))
+    (sim / "manifest.json").write_text(json.dumps({"format_version": FORMAT_VERSION,
+                                                   "kind": "sim_logs", **sim_manifest}))
     (logs / "manifest.json").write_text(json.dumps({
-        "format_version": 1, "kind": "log_store", "inputs": [{"path": str(sim / name)}]}))
+        "format_version": FORMAT_VERSION, "kind": "log_store",
+        "inputs": [{"path": str(sim / name)}]}))
     (ds / "info.json").write_text("{}")
     (ds / "manifest.json").write_text(json.dumps({
-        "format_version": 1, "kind": "dataset", "inputs": {"logs": {"path": str(logs)}}}))
+        "format_version": FORMAT_VERSION, "kind": "dataset",
+        "inputs": {"logs": {"path": str(logs)}}}))
     (run / "manifest.json").write_text(json.dumps({
-        "format_version": 1, "kind": "run", "inputs": {"dataset": {"path": str(ds)}}}))
+        "format_version": FORMAT_VERSION, "kind": "run", "inputs": {"dataset": {"path": str(ds)}}}))
     return run
 
 

@@ -4,9 +4,15 @@ from __future__ import annotations
 
 import json
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
+from typer.testing import CliRunner
 
+from anchortools.anchors.synthetic import ego_futures, write_sample_store
+from anchortools.cli.main import app
 from anchortools.errors import CompatibilityError, InputError
+from anchortools.schema import FORMAT_VERSION
 from anchortools.store import OutputDir, read_manifest, safe_id, write_manifest
 
 
@@ -33,10 +39,67 @@ def test_overwrite_replaces_and_refuses_without_flag(tmp_path) -> None:
 
 def test_unknown_version_is_refused_naming_both(tmp_path) -> None:
     (tmp_path / "manifest.json").write_text(json.dumps({"format_version": 99, "kind": "x"}))
-    with pytest.raises(CompatibilityError, match=r"format_version 99.*reads format_version 1"):
+    with pytest.raises(CompatibilityError,
+                       match=rf"format_version 99.*reads format_version {FORMAT_VERSION}\)$"):
         read_manifest(tmp_path)
     with pytest.raises(InputError, match=r"no manifest\.json"):
         read_manifest(tmp_path / "nope")
+
+
+def _as_format_1(folder) -> None:
+    """Rewrite a sample store as format 1 wrote it: flat ``x0, y0, x1, y1, ...`` geometry
+    lists and ``format_version`` 1 in the manifest."""
+    for f in (folder / "samples").rglob("*.parquet"):
+        t = pq.read_table(f, partitioning=None)
+        for name in ("history", "future", "path"):
+            i = t.schema.get_field_index(name)
+            col = t.column(i).combine_chunks()
+            flat = pa.FixedSizeListArray.from_arrays(col.flatten().flatten(),
+                                                     2 * col.type.list_size)
+            t = t.set_column(i, name, flat)
+        pq.write_table(t, f)
+    man = json.loads((folder / "manifest.json").read_text())
+    man["format_version"] = 1
+    (folder / "manifest.json").write_text(json.dumps(man))
+
+
+def test_a_format_1_folder_is_refused_with_a_rebuild_line(tmp_path) -> None:
+    """A folder of the previous format (flat trajectory lists) is refused in one line that
+    names its manifest, says it is older, and says which command rebuilds it; exit 2, no
+    output, and the same for a newer store a stage reads beside it."""
+    assert FORMAT_VERSION == 2
+    samples = write_sample_store(tmp_path / "samples", ego_futures(60, seed=0))
+    runner = CliRunner()
+    ok = runner.invoke(app, ["build-codebook", str(samples), "-o", str(tmp_path / "cb"),
+                             "-k", "4", "--n-init", "1"])
+    assert ok.exit_code == 0, ok.output
+    _as_format_1(samples)
+    for args, path, cmd in [
+        (["build-codebook", str(samples), "-o", str(tmp_path / "out"), "-k", "4"],
+         samples / "manifest.json", "normalize"),
+        (["soft-targets", str(samples), "--codebook", str(tmp_path / "cb"), "-o",
+          str(tmp_path / "out")], samples / "manifest.json", "normalize"),
+    ]:
+        res = runner.invoke(app, args)
+        err = res.stderr.strip().splitlines()
+        assert res.exit_code == 2, res.output
+        assert len(err) == 1 and "Traceback" not in res.output, err
+        assert err[0] == (f"error: {path}: format_version 1 is older than this anchortools "
+                          "(it reads format_version 2: trajectories are nested (T, 2) lists "
+                          f"since 2); rebuild the folder with anchortools {cmd}"), err[0]
+        assert not (tmp_path / "out").exists()
+    # the codebook's own manifest of format 1 names its own command
+    cman = tmp_path / "cb" / "manifest.json"
+    cman.write_text(json.dumps({**json.loads(cman.read_text()), "format_version": 1}))
+    fresh = write_sample_store(tmp_path / "fresh", ego_futures(60, seed=1))
+    res = runner.invoke(app, ["soft-targets", str(fresh), "--codebook", str(tmp_path / "cb"),
+                              "-o", str(tmp_path / "out")])
+    assert res.exit_code == 2, res.output
+    assert res.stderr.strip().endswith("rebuild the folder with anchortools build-codebook")
+    assert str(cman) in res.stderr and not (tmp_path / "out").exists()
+    # the refused folder still holds its flat format-1 column (nothing rewrote it)
+    f = next((samples / "samples").rglob("*.parquet"))
+    assert pq.read_schema(f).field("future").type == pa.list_(pa.float32(), 20)
 
 
 def test_safe_id() -> None:

@@ -3,7 +3,7 @@
 The sample store is ``normalize``'s output: ``manifest.json`` (kind ``"samples"``, with a
 ``spec`` ``{"steps": T, "dt": ..., "history_steps": H, "path_points": P, ...}``) and
 ``samples/log_id=ID/part-N.parquet`` files whose ``future`` column is a fixed-size list of
-``2*T`` float32 (``x0, y0, x1, y1, ...``; ego frame, t0 excluded).
+``T`` fixed-size lists of 2 float32 (shape ``(T, 2)``; ego frame, t0 excluded).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from anchortools.errors import InputError
+from anchortools.schema import is_xy_type, xy_numpy
 from anchortools.store import file_sha256, read_manifest, read_parquet
 
 __all__ = [
@@ -141,19 +142,17 @@ def store_inputs(folder: str | Path, table: str = "samples") -> dict[str, Any]:
 
 
 def _future_array(table: pa.Table, path: Path, steps: int) -> np.ndarray:
-    col = table.column("future").combine_chunks()
+    col = table.column("future")
     typ = col.type
-    if not pa.types.is_fixed_size_list(typ) or typ.list_size != 2 * steps:
+    if not is_xy_type(typ, steps):
         raise InputError(
-            path, f"column 'future' is {typ}, expected fixed_size_list<float>[{2 * steps}]"
+            path, f"column 'future' is {typ}, expected "
+            f"fixed_size_list<fixed_size_list<float>[2]>[{steps}]"
         )
     if col.null_count:
         raise InputError(path, f"column 'future' has {col.null_count} null rows")
-    flat = col.flatten()
-    if flat.null_count:
-        raise InputError(path, "column 'future' has null values")
-    arr = flat.to_numpy(zero_copy_only=False).astype(np.float32, copy=False)
-    arr = arr.reshape(len(table), steps, 2)
+    # a view of the file's buffer where it is one chunk (xy_numpy); NaN stands for a null value
+    arr = xy_numpy(col)
     bad = ~np.isfinite(arr).all(axis=(1, 2))
     if bad.any():
         raise InputError(path, f"column 'future' has {int(bad.sum())} rows with NaN or inf")

@@ -117,7 +117,7 @@ def write_sample_store(
 
     import pyarrow as pa
 
-    from anchortools.schema import samples_schema
+    from anchortools.schema import point_array, samples_schema, xy_array
     from anchortools.store import write_manifest, write_partition
 
     folder = Path(folder)
@@ -127,9 +127,6 @@ def write_sample_store(
     logs = np.arange(n) % n_logs
     ids = [f"log{li:03d}" for li in range(n_logs)]
     splits = dict(splits) if splits is not None else dict.fromkeys(ids, "train")
-
-    def fsl(arr: np.ndarray, size: int) -> pa.Array:
-        return pa.FixedSizeListArray.from_arrays(pa.array(arr.ravel(), pa.float32()), size)
 
     for li in range(n_logs):
         idx = np.flatnonzero(logs == li)
@@ -141,14 +138,14 @@ def write_sample_store(
                 "log_id": pa.array([log_id] * m, pa.string()),
                 "segment": pa.array(np.zeros(m, np.int32)),
                 "t0_ns": pa.array((idx * 10**8).astype(np.int64)),
-                "history": fsl(np.zeros((m, history_steps * 2), np.float32), history_steps * 2),
-                "future": fsl(np.asarray(traj[idx], np.float32).reshape(m, -1), t * 2),
-                "path": fsl(np.zeros((m, path_points * 2), np.float32), path_points * 2),
+                "history": xy_array(np.zeros((m, history_steps, 2), np.float32)),
+                "future": xy_array(np.asarray(traj[idx], np.float32)),
+                "path": xy_array(np.zeros((m, path_points, 2), np.float32)),
                 "speed": pa.array(np.zeros(m, np.float32)),
                 "accel": pa.array(np.zeros(m, np.float32)),
                 "yaw_rate": pa.array(np.zeros(m, np.float32)),
-                "target_point": fsl(np.zeros((m, 2), np.float32), 2),
-                "target_point_next": fsl(np.zeros((m, 2), np.float32), 2),
+                "target_point": point_array(np.zeros((m, 2), np.float32)),
+                "target_point_next": point_array(np.zeros((m, 2), np.float32)),
                 "command": pa.array(np.full(m, 4, np.int8)),
                 "nav_source": pa.array(["driven"] * m, pa.string()),
                 "split": pa.array([splits[log_id]] * m, pa.string()),

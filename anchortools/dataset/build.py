@@ -55,6 +55,7 @@ from anchortools.dataset.inputs import (
     read_parts,
     sample_groups,
     vector_column,
+    xy_column,
 )
 from anchortools.dataset.instructions import make_dreams
 from anchortools.dataset.row_schema import MODEL_COLUMNS, NULLABLE_COLUMNS, row_schema
@@ -66,7 +67,7 @@ from anchortools.dataset.vqa import vqa_pairs
 from anchortools.dataset.writer import SplitWriter, fixed_list_array
 from anchortools.errors import InputError
 from anchortools.progress import progress_bar
-from anchortools.schema import FORMAT_VERSION
+from anchortools.schema import FORMAT_VERSION, point_array, xy_array
 from anchortools.store import (
     OutputDir,
     file_sha256,
@@ -260,9 +261,9 @@ def _build_log(
     hs, pp = int(spec.get("history_steps", 0)), int(spec.get("path_points", 20))
     n = table.num_rows
     where = files[0]
-    future = vector_column(table, "future", 2 * steps, where).reshape(n, steps, 2)
-    path = vector_column(table, "path", 2 * pp, where).reshape(n, pp, 2)
-    history = vector_column(table, "history", 2 * hs, where)
+    future = xy_column(table, "future", steps, where)
+    path = xy_column(table, "path", pp, where)
+    history = xy_column(table, "history", hs, where)
     tp = vector_column(table, "target_point", 2, where)
     tpn = vector_column(table, "target_point_next", 2, where)
     speed = finite_column(table, "speed", where)
@@ -272,11 +273,11 @@ def _build_log(
     t0 = table.column("t0_ns").to_numpy().astype(np.int64)
     delta = None
     if shift is not None:
-        sh = shift_window(future, history.reshape(n, hs, 2), tp, tpn, path, shift[0], shift[1],
+        sh = shift_window(future, history, tp, tpn, path, shift[0], shift[1],
                           speed, dt, shift[2])
         future, path, tp, tpn = sh["future"], sh["path"], sh["target_point"], \
             sh["target_point_next"]
-        history = sh["history"].reshape(n, 2 * hs).astype(history.dtype)
+        history = sh["history"].astype(history.dtype)
         delta = sh["delta"]
     sids = table.column("sample_id").to_numpy(zero_copy_only=False).astype(str)
     keys = sample_keys(sids, seed)
@@ -326,26 +327,22 @@ def _build_log(
         "kind": pa.array(kinds.tolist(), pa.string()),
         "prompt": pa.array(prompt.tolist(), pa.string()),
         "answer": pa.array(answers, pa.string()),
-        "trajectory": fixed_list_array(traj.reshape(n, -1)),
+        "trajectory": xy_array(traj),
         "anchor_id": pa.array(st.anchor_id, pa.int16()),
         "anchor_dist": pa.array(st.anchor_dist, pa.float32()),
         "topn_ids": fixed_list_array(st.topn_ids, pa.int16()),
         "topn_weights": fixed_list_array(st.topn_weights),
-        "expert_future": fixed_list_array(future.reshape(n, -1)),
-        "dream_trajectory": pa.FixedSizeListArray.from_arrays(
-            pa.array(np.nan_to_num(dream_traj).reshape(-1).astype(np.float32)),
-            2 * steps,
-            mask=pa.array(~is_dream),
-        ),
-        "target_point": fixed_list_array(tp),
-        "target_point_next": fixed_list_array(tpn),
+        "expert_future": xy_array(future),
+        "dream_trajectory": xy_array(np.nan_to_num(dream_traj), mask=~is_dream),
+        "target_point": point_array(tp),
+        "target_point_next": point_array(tpn),
         "command": pa.array(command.astype(np.int8), pa.int8()),
         "nav_source": (table.column("nav_source").combine_chunks().cast(pa.string())
                        if "nav_source" in table.column_names
                        else pa.array(["driven"] * n, pa.string())),
         "speed": pa.array(speed.astype(np.float32), pa.float32()),
-        "history": fixed_list_array(history),
-        "path": fixed_list_array(path.reshape(n, -1)),
+        "history": xy_array(history),
+        "path": xy_array(path),
         "agents": fixed_list_array(agents.reshape(n, -1)),
         "agents_mask": fixed_list_array(mask, pa.bool_()),
         "frame_ref": pa.array(frames, type=schema.field("frame_ref").type),
@@ -394,7 +391,7 @@ def _shifted_rows(
     sub = sub.set_column(col, sub.schema.field(col),
                          pa.array([f"{s}{SHIFT_SUFFIX}" for s in sids[idx]], pa.string()))
     steps = int(rs.spec["steps"])
-    future = vector_column(sub, "future", 2 * steps, files[0]).reshape(len(idx), steps, 2)
+    future = xy_column(sub, "future", steps, files[0])
     rows = _build_log(log, sub, files, scene_src, speed_limit, rs,
                       shift=(d[idx], psi[idx], cfg.recover_s))
     return rows, shift_origin(future, d[idx]), psi[idx]

@@ -12,12 +12,14 @@ import numpy as np
 import pyarrow as pa
 
 from anchortools.dataset.scene import AGENT_FEATURES
+from anchortools.schema import is_xy_type, xy_array, xy_numpy
 
 __all__ = ["FRAMES", "XY_COLUMNS", "points_to_frame", "to_frame"]
 
 #: Export frames ``make-dataset --frame`` accepts.
 FRAMES = ("rep103", "carla")
-#: Row columns holding interleaved ``x0, y0, x1, y1, ...`` ego-frame points.
+#: Row columns holding ego-frame (x, y) points: nested ``(points, 2)`` lists
+#: (:func:`anchortools.schema.xy_type`) and single ``[2]`` points (``target_point*``).
 XY_COLUMNS = (
     "trajectory",
     "expert_future",
@@ -44,6 +46,13 @@ def _mirror(col: pa.FixedSizeListArray | pa.ChunkedArray, sign: np.ndarray) -> p
     return pa.FixedSizeListArray.from_arrays(pa.array(out), width, mask=pa.array(mask))
 
 
+def _mirror_xy(col: pa.FixedSizeListArray | pa.ChunkedArray) -> pa.Array:
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    xy = points_to_frame(np.nan_to_num(xy_numpy(arr)), "carla")
+    return xy_array(xy, mask=arr.is_null().to_numpy(zero_copy_only=False)
+                    if arr.null_count else None)
+
+
 def _check(frame: str) -> None:
     if frame not in FRAMES:
         raise ValueError(f"unknown frame {frame!r} (one of {', '.join(FRAMES)})")
@@ -66,9 +75,12 @@ def to_frame(table: pa.Table, frame: str) -> pa.Table:
         return table
     for name in XY_COLUMNS:
         i = table.schema.get_field_index(name)
-        width = table.schema.field(name).type.list_size
-        sign = np.tile([1.0, -1.0], width // 2)
-        table = table.set_column(i, table.schema.field(name), _mirror(table.column(i), sign))
+        field = table.schema.field(name)
+        if is_xy_type(field.type):
+            table = table.set_column(i, field, _mirror_xy(table.column(i)))
+        else:
+            sign = np.tile([1.0, -1.0], field.type.list_size // 2)
+            table = table.set_column(i, field, _mirror(table.column(i), sign))
     i = table.schema.get_field_index("agents")
     f = len(AGENT_FEATURES)
     per = np.array([-1.0 if a in _AGENT_MIRRORED else 1.0 for a in AGENT_FEATURES])

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 
 from anchortools.errors import InputError, squash
-from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA
+from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, is_xy_type, xy_numpy
 from anchortools.store import read_parquet
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "read_parts",
     "sample_groups",
     "vector_column",
+    "xy_column",
 ]
 
 
@@ -94,6 +95,19 @@ def read_parts(
         return pa.concat_tables(tables)
     except (pa.ArrowInvalid, KeyError) as err:
         raise InputError(files[0], f"parts differ: {squash(err)}") from None
+
+
+def xy_column(table: pa.Table, name: str, points: int, path: Path) -> np.ndarray:
+    """An (x, y) column of ``points`` points (:func:`anchortools.schema.xy_type`) as float64
+    ``(rows, points, 2)``; another type, nulls, NaN or inf refused."""
+    col = table.column(name)
+    if not is_xy_type(col.type, points):
+        raise InputError(path, f"column {name!r} is {col.type}, expected "
+                         f"fixed_size_list<fixed_size_list<float>[2]>[{points}]")
+    arr = xy_numpy(col).astype(np.float64)
+    if not np.isfinite(arr).all():
+        raise InputError(path, f"column {name!r} has nulls, NaN or inf")
+    return arr
 
 
 def vector_column(table: pa.Table, name: str, width: int, path: Path) -> np.ndarray:

@@ -1,10 +1,11 @@
 """Read a dataset folder as numpy batches (no torch needed).
 
-Fixed-size list columns come back reshaped: ``trajectory``, ``expert_future`` and
-``dream_trajectory`` as ``(B, T, 2)`` (NaN rows where a row has no dream), ``history``
-``(B, H, 2)``, ``path`` ``(B, P, 2)``, ``agents`` ``(B, max_agents, F)``; strings as object
-arrays; ``frame_ref`` and ``image`` as lists of dicts (or None), ``history_images`` as a list
-of lists of them.
+Fixed-size list columns come back as arrays of their shape: the nested (x, y) columns
+``trajectory``, ``expert_future`` and ``dream_trajectory`` as ``(B, T, 2)`` (NaN rows where a
+row has no dream), ``history`` ``(B, H, 2)``, ``path`` ``(B, P, 2)``; the points
+``target_point`` / ``target_point_next`` ``(B, 2)``, ``agents`` ``(B, max_agents, F)``;
+strings as object arrays; ``frame_ref`` and ``image`` as lists of dicts (or None),
+``history_images`` as a list of lists of them.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import pyarrow.parquet as pq
 
 from anchortools.dataset.split import SPLITS
 from anchortools.errors import InputError, one_line
+from anchortools.schema import is_xy_type, xy_numpy
 from anchortools.store import parquet_schema, read_manifest
 
 __all__ = ["iter_batches", "read_info", "split_files", "table_to_numpy"]
@@ -59,18 +61,13 @@ def table_to_numpy(table: pa.Table, info: dict[str, Any]) -> dict[str, Any]:
     """Convert a table of dataset rows to a dict of numpy arrays (see the module docstring)."""
     out: dict[str, Any] = {}
     n = table.num_rows
-    shapes = {
-        "trajectory": (-1, 2),
-        "expert_future": (-1, 2),
-        "dream_trajectory": (-1, 2),
-        "history": (-1, 2),
-        "path": (-1, 2),
-        "agents": (int(info["max_agents"]), len(info["agent_features"])),
-    }
+    shapes = {"agents": (int(info["max_agents"]), len(info["agent_features"]))}
     for name in table.column_names:
         col = table.column(name).combine_chunks()
         if pa.types.is_fixed_size_list(col.type) and pa.types.is_struct(col.type.value_type):
             out[name] = col.to_pylist()  # history_images: per row a list of image cells
+        elif is_xy_type(col.type):
+            out[name] = xy_numpy(col)  # (n, points, 2); NaN rows where null
         elif pa.types.is_fixed_size_list(col.type):
             width = col.type.list_size
             flat = (

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pyarrow as pa
 
 from anchortools.dataset.scene import AGENT_FEATURES
-from anchortools.schema import xy_field
+from anchortools.schema import point_field, xy_field
 
 __all__ = ["MODEL_COLUMNS", "NULLABLE_COLUMNS", "row_schema"]
 
@@ -23,7 +23,8 @@ def row_schema(
     frame: str = "rep103",
 ) -> pa.Schema:
     """Columns of a dataset row (fixed-size lists map to numpy without copies; the geometry
-    columns carry unit / frame / shape metadata in the export ``frame``)."""
+    columns, nested ``(points, 2)`` lists and ``[2]`` points, carry unit / frame / shape
+    metadata in the export ``frame``)."""
 
     def vec(n: int, t: pa.DataType = pa.float32()) -> pa.DataType:
         return pa.list_(t, n)
@@ -53,8 +54,8 @@ def row_schema(
             pa.field("topn_weights", vec(top_n), nullable=False),
             xy_field("expert_future", steps, frame),
             xy_field("dream_trajectory", steps, frame, nullable=True),
-            xy_field("target_point", 1, frame),
-            xy_field("target_point_next", 1, frame),
+            point_field("target_point", frame),
+            point_field("target_point_next", frame),
             pa.field("command", pa.int8(), nullable=False),
             pa.field("nav_source", pa.string(), nullable=False),
             pa.field("speed", pa.float32(), nullable=False),

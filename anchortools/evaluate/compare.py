@@ -25,6 +25,7 @@ import numpy as np
 
 from anchortools.errors import InputError
 from anchortools.evaluate.baselines import constant_velocity
+from anchortools.schema import FORMAT_VERSION
 from anchortools.store import OutputDir, read_json, write_manifest
 
 __all__ = ["Report", "compare", "load_report", "paired_bootstrap", "variant_of"]
@@ -345,7 +346,7 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
                 t[key] = _paired(_per_episode(da, key), _per_episode(db, key), bootstrap,
                                  scale=100.0)
         tests.append(t)
-    metrics = {"format_version": 1, "variants": variants, "baselines": baselines,
+    metrics = {"format_version": FORMAT_VERSION, "variants": variants, "baselines": baselines,
                "paired_tests": tests, "bootstrap": bootstrap,
                "reports": [str(p) for p in paths],
                "protocol": (

@@ -25,7 +25,7 @@ from anchortools.normalize.spec import TrajectorySpec
 from anchortools.normalize.split import DEFAULT_FRACTIONS, assign_log_splits, split_counts
 from anchortools.normalize.windows import KEPT, REASONS, candidate_grid, window_states
 from anchortools.progress import progress_bar
-from anchortools.schema import samples_schema
+from anchortools.schema import point_array, samples_schema, xy_array
 from anchortools.store import (
     OutputDir,
     file_sha256,
@@ -193,11 +193,6 @@ def _columns(table: pa.Table) -> dict[str, np.ndarray]:
     return out
 
 
-def _fixed(values: np.ndarray, width: int) -> pa.Array:
-    flat = pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1))
-    return pa.FixedSizeListArray.from_arrays(flat, width)
-
-
 def normalize_log(
     poses: pa.Table,
     spec: TrajectorySpec,
@@ -333,14 +328,14 @@ def normalize_log_with(
         pa.array([log_id] * n, pa.string()),
         pa.array(seg_arr, pa.int32()),
         pa.array(t0_arr, pa.int64()),
-        _fixed(rows["history"].reshape(n, h * 2), h * 2),
-        _fixed(rows["future"].reshape(n, f * 2), f * 2),
-        _fixed(rows["path"].reshape(n, p * 2), p * 2),
+        xy_array(rows["history"].reshape(n, h, 2)),
+        xy_array(rows["future"].reshape(n, f, 2)),
+        xy_array(rows["path"].reshape(n, p, 2)),
         pa.array(rows["speed"].astype(np.float32)),
         pa.array(rows["accel"].astype(np.float32)),
         pa.array(rows["yaw_rate"].astype(np.float32)),
-        _fixed(rows["target_point"], 2),
-        _fixed(rows["target_point_next"], 2),
+        point_array(rows["target_point"]),
+        point_array(rows["target_point_next"]),
         pa.array(rows["command"].astype(np.int8)),
         pa.array(rows["nav_source"].tolist(), pa.string()),
         pa.array([split] * n, pa.string()),

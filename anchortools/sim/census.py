@@ -17,6 +17,7 @@ import numpy as np
 
 from anchortools.anchors.labels import LABELS, label_anchor
 from anchortools.normalize.spec import TrajectorySpec
+from anchortools.schema import xy_numpy
 from anchortools.store import read_manifest, read_table
 
 __all__ = ["COMMAND_NAMES", "scenario_of", "window_census"]
@@ -54,8 +55,7 @@ def window_census(samples: str | Path) -> dict[str, Any]:
     table = read_table(samples, "samples")
     cols = ["log_id", "command", "future"] + (["split"] if "split" in table.column_names else [])
     t = table.select(cols)
-    future = np.asarray(t.column("future").combine_chunks().flatten(), dtype=np.float64)
-    future = future.reshape(t.num_rows, spec.steps, 2)
+    future = xy_numpy(t.column("future")).astype(np.float64)
     labels = np.array([label_anchor(f, spec.dt) for f in future], dtype=object)
     commands = np.asarray(t.column("command"), dtype=np.int64)
     scen = np.array([scenario_of(x) for x in t.column("log_id").to_pylist()], dtype=object)

@@ -22,7 +22,9 @@ from anchortools.schema import (
     FORMAT_VERSION,
     FRAMES_SCHEMA,
     POSES_SCHEMA,
+    point_array,
     samples_schema,
+    xy_array,
 )
 from anchortools.store import file_sha256, write_manifest, write_partition
 
@@ -157,10 +159,10 @@ def write_synthetic_stores(
         his_i = idx[:, None] - step_n * np.arange(history_steps, 0, -1)[None, :]
         fx = s[fut_i] - s[idx, None]
         hx = s[his_i] - s[idx, None]
-        fut = np.stack([fx, np.zeros_like(fx)], -1).reshape(len(idx), -1)
-        his = np.stack([hx, np.zeros_like(hx)], -1).reshape(len(idx), -1)
+        fut = np.stack([fx, np.zeros_like(fx)], -1)
+        his = np.stack([hx, np.zeros_like(hx)], -1)
         px = np.arange(1, path_points + 1, dtype=np.float64)
-        path = np.tile(np.stack([px, np.zeros_like(px)], -1).reshape(1, -1), (len(idx), 1))
+        path = np.tile(np.stack([px, np.zeros_like(px)], -1)[None], (len(idx), 1, 1))
         acc = np.gradient(v, 1.0 / rate)[idx]
         table = pa.Table.from_pydict(
             {
@@ -168,14 +170,14 @@ def write_synthetic_stores(
                 "log_id": [log] * len(idx),
                 "segment": np.zeros(len(idx), np.int32),
                 "t0_ns": t_ns[idx],
-                "history": _fsl(his, 2 * history_steps),
-                "future": _fsl(fut, 2 * steps),
-                "path": _fsl(path, 2 * path_points),
+                "history": xy_array(his),
+                "future": xy_array(fut),
+                "path": xy_array(path),
                 "speed": v[idx].astype(np.float32),
                 "accel": acc.astype(np.float32),
                 "yaw_rate": np.zeros(len(idx), np.float32),
-                "target_point": _fsl(np.tile([[20.0, 0.0]], (len(idx), 1)), 2),
-                "target_point_next": _fsl(np.tile([[45.0, 0.0]], (len(idx), 1)), 2),
+                "target_point": point_array(np.tile([[20.0, 0.0]], (len(idx), 1))),
+                "target_point_next": point_array(np.tile([[45.0, 0.0]], (len(idx), 1))),
                 "command": np.full(len(idx), 4, np.int8),
                 "nav_source": ["driven"] * len(idx),
                 "split": [splits[log]] * len(idx),
@@ -210,12 +212,6 @@ def write_synthetic_stores(
     return truth
 
 
-def _fsl(arr: np.ndarray, width: int) -> pa.Array:
-    return pa.FixedSizeListArray.from_arrays(
-        pa.array(np.asarray(arr, np.float32).reshape(-1), pa.float32()), width
-    )
-
-
 def write_synthetic_codebook(
     folder: str | Path, steps: int = 10, dt: float = 0.25, k: int = 48
 ) -> np.ndarray:
@@ -244,6 +240,8 @@ def write_synthetic_codebook(
         "format_version": FORMAT_VERSION,
         "kind": "codebook",
         "spec": spec,
+        "frame": "rep103",
+        "units": "m",
         "K": len(arr),
         "labels": ["synthetic"] * len(arr),
         "anchors_sha256": file_sha256(folder / "anchors.npy"),

@@ -375,6 +375,7 @@ def _write_run_files(tmp: Path, inputs: RunInputs, cfg: TrainConfig, model: Anch
         "anchors_npy_sha256": file_sha256(tmp / "anchors.npy"),
         "anchors_sha256": inputs.codebook_sha256,
         "frame": inputs.info.get("frame", "rep103"),
+        "units": "m",
         "dt": inputs.dt,
         "labels": inputs.labels,
     }, indent=2) + "\n")
