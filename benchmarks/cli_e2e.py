@@ -55,7 +55,7 @@ def write_sample_store(folder: Path, n: int, steps: int = 10, dt: float = 0.25) 
 
     from anchortools.anchors.synthetic import ego_futures
     from anchortools.normalize.split import assign_log_splits, split_counts
-    from anchortools.schema import samples_schema
+    from anchortools.schema import point_array, samples_schema, xy_array
     from anchortools.store import write_manifest, write_partition
 
     history_steps, path_points = 4, 20
@@ -67,30 +67,27 @@ def write_sample_store(folder: Path, n: int, steps: int = 10, dt: float = 0.25) 
     splits, _ = assign_log_splits(logs)
     bounds = np.linspace(0, n, N_LOGS + 1).astype(int)
 
-    def fsl(a: np.ndarray, width: int) -> pa.Array:
-        return pa.FixedSizeListArray.from_arrays(
-            pa.array(np.ascontiguousarray(a, np.float32).reshape(-1)), width)
-
     for li, log in enumerate(logs):
         a, b = bounds[li], bounds[li + 1]
         m = b - a
         f = fut[a:b]
         speed = np.hypot(f[:, 0], f[:, 1]) / dt
+        hist = -f[:, : 2 * history_steps][:, ::-1]
         table = pa.table(
             {
                 "sample_id": pa.array([f"{log}_{i:07d}" for i in range(m)], pa.string()),
                 "log_id": pa.array([log] * m, pa.string()),
                 "segment": np.zeros(m, np.int32),
                 "t0_ns": (np.arange(m, dtype=np.int64) * 100_000_000 + 10**18),
-                "history": fsl(-f[:, : 2 * history_steps][:, ::-1], 2 * history_steps),
-                "future": fsl(f, 2 * steps),
-                "path": fsl(np.tile(np.arange(2 * path_points, dtype=np.float32), (m, 1)),
-                            2 * path_points),
+                "history": xy_array(hist.reshape(m, history_steps, 2)),
+                "future": xy_array(f.reshape(m, steps, 2)),
+                "path": xy_array(np.tile(np.arange(2 * path_points, dtype=np.float32),
+                                         (m, 1)).reshape(m, path_points, 2)),
                 "speed": speed.astype(np.float32),
                 "accel": np.zeros(m, np.float32),
                 "yaw_rate": np.zeros(m, np.float32),
-                "target_point": fsl(np.tile([[20.0, 0.0]], (m, 1)), 2),
-                "target_point_next": fsl(np.tile([[45.0, 0.0]], (m, 1)), 2),
+                "target_point": point_array(np.tile([[20.0, 0.0]], (m, 1))),
+                "target_point_next": point_array(np.tile([[45.0, 0.0]], (m, 1))),
                 "command": np.full(m, 4, np.int8),
                 "nav_source": pa.array(["driven"] * m, pa.string()),
                 "split": pa.array([splits[log]] * m, pa.string()),

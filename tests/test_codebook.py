@@ -118,6 +118,10 @@ def test_minibatch_streams_and_is_close_to_lloyd(built, tmp_path):
     root, _, _ = built
     mb = build_codebook(root / "samples", tmp_path / "mb", k=40, method="minibatch", seed=1)
     lloyd = json.loads((root / "cb" / "codebook.json").read_text())
+    # both state the anchors' frame and units, as a run's copy of codebook.json does
+    mb_json = json.loads((tmp_path / "mb" / "codebook.json").read_text())
+    assert (lloyd["frame"], lloyd["units"]) == (mb_json["frame"], mb_json["units"]) \
+        == ("rep103", "m")
     assert mb["inertia"] <= 1.15 * lloyd["inertia"]
     assert mb["coverage"]["mean"] <= 1.15 * lloyd["coverage"]["mean"]
 

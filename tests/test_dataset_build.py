@@ -372,7 +372,7 @@ def test_torch_dataset(built: dict) -> None:
     assert batch["trajectory"].shape == (4, 10, 2) and batch["anchor_id"].dtype == torch.int64
     assert len(batch["prompt"]) == 4
     np.testing.assert_allclose(
-        batch["trajectory"][0].numpy().ravel(), built["rows"]["val"][0]["trajectory"], atol=0
+        batch["trajectory"][0].numpy(), np.asarray(built["rows"]["val"][0]["trajectory"]), atol=0
     )
 
 
@@ -478,6 +478,17 @@ def test_the_dataset_opens_in_hugging_face_datasets(built: dict, tmp_path: Path,
     np.testing.assert_allclose(batch["trajectory"].numpy(),
                                np.asarray([r["trajectory"] for r in rows[:16]], np.float32))
     assert batch["agents_mask"].dtype.is_floating_point is False
+    # the trajectories load as nested (T, 2) lists, batched to (B, T, 2); points as [2]
+    spec = built["info"]["spec"]
+    for name, points in (("trajectory", spec["steps"]), ("expert_future", spec["steps"]),
+                         ("dream_trajectory", spec["steps"]),
+                         ("history", spec["history_steps"]), ("path", spec["path_points"])):
+        assert ds.features[name] == datasets.List(
+            datasets.List(datasets.Value("float32"), length=2), length=points), name
+    assert ds.features["target_point"] == datasets.List(datasets.Value("float32"), length=2)
+    assert tuple(batch["trajectory"].shape) == (16, spec["steps"], 2)
+    assert tuple(batch["history"].shape) == (16, spec["history_steps"], 2)
+    assert tuple(batch["target_point"].shape) == (16, 2)
 
 
 def test_geometry_columns_say_their_unit_frame_and_shape(built: dict, tmp_path: Path) -> None:
@@ -491,15 +502,27 @@ def test_geometry_columns_say_their_unit_frame_and_shape(built: dict, tmp_path: 
     row = built["rows"]["train"][0]
     geometry = ("trajectory", "expert_future", "dream_trajectory", "target_point",
                 "target_point_next", "history", "path")
+    spec = built["info"]["spec"]
+    points = {"trajectory": spec["steps"], "expert_future": spec["steps"],
+              "dream_trajectory": spec["steps"], "history": spec["history_steps"],
+              "path": spec["path_points"]}
     for name in geometry:
         meta = {k.decode(): v.decode() for k, v in ds_schema.field(name).metadata.items()}
         assert meta["unit"] == "m" and meta["frame"].startswith("ego at t0, ROS REP-103")
-        points = int(meta["shape"].strip("[]").split(",")[0])
+        shape = json.loads(meta["shape"])
+        # the trajectories nested (points, 2), the target points one [x, y]
+        assert shape == ([points[name], 2] if name in points else [2]), (name, shape)
+        typ = ds_schema.field(name).type
+        assert (typ.list_size, *([typ.value_type.list_size] if len(shape) == 2 else [])) \
+            == tuple(shape), (name, typ)
         if row[name] is not None:
-            assert len(row[name]) == 2 * points
+            assert np.asarray(row[name]).shape == tuple(shape)
     for name in ("future", "history", "path", "target_point"):
         meta = samples.field(name).metadata
         assert meta[b"unit"] == b"m" and b"REP-103" in meta[b"frame"]
+    assert json.loads(samples.field("future").metadata[b"shape"]) == [spec["steps"], 2]
+    cb = json.loads((root / "ds" / "codebook" / "codebook.json").read_text())
+    assert (cb["frame"], cb["units"]) == ("rep103", "m")
     make_dataset(root / "samples", root / "cb", tmp_path / "carla", logs_dir=root / "logs",
                  seed=3, frame="carla")
     carla = pq.read_schema(next((tmp_path / "carla" / "train").glob("*.parquet")))

@@ -77,7 +77,9 @@ def test_metrics_equal_a_recomputation_from_predictions(setup: dict) -> None:
     assert o["collision"]["samples_with_agents"] == int(p["agents_mask"].any(1).sum()) > 0
     assert 0.0 <= o["comfort"]["pass_rate"] <= 1.0
     # per-maneuver table: labels of the gt anchors, counts add up
-    labels = json.loads((setup["root"] / "run" / "codebook.json").read_text())["labels"]
+    run_cb = json.loads((setup["root"] / "run" / "codebook.json").read_text())
+    labels = run_cb["labels"]
+    assert (run_cb["frame"], run_cb["units"]) == ("rep103", "m")  # as codebook.json states them
     assert set(m["by_maneuver"]) == {labels[a] for a in p["anchor_id"]}
     assert sum(v["n"] for v in m["by_maneuver"].values()) == n
     for part in ("backbone", "decision", "darf", "total"):

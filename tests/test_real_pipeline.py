@@ -143,3 +143,131 @@ def test_every_store_table_opens_in_the_common_readers(run: Path, tmp_path: Path
         for f in files[:3]:
             inside = set(pq.read_table(f, partitioning=None).column("log_id").to_pylist())
             assert inside == {f.parent.name.split("=", 1)[1]}, f
+
+
+def _geometry(spec: dict) -> dict[str, int | None]:
+    """The sample store's ego-frame geometry columns and their (x, y) points per row (None: a
+    single point, ``[2]``)."""
+    return {"history": spec["history_steps"], "future": spec["steps"],
+            "path": spec["path_points"], "target_point": None, "target_point_next": None}
+
+
+def _independent_windows(run: Path, ids: list[str], spec: dict) -> dict[str, np.ndarray]:
+    """``history`` and ``future`` of the samples ``ids`` computed here from the log store's
+    poses (linear interpolation in time, the pose at t0 as origin and heading; the spec does
+    not smooth), without anchortools' own code: what format 1 stored flat."""
+    import pyarrow.parquet as pq
+
+    poses = pq.read_table(run / "logs" / "poses").to_pandas()
+    poses["log_id"] = poses["log_id"].astype(str)
+    dt, t_steps, h_steps = spec["dt"], spec["steps"], spec["history_steps"]
+    out: dict[str, list[np.ndarray]] = {"history": [], "future": []}
+    for sid in ids:
+        log, seg, t0 = sid.rsplit(":", 2)
+        g = poses[(poses.log_id == log) & (poses.segment == int(seg))].sort_values("t_ns")
+        ts = (g.t_ns.to_numpy() - int(t0)) / 1e9
+        x, y = g.x.to_numpy(), g.y.to_numpy()
+        yaw = np.unwrap(g.yaw.to_numpy())
+        x0, y0, yaw0 = np.interp(0.0, ts, x), np.interp(0.0, ts, y), np.interp(0.0, ts, yaw)
+        for name, tq in (("future", dt * np.arange(1, t_steps + 1)),
+                         ("history", -dt * np.arange(h_steps, 0, -1))):
+            dx, dy = np.interp(tq, ts, x) - x0, np.interp(tq, ts, y) - y0
+            c, s_ = np.cos(yaw0), np.sin(yaw0)
+            out[name].append(np.stack([c * dx + s_ * dy, -s_ * dx + c * dy], -1))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def test_geometry_columns_are_nested_with_metadata_in_every_reader(
+        run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every ego-frame geometry column of the sample store is a nested fixed-size list of shape
+    (points, 2) (a target point: [2]) carrying unit / frame / shape / layout field metadata;
+    pandas, pyarrow (hive), polars, DuckDB (hive) and Hugging Face ``datasets`` all read it as
+    (rows, points, 2) with the same values, and those values are the poses' own ego-frame
+    windows computed here (row-major, the flat ``x0, y0, x1, y1, ...`` of format 1)."""
+    import duckdb
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from anchortools.schema import FORMAT_VERSION, xy_numpy
+
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
+    import datasets
+
+    manifest = json.loads((run / "samples" / "manifest.json").read_text())
+    assert manifest["format_version"] == FORMAT_VERSION == 2
+    spec = manifest["spec"]
+    assert spec["smooth"] == "none"  # so the independent windows below are the stored ones
+    geometry = _geometry(spec)
+    table = run / "samples" / "samples"
+    glob = str(table / "**" / "*.parquet")
+    files = sorted(table.rglob("*.parquet"))
+
+    # the contract on every file's own schema, and on the hive dataset's
+    for schema in [*(pq.read_schema(f) for f in files), pq.read_table(table).schema]:
+        with_meta = {f.name for f in schema if f.metadata and b"unit" in f.metadata}
+        assert with_meta == set(geometry), with_meta
+        for name, points in geometry.items():
+            field = schema.field(name)
+            meta = {k.decode(): v.decode() for k, v in field.metadata.items()}
+            assert meta["unit"] == "m"
+            assert meta["frame"] == "ego at t0, ROS REP-103: x forward, y left"
+            want = [2] if points is None else [points, 2]
+            assert json.loads(meta["shape"]) == want and meta["layout"], (name, meta)
+            if points is None:
+                assert field.type == pa.list_(pa.float32(), 2), (name, field.type)
+            else:
+                inner = field.type.value_type
+                assert (pa.types.is_fixed_size_list(field.type) and field.type.list_size == points
+                        and pa.types.is_fixed_size_list(inner) and inner.list_size == 2
+                        and inner.value_type == pa.float32()), (name, field.type)
+    # the other stores' tables hold no (x, y) column
+    for other in _partitioned_tables(run):
+        if other != table:
+            schema = pq.read_table(other).schema
+            assert not [f.name for f in schema if f.metadata and b"unit" in f.metadata], other
+
+    # every reader, rows ordered by sample_id
+    pa_t = pq.read_table(table).sort_by("sample_id")
+    ids = pa_t.column("sample_id").to_pylist()
+    n = len(ids)
+    pdf = pd.read_parquet(table).sort_values("sample_id")
+    pldf = pl.read_parquet(glob, hive_partitioning=True).sort("sample_id")
+    hf = datasets.load_dataset("parquet", data_files=glob, split="train",
+                               cache_dir=str(tmp_path / "hf")).sort("sample_id")
+    hf_np = hf.with_format("numpy")
+    con = duckdb.connect()
+    rel = f"read_parquet('{glob}', hive_partitioning=true)"
+    for name, points in geometry.items():
+        shape = (n, 2) if points is None else (n, points, 2)
+        # pyarrow: flattened twice (xy_numpy), and Arrow's own nested lists
+        ref = (pa_t.column(name).combine_chunks().flatten().to_numpy().reshape(n, 2)
+               if points is None else xy_numpy(pa_t.column(name)))
+        assert ref.shape == shape and ref.dtype == np.float32, name
+        np.testing.assert_array_equal(np.asarray(pa_t.column(name).to_pylist(), np.float32), ref)
+        got = {
+            "pandas": np.stack([np.stack(list(v)) if points else np.asarray(v)
+                                for v in pdf[name]]),
+            "polars": pldf[name].to_numpy(),
+            "datasets": np.asarray(hf_np[name]),
+        }
+        if points is not None:
+            assert pldf.schema[name] == pl.Array(pl.Float32, (points, 2)), pldf.schema[name]
+            assert hf.features[name] == datasets.List(
+                datasets.List(datasets.Value("float32"), length=2), length=points), name
+            typ, = con.sql(f"SELECT DISTINCT typeof({name}) FROM {rel}").fetchone()
+            assert typ == f"FLOAT[2][{points}]", typ
+        rows = con.sql(f"SELECT {name} FROM {rel} ORDER BY sample_id").fetchall()
+        got["duckdb"] = np.asarray([r[0] for r in rows], np.float32)
+        for reader, arr in got.items():
+            assert arr.shape == shape, (reader, name, arr.shape)
+            np.testing.assert_array_equal(arr.astype(np.float32), ref, err_msg=f"{reader} {name}")
+
+    # the values: every log's windows, recomputed from its poses (a stride through the rows)
+    pick = list(range(0, n, max(1, n // 400)))
+    want = _independent_windows(run, [ids[i] for i in pick], spec)
+    for name in ("future", "history"):
+        stored = xy_numpy(pa_t.column(name))[pick].astype(np.float64)
+        np.testing.assert_allclose(stored, want[name], atol=2e-3, err_msg=name)
+    path = xy_numpy(pa_t.column("path")).astype(np.float64)
+    np.testing.assert_allclose(path[:, 0], 0.0, atol=1e-6)  # path[0] is the ego at t0
