@@ -15,7 +15,7 @@ import pytest
 from anchortools.geometry import wrap_angle
 from anchortools.normalize import REASONS, TrajectorySpec, from_preset, normalize_log
 from anchortools.normalize.nav import classify_command
-from anchortools.schema import POSES_SCHEMA
+from anchortools.schema import POSES_SCHEMA, xy_type
 
 SPEC = TrajectorySpec()
 
@@ -344,14 +344,14 @@ def test_presets_and_spec_validation() -> None:
     assert (nav.steps, nav.dt, nav.history_steps) == (8, 0.5, 4)
     t = np.arange(0, 30.0001, 0.1)
     out, _ = normalize_log(poses(t, 10 * t, 0 * t, 0 * t), nav)
-    assert out.schema.field("future").type == pa.list_(pa.list_(pa.float32(), 2), 8)
+    assert out.schema.field("future").type == xy_type(8)  # (8, 2) nested
     np.testing.assert_allclose(
         arr(out, "future", 8)[..., 0],
         np.broadcast_to(5.0 * np.arange(1, 9), (out.num_rows, 8)),
         atol=1e-4,
     )
     h1, _ = normalize_log(poses(t, 10 * t, 0 * t, 0 * t), from_preset(history_steps=1))
-    assert h1.schema.field("history").type == pa.list_(pa.list_(pa.float32(), 2), 1)
+    assert h1.schema.field("history").type == xy_type(1)
     for bad in (
         {"steps": 0},
         {"history_steps": 0},

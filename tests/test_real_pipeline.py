@@ -255,8 +255,11 @@ def test_geometry_columns_are_nested_with_metadata_in_every_reader(
             assert pldf.schema[name] == pl.Array(pl.Float32, (points, 2)), pldf.schema[name]
             assert hf.features[name] == datasets.List(
                 datasets.List(datasets.Value("float32"), length=2), length=points), name
-            typ, = con.sql(f"SELECT DISTINCT typeof({name}) FROM {rel}").fetchone()
-            assert typ == f"FLOAT[2][{points}]", typ
+            # DuckDB reads Parquet's lists (Parquet has no fixed size): T lists of 2 per row
+            types = con.sql(f"SELECT DISTINCT typeof({name}), len({name}), "
+                            f"list_distinct(list_transform({name}, lambda p: len(p))) "
+                            f"FROM {rel}").fetchall()
+            assert types == [("FLOAT[][]", points, [2])], types
         rows = con.sql(f"SELECT {name} FROM {rel} ORDER BY sample_id").fetchall()
         got["duckdb"] = np.asarray([r[0] for r in rows], np.float32)
         for reader, arr in got.items():
