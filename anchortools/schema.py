@@ -112,18 +112,16 @@ def _meta(meta: dict[str, str]) -> dict[bytes, bytes]:
     return {k.encode(): v.encode() for k, v in meta.items()}
 
 
-#: One (x, y) point: a fixed-size list of 2 float32 that are never null.
-POINT_TYPE = pa.list_(pa.field("item", pa.float32(), nullable=False), 2)
-
-
 def xy_type(points: int) -> pa.DataType:
     """The type of a column of ``points`` (x, y) points per row: a fixed-size list of
-    ``points`` fixed-size lists of 2 float32, shape ``(points, 2)``. The points and their
-    values are never null (a row may be, where its field is nullable): fewer Parquet
-    definition levels, so the nested column decodes as fast as a flat ``points * 2`` list."""
+    ``points`` fixed-size lists of 2 float32, shape ``(points, 2)``.
+
+    The child fields stay nullable (Arrow's default): a pickled fixed-size list type loses
+    its children's nullability, so tables sent back from worker processes would not match a
+    stricter schema (non-null children would decode ~5-10 % faster from Parquet)."""
     if points < 1:
         raise ValueError(f"an xy column needs at least one point, got {points}")
-    return pa.list_(pa.field("item", POINT_TYPE, nullable=False), points)
+    return pa.list_(pa.list_(pa.float32(), 2), points)
 
 
 def xy_field(name: str, points: int, frame: str = "rep103", nullable: bool = False
@@ -164,7 +162,7 @@ def xy_array(values: np.ndarray, mask: np.ndarray | None = None) -> pa.FixedSize
     v = np.ascontiguousarray(values, dtype=np.float32)
     if v.ndim != 3 or v.shape[2] != 2:
         raise ValueError(f"xy values must be (rows, points, 2), got {v.shape}")
-    inner = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), type=POINT_TYPE)
+    inner = pa.FixedSizeListArray.from_arrays(pa.array(v.reshape(-1)), 2)
     nulls = None if mask is None else pa.array(np.asarray(mask, dtype=bool))
     return pa.FixedSizeListArray.from_arrays(inner, type=xy_type(v.shape[1]), mask=nulls)
 

@@ -3,6 +3,8 @@ lists written from numpy and read back as numpy, without copies where Arrow allo
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -30,7 +32,8 @@ def test_round_trip_keeps_every_value_in_row_major_order(tmp_path) -> None:
     assert col.type == xy_type(5)
     assert (col.type.list_size, col.type.value_type.list_size) == (5, 2)
     assert col.type.value_type.value_type == pa.float32()
-    assert not col.type.value_field.nullable and not col.type.value_type.value_field.nullable
+    # a pickled type (what worker processes send back) is the same type
+    assert pickle.loads(pickle.dumps(col)).type == col.type
     assert is_xy_type(col.type, 5) and not is_xy_type(col.type, 4)
     # row i, point t is [x, y]: Arrow's own nested lists, compared in Python
     assert col.to_pylist() == [[[float(x), float(y)] for x, y in row] for row in v]
@@ -68,10 +71,9 @@ def test_slices_chunks_and_nulls() -> None:
     chunked = pa.chunked_array([xy_array(v[:8]), xy_array(v[8:])])
     np.testing.assert_array_equal(xy_numpy(chunked), v)
     assert xy_numpy(pa.chunked_array([], xy_type(3))).shape == (0, 3, 2)
-    # a file of another writer, whose points and values may be null: NaN
+    # a null point inside a row, and a null value, read as NaN
     inner = pa.array([[1.0, 2.0], None, [5.0, None]], pa.list_(pa.float32(), 2))
-    one = pa.FixedSizeListArray.from_arrays(inner, 3)
-    assert is_xy_type(one.type, 3) and one.type != xy_type(3)
+    one = pa.FixedSizeListArray.from_arrays(inner, type=xy_type(3))
     np.testing.assert_array_equal(xy_numpy(one)[0], [[1, 2], [np.nan, np.nan], [5, np.nan]])
 
 
