@@ -181,6 +181,22 @@ def _leaf(values: pa.Array, size: int, length: int, offset: int) -> pa.Array:
     return values.slice(offset * size, length * size)
 
 
+_FLOATS = {pa.float16(): np.float16, pa.float32(): np.float32, pa.float64(): np.float64}
+
+
+def _float_numpy(flat: pa.Array) -> np.ndarray:
+    # float32 without nulls: a read-only view of the buffer (pyarrow's to_numpy would import
+    # pandas, 0.3-0.4 s a process); nulls read as NaN
+    dtype = _FLOATS.get(flat.type)
+    if dtype is None or flat.null_count:
+        return np.asarray(flat.to_numpy(zero_copy_only=False), dtype=np.float32)
+    buf = flat.buffers()[1]
+    if buf is None or not len(flat):
+        return np.zeros(0, np.float32)
+    arr = np.frombuffer(buf, dtype, count=len(flat), offset=flat.offset * np.dtype(dtype).itemsize)
+    return arr if dtype is np.float32 else arr.astype(np.float32)
+
+
 def xy_numpy(col: pa.Array | pa.ChunkedArray) -> np.ndarray:
     """An :func:`xy_type` column as ``(rows, points, 2)`` float32 (null rows, points and
     values NaN).
@@ -200,10 +216,7 @@ def xy_numpy(col: pa.Array | pa.ChunkedArray) -> np.ndarray:
     n, points = len(col), col.type.list_size
     inner = _leaf(col.values, points, n, col.offset)
     flat = _leaf(inner.values, 2, len(inner), inner.offset)
-    arr = flat.to_numpy(zero_copy_only=False)
-    if arr.dtype != np.float32:
-        arr = arr.astype(np.float32)
-    arr = arr.reshape(n, points, 2)
+    arr = _float_numpy(flat).reshape(n, points, 2)
     if col.null_count or inner.null_count:
         arr = np.array(arr, dtype=np.float32, copy=True)
         arr[inner.is_null().to_numpy(zero_copy_only=False).reshape(n, points)] = np.nan
