@@ -194,7 +194,10 @@ def _float_numpy(flat: pa.Array) -> np.ndarray:
     if buf is None or not len(flat):
         return np.zeros(0, np.float32)
     arr = np.frombuffer(buf, dtype, count=len(flat), offset=flat.offset * np.dtype(dtype).itemsize)
-    return arr if dtype is np.float32 else arr.astype(np.float32)
+    if dtype is not np.float32:
+        return arr.astype(np.float32)
+    arr.flags.writeable = False  # the table's memory: read it, never write through it
+    return arr
 
 
 def xy_numpy(col: pa.Array | pa.ChunkedArray) -> np.ndarray:

@@ -55,6 +55,11 @@ def test_one_chunk_without_nulls_is_a_view_of_the_arrow_buffer() -> None:
     leaf = col.values.values.to_numpy()
     assert np.shares_memory(a, leaf)
     np.testing.assert_array_equal(a, v)
+    # float64 values (another writer's file) come back as float32
+    wide = pa.FixedSizeListArray.from_arrays(
+        pa.FixedSizeListArray.from_arrays(pa.array(v.ravel().astype(np.float64)), 2), 10)
+    assert is_xy_type(wide.type, 10)
+    np.testing.assert_array_equal(xy_numpy(wide), v)
 
 
 def test_slices_chunks_and_nulls() -> None:
