@@ -4,17 +4,31 @@ with the model's FLOPs per sample and the machine's measured float32 matmul rate
 of the peak each loop reaches is printed too.
 
     python benchmarks/train.py DATASET [--threads 2] [--batch-size 32] [--steps 60]
+        [--baseline CHECKOUT] [--repeats 2]
 
-The trainer's figure is its own epoch wall time (``manifest.json``: the training loop, without
-validation and calibration); the plain loop is ``DataLoader`` -> ``stage1_loss`` /
-``stage2_loss`` -> ``backward`` -> clip -> ``AdamW.step`` for ``--steps`` batches after 5 warm-up
-batches. FLOPs: ``torch.utils.flop_counter`` over one forward + backward of one batch.
+The trainer's figure is its own epoch wall time (``manifest.json``: the epoch's training loop
+and its validation pass, without the calibration before stage 2); the plain loop is
+``DataLoader`` -> ``stage1_loss`` / ``stage2_loss`` -> ``backward`` -> clip -> ``AdamW.step``
+for ``--steps`` batches after 5 warm-up batches. FLOPs: ``torch.utils.flop_counter`` over
+forward + backward of the first 8 batches the trainer's own batching gives (its length buckets
+where it has them), per sample; the share of the peak is samples/s x FLOPs per sample / the
+matmul rate.
+
+``--baseline CHECKOUT`` (a git worktree of another commit, e.g. ``git worktree add /tmp/base
+main``): the trainer of that checkout and this one's each run ``--repeats`` times as fresh
+subprocesses, alternating (ours, baseline, baseline, ours, ...), so the two share the
+machine's state; the table gives the median samples/s of each and their ratio, and each
+one's FLOPs per sample (the baseline counted with its own code: the work it does per sample).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -81,11 +95,115 @@ def plain_loop(model: torch.nn.Module, loader: DataLoader, stage: int, steps: in
     return n / (time.perf_counter() - t0)
 
 
-def main() -> None:
+def trainer_batches(dataset: Path, model: torch.nn.Module, batch_size: int, n: int
+                    ) -> list[dict]:
+    """The first ``n`` batches of the trainer's own epoch-0 order, processed: its length
+    buckets where the checkout has them (``anchortools.train.batches``), else the
+    ``DataLoader`` shuffle."""
+    from anchortools.dataset.torch_dataset import AnchorDataset
+    from anchortools.train.config import TrainConfig
+    from anchortools.train.loop import epoch_seed
+
+    ds = AnchorDataset(dataset, "train", images=False)
+    cfg = TrainConfig()
+    gen = torch.Generator().manual_seed(epoch_seed(cfg.seed, 0))
+    processor = processor_for(model)
+    try:
+        from anchortools.train.batches import SplitBatches
+    except ImportError:  # a checkout from before the length buckets
+        loader = DataLoader(ds, batch_size=batch_size, shuffle=True, generator=gen)
+        it = iter(loader)
+        return [processor(next(it)) for _ in range(min(n, len(loader)))]
+    sb = SplitBatches(ds, processor.table(ds.data),
+                      agents=getattr(model.config, "scene", "agents") == "agents")
+    order = sb.epoch(batch_size, gen, cfg.length_buckets)
+    return [sb.batch(rows) for rows in order[:n]]
+
+
+def trainer_run(dataset: Path, batch_size: int, vision: str, scene: str
+                ) -> tuple[dict, torch.nn.Module]:
+    """One epoch per stage of ``anchortools train`` (whichever ``anchortools`` is imported):
+    train rows, samples/s per stage and FLOPs per sample per stage (its own batches); and the
+    trained model."""
     from anchortools.dataset.torch_dataset import AnchorDataset
     from anchortools.model.run import load_run
     from anchortools.train.config import TrainConfig
     from anchortools.train.loop import train
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Path(tmp) / "run"
+        cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=batch_size,
+                          tune_inference=False, model={"vision": vision, "scene": scene})
+        train(dataset, None, run, cfg, progress=False)
+        epochs = json.loads((run / "manifest.json").read_text())["epochs"]
+        model = load_run(run).model
+    rows = len(AnchorDataset(dataset, "train", images=vision != "none"))
+    out: dict = {"rows": rows, "samples_per_s": {}, "flops_per_sample": {}}
+    batches = trainer_batches(dataset, model, batch_size, 8) if vision == "none" else []
+    for e in epochs:
+        stage = int(e["stage"])
+        out["samples_per_s"][str(stage)] = rows / e["wall_s"]
+        if batches:
+            fl = [flops_per_sample(model, b, stage) * len(b["anchor_id"]) for b in batches]
+            out["flops_per_sample"][str(stage)] = sum(fl) / sum(len(b["anchor_id"])
+                                                             for b in batches)
+    return out, model
+
+
+def _subprocess_run(checkout: Path, args: argparse.Namespace) -> dict:
+    """:func:`trainer_run` in a fresh process with ``checkout`` first on the path."""
+    env = {**os.environ, "PYTHONPATH": str(checkout.absolute()),
+           "OMP_NUM_THREADS": str(args.threads)}
+    cmd = [sys.executable, str(Path(__file__).absolute()), str(args.dataset), "--trainer-only",
+           "--threads", str(args.threads), "--batch-size", str(args.batch_size),
+           "--vision", args.vision, "--scene", args.scene]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    if done.returncode != 0:
+        sys.exit(f"{checkout}: the trainer run failed:\n{done.stderr[-2000:]}")
+    return dict(json.loads(done.stdout.strip().splitlines()[-1]))
+
+
+def _load() -> str:
+    try:
+        return " / ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def compare(args: argparse.Namespace, peak: float) -> None:
+    """Ours against ``--baseline``, alternating fresh subprocesses."""
+    ours_dir = Path(__file__).absolute().parents[1]
+    runs: dict[str, list[dict]] = {"ours": [], "baseline": []}
+    loads = [_load()]
+    for r in range(args.repeats):
+        pair = [("ours", ours_dir), ("baseline", args.baseline)]
+        for name, checkout in (pair if r % 2 == 0 else pair[::-1]):
+            runs[name].append(_subprocess_run(checkout, args))
+            loads.append(_load())
+            print(f"  run {r + 1}/{args.repeats} {name}: " + ", ".join(
+                f"stage {k} {v:.1f} samples/s"
+                for k, v in runs[name][-1]["samples_per_s"].items()), flush=True)
+    rows = runs["ours"][0]["rows"]
+    print(f"{rows} train rows, batch {args.batch_size}, {args.threads} threads, vision "
+          f"{args.vision}, scene {args.scene}; float32 matmul (1024^3) {peak:.1f} GFLOP/s; "
+          f"{args.repeats} alternating runs each; load average (1/5/15 min) before and after "
+          f"each run: {'; '.join(loads)}")
+    print("| stage | ours samples/s | baseline samples/s | ratio | ours GFLOP/sample | "
+          "baseline GFLOP/sample | ours share of peak | baseline share of peak |")
+    print("|---|---|---|---|---|---|---|---|")
+    for stage in ("1", "2"):
+        med = {k: statistics.median(r["samples_per_s"][stage] for r in v)
+               for k, v in runs.items()}
+        fl = {k: v[0]["flops_per_sample"].get(stage, float("nan")) for k, v in runs.items()}
+        share = {k: med[k] * fl[k] / 1e9 / peak for k in med}
+        print(f"| {stage} | {med['ours']:.1f} | {med['baseline']:.1f} | "
+              f"{med['ours'] / med['baseline']:.2f} | {fl['ours'] / 1e9:.3f} | "
+              f"{fl['baseline'] / 1e9:.3f} | {100 * share['ours']:.1f} % | "
+              f"{100 * share['baseline']:.1f} % |")
+
+
+def main() -> None:
+    from anchortools.dataset.torch_dataset import AnchorDataset
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dataset", type=Path)
@@ -96,35 +214,37 @@ def main() -> None:
                     help="patch: the small convolutional stem reads the dataset's frames "
                     "(a dataset made with make-dataset --images)")
     ap.add_argument("--scene", choices=("agents", "none"), default="agents")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="a checkout of another commit whose trainer runs beside this one's")
+    ap.add_argument("--repeats", type=int, default=2,
+                    help="trainer runs of each checkout with --baseline")
+    ap.add_argument("--trainer-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.trainer_only:  # the subprocess of --baseline: one JSON line
+        print(json.dumps(trainer_run(args.dataset, args.batch_size, args.vision, args.scene)[0]))
+        return
 
     peak = matmul_gflops()
-    with tempfile.TemporaryDirectory() as tmp:
-        run = Path(tmp) / "run"
-        cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=args.batch_size,
-                          tune_inference=False,
-                          model={"vision": args.vision, "scene": args.scene})
-        train(args.dataset, None, run, cfg, progress=False)
-        epochs = json.loads((run / "manifest.json").read_text())["epochs"]
-        trained = load_run(run)
+    if args.baseline is not None:
+        compare(args, peak)
+        return
+    res, model = trainer_run(args.dataset, args.batch_size, args.vision, args.scene)
+    ours = {int(k): v for k, v in res["samples_per_s"].items()}
     images = args.vision != "none"
-    rows = len(AnchorDataset(args.dataset, "train", images=images))
-    ours = {e["stage"]: rows / e["wall_s"] for e in epochs}
-    model = trained.model
+    rows = res["rows"]
     loader = DataLoader(AnchorDataset(args.dataset, "train", images=images),
                         batch_size=args.batch_size,
                         shuffle=True, generator=torch.Generator().manual_seed(0))
-    batch = next(iter(loader))
     print(f"{rows} train rows, batch {args.batch_size}, {args.threads} threads, vision "
           f"{args.vision}, scene {args.scene}; "
-          f"float32 matmul (1024^3) {peak:.1f} GFLOP/s")
+          f"float32 matmul (1024^3) {peak:.1f} GFLOP/s; load average {_load()}")
     print("| stage | trainer samples/s | plain loop samples/s | ratio | GFLOP per sample "
           "| trainer share of matmul peak |")
     print("|---|---|---|---|---|---|")
     for stage in (1, 2):
         plain = plain_loop(model, loader, stage, args.steps)
-        fl = flops_per_sample(model, batch, stage)
+        fl = res["flops_per_sample"].get(str(stage), float("nan"))
         share = ours[stage] * fl / 1e9 / peak
         print(f"| {stage} | {ours[stage]:.1f} | {plain:.1f} | {ours[stage] / plain:.2f} | "
               f"{fl / 1e9:.3f} | {100 * share:.1f} % |")

@@ -15,7 +15,8 @@ oldest first (the ``history_images``, then the row's own frame last), and ``imag
 its frames (:func:`anchortools.images.decode_image`), so a large dataset costs its JPEG bytes,
 not its pixels.
 
-``torch.utils.data.default_collate`` batches these as they are.
+``torch.utils.data.default_collate`` batches these as they are; :meth:`AnchorDataset.batch`
+gives the same collated batch of a list of rows in one gather per column (no per-item tensors).
 """
 
 from __future__ import annotations
@@ -195,3 +196,28 @@ class AnchorDataset(torch.utils.data.Dataset):
         if self.has_images:
             item["image"], item["image_valid"] = self._images(i)
         return item
+
+    def batch(self, rows: list[int] | np.ndarray) -> dict[str, Any]:
+        """The collated batch of ``rows``: what ``default_collate([self[i] for i in rows])``
+        gives (the same keys, dtypes, shapes and values), gathered column by column."""
+        idx = np.asarray(rows, dtype=np.int64).reshape(-1)
+        if len(idx) == 0:
+            raise ValueError("a batch needs at least one row")
+        if idx.min() < 0 or idx.max() >= self._n:
+            raise IndexError(f"rows outside [0, {self._n})")
+        d = self.data
+        out: dict[str, Any] = {k: torch.from_numpy(np.asarray(d[k])[idx].astype(np.float32))
+                               for k in _FLOAT}
+        out.update({k: torch.from_numpy(np.asarray(d[k])[idx].astype(np.int64)) for k in _LONG})
+        out["agents_mask"] = torch.from_numpy(np.asarray(d["agents_mask"])[idx].astype(bool))
+        out.update({k: [str(d[k][i]) for i in idx] for k in _TEXT})
+        refs = [d["frame_ref"][i] for i in idx]
+        out["frame_source"] = [r["source"] if r else "" for r in refs]
+        out["frame_sensor"] = [r["sensor"] if r else "" for r in refs]
+        out["frame_t_ns"] = torch.tensor([int(r["t_ns"]) if r else -1 for r in refs],
+                                         dtype=torch.int64)
+        if self.has_images:
+            got = [self._images(int(i)) for i in idx]
+            out["image"] = torch.stack([g[0] for g in got])
+            out["image_valid"] = torch.stack([g[1] for g in got])
+        return out

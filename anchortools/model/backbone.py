@@ -10,9 +10,11 @@ target points.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["COORD_SCALE", "Backbone", "SceneEncoder", "SmallBackbone", "mlp"]
+__all__ = ["COORD_SCALE", "Backbone", "SceneEncoder", "SmallBackbone", "mlp", "pack_order",
+           "pack_tokens"]
 
 #: Metres, m/s and the other raw scene inputs are multiplied by this before their MLPs.
 COORD_SCALE = 0.1
@@ -105,19 +107,74 @@ class SmallBackbone(Backbone):
         length = embeds.shape[1]
         if length > self.positions.num_embeddings:
             raise ValueError(f"sequence of {length} tokens > {self.positions.num_embeddings}")
-        pos = torch.arange(length, device=embeds.device)
-        x = embeds + self.positions(pos)[None]
-        causal = torch.ones(length, length, dtype=torch.bool, device=x.device).triu(1)
-        if not bool(mask[:, 0].all()):
-            # a row that starts with masked tokens (an invalid camera frame's, first in the
-            # row): its first queries would see no key at all (NaN), so every token may also
-            # attend to itself; no real token attends to a masked one
-            eye = torch.eye(length, dtype=torch.bool, device=x.device)
-            blocked = (causal[None] | ~mask[:, None, :]) & ~eye[None]
-            x = self.encoder(x, mask=blocked.repeat_interleave(self.heads, dim=0))
-        else:  # every row starts with a real token: each query sees at least that one
-            x = self.encoder(x, mask=causal, src_key_padding_mask=~mask)
+        real = mask.bool()
+        if bool(real.all()):
+            pos = torch.arange(length, device=embeds.device).expand(embeds.shape[0], -1)
+            return self._run(embeds, pos, real)
+        # only the real tokens enter the layers, packed to the left in their order and
+        # keeping their positions: no real token attends to a masked one, so the real
+        # tokens' states are those of the whole sequence; a masked position's state is 0
+        order, packed = pack_order(real)
+        dim = embeds.shape[-1]
+        x = embeds.gather(1, order[..., None].expand(-1, -1, dim))
+        out = self._run(x, order, packed) * packed[..., None].to(embeds.dtype)
+        full = torch.zeros(embeds.shape[0], length, out.shape[-1], dtype=out.dtype,
+                           device=out.device)
+        return full.scatter(1, order[..., None].expand(-1, -1, out.shape[-1]), out)
+
+    def _run(self, embeds: torch.Tensor, pos: torch.Tensor, real: torch.Tensor
+             ) -> torch.Tensor:
+        """The layers over ``embeds (B, L, D)`` at positions ``pos (B, L)``: causal (in the
+        given order) over the keys where ``real``; every row's first token is real or the
+        row's masked tokens come last."""
+        length = embeds.shape[1]
+        x = embeds + self.positions(pos)
+        # query i may attend to key j <= i where j is a real token
+        allowed = torch.ones(length, length, dtype=torch.bool, device=x.device).tril()
+        allowed = allowed[None] & real[:, None, :]
+        allowed = allowed[:, None]  # (B, 1, L, L): one mask for every head and layer
+        for layer in self.encoder.layers:
+            x = _pre_ln_layer(layer, x, allowed, self.heads)
         return self.norm(x)
 
     def logits(self, hidden: torch.Tensor) -> torch.Tensor:
         return hidden @ self.tokens.weight.T
+
+
+def pack_order(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The real tokens of each row first: ``order (B, W)``, the positions of the row's real
+    tokens in their order (then masked ones, to fill the width), ``W`` the most real tokens of
+    a row; and ``packed (B, W)``, True where ``order`` points at a real token."""
+    real = mask.bool()
+    width = max(int(real.sum(1).max()), 1)
+    order = torch.sort((~real).to(torch.uint8), dim=1, stable=True).indices[:, :width]
+    return order, real.gather(1, order)
+
+
+def pack_tokens(states: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``states (B, L, D)`` and their ``mask (B, L)`` with each row's masked tokens dropped
+    (the real ones packed to the left in their order, the rows padded to the most real
+    tokens of a row): the same keys for an attention that ignores masked keys, fewer of them."""
+    if bool(mask.bool().all()):
+        return states, mask
+    order, packed = pack_order(mask)
+    return states.gather(1, order[..., None].expand(-1, -1, states.shape[-1])), packed
+
+
+def _pre_ln_layer(layer: nn.TransformerEncoderLayer, x: torch.Tensor, allowed: torch.Tensor,
+                  heads: int) -> torch.Tensor:
+    """What ``layer`` (pre-LN, GELU, no dropout) computes for ``x (B, L, D)`` with the boolean
+    attention mask ``allowed (B, 1, L, L)`` (True: may attend), on its own parameters, in
+    fewer and larger operations than ``nn.TransformerEncoderLayer.forward`` (which merges a
+    float mask per head and layer): one packed input projection, one
+    ``scaled_dot_product_attention`` over all heads, the feed-forward block."""
+    b, length, dim = x.shape
+    attn = layer.self_attn
+    h = layer.norm1(x)
+    qkv = F.linear(h, attn.in_proj_weight, attn.in_proj_bias)
+    qkv = qkv.view(b, length, 3, heads, dim // heads).permute(2, 0, 3, 1, 4)
+    a = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=allowed)
+    a = a.transpose(1, 2).reshape(b, length, dim)
+    x = x + F.linear(a, attn.out_proj.weight, attn.out_proj.bias)
+    h = layer.linear2(F.gelu(layer.linear1(layer.norm2(x))))
+    return x + h

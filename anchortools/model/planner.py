@@ -46,7 +46,13 @@ from torch import nn
 
 from anchortools.dataset.prompts import TARGET_POINT_TOKEN
 from anchortools.model import flow as fm
-from anchortools.model.backbone import COORD_SCALE, Backbone, SceneEncoder, SmallBackbone
+from anchortools.model.backbone import (
+    COORD_SCALE,
+    Backbone,
+    SceneEncoder,
+    SmallBackbone,
+    pack_tokens,
+)
 from anchortools.model.config import ModelConfig
 from anchortools.model.darf import DARF
 from anchortools.model.heads import ARHead, QueryHead, soft_target_ce, soft_targets
@@ -110,6 +116,16 @@ class _Seq:
     last_pos: torch.Tensor  # (B,) last prompt/answer token (predicts the next answer token)
     lm_pos: torch.Tensor  # (N,) flat positions b * L + l whose next token is a label
     lm_labels: torch.Tensor  # (N,)
+
+
+def _padded(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Id lists as a right-padded ``(B, max len)`` tensor and their lengths ``(B,)``."""
+    width = max((len(r) for r in rows), default=0)
+    ids = torch.full((len(rows), width), pad, dtype=torch.long)
+    for i, r in enumerate(rows):
+        if r:
+            ids[i, : len(r)] = torch.as_tensor(r, dtype=torch.long)
+    return ids, torch.tensor([len(r) for r in rows], dtype=torch.long)
 
 
 def _subset(batch: dict, idx: list[int]) -> dict:
@@ -265,49 +281,63 @@ class AnchorVLA(nn.Module):
         c, tok = self.config, self.tokenizer
         if images is None:
             images = self.image_tokens(batch)
-        prompts = token_rows(batch, "prompt_ids")
-        n = len(prompts)
-        answers = answers if answers is not None else [[] for _ in range(n)]
-        tail = ([-2] if self.query_head is not None else []) + [tok.control_id]
+        if "prompt_ids" not in batch or "prompt_len" not in batch:
+            token_rows(batch, "prompt_ids")  # the error of a batch without the processor
+        p_ids, p_len = batch["prompt_ids"].cpu().long(), batch["prompt_len"].cpu().long()
+        n = int(p_len.shape[0])
+        a_ids, a_len = _padded(answers if answers is not None else [[] for _ in range(n)],
+                               tok.pad_id)
         ctrl = tok.control_id
-        rows = [(prompts[i], list(answers[i])) for i in range(n)]
-        width = max(len(p) + len(tail) + len(a) for p, a in rows)
+        tl = 2 if self.query_head is not None else 1  # [query]? [<ANCHOR>]
+        width = int((p_len + a_len).max()) + tl
         s = self.prefix_len
+        col = torch.arange(width)[None]  # (1, W)
+        pl, al = p_len[:, None], a_len[:, None]
+        # the text of each row: [prompt][answer][tail] (reason_first) or [prompt][tail][answer]
+        a_start = pl if c.reason_first else pl + tl
+        t_start = pl + al if c.reason_first else pl
+        in_p, in_a = col < pl, (col >= a_start) & (col < a_start + al)
+        in_t = (col >= t_start) & (col < t_start + tl)
         ids_t = torch.full((n, width), tok.pad_id, dtype=torch.long)
-        tmask = torch.zeros(n, width, dtype=torch.bool)
-        tp_sel = torch.full((n, width), -1, dtype=torch.long)
-        lm_pos, lm_lab = [], []
-        ctrl_pos, query_pos, last_pos = [], [], []
-        for i, (p, a) in enumerate(rows):
-            seq = [*p, *a, *tail] if c.reason_first else [*p, *tail, *a]
-            ids_t[i, : len(seq)] = torch.tensor([t if t >= 0 else tok.pad_id for t in seq])
-            tmask[i, : len(seq)] = True
-            for r, j in enumerate([j for j, t in enumerate(p) if t == self._tp_id]):
-                tp_sel[i, j] = min(r, 1)
-            row0 = i * (s + width)
-            if c.reason_first:
-                query_pos.append(s + len(p) + len(a))
-                last_pos.append(s + len(p) + len(a) - 1)
-                if lm:  # the last prompt token predicts a[0], ..., a[-1] predicts <ANCHOR>
-                    for j, label in enumerate([*a, ctrl]):
-                        lm_pos.append(row0 + s + len(p) - 1 + j)
-                        lm_lab.append(label)
-            else:
-                query_pos.append(s + len(p))
-                last_pos.append(s + len(p) - 1)
-                start = s + len(p) + len(tail)
-                if lm:
-                    for j in range(1, len(a)):
-                        lm_pos.append(row0 + start + j - 1)
-                        lm_lab.append(a[j])
-            ctrl_pos.append(query_pos[-1] + len(tail) - 1)
+        if p_ids.shape[1]:
+            ids_t = torch.where(in_p, p_ids.gather(1, col.clamp(max=p_ids.shape[1] - 1)
+                                                   .expand(n, -1)), ids_t)
+        if a_ids.shape[1]:
+            ja = (col - a_start).clamp(0, a_ids.shape[1] - 1)
+            ids_t = torch.where(in_a, a_ids.gather(1, ja), ids_t)
+        ids_t = torch.where(in_t & (col == t_start + tl - 1), torch.tensor(ctrl), ids_t)
+        tmask = col < pl + al + tl
+        # the <TARGET_POINT> placeholders of the prompt: the first gets target_point (0), any
+        # later one target_point_next (1)
+        is_tp = in_p & (ids_t == self._tp_id)
+        rank = (is_tp.long().cumsum(1) - 1).clamp(0, 1)
+        tp_sel = torch.where(is_tp, rank, torch.full_like(rank, -1))
+        query_pos = s + t_start[:, 0]
+        last_pos = query_pos - 1
+        ctrl_pos = query_pos + tl - 1
+        row0 = torch.arange(n)[:, None] * (s + width)
+        if lm and c.reason_first:  # the last prompt token predicts a[0], ..., a[-1] <ANCHOR>
+            j = torch.arange(a_ids.shape[1] + 1)[None]
+            take = j <= al
+            labels = torch.full((n, j.shape[1]), ctrl, dtype=torch.long)
+            if a_ids.shape[1]:
+                labels[:, :-1] = torch.where(j[:, :-1] < al, a_ids, labels[:, :-1])
+            pos = row0 + s + pl - 1 + j
+            lm_pos, lm_lab = pos[take], labels[take]
+        elif lm and a_ids.shape[1] > 1:  # the answer after the control token: a[j-1] -> a[j]
+            j = torch.arange(1, a_ids.shape[1])[None]
+            take = j < al
+            pos = row0 + s + pl + tl + j - 1
+            lm_pos, lm_lab = pos[take], a_ids[:, 1:][take]
+        else:
+            lm_pos = lm_lab = torch.zeros(0, dtype=torch.long)
         dev = self.device
         ids_t, tmask, tp_sel = ids_t.to(dev), tmask.to(dev), tp_sel.to(dev)
         emb = self.backbone.embed_tokens(ids_t)
         tp = self.scene.target_points(batch).to(emb.dtype)
         emb = torch.where((tp_sel == 0)[..., None], tp[:, 0:1], emb)
         emb = torch.where((tp_sel == 1)[..., None], tp[:, 1:2], emb)
-        qpos = torch.tensor(query_pos, dtype=torch.long, device=dev)
+        qpos = query_pos.to(dev)
         if self.query_head is not None:
             is_q = torch.arange(width, device=dev)[None] == (qpos - s)[:, None]
             emb = torch.where(is_q[..., None], self.query_head.query.to(emb.dtype), emb)
@@ -315,11 +345,11 @@ class AnchorVLA(nn.Module):
         return _Seq(
             embeds=torch.cat([prefix.to(emb.dtype), emb], dim=1),
             mask=torch.cat([pmask, tmask], dim=1),
-            ctrl_pos=torch.tensor(ctrl_pos, dtype=torch.long, device=dev),
+            ctrl_pos=ctrl_pos.to(dev),
             query_pos=qpos,
-            last_pos=torch.tensor(last_pos, dtype=torch.long, device=dev),
-            lm_pos=torch.tensor(lm_pos, dtype=torch.long, device=dev),
-            lm_labels=torch.tensor(lm_lab, dtype=torch.long, device=dev),
+            last_pos=last_pos.to(dev),
+            lm_pos=lm_pos.to(dev),
+            lm_labels=lm_lab.to(dev),
         )
 
     # -- pieces --------------------------------------------------------------------------------
@@ -423,6 +453,9 @@ class AnchorVLA(nn.Module):
         batch = self._batch(batch)
         with torch.no_grad():
             hidden, mask, logits = self._context(batch)
+            # DARF attends to the real tokens only: drop the masked ones (fewer keys to
+            # project, the same attention)
+            hidden, mask = pack_tokens(hidden, mask)
             b = hidden.shape[0]
             if logits is not None and self.training and c.candidate_temperature > 0:
                 topm = gumbel_topm(logits.detach(), c.top_m, c.candidate_temperature, generator)

@@ -13,6 +13,11 @@ What it adds to the batch (every other key is kept as it is)::
 
 Padding is the tokenizer's ``pad_id``; the model reads ``ids[:len]`` of each row, so the pad
 value never reaches it.
+
+For training, :meth:`Processor.table` tokenises a whole split once (a :class:`TokenTable`) and
+:meth:`TokenTable.take` gives any batch of its rows the same four tensors ``__call__`` would,
+without tokenising again; :meth:`TokenTable.lengths` are what the length buckets of
+:mod:`anchortools.train.batches` sort by.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ import torch
 
 from anchortools.dataset.prompts import ANCHOR_TOKEN_RE
 
-__all__ = ["PROCESSED_KEYS", "Processor", "processor_for", "token_rows"]
+__all__ = ["PROCESSED_KEYS", "Processor", "TokenTable", "processor_for", "token_rows"]
 
 #: The keys :meth:`Processor.__call__` adds.
 PROCESSED_KEYS = ("prompt_ids", "prompt_len", "answer_ids", "answer_len")
@@ -73,6 +78,18 @@ class Processor:
         out["answer_ids"], out["answer_len"] = _pad(self.answer_ids(batch), pad)
         return out
 
+    def table(self, data: dict[str, Any]) -> TokenTable:
+        """Every row of ``data`` (a split's columns: ``prompt``, ``answer``, ``kind``; e.g.
+        ``AnchorDataset.data``) tokenised once."""
+        rows = {"prompt": list(data.get("prompt", [])), "answer": list(data.get("answer", [])),
+                "kind": list(data.get("kind", []))}
+        n = len(rows["prompt"])
+        for k, default in (("answer", ""), ("kind", "driving")):
+            if len(rows[k]) != n:
+                rows[k] = [default] * n
+        return TokenTable(self.prompt_ids(rows), self.answer_ids(rows),
+                          int(self.tokenizer.pad_id))
+
     def decode(self, ids: list[int]) -> str:
         """Text of generated token ids."""
         return str(self.tokenizer.decode(ids))
@@ -85,6 +102,40 @@ def _pad(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
         if r:
             ids[i, : len(r)] = torch.tensor(r, dtype=torch.long)
     return ids, torch.tensor([len(r) for r in rows], dtype=torch.long)
+
+
+class TokenTable:
+    """A split's prompt and answer ids, tokenised once and padded to the split's longest.
+
+    ``take(rows)`` is what :meth:`Processor.__call__` adds to a batch of those rows: each
+    tensor cut to the batch's own longest row, so a batch is never padded wider than it
+    needs."""
+
+    def __init__(self, prompts: list[list[int]], answers: list[list[int]], pad: int) -> None:
+        if len(prompts) != len(answers):
+            raise ValueError(f"{len(prompts)} prompts, {len(answers)} answers")
+        self.pad = int(pad)
+        self.prompt_ids, self.prompt_len = _pad(prompts, self.pad)
+        self.answer_ids, self.answer_len = _pad(answers, self.pad)
+
+    def __len__(self) -> int:
+        return int(self.prompt_len.shape[0])
+
+    def lengths(self) -> torch.Tensor:
+        """Prompt plus answer tokens of every row ``(N,)``: the part of a row's sequence whose
+        length varies (the scene tokens and the control token are the same for all)."""
+        return self.prompt_len + self.answer_len
+
+    def take(self, rows: Any) -> dict[str, torch.Tensor]:
+        """:data:`PROCESSED_KEYS` of a batch of ``rows`` (indices into the table)."""
+        sel = torch.as_tensor(rows, dtype=torch.long).reshape(-1)
+        out: dict[str, torch.Tensor] = {}
+        for key in ("prompt", "answer"):
+            ids, lens = getattr(self, f"{key}_ids"), getattr(self, f"{key}_len")[sel]
+            width = int(lens.max()) if len(sel) else 0
+            out[f"{key}_ids"] = ids[sel, :width].clone()
+            out[f"{key}_len"] = lens.clone()
+        return out
 
 
 def token_rows(batch: dict[str, Any], key: str) -> list[list[int]]:

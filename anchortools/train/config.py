@@ -42,7 +42,12 @@ class TrainConfig:
     ``stage1_from``: a run whose backbone and decision this one starts from, at stage 2
     (:mod:`anchortools.train.share`; the paper's flow variants share stage 1).
     ``log_every``: steps between the step lines of ``RUN/metrics.jsonl`` (every epoch gets a
-    line too).
+    line too). ``length_buckets``: each epoch's shuffled rows are cut into chunks of this many
+    batches and each chunk sorted by token length before it is cut into batches (whose order
+    is then shuffled), so a batch's rows have similar lengths and little padding
+    (:mod:`anchortools.train.batches`); 0: plain shuffled batches (the order of a
+    ``DataLoader`` with ``shuffle=True``). Not under ``torchrun``, whose ``DistributedSampler``
+    order is kept.
     """
 
     stage1_epochs: int = 15
@@ -60,6 +65,7 @@ class TrainConfig:
     calibrate_candidates: bool = True
     tune_inference: bool = True
     log_every: int = 50
+    length_buckets: int = 16
     stage1_from: str | None = None
     model: dict[str, Any] = field(default_factory=dict)
 
@@ -76,6 +82,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if int(self.log_every) < 1:
             raise ValueError(f"log_every must be >= 1, got {self.log_every}")
+        if int(self.length_buckets) < 0:
+            raise ValueError(f"length_buckets must be >= 0, got {self.length_buckets}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not self.lr > 0:

@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -50,6 +50,7 @@ from anchortools.progress import progress_bar
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import file_sha256, write_manifest
 from anchortools.train import distributed as D
+from anchortools.train.batches import SplitBatches
 from anchortools.train.calibrate import (
     calibrate_candidate_temperature,
     fit_flow_normalisation,
@@ -101,12 +102,23 @@ def _stage_params(model: Any, stage: int) -> list[torch.nn.Parameter]:
 
 def _optimizer(params: list[torch.nn.Parameter], cfg: TrainConfig, stage: int
                ) -> torch.optim.AdamW:
+    """AdamW over the stage's parameters: the fused kernel (one pass over all of them; the
+    same update as the per-tensor loop) where the device has it, else the ``foreach`` one."""
     lr = cfg.lr if stage == 1 or cfg.stage2_lr is None else cfg.stage2_lr
-    return torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay)
+    try:
+        return torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay, fused=True)
+    except (RuntimeError, ValueError):  # no fused AdamW for this device or dtype
+        return torch.optim.AdamW(params, lr=lr, weight_decay=cfg.weight_decay, foreach=True)
+
+
+def _processed(processor: Processor, batch: dict[str, Any]) -> dict[str, Any]:
+    """A batch through the processor, unless it already carries the token ids (the
+    :class:`~anchortools.train.batches.SplitBatches` of the run's own processor)."""
+    return batch if "prompt_ids" in batch else processor(batch)
 
 
 @torch.no_grad()
-def _validate(model: Any, processor: Processor, loader: DataLoader, stage: int,
+def _validate(model: Any, processor: Processor, loader: Iterable[dict[str, Any]], stage: int,
               device: torch.device) -> float | None:
     """Mean validation loss of a stage (rows weighted), None for an empty split."""
     was = model.training
@@ -114,7 +126,7 @@ def _validate(model: Any, processor: Processor, loader: DataLoader, stage: int,
     total, n = 0.0, 0
     gen = torch.Generator().manual_seed(20_240_611)  # the same flow noise every epoch
     for batch in loader:
-        b = move_batch(processor(batch), device)
+        b = move_batch(_processed(processor, batch), device)
         loss, _ = model(b, stage, generator=gen)
         bs = len(batch["anchor_id"])
         total += float(loss) * bs
@@ -150,6 +162,8 @@ class _Run:
     val_ds: AnchorDataset
     model: AnchorVLA
     processor: Processor
+    train_batches: SplitBatches
+    val_batches: SplitBatches
     model_cfg: ModelConfig
     resume: bool
     config_format: str
@@ -340,9 +354,14 @@ def _setup(folder: RunFolder, inputs: RunInputs, dinfo: D.DistInfo, device: torc
             vision_files = load_vision(run_dir, model_cfg, from_run=False)  # from vision_path
     torch.manual_seed(cfg.seed)
     model = build_model(model_cfg, inputs.anchors, tokenizer, lm, vision_files).to(device)
+    processor = Processor(tokenizer, model_cfg)
     run = _Run(cfg=cfg, run_dir=run_dir, inputs=inputs, dinfo=dinfo, device=device,
                folder=folder, train_ds=train_ds, val_ds=val_ds, model=model,
-               processor=Processor(tokenizer, model_cfg), model_cfg=model_cfg, resume=resume,
+               processor=processor,
+               train_batches=SplitBatches(train_ds, processor.table(train_ds.data),
+                                          agents=model_cfg.scene == "agents"),
+               val_batches=SplitBatches(val_ds, processor.table(val_ds.data)),
+               model_cfg=model_cfg, resume=resume,
                config_format=config_format, progress=progress, history=history,
                warnings=warnings,
                stage1_record=state.get("stage1_from") if state else None)
@@ -438,32 +457,34 @@ def _train_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], float]:
     assert opt is not None and wrapped is not None and metrics_log is not None
     seed = epoch_seed(cfg.seed, epoch)
     gen = torch.Generator().manual_seed(seed)
+    loader: Iterable[dict[str, Any]]
     if dinfo.enabled:
         sampler: DistributedSampler[int] = DistributedSampler(
             run.train_ds, num_replicas=dinfo.world_size, rank=dinfo.rank, shuffle=True,
             seed=seed,
         )
         loader = DataLoader(run.train_ds, batch_size=cfg.batch_size, sampler=sampler)
-    else:
-        loader = DataLoader(run.train_ds, batch_size=cfg.batch_size, shuffle=True,
-                            generator=gen)
+        per_epoch = len(sampler) // cfg.batch_size + bool(len(sampler) % cfg.batch_size)
+    else:  # the split tokenised once, batches gathered in (optional) length buckets
+        order = run.train_batches.epoch(cfg.batch_size, gen, cfg.length_buckets)
+        loader, per_epoch = run.train_batches.iterate(order), len(order)
     torch.manual_seed(seed + dinfo.rank)
     stage_first = 0 if stage == 1 else cfg.stage1_epochs
     stage_epochs = cfg.stage1_epochs if stage == 1 else cfg.stage2_epochs
-    per_epoch = len(loader)
     base_lr = cfg.lr if stage == 1 or cfg.stage2_lr is None else cfg.stage2_lr
     run.model.train()
     t0 = time.perf_counter()
     tot, n = 0.0, 0
     logs_sum: dict[str, float] = {}
-    bar = progress_bar(loader, desc=f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}",
+    bar = progress_bar(loader, total=per_epoch,
+                       desc=f"stage {stage} epoch {epoch + 1}/{cfg.total_epochs}",
                        unit="steps", enabled=run.progress if dinfo.is_main else False)
     for i_batch, batch in enumerate(bar):
         factor = cfg.lr_factor((epoch - stage_first) * per_epoch + i_batch,
                                stage_epochs * per_epoch)
         for group in opt.param_groups:
             group["lr"] = base_lr * factor
-        b = move_batch(run.processor(batch), device)
+        b = move_batch(_processed(run.processor, batch), device)
         loss, logs = wrapped(b, stage)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite stage-{stage} loss at step {run.step}")
@@ -471,7 +492,8 @@ def _train_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], float]:
         loss.backward()
         if cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(
-                [p for g in opt.param_groups for p in g["params"]], cfg.grad_clip
+                [p for g in opt.param_groups for p in g["params"]], cfg.grad_clip,
+                foreach=True,
             )
         opt.step()
         run.step += 1
@@ -506,9 +528,9 @@ def _save_epoch(run: _Run, epoch: int, rec: dict[str, Any], t0: float) -> None:
     opt, metrics_log = run.opt, run.metrics_log
     assert opt is not None and metrics_log is not None
     stage = int(rec["stage"])
+    val = run.val_batches
     rec["val_loss"] = _validate(
-        model, run.processor, DataLoader(run.val_ds, batch_size=cfg.batch_size), stage,
-        run.device)
+        model, run.processor, val.iterate(val.sequential(cfg.batch_size)), stage, run.device)
     rec["wall_s"] = time.perf_counter() - t0
     rec["lr_last"] = float(opt.param_groups[0]["lr"])
     if stage == 2 and run.calibration is not None:

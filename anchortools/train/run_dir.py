@@ -190,4 +190,4 @@ def epoch_config(cfg: TrainConfig, stage: int, device: Any, world_size: int) -> 
     return {"lr": lr, "batch_size": cfg.batch_size, "seed": cfg.seed, "device": str(device),
             "world_size": int(world_size), "stage1_epochs": cfg.stage1_epochs,
             "stage2_epochs": cfg.stage2_epochs, "weight_decay": cfg.weight_decay,
-            "grad_clip": cfg.grad_clip}
+            "grad_clip": cfg.grad_clip, "length_buckets": cfg.length_buckets}
