@@ -19,6 +19,9 @@ main``): the trainer of that checkout and this one's each run ``--repeats`` time
 subprocesses, alternating (ours, baseline, baseline, ours, ...), so the two share the
 machine's state; the table gives the median samples/s of each and their ratio, and each
 one's FLOPs per sample (the baseline counted with its own code: the work it does per sample).
+``--step-costs`` (with ``--baseline``): instead of whole epochs, each run times ``--steps``
+trainer steps per stage on a fresh model and reports CPU and wall milliseconds per sample
+(:func:`step_costs`), minutes instead of an hour on a loaded machine.
 """
 
 from __future__ import annotations
@@ -150,13 +153,65 @@ def trainer_run(dataset: Path, batch_size: int, vision: str, scene: str
     return out, model
 
 
+def step_costs(dataset: Path, batch_size: int, steps: int) -> dict:
+    """CPU time (``time.process_time``: this process's, every thread's) and wall time per
+    sample of the trainer's step — its next batch (its own batching), loss, backward,
+    clipping, optimizer step — over ``steps`` batches after 3 warm-up ones, per stage, on a
+    freshly initialised default model. On a machine shared with other work the CPU time is
+    the steadier measure of the work a step does (the wall clock counts the waits)."""
+    from anchortools.dataset.torch_dataset import AnchorDataset
+    from anchortools.model.build import build_model
+    from anchortools.model.config import ModelConfig
+    from anchortools.train import loop
+    from anchortools.train.calibrate import fit_flow_normalisation
+    from anchortools.train.config import TrainConfig
+    from anchortools.train.inputs import read_inputs
+
+    inputs = read_inputs(dataset)
+    ds = AnchorDataset(dataset, "train", images=False)
+    mc = ModelConfig(**inputs.model_shape())
+    mc = ModelConfig(**{**mc.to_dict(), **fit_flow_normalisation(
+        ds.data, inputs.anchors, mc.flow, mc.flow_supervision, mc.num_candidates,
+        mc.flow_space, mc.flow_variance)})
+    texts = [str(t) for t in ds.data["prompt"]] + [str(t) for t in ds.data["answer"]]
+    tok = loop.make_tokenizer(inputs, mc, texts)
+    cfg = TrainConfig(batch_size=batch_size)
+    torch.manual_seed(cfg.seed)
+    model = build_model(mc, inputs.anchors, tok, None, None)
+    model.train()
+    batches = iter(trainer_batches(dataset, model, batch_size, 2 * (steps + 3)))
+    out: dict = {}
+    for stage in (1, 2):
+        params = loop._stage_params(model, stage)
+        opt = loop._optimizer(params, cfg, stage)
+        cpu = wall = 0.0
+        n = 0
+        for k in range(steps + 3):
+            c0, w0 = time.process_time(), time.perf_counter()
+            b = next(batches)
+            loss, _ = model(b, stage)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            float(loss.detach())
+            if k >= 3:
+                cpu += time.process_time() - c0
+                wall += time.perf_counter() - w0
+                n += len(b["anchor_id"])
+        out[str(stage)] = {"cpu_ms": 1000 * cpu / n, "wall_ms": 1000 * wall / n}
+    return out
+
+
 def _subprocess_run(checkout: Path, args: argparse.Namespace) -> dict:
     """:func:`trainer_run` in a fresh process with ``checkout`` first on the path."""
     env = {**os.environ, "PYTHONPATH": str(checkout.absolute()),
            "OMP_NUM_THREADS": str(args.threads)}
     cmd = [sys.executable, str(Path(__file__).absolute()), str(args.dataset), "--trainer-only",
            "--threads", str(args.threads), "--batch-size", str(args.batch_size),
-           "--vision", args.vision, "--scene", args.scene]
+           "--vision", args.vision, "--scene", args.scene, "--steps", str(args.steps)]
+    if args.step_costs:
+        cmd.append("--step-costs")
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         sys.exit(f"{checkout}: the trainer run failed:\n{done.stderr[-2000:]}")
@@ -180,9 +235,28 @@ def compare(args: argparse.Namespace, peak: float) -> None:
         for name, checkout in (pair if r % 2 == 0 else pair[::-1]):
             runs[name].append(_subprocess_run(checkout, args))
             loads.append(_load())
+            if args.step_costs:
+                print(f"  run {r + 1}/{args.repeats} {name}: " + ", ".join(
+                    f"stage {k} {v['cpu_ms']:.2f} CPU ms / {v['wall_ms']:.2f} wall ms per "
+                    f"sample" for k, v in runs[name][-1].items()), flush=True)
+                continue
             print(f"  run {r + 1}/{args.repeats} {name}: " + ", ".join(
                 f"stage {k} {v:.1f} samples/s"
                 for k, v in runs[name][-1]["samples_per_s"].items()), flush=True)
+    if args.step_costs:
+        print(f"trainer step, {args.steps} batches of {args.batch_size} after 3 warm-up, "
+              f"{args.threads} threads, {args.repeats} alternating runs each; load average "
+              f"before and after each run: {'; '.join(loads)}")
+        print("| stage | ours CPU ms/sample | baseline CPU ms/sample | ratio (baseline / ours) "
+              "| ours wall ms/sample | baseline wall ms/sample |")
+        print("|---|---|---|---|---|---|")
+        for stage in ("1", "2"):
+            m = {k: {f: statistics.median(r[stage][f] for r in v) for f in ("cpu_ms", "wall_ms")}
+                 for k, v in runs.items()}
+            print(f"| {stage} | {m['ours']['cpu_ms']:.2f} | {m['baseline']['cpu_ms']:.2f} | "
+                  f"{m['baseline']['cpu_ms'] / m['ours']['cpu_ms']:.2f} | "
+                  f"{m['ours']['wall_ms']:.2f} | {m['baseline']['wall_ms']:.2f} |")
+        return
     rows = runs["ours"][0]["rows"]
     print(f"{rows} train rows, batch {args.batch_size}, {args.threads} threads, vision "
           f"{args.vision}, scene {args.scene}; float32 matmul (1024^3) {peak:.1f} GFLOP/s; "
@@ -218,9 +292,15 @@ def main() -> None:
                     help="a checkout of another commit whose trainer runs beside this one's")
     ap.add_argument("--repeats", type=int, default=2,
                     help="trainer runs of each checkout with --baseline")
+    ap.add_argument("--step-costs", action="store_true",
+                    help="with --baseline: CPU and wall time per sample of --steps trainer "
+                    "steps per stage instead of whole epochs (steadier on a shared machine)")
     ap.add_argument("--trainer-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.trainer_only and args.step_costs:
+        print(json.dumps(step_costs(args.dataset, args.batch_size, args.steps)))
+        return
     if args.trainer_only:  # the subprocess of --baseline: one JSON line
         print(json.dumps(trainer_run(args.dataset, args.batch_size, args.vision, args.scene)[0]))
         return

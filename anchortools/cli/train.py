@@ -135,6 +135,12 @@ def train_cmd(
         int | None,
         typer.Option(help=f"Rows per batch (per process; default {_T.batch_size})."),
     ] = None,
+    length_buckets: Annotated[
+        int | None,
+        typer.Option(help=f"Batches per length-sorted chunk of each epoch's shuffled rows "
+                          f"(little padding; default {_T.length_buckets}); 0: plain shuffled "
+                          "batches.", min=0),
+    ] = None,
     lr: Annotated[
         float | None, typer.Option(help=f"AdamW learning rate (default {_T.lr:g}).")
     ] = None,
@@ -239,7 +245,8 @@ def train_cmd(
         "scene": value(scene)}
     given: dict[str, Any] = {
         "stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
-        "batch_size": batch_size, "lr": lr, "seed": seed, "device": value(device),
+        "batch_size": batch_size, "length_buckets": length_buckets, "lr": lr, "seed": seed,
+        "device": value(device),
         "schedule": value(schedule), "select": value(select),
         "stage1_from": str(stage1_from.absolute()) if stage1_from else None}
     fmt = "json"

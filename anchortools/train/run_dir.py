@@ -173,6 +173,7 @@ def resume_config(run_dir: str | Path, given: dict[str, Any],
     """
     state = read_state(run_dir)
     base = dict(state.get("train_config") or {})
+    base.setdefault("length_buckets", 0)  # a run from before the buckets: its plain order
     model = dict(base.get("model") or {})
     model.update({k: v for k, v in given_model.items() if v is not None})
     merged = {**base, **{k: v for k, v in given.items() if v is not None}, "model": model}
