@@ -83,7 +83,13 @@ class Backbone(nn.Module):
 
 class SmallBackbone(Backbone):
     """Token + learned position embeddings, a pre-LN causal transformer, LM head tied to the
-    token embeddings."""
+    token embeddings.
+
+    The layers run over each row's real tokens only (``mask`` True), packed to the left in
+    their order with their own positions (:func:`pack_order`): a real token attends to the
+    real tokens up to it, as over the whole padded sequence, so its state is the same, and the
+    work follows the real tokens (masked agent slots and padding cost nothing). The states of
+    masked positions come back as 0."""
 
     def __init__(self, vocab_size: int, dim: int, layers: int, heads: int,
                  max_positions: int) -> None:
