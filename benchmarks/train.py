@@ -140,6 +140,9 @@ def trainer_run(dataset: Path, batch_size: int, vision: str, scene: str
         train(dataset, None, run, cfg, progress=False)
         epochs = json.loads((run / "manifest.json").read_text())["epochs"]
         model = load_run(run).model
+    # counted as the trainer runs it: in eval mode nn.TransformerEncoderLayer (the baseline's
+    # backbone) takes a fused fast path under no_grad that the FLOP counter does not see
+    model.train()
     rows = len(AnchorDataset(dataset, "train", images=vision != "none"))
     out: dict = {"rows": rows, "samples_per_s": {}, "flops_per_sample": {}}
     batches = trainer_batches(dataset, model, batch_size, 8) if vision == "none" else []
