@@ -173,6 +173,7 @@ def resume_config(run_dir: str | Path, given: dict[str, Any],
     """
     state = read_state(run_dir)
     base = dict(state.get("train_config") or {})
+    base.setdefault("length_buckets", 0)  # a run from before the buckets: its plain order
     model = dict(base.get("model") or {})
     model.update({k: v for k, v in given_model.items() if v is not None})
     merged = {**base, **{k: v for k, v in given.items() if v is not None}, "model": model}
@@ -190,4 +191,4 @@ def epoch_config(cfg: TrainConfig, stage: int, device: Any, world_size: int) -> 
     return {"lr": lr, "batch_size": cfg.batch_size, "seed": cfg.seed, "device": str(device),
             "world_size": int(world_size), "stage1_epochs": cfg.stage1_epochs,
             "stage2_epochs": cfg.stage2_epochs, "weight_decay": cfg.weight_decay,
-            "grad_clip": cfg.grad_clip}
+            "grad_clip": cfg.grad_clip, "length_buckets": cfg.length_buckets}
