@@ -14,10 +14,10 @@ from __future__ import annotations
 import os
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from typing import Any, TextIO
 
-__all__ = ["EVERY_ENV", "LineProgress", "progress_bar"]
+__all__ = ["EVERY_ENV", "LineProgress", "PhaseProgress", "progress_bar"]
 
 #: Environment variable: seconds between progress lines off a terminal.
 EVERY_ENV = "ANCHORTOOLS_PROGRESS_EVERY"
@@ -138,3 +138,47 @@ def progress_bar(iterable: Iterable[Any] | None = None, *, total: int | None = N
     if enabled is False:
         return tqdm(iterable, total=total, desc=desc, unit=unit, disable=True)
     return tqdm(iterable, total=total, desc=desc, unit=unit, leave=leave, file=stream)
+
+
+class PhaseProgress:
+    """A progress display of work in phases, each counted against its own total: call it as
+    ``progress(phase, done, total)`` with how far the phase is (e.g. ``("init", 3, 12)`` after
+    the third of 12 seeding runs, then ``("lloyd", 5, 300)`` after 5 of at most 300 Lloyd
+    iterations). A new phase closes the previous phase's display and opens one of its own
+    (:func:`progress_bar`), so a log reads ``k-means init: 3/12 runs (25.0 %), ...`` then
+    ``k-means: 5/300 iterations (1.7 %), ...``.
+
+    Args:
+        phases: ``{phase: (description, unit)}``; a phase not named shows as
+            ``"PHASE"`` counted in ``"it"``.
+        enabled, stream: as :func:`progress_bar`.
+    """
+
+    def __init__(self, phases: Mapping[str, tuple[str, str]], *, enabled: bool | None = True,
+                 stream: TextIO | None = None) -> None:
+        self.phases = dict(phases)
+        self.enabled, self.stream = enabled, stream
+        self.phase: str | None = None
+        self.bar: Any = None
+
+    def __call__(self, phase: str, done: int, total: int | None = None) -> None:
+        if phase != self.phase or self.bar is None:
+            self.close()
+            desc, unit = self.phases.get(phase, (phase, "it"))
+            self.bar = progress_bar(total=total, desc=desc, unit=unit, enabled=self.enabled,
+                                    stream=self.stream)
+            self.phase = phase
+        if done > self.bar.n:
+            self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        """Close the current phase's display (its closing line, where it printed one)."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+    def __enter__(self) -> PhaseProgress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -209,3 +209,37 @@ def test_label_thresholds_are_edges():
     assert L.label_anchor(_const(10.0, 0.9), DT) == "keep_lane_cruise"
     assert L.label_anchor(_const(10.0, 1.1), DT) == "accelerate"
     assert L.label_anchor(_const(10.0, -1.1), DT) == "brake"
+
+
+def test_progress_lines_count_the_seeding_runs_then_the_iterations(tmp_path, monkeypatch):
+    """Off a terminal, build-codebook's progress lines count the seeding runs against
+    --n-init, then the Lloyd iterations against --max-iter, each line further than the last."""
+    import re
+    from itertools import pairwise
+
+    from anchortools.progress import EVERY_ENV
+
+    write_sample_store(tmp_path / "s", ego_futures(3000, seed=5), dt=0.25, n_logs=2)
+    monkeypatch.setenv(EVERY_ENV, "0.000000001")  # a line at every update
+    res = CliRunner().invoke(_app(), ["build-codebook", str(tmp_path / "s"), "-o",
+                                      str(tmp_path / "cb"), "-k", "30", "--n-init", "5",
+                                      "--max-iter", "40", "--json"])
+    assert res.exit_code == 0, res.output
+    iterations = json.loads(res.stdout)["iterations"]
+    line = re.compile(r"^(k-means init|k-means): ([\d,]+)/([\d,]+) (runs|iterations) \(")
+    seen = [m.groups() for m in map(line.match, res.stderr.splitlines()) if m]
+    assert seen, res.stderr
+    phases = [p for p, *_ in seen]
+    n_init = phases.count("k-means init")
+    assert n_init and phases == ["k-means init"] * n_init + ["k-means"] * (len(phases) - n_init)
+    for name, total, last in (("k-means init", 5, 5), ("k-means", 40, iterations)):
+        rows = [(int(d.replace(",", "")), int(t), u) for p, d, t, u in seen if p == name]
+        counts = [d for d, _, _ in rows]
+        assert {t for _, t, _ in rows} == {total}  # counted against the budget
+        assert {u for _, _, u in rows} == {"runs" if name == "k-means init" else "iterations"}
+        # every line but the phase's closing one counts further than the one before
+        assert all(a < b for a, b in pairwise(counts[:-1])), counts
+        assert counts[-1] == max(counts) == last and min(counts) >= 1
+        if name == "k-means init":
+            assert counts[:-1] == list(range(1, 6))  # one line per run, none at 0
+    assert 1 <= iterations <= 40

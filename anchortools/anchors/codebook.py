@@ -123,7 +123,7 @@ class AnchorCodebook:
                 raise ValueError(f"init has shape {shape}, expected {(self.n_anchors, steps, 2)}")
 
     def fit(
-        self, traj: np.ndarray, progress: Callable[[int], None] | None = None
+        self, traj: np.ndarray, progress: _km.Progress | None = None
     ) -> AnchorCodebook:
         """Fit on ``(N, T, 2)`` trajectories held in memory; returns ``self``.
 
@@ -157,7 +157,7 @@ class AnchorCodebook:
 
     def fit_chunks(
         self, chunks: Callable[[], Any], n_total: int, steps: int,
-        progress: Callable[[int], None] | None = None,
+        progress: _km.Progress | None = None,
     ) -> AnchorCodebook:
         """Mini-batch fit streaming over ``chunks()`` (a callable returning an iterator of
         ``(n_i, T, 2)`` arrays; called once per pass), never holding all points."""
@@ -200,12 +200,12 @@ class AnchorCodebook:
             random_state=int(rng.integers(2**31 - 1)), reassignment_ratio=0.01,
         )
         passes = 5 if self.max_iter is None else int(self.max_iter)
-        for _ in range(max(1, passes)):
+        for p in range(max(1, passes)):
             for x in flat():
                 for i in range(0, len(x), self.batch_size):
                     mbk.partial_fit(x[i : i + self.batch_size])
             if progress is not None:
-                progress(1)
+                progress("pass", p + 1, max(1, passes))
         centers = mbk.cluster_centers_.astype(np.float32)
         inertia, sizes = 0.0, np.zeros(k, np.int64)
         for x in flat():
@@ -326,7 +326,7 @@ def build_codebook(
     init_from: str | Path | None = None,
     tol: float = _km.DEFAULT_TOL,
     overwrite: bool = False,
-    progress: Callable[[int], None] | None = None,
+    progress: _km.Progress | None = None,
     fit_split: str = "train",
 ) -> dict[str, Any]:
     """The ``build-codebook`` stage: k-means over a sample store's futures -> codebook folder.
@@ -334,7 +334,8 @@ def build_codebook(
     ``fit_split="train"`` (the default) fits on the sample store's train logs only (the split
     ``normalize`` decided); ``"all"`` fits on every log and records it. Coverage is reported
     on the fitted rows and, separately, on the held-out ones. Returns the summary (also stored
-    in ``codebook.json``).
+    in ``codebook.json``). ``progress``: :data:`anchortools.anchors.kmeans.Progress` (the
+    seeding runs, then the Lloyd iterations or mini-batch passes, each against its total).
 
     Raises:
         InputError: bad sample store, fewer than K (distinct) trajectories, a bad method, or an

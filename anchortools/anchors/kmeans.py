@@ -30,6 +30,7 @@ import numpy as np
 __all__ = [
     "DEFAULT_TOL",
     "KMeansResult",
+    "Progress",
     "assign",
     "has_at_least_distinct",
     "kmeans",
@@ -47,6 +48,11 @@ __all__ = [
 #: another k-means++ run's is which local optimum the init falls in (+-0.4 % between seeds,
 #: scikit-learn's included), not where the iterations stop (docs/benchmarks.md).
 DEFAULT_TOL = 1e-4
+
+#: A progress callback, ``progress(phase, done, total)``: ``"init"`` seeding runs of ``n_init``,
+#: ``"lloyd"`` full-data iterations of ``max_iter`` (a budget: converging stops it earlier),
+#: ``"pass"`` mini-batch passes over the data.
+Progress = Callable[[str, int, int], None]
 
 _CHUNK = 2048  # points per chunk of a pass (fixed, so the sums never depend on thread count)
 _TASK_CHUNKS = 16  # chunks per kernel call of a pass (the calls run on the threads)
@@ -328,7 +334,7 @@ def lloyd(
     init: np.ndarray,
     max_iter: int = 300,
     tol: float = 1e-4,
-    progress=None,
+    progress: Progress | None = None,
 ) -> KMeansResult:
     """Lloyd iterations from ``init`` on all of ``x`` (Hamerly's bounds skip settled points).
 
@@ -336,7 +342,8 @@ def lloyd(
     none did), or when the centres' total squared shift is at most ``tol`` times the data's
     mean per-feature variance (scikit-learn's rule, so both stop alike), or after ``max_iter``
     centre updates. The returned labels and inertia belong to the returned centres (an
-    assignment pass follows the last update).
+    assignment pass follows the last update). ``progress("lloyd", i, max_iter)`` after the
+    i-th update.
     """
     x = np.ascontiguousarray(x, dtype=np.float32)
     n = len(x)
@@ -363,7 +370,7 @@ def lloyd(
         it += 1
         changed, sums, counts = state.step(centers)
         if progress is not None:
-            progress(1)
+            progress("lloyd", it, max_iter)
         if (changed <= limit or shift <= shift_limit) and (counts > 0).all():
             converged = True
             break
@@ -399,7 +406,7 @@ def kmeans(
     init_sample: int = 20_000,
     warm_sample: int = 50_000,
     warm_iter: int = 20,
-    progress=None,
+    progress: Progress | None = None,
 ) -> KMeansResult:
     """k-means of ``x`` (N, D) into ``k`` clusters (see the module docstring for the recipe).
 
@@ -416,7 +423,9 @@ def kmeans(
         init_sample: points the k-means++ seeding sees.
         warm_sample: points of the warm-start Lloyd (0 disables the warm start).
         warm_iter: warm-start iterations at most.
-        progress: optional callable ``progress(n_steps)`` for a progress bar.
+        progress: called as ``progress("init", i, n_init)`` after the i-th seeding run, then
+            ``progress("lloyd", j, max_iter)`` after the j-th full-data Lloyd iteration (e.g.
+            :class:`anchortools.progress.PhaseProgress`).
 
     Raises:
         ValueError: fewer than ``k`` points.
@@ -436,7 +445,8 @@ def kmeans(
         )
         xw = x[warm_idx] if warm_idx is not None else x
         best: KMeansResult | None = None
-        for _ in range(max(1, n_init)):
+        runs = max(1, n_init)
+        for run in range(runs):
             m = min(n, init_sample)
             sub = x[np.sort(rng.choice(n, m, replace=False))] if m < n else x
             c0 = kmeans_plusplus(sub, k, rng)
@@ -446,7 +456,7 @@ def kmeans(
             if best is None or cand.inertia < best.inertia:
                 best = cand
             if progress is not None:
-                progress(0)
+                progress("init", run + 1, runs)
         assert best is not None
         start = best.centers
     return lloyd(x, start, max_iter=max_iter, tol=tol, progress=progress)

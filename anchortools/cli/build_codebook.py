@@ -16,7 +16,7 @@ from anchortools.defaults import (
     DEFAULT_N_INIT,
     FIT_SPLITS,
 )
-from anchortools.progress import progress_bar
+from anchortools.progress import PhaseProgress
 
 if TYPE_CHECKING:
     class Method(str, Enum): ...
@@ -71,11 +71,13 @@ def build_codebook_cmd(
     """
     from anchortools.anchors.codebook import build_codebook
 
-    with progress_bar(desc="k-means", unit="iterations") as bar:
+    phases = {"init": ("k-means init", "runs"), "lloyd": ("k-means", "iterations"),
+              "pass": ("k-means", "passes")}
+    with PhaseProgress(phases) as bar:
         summary = guarded(
             lambda: build_codebook(
                 samples, output, k=k, seed=seed, n_init=n_init, max_iter=max_iter,
-                method=method.value, init_from=init_from, overwrite=overwrite, progress=bar.update,
+                method=method.value, init_from=init_from, overwrite=overwrite, progress=bar,
                 fit_split=fit_split.value,
             ),
             as_json=as_json,
