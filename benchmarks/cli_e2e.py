@@ -9,7 +9,7 @@ polars / the mcap library, call scikit-learn / numpy / mcap_ros2, write the resu
 (user's script / command).
 
 - ``build-codebook``: a sample store of ``--n`` samples (the project's format, futures from
-  :func:`anchortools.anchors.synthetic.ego_futures`, 20 logs); the command with its defaults
+  :func:`anchortools.testing.futures.ego_futures`, 20 logs); the command with its defaults
   (``-k 100``, train logs) against polars + ``KMeans(100, n_init=1)`` on the same train rows.
   Both inertias are recomputed in float64 on those rows.
 - ``soft-targets``: the same store and the command's codebook; against polars + the plain-numpy
@@ -56,10 +56,10 @@ def write_sample_store(folder: Path, n: int, steps: int = 10, dt: float = 0.25) 
     """A sample store of ``n`` samples in ``N_LOGS`` logs (normalize's format and split)."""
     import pyarrow as pa
 
-    from anchortools.anchors.synthetic import ego_futures
     from anchortools.normalize.split import assign_log_splits, split_counts
     from anchortools.schema import point_array, samples_schema, xy_array
     from anchortools.store import write_manifest, write_partition
+    from anchortools.testing.futures import ego_futures
 
     history_steps, path_points = 4, 20
     schema = samples_schema(history_steps, steps, path_points)

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from anchortools.anchors import kmeans as km
-from anchortools.anchors.synthetic import ego_futures
+from anchortools.testing.futures import ego_futures
 
 
 def full_inertia(x: np.ndarray, centers: np.ndarray) -> float:

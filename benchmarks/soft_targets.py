@@ -19,7 +19,7 @@ import numpy as np
 
 from anchortools.anchors.kmeans import kmeans
 from anchortools.anchors.soft_targets import DEFAULT_GAMMA, compute_soft_targets, paper_distance
-from anchortools.anchors.synthetic import ego_futures
+from anchortools.testing.futures import ego_futures
 
 
 def numpy_soft_targets(traj, anchors, top_n, gamma, chunk=8192, threads=2):

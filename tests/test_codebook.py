@@ -11,10 +11,10 @@ from typer.testing import CliRunner
 
 from anchortools.anchors import labels as L
 from anchortools.anchors.codebook import AnchorCodebook, build_codebook, load_codebook
-from anchortools.anchors.synthetic import MANEUVERS, ego_futures, write_sample_store
 from anchortools.cli import build_codebook as cli_bc
 from anchortools.errors import InputError
 from anchortools.store import file_sha256
+from anchortools.testing.futures import MANEUVERS, ego_futures, write_sample_store
 
 
 def _app():

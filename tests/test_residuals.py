@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 
 from anchortools.anchors.codebook import build_codebook, load_codebook
 from anchortools.anchors.residuals import RESIDUALS_SCHEMA, residual_stats
-from anchortools.anchors.synthetic import ego_futures, write_sample_store
 from anchortools.cli import residual_stats as cli_rs
+from anchortools.testing.futures import ego_futures, write_sample_store
 
 
 def _groupby_ref(traj, anchors):

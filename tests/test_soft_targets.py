@@ -14,9 +14,9 @@ from typer.testing import CliRunner
 from anchortools.anchors import soft_targets as stm
 from anchortools.anchors.codebook import build_codebook
 from anchortools.anchors.soft_targets import compute_soft_targets, compute_soft_targets_numpy
-from anchortools.anchors.synthetic import ego_futures, write_sample_store
 from anchortools.cli import soft_targets as cli_st
 from anchortools.schema import targets_schema
+from anchortools.testing.futures import ego_futures, write_sample_store
 
 
 def _ref(traj, anchors, top_n, gamma):

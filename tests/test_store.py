@@ -9,11 +9,11 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from anchortools.anchors.synthetic import ego_futures, write_sample_store
 from anchortools.cli.main import app
 from anchortools.errors import CompatibilityError, InputError
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import OutputDir, read_manifest, safe_id, write_manifest
+from anchortools.testing.futures import ego_futures, write_sample_store
 
 
 def test_failed_stage_leaves_nothing(tmp_path) -> None:
