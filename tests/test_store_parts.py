@@ -137,3 +137,13 @@ def test_normalize_refuses_parts_out_of_time_order(tmp_path: Path) -> None:
         normalize(logs, tmp_path / "s", progress=False)
     assert str(err.value).startswith(str(logs / "poses" / "log_id=log000"))
     assert not (tmp_path / "s").exists()
+
+
+def test_normalize_refuses_a_part_whose_columns_differ(tmp_path: Path) -> None:
+    write_synthetic_stores(tmp_path / "one", n_logs=1, with_agents=False)
+    logs = tmp_path / "one" / "logs"
+    parts = _split_parts(logs / "poses" / "log_id=log000", 2)
+    pq.write_table(pq.read_table(parts[1]).drop_columns(["speed"]), parts[1])
+    with pytest.raises(InputError) as err:
+        normalize(logs, tmp_path / "s", progress=False)
+    assert str(err.value).startswith(f"{parts[1]}: its columns differ from those of {parts[0]}")

@@ -9,6 +9,7 @@ sample store atomically.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import os
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from anchortools.errors import InputError, one_line
+from anchortools.errors import InputError
 from anchortools.normalize.nav import Route, SegmentNav, build_route, segment_nav
 from anchortools.normalize.route_nav import RouteNav, prepare_route, route_nav_batch
 from anchortools.normalize.smooth import smooth_xy
@@ -372,22 +373,26 @@ def _log_partitions(
 
 
 def _read_log(paths: list[str], log_id: str) -> pa.Table:
-    """One log's parts of a table, read in order as one table."""
+    """One log's parts of a table, read in order as one table (a part whose columns differ
+    from the first's refused, naming it)."""
     tables = [_read_part(p, log_id) for p in paths]
-    try:
-        return pa.concat_tables(tables)
-    except pa.ArrowException as err:
-        raise InputError(paths[-1], f"columns differ from {Path(paths[0]).name}'s: "
-                         f"{one_line(err)}") from None
+    for p, t in zip(paths[1:], tables[1:], strict=True):
+        if not t.schema.equals(tables[0].schema):
+            raise InputError(p, f"its columns differ from those of {paths[0]}")
+    return pa.concat_tables(tables)
+
+
+def _log_folder(parts: list[str] | list[Path]) -> Path:
+    """The one part of a log, or the folder that holds its several parts."""
+    return Path(parts[0]) if len(parts) == 1 else Path(os.path.commonpath(parts))
 
 
 def _inputs_entry(logs_dir: Path, parts: list[Path]) -> dict[str, str]:
     """A log's table in the manifest's ``inputs``: its one part file and that file's SHA-256,
-    or its partition folder and the SHA-256 of its parts (:func:`parts_sha256`)."""
-    if len(parts) == 1:
-        return {"path": str(parts[0].relative_to(logs_dir)), "sha256": file_sha256(parts[0])}
-    folder = parts[0].parent
-    return {"path": str(folder.relative_to(logs_dir)), "sha256": parts_sha256(folder, parts)}
+    or the folder of its parts and the SHA-256 of its parts in order (:func:`parts_sha256`)."""
+    where = _log_folder(parts)
+    digest = file_sha256(where) if len(parts) == 1 else parts_sha256(where, parts)
+    return {"path": str(where.relative_to(logs_dir)), "sha256": digest}
 
 
 def _read_part(path: str, log_id: str) -> pa.Table:
@@ -416,9 +421,8 @@ def _run_one(
             raise InputError(routes_paths[0], f"routes partition lacks column(s) {missing}")
     try:
         out, counts = normalize_log(table, spec, routes=routes, split=split)
-    except ValueError as err:  # (a log's parts read in file-name order: the log's first part)
-        raise InputError(paths[0] if len(paths) == 1 else Path(paths[0]).parent,
-                         str(err)) from None
+    except ValueError as err:
+        raise InputError(_log_folder(paths), str(err)) from None
     return log_id, out, counts
 
 
