@@ -190,6 +190,43 @@ pl.DataFrame({"t_ns": np.array(t, np.int64), "x": x, "y": y, "z": z, "yaw": yaw,
 # Running
 
 
+def format_version_of(root: Path) -> int:
+    """The on-disk format a checkout reads and writes (``anchortools.schema.FORMAT_VERSION``)."""
+    res = subprocess.run(
+        [sys.executable, "-c", "from anchortools.schema import FORMAT_VERSION; "
+                               "print(FORMAT_VERSION)"],
+        env=_env(root), cwd=root, capture_output=True, text=True, check=True)
+    return int(res.stdout.strip())
+
+
+def as_format1(src: Path, dst: Path) -> None:
+    """A copy of sample store ``src`` in format 1, for a baseline checkout from before the
+    nested (T, 2) columns: each nested geometry column stored flat as ``list<float32, 2T>``
+    (the same values, row-major, the same field metadata) and ``format_version`` 1."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    shutil.copytree(src, dst)
+    for f in sorted((dst / "samples").rglob("*.parquet")):
+        table = pq.read_table(f)
+        fields, cols = [], []
+        for field, col in zip(table.schema, table.columns, strict=True):
+            typ = field.type
+            if pa.types.is_fixed_size_list(typ) and pa.types.is_fixed_size_list(typ.value_type):
+                n = typ.list_size * typ.value_type.list_size
+                values = col.combine_chunks().flatten().flatten()
+                col = pa.FixedSizeListArray.from_arrays(values, n)
+                field = pa.field(field.name, pa.list_(pa.float32(), n),
+                                 nullable=field.nullable, metadata=field.metadata)
+            fields.append(field)
+            cols.append(col)
+        pq.write_table(pa.Table.from_arrays(cols, schema=pa.schema(fields)), f,
+                       compression="zstd")
+    manifest = json.loads((dst / "manifest.json").read_text())
+    manifest["format_version"] = 1
+    (dst / "manifest.json").write_text(json.dumps(manifest, indent=2) + "\n")
+
+
 def _loadavg() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
@@ -314,8 +351,9 @@ def main(argv: list[str] | None = None) -> int:
     roots = [("command", ROOT)] + ([("baseline command", args.baseline.absolute())]
                                    if args.baseline else [])
 
-    def commands(name: str, argv: Callable[[Path], list[str]]) -> list[Contender]:
-        return [(label, argv, work / f"{name}_{i}", root)
+    def commands(name: str, argv: Callable[[Path, int], list[str]]) -> list[Contender]:
+        """One contender per checkout; ``argv(out, i)``: checkout ``i``'s command line."""
+        return [(label, lambda out, i=i: argv(out, i), work / f"{name}_{i}", root)
                 for i, (label, root) in enumerate(roots)]
 
     def user(name: str, argv: Callable[[Path], list[str]], suffix: str) -> Contender:
@@ -337,19 +375,28 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{label}: {where.stdout.strip()}", flush=True)
     try:
         store = work / "samples"
+        stores: dict[int, Path] = {}  # checkout index -> its copy of the samples, if not store
         if {"codebook", "soft_targets"} & set(only):
             t0 = time.perf_counter()
             write_sample_store(store, args.n)
             print(f"sample store: {args.n:,} samples in {N_LOGS} logs "
                   f"({time.perf_counter() - t0:.1f} s to write)", flush=True)
+            for i, (label, root) in enumerate(roots[1:], 1):  # a baseline of another format
+                version = format_version_of(root)
+                if version == 1 and format_version_of(ROOT) != 1:
+                    as_format1(store, work / f"samples_{i}")
+                    stores[i] = work / f"samples_{i}"
+                    print(f"{label}: the same samples in its format 1", flush=True)
             # an untimed warm-up run from each checkout: numba's on-disk cache is then filled,
-            # as it is for a user after their first run
-            for _label, root in roots:
-                _run(_anchortools("build-codebook", str(store), "-o", str(work / "cb0"),
-                                  "-k", str(args.k), "--overwrite"), root)
+            # as it is for a user after their first run; each checkout's codebook for its
+            # soft-targets
+            for i, (_label, root) in enumerate(roots):
+                _run(_anchortools("build-codebook", str(stores.get(i, store)), "-o",
+                                  str(work / f"cb0_{i}"), "-k", str(args.k), "--overwrite"),
+                     root)
         if "codebook" in only:
-            cmd = commands("codebook", lambda out: _anchortools(
-                "build-codebook", str(store), "-o", str(out), "-k", str(args.k)))
+            cmd = commands("codebook", lambda out, i: _anchortools(
+                "build-codebook", str(stores.get(i, store)), "-o", str(out), "-k", str(args.k)))
             usr = user("codebook", lambda out: [
                 sys.executable, str(scripts["codebook"]), str(store), str(out), str(args.k)],
                 ".npy")
@@ -363,12 +410,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{'':14s} inertia {label} / KMeans(n_init=1) {ratio:.5f}", flush=True)
             record("codebook", med, **extra)
         if "soft_targets" in only:
-            cmd = commands("targets", lambda out: _anchortools(
-                "soft-targets", str(store), "--codebook", str(work / "cb0"), "-o", str(out),
-                "--top-n", str(args.top_n)))
+            cmd = commands("targets", lambda out, i: _anchortools(
+                "soft-targets", str(stores.get(i, store)), "--codebook", str(work / f"cb0_{i}"),
+                "-o", str(out), "--top-n", str(args.top_n)))
             usr = user("targets", lambda out: [
                 sys.executable, str(scripts["soft_targets"]), str(store),
-                str(work / "cb0" / "anchors.npy"), str(out), str(args.top_n), "0.5"],
+                str(work / "cb0_0" / "anchors.npy"), str(out), str(args.top_n), "0.5"],
                 ".parquet")
             record("soft_targets", _compare("soft-targets", [*cmd, usr], args.repeat))
         if "ingest" in only:
@@ -381,7 +428,8 @@ def main(argv: list[str] | None = None) -> int:
             for _label, root in roots:  # warm-up (page cache, numba cache)
                 _run(_anchortools("ingest", str(mc), "-o", str(work / "logs0"), "--overwrite"),
                      root)
-            cmd = commands("logs", lambda out: _anchortools("ingest", str(mc), "-o", str(out)))
+            cmd = commands("logs", lambda out, _i: _anchortools("ingest", str(mc), "-o",
+                                                                  str(out)))
             # the same command with --workers N: the file's chunks split between N processes
             par = [(f"command --workers {w}", lambda out, w=w: _anchortools(
                 "ingest", str(mc), "-o", str(out), "--workers", str(w)),
