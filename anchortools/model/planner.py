@@ -442,20 +442,36 @@ class AnchorVLA(nn.Module):
         x = self.flow_norm.decode(z)
         return x if self.config.flow == "full" else anchors + x
 
-    def stage2_loss(self, batch: dict,
-                    generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    @torch.no_grad()
+    def stage2_context(self, batch: dict
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """What stage 2 reads of the frozen parts (backbone, scene and vision encoders,
+        decision head) for a batch: the backbone's states of the real tokens only, packed to
+        the left ``(B, W, D)``, their mask ``(B, W)`` and the decision logits ``(B, K)`` (None
+        for ``decision="none"``). Stage 2 never trains these parts, so where they draw nothing
+        random (no dropout) a row's context is the same every stage-2 epoch
+        (:mod:`anchortools.train.stage2_cache` keeps it)."""
+        hidden, mask, logits = self._context(self._batch(batch))
+        # DARF attends to the real tokens only: drop the masked ones (fewer keys to
+        # project, the same attention)
+        hidden, mask = pack_tokens(hidden, mask)
+        return hidden, mask, logits
+
+    def stage2_loss(self, batch: dict, generator: torch.Generator | None = None,
+                    context: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
+                    ) -> tuple[torch.Tensor, dict]:
         """DARF loss: flow L1 on the matched anchor ``k† = argmin_{top-M} d(tau_gt, a_k)`` (or,
         with ``flow_supervision="topm"``, on every candidate's residual ``tau_gt - a_k``) +
         confidence CE over the top-M with ``k†`` as label. The backbone and the decision head
         run under ``torch.no_grad``; in training the top-M is drawn with
-        ``candidate_temperature`` (:func:`gumbel_topm`), at validation it is the plain top-M."""
+        ``candidate_temperature`` (:func:`gumbel_topm`), at validation it is the plain top-M.
+        ``context``: the batch's :meth:`stage2_context` where already computed (a cache of
+        it; the frozen parts then do not run)."""
         c = self.config
         batch = self._batch(batch)
         with torch.no_grad():
-            hidden, mask, logits = self._context(batch)
-            # DARF attends to the real tokens only: drop the masked ones (fewer keys to
-            # project, the same attention)
-            hidden, mask = pack_tokens(hidden, mask)
+            hidden, mask, logits = (self.stage2_context(batch) if context is None
+                                    else context)
             b = hidden.shape[0]
             if logits is not None and self.training and c.candidate_temperature > 0:
                 topm = gumbel_topm(logits.detach(), c.top_m, c.candidate_temperature, generator)
@@ -495,15 +511,18 @@ class AnchorVLA(nn.Module):
         }
         return loss, logs
 
-    def forward(self, batch: dict, stage: int = 1, generator: torch.Generator | None = None
+    def forward(self, batch: dict, stage: int = 1, generator: torch.Generator | None = None,
+                context: tuple[torch.Tensor, torch.Tensor, torch.Tensor | None] | None = None
                 ) -> tuple[torch.Tensor, dict[str, float]]:
         """The loss of a training stage and its logs: 1 :meth:`stage1_loss` (DAAR + LM), 2
         :meth:`stage2_loss` (DARF; ``generator`` draws its flow noise and time, the global
-        generator without one). What the trainer calls, through DDP under torchrun (DDP
-        wraps this module)."""
+        generator without one; ``context``: its cached :meth:`stage2_context`). What the
+        trainer calls, through DDP under torchrun (DDP wraps this module)."""
         if stage not in (1, 2):
             raise ValueError(f"stage must be 1 or 2, got {stage!r}")
-        return self.stage1_loss(batch) if stage == 1 else self.stage2_loss(batch, generator)
+        if stage == 1:
+            return self.stage1_loss(batch)
+        return self.stage2_loss(batch, generator, context)
 
     # -- inference -----------------------------------------------------------------------------
     def _sync(self) -> None:

@@ -47,7 +47,11 @@ class TrainConfig:
     is then shuffled), so a batch's rows have similar lengths and little padding
     (:mod:`anchortools.train.batches`); 0: plain shuffled batches (the order of a
     ``DataLoader`` with ``shuffle=True``). Not under ``torchrun``, whose ``DistributedSampler``
-    order is kept.
+    order is kept. ``stage2_cache_mb``: stage 2 computes each row's context of the frozen parts
+    (the backbone's states, the decision logits) once and reuses it every stage-2 epoch, where
+    that is exact (no dropout in the frozen parts) and the cache's bound is at most this many
+    MiB (else the run's warnings say it was skipped); 0: never cached. The same losses either
+    way (:mod:`anchortools.train.stage2_cache`); not under ``torchrun``.
     """
 
     stage1_epochs: int = 15
@@ -66,6 +70,7 @@ class TrainConfig:
     tune_inference: bool = True
     log_every: int = 50
     length_buckets: int = 16
+    stage2_cache_mb: float = 2048.0
     stage1_from: str | None = None
     model: dict[str, Any] = field(default_factory=dict)
 
@@ -84,6 +89,8 @@ class TrainConfig:
             raise ValueError(f"log_every must be >= 1, got {self.log_every}")
         if int(self.length_buckets) < 0:
             raise ValueError(f"length_buckets must be >= 0, got {self.length_buckets}")
+        if not self.stage2_cache_mb >= 0:
+            raise ValueError(f"stage2_cache_mb must be >= 0, got {self.stage2_cache_mb}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not self.lr > 0:

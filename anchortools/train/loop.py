@@ -62,6 +62,7 @@ from anchortools.train.inputs import RunInputs, read_inputs
 from anchortools.train.metrics_log import LOG_TARGETS, MetricsLog, require_tensorboard
 from anchortools.train.run_dir import RunFolder, check_resume_flags, epoch_config
 from anchortools.train.share import read_stage1_source
+from anchortools.train.stage2_cache import Stage2Cache, cache_problem, estimate_mb
 
 if TYPE_CHECKING:
     from anchortools.model.config import ModelConfig
@@ -119,15 +120,18 @@ def _processed(processor: Processor, batch: dict[str, Any]) -> dict[str, Any]:
 
 @torch.no_grad()
 def _validate(model: Any, processor: Processor, loader: Iterable[dict[str, Any]], stage: int,
-              device: torch.device) -> float | None:
-    """Mean validation loss of a stage (rows weighted), None for an empty split."""
+              device: torch.device, contexts: Iterable[Any] | None = None) -> float | None:
+    """Mean validation loss of a stage (rows weighted), None for an empty split;
+    ``contexts``: each batch's cached stage-2 context."""
     was = model.training
     model.eval()
     total, n = 0.0, 0
     gen = torch.Generator().manual_seed(20_240_611)  # the same flow noise every epoch
+    ctx_iter = iter(contexts) if contexts is not None else None
     for batch in loader:
         b = move_batch(_processed(processor, batch), device)
-        loss, _ = model(b, stage, generator=gen)
+        ctx = next(ctx_iter) if ctx_iter is not None else None
+        loss, _ = model(b, stage, generator=gen, context=ctx)
         bs = len(batch["anchor_id"])
         total += float(loss) * bs
         n += bs
@@ -182,6 +186,9 @@ class _Run:
     opt_stage: int | None = None
     wrapped: torch.nn.Module | None = None  # the model, or DDP around it
     metrics_log: MetricsLog | None = None
+    #: stage 2's cached context of the train and val rows (None: not built, or not cached)
+    stage2_cache: tuple[Stage2Cache, Stage2Cache] | None = None
+    stage2_cache_tried: bool = False
 
 
 def train(
@@ -475,6 +482,11 @@ def _train_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], float]:
     base_lr = cfg.lr if stage == 1 or cfg.stage2_lr is None else cfg.stage2_lr
     run.model.train()
     t0 = time.perf_counter()
+    rows_iter = None
+    if stage == 2 and not dinfo.enabled:
+        _build_stage2_cache(run)
+        if run.stage2_cache is not None:
+            rows_iter = iter(order)
     tot, n = 0.0, 0
     logs_sum: dict[str, float] = {}
     bar = progress_bar(loader, total=per_epoch,
@@ -486,7 +498,10 @@ def _train_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], float]:
         for group in opt.param_groups:
             group["lr"] = base_lr * factor
         b = move_batch(_processed(run.processor, batch), device)
-        loss, logs = wrapped(b, stage)
+        if rows_iter is not None and run.stage2_cache is not None:
+            loss, logs = wrapped(b, stage, context=run.stage2_cache[0].context(next(rows_iter)))
+        else:
+            loss, logs = wrapped(b, stage)
         if not torch.isfinite(loss):
             raise RuntimeError(f"non-finite stage-{stage} loss at step {run.step}")
         opt.zero_grad(set_to_none=True)
@@ -521,6 +536,35 @@ def _train_epoch(run: _Run, epoch: int) -> tuple[dict[str, Any], float]:
     }, t0
 
 
+def _build_stage2_cache(run: _Run) -> None:
+    """Once per :func:`train` call, at its first stage-2 epoch (after the stage's weights are
+    in place): the train and val rows' stage-2 context, where caching it is exact and within
+    ``stage2_cache_mb`` (a warning in the run's manifest otherwise)."""
+    if run.stage2_cache_tried:
+        return
+    run.stage2_cache_tried = True
+    limit = float(run.cfg.stage2_cache_mb)
+    if limit <= 0:
+        return
+    model = run.model
+    problem = cache_problem(model)
+    if problem is not None:
+        run.warnings.append(f"stage 2 context not cached: {problem}")
+        return
+    need = estimate_mb(model, [run.train_batches, run.val_batches])
+    if need > limit:
+        run.warnings.append(f"stage 2 context not cached: it needs up to {need:.0f} MiB, "
+                            f"over stage2_cache_mb {limit:g}")
+        return
+    was = model.training
+    model.train()  # as the steps run it (the frozen parts draw nothing random either way)
+    train_cache = Stage2Cache(model, run.train_batches, run.cfg.batch_size, run.device)
+    model.eval()  # as the validation runs it
+    val_cache = Stage2Cache(model, run.val_batches, run.cfg.batch_size, run.device)
+    model.train(was)
+    run.stage2_cache = (train_cache, val_cache)
+
+
 def _save_epoch(run: _Run, epoch: int, rec: dict[str, Any], t0: float) -> None:
     """Rank 0 after an epoch: the validation loss into the record, the metrics line, the
     checkpoints (``last``, and ``best`` when it improved), after the last epoch the tuned
@@ -530,8 +574,12 @@ def _save_epoch(run: _Run, epoch: int, rec: dict[str, Any], t0: float) -> None:
     assert opt is not None and metrics_log is not None
     stage = int(rec["stage"])
     val = run.val_batches
-    rec["val_loss"] = _validate(
-        model, run.processor, val.iterate(val.sequential(cfg.batch_size)), stage, run.device)
+    order = val.sequential(cfg.batch_size)
+    contexts = None
+    if stage == 2 and run.stage2_cache is not None:
+        contexts = (run.stage2_cache[1].context(rows) for rows in order)
+    rec["val_loss"] = _validate(model, run.processor, val.iterate(order), stage, run.device,
+                                contexts)
     rec["wall_s"] = time.perf_counter() - t0
     rec["lr_last"] = float(opt.param_groups[0]["lr"])
     if stage == 2 and run.calibration is not None:
