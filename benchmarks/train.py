@@ -4,10 +4,14 @@ with the model's FLOPs per sample and the machine's measured float32 matmul rate
 of the peak each loop reaches is printed too.
 
     python benchmarks/train.py DATASET [--threads 2] [--batch-size 32] [--steps 60]
-        [--baseline CHECKOUT] [--repeats 2]
+        [--stage2-epochs 2] [--baseline CHECKOUT [--baseline-dataset DIR]] [--repeats 2]
 
 The trainer's figure is its own epoch wall time (``manifest.json``: the epoch's training loop
-and its validation pass, without the calibration before stage 2); the plain loop is
+and its validation pass, without the calibration before stage 2). Stage 1 runs one epoch,
+stage 2 ``--stage2-epochs`` (default 2): a trainer that caches stage 2's frozen context builds
+it in its first stage-2 epoch (inside that epoch's time) and reads it in the later ones, so the
+table gives stage 2's first epoch, its later epochs (their mean time), and the stage-2 rate of
+the default config's 15 stage-2 epochs (one first epoch and 14 later ones). The plain loop is
 ``DataLoader`` -> ``stage1_loss`` / ``stage2_loss`` -> ``backward`` -> clip -> ``AdamW.step``
 for ``--steps`` batches after 5 warm-up batches. FLOPs: ``torch.utils.flop_counter`` over
 forward + backward of the first 8 batches the trainer's own batching gives (its length buckets
@@ -15,7 +19,9 @@ where it has them), per sample; the share of the peak is samples/s x FLOPs per s
 matmul rate.
 
 ``--baseline CHECKOUT`` (a git worktree of another commit, e.g. ``git worktree add /tmp/base
-main``): the trainer of that checkout and this one's each run ``--repeats`` times as fresh
+main``; ``--baseline-dataset DIR``: the same data built by that checkout, where its dataset
+format differs from this one's): the trainer of that checkout and this one's each run
+``--repeats`` times as fresh
 subprocesses, alternating (ours, baseline, baseline, ours, ...), so the two share the
 machine's state; the table gives the median samples/s of each and their ratio, and each
 one's FLOPs per sample (the baseline counted with its own code: the work it does per sample).
@@ -123,10 +129,16 @@ def trainer_batches(dataset: Path, model: torch.nn.Module, batch_size: int, n: i
     return [sb.batch(rows) for rows in order[:n]]
 
 
-def trainer_run(dataset: Path, batch_size: int, vision: str, scene: str
-                ) -> tuple[dict, torch.nn.Module]:
-    """One epoch per stage of ``anchortools train`` (whichever ``anchortools`` is imported):
-    train rows, samples/s per stage and FLOPs per sample per stage (its own batches); and the
+#: stage-2 epochs of the default config (the rate over them: one first epoch, the rest later)
+DEFAULT_STAGE2_EPOCHS = 15
+
+
+def trainer_run(dataset: Path, batch_size: int, vision: str, scene: str,
+                stage2_epochs: int = 2) -> tuple[dict, torch.nn.Module]:
+    """One stage-1 epoch and ``stage2_epochs`` stage-2 epochs of ``anchortools train``
+    (whichever ``anchortools`` is imported): train rows, samples/s (``1``; ``2``: stage 2's
+    first epoch; ``2 later``: the mean time of its later epochs; ``2 x15``: over the default
+    config's 15 stage-2 epochs) and FLOPs per sample per stage (its own batches); and the
     trained model."""
     from anchortools.dataset.torch_dataset import AnchorDataset
     from anchortools.model.run import load_run
@@ -135,7 +147,7 @@ def trainer_run(dataset: Path, batch_size: int, vision: str, scene: str
 
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
-        cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=batch_size,
+        cfg = TrainConfig(stage1_epochs=1, stage2_epochs=stage2_epochs, batch_size=batch_size,
                           tune_inference=False, model={"vision": vision, "scene": scene})
         train(dataset, None, run, cfg, progress=False)
         epochs = json.loads((run / "manifest.json").read_text())["epochs"]
@@ -146,11 +158,20 @@ def trainer_run(dataset: Path, batch_size: int, vision: str, scene: str
     rows = len(AnchorDataset(dataset, "train", images=vision != "none"))
     out: dict = {"rows": rows, "samples_per_s": {}, "flops_per_sample": {}}
     batches = trainer_batches(dataset, model, batch_size, 8) if vision == "none" else []
-    for e in epochs:
-        stage = int(e["stage"])
-        out["samples_per_s"][str(stage)] = rows / e["wall_s"]
+    walls = {1: [e["wall_s"] for e in epochs if int(e["stage"]) == 1],
+             2: [e["wall_s"] for e in epochs if int(e["stage"]) == 2]}
+    sps = out["samples_per_s"]
+    sps["1"] = rows / walls[1][0]
+    sps["2"] = rows / walls[2][0]
+    if len(walls[2]) > 1:
+        later = statistics.mean(walls[2][1:])
+        sps["2 later"] = rows / later
+        n2 = DEFAULT_STAGE2_EPOCHS
+        sps["2 x15"] = n2 * rows / (walls[2][0] + (n2 - 1) * later)
+    for stage in (1, 2):
         if batches:
-            fl = [flops_per_sample(model, b, stage) * len(b["anchor_id"]) for b in batches]
+            fl = [flops_per_sample(model, b, stage) * len(b["anchor_id"])
+                  for b in batches]
             out["flops_per_sample"][str(stage)] = sum(fl) / sum(len(b["anchor_id"])
                                                              for b in batches)
     return out, model
@@ -206,19 +227,28 @@ def step_costs(dataset: Path, batch_size: int, steps: int) -> dict:
     return out
 
 
-def _subprocess_run(checkout: Path, args: argparse.Namespace) -> dict:
+def _subprocess_run(checkout: Path, args: argparse.Namespace, dataset: Path) -> dict:
     """:func:`trainer_run` in a fresh process with ``checkout`` first on the path."""
     env = {**os.environ, "PYTHONPATH": str(checkout.absolute()),
            "OMP_NUM_THREADS": str(args.threads)}
-    cmd = [sys.executable, str(Path(__file__).absolute()), str(args.dataset), "--trainer-only",
+    cmd = [sys.executable, str(Path(__file__).absolute()), str(dataset), "--trainer-only",
            "--threads", str(args.threads), "--batch-size", str(args.batch_size),
-           "--vision", args.vision, "--scene", args.scene, "--steps", str(args.steps)]
+           "--vision", args.vision, "--scene", args.scene, "--steps", str(args.steps),
+           "--stage2-epochs", str(args.stage2_epochs)]
     if args.step_costs:
         cmd.append("--step-costs")
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if done.returncode != 0:
         sys.exit(f"{checkout}: the trainer run failed:\n{done.stderr[-2000:]}")
     return dict(json.loads(done.stdout.strip().splitlines()[-1]))
+
+
+_STAGE_NAMES = {"1": "1", "2": "2 (first epoch)", "2 later": "2 (later epochs)",
+                "2 x15": "2 (15 epochs)"}
+
+
+def _stage_keys(sps: dict) -> list[str]:
+    return [k for k in _STAGE_NAMES if k in sps]
 
 
 def _load() -> str:
@@ -234,9 +264,10 @@ def compare(args: argparse.Namespace, peak: float) -> None:
     runs: dict[str, list[dict]] = {"ours": [], "baseline": []}
     loads = [_load()]
     for r in range(args.repeats):
-        pair = [("ours", ours_dir), ("baseline", args.baseline)]
-        for name, checkout in (pair if r % 2 == 0 else pair[::-1]):
-            runs[name].append(_subprocess_run(checkout, args))
+        pair = [("ours", ours_dir, args.dataset),
+                ("baseline", args.baseline, args.baseline_dataset or args.dataset)]
+        for name, checkout, data in (pair if r % 2 == 0 else pair[::-1]):
+            runs[name].append(_subprocess_run(checkout, args, data))
             loads.append(_load())
             if args.step_costs:
                 print(f"  run {r + 1}/{args.repeats} {name}: " + ", ".join(
@@ -261,6 +292,9 @@ def compare(args: argparse.Namespace, peak: float) -> None:
                   f"{m['ours']['wall_ms']:.2f} | {m['baseline']['wall_ms']:.2f} |")
         return
     rows = runs["ours"][0]["rows"]
+    if runs["baseline"][0]["rows"] != rows:
+        print(f"warning: the baseline's dataset has {runs['baseline'][0]['rows']} train rows, "
+              f"ours {rows}")
     print(f"{rows} train rows, batch {args.batch_size}, {args.threads} threads, vision "
           f"{args.vision}, scene {args.scene}; float32 matmul (1024^3) {peak:.1f} GFLOP/s; "
           f"{args.repeats} alternating runs each; load average (1/5/15 min) before and after "
@@ -268,12 +302,13 @@ def compare(args: argparse.Namespace, peak: float) -> None:
     print("| stage | ours samples/s | baseline samples/s | ratio | ours GFLOP/sample | "
           "baseline GFLOP/sample | ours share of peak | baseline share of peak |")
     print("|---|---|---|---|---|---|---|---|")
-    for stage in ("1", "2"):
+    for stage in _stage_keys(runs["ours"][0]["samples_per_s"]):
         med = {k: statistics.median(r["samples_per_s"][stage] for r in v)
                for k, v in runs.items()}
-        fl = {k: v[0]["flops_per_sample"].get(stage, float("nan")) for k, v in runs.items()}
+        fl = {k: v[0]["flops_per_sample"].get(stage[0], float("nan"))
+              for k, v in runs.items()}
         share = {k: med[k] * fl[k] / 1e9 / peak for k in med}
-        print(f"| {stage} | {med['ours']:.1f} | {med['baseline']:.1f} | "
+        print(f"| {_STAGE_NAMES[stage]} | {med['ours']:.1f} | {med['baseline']:.1f} | "
               f"{med['ours'] / med['baseline']:.2f} | {fl['ours'] / 1e9:.3f} | "
               f"{fl['baseline'] / 1e9:.3f} | {100 * share['ours']:.1f} % | "
               f"{100 * share['baseline']:.1f} % |")
@@ -293,6 +328,10 @@ def main() -> None:
     ap.add_argument("--scene", choices=("agents", "none"), default="agents")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="a checkout of another commit whose trainer runs beside this one's")
+    ap.add_argument("--baseline-dataset", type=Path, default=None,
+                    help="the same data built by the --baseline checkout (its dataset format)")
+    ap.add_argument("--stage2-epochs", type=int, default=2,
+                    help="stage-2 epochs of each trainer run (>= 2: its later epochs too)")
     ap.add_argument("--repeats", type=int, default=2,
                     help="trainer runs of each checkout with --baseline")
     ap.add_argument("--step-costs", action="store_true",
@@ -300,20 +339,24 @@ def main() -> None:
                     "steps per stage instead of whole epochs (steadier on a shared machine)")
     ap.add_argument("--trainer-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.stage2_epochs < 1:
+        ap.error("--stage2-epochs must be >= 1")
     torch.set_num_threads(args.threads)
     if args.trainer_only and args.step_costs:
         print(json.dumps(step_costs(args.dataset, args.batch_size, args.steps)))
         return
     if args.trainer_only:  # the subprocess of --baseline: one JSON line
-        print(json.dumps(trainer_run(args.dataset, args.batch_size, args.vision, args.scene)[0]))
+        print(json.dumps(trainer_run(args.dataset, args.batch_size, args.vision, args.scene,
+                                     args.stage2_epochs)[0]))
         return
 
     peak = matmul_gflops()
     if args.baseline is not None:
         compare(args, peak)
         return
-    res, model = trainer_run(args.dataset, args.batch_size, args.vision, args.scene)
-    ours = {int(k): v for k, v in res["samples_per_s"].items()}
+    res, model = trainer_run(args.dataset, args.batch_size, args.vision, args.scene,
+                             args.stage2_epochs)
+    ours = res["samples_per_s"]
     images = args.vision != "none"
     rows = res["rows"]
     loader = DataLoader(AnchorDataset(args.dataset, "train", images=images),
@@ -325,11 +368,13 @@ def main() -> None:
     print("| stage | trainer samples/s | plain loop samples/s | ratio | GFLOP per sample "
           "| trainer share of matmul peak |")
     print("|---|---|---|---|---|---|")
-    for stage in (1, 2):
-        plain = plain_loop(model, loader, stage, args.steps)
-        fl = res["flops_per_sample"].get(str(stage), float("nan"))
-        share = ours[stage] * fl / 1e9 / peak
-        print(f"| {stage} | {ours[stage]:.1f} | {plain:.1f} | {ours[stage] / plain:.2f} | "
+    plains = {stage: plain_loop(model, loader, int(stage), args.steps) for stage in ("1", "2")}
+    for key in _stage_keys(ours):
+        stage = key[0]
+        plain = plains[stage]
+        fl = res["flops_per_sample"].get(stage, float("nan"))
+        share = ours[key] * fl / 1e9 / peak
+        print(f"| {_STAGE_NAMES[key]} | {ours[key]:.1f} | {plain:.1f} | {ours[key] / plain:.2f} | "
               f"{fl / 1e9:.3f} | {100 * share:.1f} % |")
 
 
