@@ -20,13 +20,7 @@ from anchortools.testing.batches import synthetic_anchors, synthetic_batch
 from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
 from anchortools.train.batches import SplitBatches, epoch_batches
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

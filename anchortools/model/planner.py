@@ -56,7 +56,7 @@ from anchortools.model.backbone import (
 from anchortools.model.config import ModelConfig
 from anchortools.model.darf import DARF
 from anchortools.model.heads import ARHead, QueryHead, soft_target_ce, soft_targets
-from anchortools.model.processor import token_rows
+from anchortools.model.processor import pad_ids, token_rows
 from anchortools.model.vision import VisionEncoder, build_vision
 
 __all__ = ["AnchorVLA", "Prediction", "gumbel_topm", "paper_distance"]
@@ -116,16 +116,6 @@ class _Seq:
     last_pos: torch.Tensor  # (B,) last prompt/answer token (predicts the next answer token)
     lm_pos: torch.Tensor  # (N,) flat positions b * L + l whose next token is a label
     lm_labels: torch.Tensor  # (N,)
-
-
-def _padded(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Id lists as a right-padded ``(B, max len)`` tensor and their lengths ``(B,)``."""
-    width = max((len(r) for r in rows), default=0)
-    ids = torch.full((len(rows), width), pad, dtype=torch.long)
-    for i, r in enumerate(rows):
-        if r:
-            ids[i, : len(r)] = torch.as_tensor(r, dtype=torch.long)
-    return ids, torch.tensor([len(r) for r in rows], dtype=torch.long)
 
 
 def _subset(batch: dict, idx: list[int]) -> dict:
@@ -285,7 +275,7 @@ class AnchorVLA(nn.Module):
             token_rows(batch, "prompt_ids")  # the error of a batch without the processor
         p_ids, p_len = batch["prompt_ids"].cpu().long(), batch["prompt_len"].cpu().long()
         n = int(p_len.shape[0])
-        a_ids, a_len = _padded(answers if answers is not None else [[] for _ in range(n)],
+        a_ids, a_len = pad_ids(answers if answers is not None else [[] for _ in range(n)],
                                tok.pad_id)
         ctrl = tok.control_id
         tl = 2 if self.query_head is not None else 1  # [query]? [<ANCHOR>]

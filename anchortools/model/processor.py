@@ -28,7 +28,7 @@ import torch
 
 from anchortools.dataset.prompts import ANCHOR_TOKEN_RE
 
-__all__ = ["PROCESSED_KEYS", "Processor", "TokenTable", "processor_for", "token_rows"]
+__all__ = ["PROCESSED_KEYS", "Processor", "TokenTable", "pad_ids", "processor_for", "token_rows"]
 
 #: The keys :meth:`Processor.__call__` adds.
 PROCESSED_KEYS = ("prompt_ids", "prompt_len", "answer_ids", "answer_len")
@@ -74,8 +74,8 @@ class Processor:
         """A copy of ``batch`` with :data:`PROCESSED_KEYS` added (CPU tensors)."""
         pad = int(self.tokenizer.pad_id)
         out = dict(batch)
-        out["prompt_ids"], out["prompt_len"] = _pad(self.prompt_ids(batch), pad)
-        out["answer_ids"], out["answer_len"] = _pad(self.answer_ids(batch), pad)
+        out["prompt_ids"], out["prompt_len"] = pad_ids(self.prompt_ids(batch), pad)
+        out["answer_ids"], out["answer_len"] = pad_ids(self.answer_ids(batch), pad)
         return out
 
     def table(self, data: dict[str, Any]) -> TokenTable:
@@ -95,7 +95,8 @@ class Processor:
         return str(self.tokenizer.decode(ids))
 
 
-def _pad(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
+def pad_ids(rows: list[list[int]], pad: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Id lists as a right-padded ``(B, max len)`` tensor and their lengths ``(B,)``."""
     width = max((len(r) for r in rows), default=0)
     ids = torch.full((len(rows), width), pad, dtype=torch.long)
     for i, r in enumerate(rows):
@@ -115,8 +116,8 @@ class TokenTable:
         if len(prompts) != len(answers):
             raise ValueError(f"{len(prompts)} prompts, {len(answers)} answers")
         self.pad = int(pad)
-        self.prompt_ids, self.prompt_len = _pad(prompts, self.pad)
-        self.answer_ids, self.answer_len = _pad(answers, self.pad)
+        self.prompt_ids, self.prompt_len = pad_ids(prompts, self.pad)
+        self.answer_ids, self.answer_len = pad_ids(answers, self.pad)
 
     def __len__(self) -> int:
         return int(self.prompt_len.shape[0])
