@@ -147,3 +147,20 @@ def test_trainer_with_and_without_the_cache_agree(data, tmp_path) -> None:
 def test_stage2_cache_mb_must_not_be_negative() -> None:
     with pytest.raises(ValueError, match="stage2_cache_mb"):
         TrainConfig(stage2_cache_mb=-1.0)
+
+
+def test_a_split_without_rows_is_cached_empty(tmp_path) -> None:
+    """Two logs: the val split holds no row. Its cache is empty and stage 2 still trains (it
+    failed with 'a batch needs at least one row')."""
+    write_synthetic_stores(tmp_path, n_logs=2, duration_s=10.0, sample_every=8, seed=1)
+    write_synthetic_codebook(tmp_path / "cb", k=K)
+    make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "ds",
+                 logs_dir=tmp_path / "logs", seed=0, mix="driving=1")
+    assert len(AnchorDataset(tmp_path / "ds", "val", images=False)) == 0
+    cfg = TrainConfig(stage1_epochs=1, stage2_epochs=1, batch_size=16, lr=3e-3,
+                      model={"hidden": 16, "layers": 1, "heads": 2, "darf_layers": 1,
+                             "top_m": 3, "max_prompt_tokens": 48})
+    out = train(tmp_path / "ds", tmp_path / "cb", tmp_path / "run", cfg, progress=False)
+    assert len(out["history"]) == 2
+    man = json.loads((tmp_path / "run" / "manifest.json").read_text())
+    assert not any("not cached" in w for w in man["warnings"])

@@ -89,6 +89,8 @@ class Stage2Cache:
         counts = torch.zeros(n, dtype=torch.long)
         with torch.no_grad():
             for rows in order.split(batch_size):
+                if len(rows) == 0:  # an empty split (torch splits it into one empty part)
+                    continue
                 hidden, mask, lg = model.stage2_context(
                     move_batch(batches.batch(rows), device))
                 real = mask.bool().sum(1).cpu()
