@@ -4,13 +4,13 @@ per-run reports, and a re-run that resumes instead of redoing."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from itertools import pairwise
 from pathlib import Path
 
 import pytest
+
+from anchortools.testing.pipelines import run_pipeline
 
 REPO = Path(__file__).resolve().parents[1]
 VARIANTS = ["none / residual", "query / residual", "ar / residual", "ar / full",
@@ -18,12 +18,8 @@ VARIANTS = ["none / residual", "query / residual", "ar / residual", "ar / full",
 
 
 def _run(out: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    env.update(SDL_VIDEODRIVER="dummy", MPLBACKEND="Agg", WORKERS="2")
-    return subprocess.run(["bash", str(REPO / "pipelines" / "ablations.sh"), str(out),
-                           "--size", "small", "--seeds", "1", "--workers", "2"],
-                          env=env, capture_output=True, text=True, timeout=900, check=False)
+    return run_pipeline(REPO / "pipelines" / "ablations.sh", out, "--size", "small",
+                        "--seeds", "1", "--workers", "2", WORKERS="2")
 
 
 @pytest.fixture(scope="module")

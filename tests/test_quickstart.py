@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import nbformat
 import polars as pl
 import pytest
 from nbclient import NotebookClient
+
+from anchortools.testing.pipelines import run_pipeline
 
 REPO = Path(__file__).resolve().parents[1]
 #: (soft-targets is an export for other trainers: make-dataset labels its rows itself, so the
@@ -22,25 +22,11 @@ MODEL_STAGES = ["run", "eval", "drive"]
 TINY_TRAIN = {"STAGE1_EPOCHS": "1", "STAGE2_EPOCHS": "1", "HIDDEN": "32", "DRIVE_EPISODES": "2"}
 
 
-def _env(**extra: str) -> dict[str, str]:
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    env.update(SDL_VIDEODRIVER="dummy", MPLBACKEND="Agg", **extra)
-    return env
-
-
 @pytest.fixture(scope="module")
 def quickstart(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("qs") / "run"
-    env = _env(EPISODES="6", DURATION="12", K="8", WORKERS="2", SEED="1", **TINY_TRAIN)
-    res = subprocess.run(
-        ["bash", str(REPO / "pipelines" / "quickstart.sh"), str(out)],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
+    res = run_pipeline(REPO / "pipelines" / "quickstart.sh", out, timeout=600, EPISODES="6",
+                       DURATION="12", K="8", WORKERS="2", SEED="1", **TINY_TRAIN)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     return out, res.stdout
 
@@ -82,14 +68,8 @@ def test_every_stage_is_complete_and_chained(quickstart: tuple[Path, str]) -> No
 def test_rerun_skips_complete_stages(quickstart: tuple[Path, str]) -> None:
     out, _ = quickstart
     before = {s: (out / s / "manifest.json").stat().st_mtime_ns for s in STAGES}
-    res = subprocess.run(
-        ["bash", str(REPO / "pipelines" / "quickstart.sh"), str(out)],
-        env=_env(EPISODES="6", DURATION="12", K="8", **TINY_TRAIN),
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
+    res = run_pipeline(REPO / "pipelines" / "quickstart.sh", out, timeout=300, EPISODES="6",
+                       DURATION="12", K="8", **TINY_TRAIN)
     assert res.returncode == 0, res.stderr[-2000:]
     # every stage skipped, the finished run resumed with nothing to do
     assert res.stdout.count("complete, skipped") == len(STAGES) + 2
@@ -133,14 +113,8 @@ def test_own_logs_pipeline_on_real_logs(tmp_path: Path, shared_data: Path) -> No
     ):
         (logs / Path(rel).name).symlink_to(shared_data / rel)
     out = tmp_path / "run"
-    res = subprocess.run(
-        ["bash", str(REPO / "pipelines" / "own_logs.sh"), str(logs), str(out)],
-        env=_env(K="16", WORKERS="2"),
-        capture_output=True,
-        text=True,
-        timeout=600,
-        check=False,
-    )
+    res = run_pipeline(REPO / "pipelines" / "own_logs.sh", logs, out, timeout=600, K="16",
+                       WORKERS="2")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     m = json.loads((out / "logs" / "manifest.json").read_text())
     assert sorted(r["format"] for r in m["logs"]) == ["kitti", "mcap", "ros1"]

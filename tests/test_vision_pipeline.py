@@ -5,12 +5,12 @@ a re-run skips what is complete."""
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from anchortools.testing.pipelines import run_pipeline
 
 pytest.importorskip("highway_env")
 
@@ -18,13 +18,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _run(out: Path) -> subprocess.CompletedProcess:
-    env = dict(os.environ)
-    env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}"
-    env.update(SDL_VIDEODRIVER="dummy", MPLBACKEND="Agg", WORKERS="2", LANES="2",
-               DRIVE_EPISODES="1", IMAGE_SIZE="64x64")
-    return subprocess.run(["bash", str(REPO / "pipelines" / "vision.sh"), str(out),
-                           "--size", "small"],
-                          env=env, capture_output=True, text=True, timeout=900, check=False)
+    return run_pipeline(REPO / "pipelines" / "vision.sh", out, "--size", "small",
+                        WORKERS="2", LANES="2", DRIVE_EPISODES="1", IMAGE_SIZE="64x64")
 
 
 @pytest.fixture(scope="module")
