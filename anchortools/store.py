@@ -622,12 +622,19 @@ _NP_ARROW: dict[np.dtype[Any], pa.DataType] = {
 _ARROW_NP = {t: d for d, t in _NP_ARROW.items()}
 
 
-def arrow_from_numpy(a: np.ndarray) -> pa.Array:
-    """A 1-D numeric numpy array as an Arrow array (its buffer shared, no nulls)."""
+def arrow_from_numpy(a: np.ndarray, mask: np.ndarray | None = None) -> pa.Array:
+    """A 1-D numeric numpy array as an Arrow array (its buffer shared); ``mask``: True where
+    the value is null (none: no nulls)."""
     a = np.ascontiguousarray(a)
     if a.ndim != 1 or a.dtype not in _NP_ARROW:
         raise TypeError(f"a 1-D array of a fixed-width number type, got {a.dtype} {a.shape}")
-    return pa.Array.from_buffers(_NP_ARROW[a.dtype], len(a), [None, pa.py_buffer(a)])
+    if mask is None or not np.any(mask):
+        return pa.Array.from_buffers(_NP_ARROW[a.dtype], len(a), [None, pa.py_buffer(a)],
+                                     null_count=0)
+    valid = np.packbits(~np.asarray(mask, bool), bitorder="little")
+    return pa.Array.from_buffers(_NP_ARROW[a.dtype], len(a),
+                                 [pa.py_buffer(valid), pa.py_buffer(a)],
+                                 null_count=int(np.count_nonzero(mask)))
 
 
 def numpy_from_arrow(arr: pa.Array | pa.ChunkedArray) -> np.ndarray:
@@ -650,10 +657,13 @@ def numpy_from_arrow(arr: pa.Array | pa.ChunkedArray) -> np.ndarray:
 def arrow_strings(values: Iterable[str]) -> pa.Array:
     """Python strings as an Arrow ``string`` array."""
     data = [v.encode() for v in values]
-    offsets = np.zeros(len(data) + 1, np.int32)
+    offsets = np.zeros(len(data) + 1, np.int64)
     offsets[1:] = np.cumsum(np.fromiter(map(len, data), np.int64, len(data)))
+    if offsets[-1] >= 2**31 - 1:  # more than a string array's int32 offsets hold
+        return pa.array([d.decode() for d in data], pa.string())
     return pa.Array.from_buffers(pa.string(), len(data),
-                                 [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))])
+                                 [None, pa.py_buffer(offsets.astype(np.int32)),
+                                  pa.py_buffer(b"".join(data))], null_count=0)
 
 
 def read_parquet(

@@ -13,6 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from anchortools.ingest import pipeline as P
+from anchortools.store import arrow_strings
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,9 +51,9 @@ def test_numeric_arrays_equal_pa_array() -> None:
 
 def test_string_arrays_equal_pa_array() -> None:
     values = ["cam_front", "ünïcode ✓", "", "a" * 300, "cam_front"]
-    assert P._strings(values).equals(pa.array(values, pa.string()))
-    assert _parquet(P._strings(values)) == _parquet(pa.array(values, pa.string()))
-    assert P._strings([]).equals(pa.array([], pa.string()))
+    assert arrow_strings(values).equals(pa.array(values, pa.string()))
+    assert _parquet(arrow_strings(values)) == _parquet(pa.array(values, pa.string()))
+    assert arrow_strings([]).equals(pa.array([], pa.string()))
     for s, n in (("log-1", 1000), ("ø", 3), ("x", 0), ("", 4)):
         assert P._repeated(s, n).equals(pa.array([s] * n, pa.string())), (s, n)
 

@@ -29,7 +29,15 @@ from anchortools.ingest.detect import AV2_PASSED, FORMATS, find_logs, sniff_form
 from anchortools.ingest.registry import CHUNK_PARALLEL, reader_for
 from anchortools.progress import progress_bar
 from anchortools.schema import AGENTS_SCHEMA, FRAMES_SCHEMA, POSES_SCHEMA, ROUTES_SCHEMA
-from anchortools.store import OutputDir, file_digest, safe_id, write_manifest, write_partition
+from anchortools.store import (
+    OutputDir,
+    arrow_from_numpy,
+    arrow_strings,
+    file_digest,
+    safe_id,
+    write_manifest,
+    write_partition,
+)
 from anchortools.workers import process_pool
 
 __all__ = ["LogTables", "discover", "ingest", "ingest_unit", "write_log_tables"]
@@ -132,24 +140,7 @@ _NUMPY = {pa.int32(): "int32", pa.int64(): "int64", pa.float32(): "float32",
 
 def _numeric(values: Any, dtype: str, mask: np.ndarray | None = None) -> pa.Array:
     """A numeric Arrow array of ``values`` as numpy ``dtype``; ``mask`` (True: null)."""
-    a = np.ascontiguousarray(values, dtype=np.dtype(dtype))
-    typ = pa.from_numpy_dtype(a.dtype)
-    if mask is None or not mask.any():
-        return pa.Array.from_buffers(typ, len(a), [None, pa.py_buffer(a)], null_count=0)
-    valid = np.packbits(~np.asarray(mask, bool), bitorder="little")
-    return pa.Array.from_buffers(typ, len(a), [pa.py_buffer(valid), pa.py_buffer(a)],
-                                 null_count=int(np.count_nonzero(mask)))
-
-
-def _strings(values: Sequence[str]) -> pa.Array:
-    """An Arrow string array of ``values``."""
-    data = [v.encode("utf-8") for v in values]
-    off = np.zeros(len(data) + 1, np.int64)
-    np.cumsum([len(d) for d in data], out=off[1:])
-    if off[-1] >= 2**31 - 1:  # more than a string array's int32 offsets hold
-        return pa.array(values, pa.string())
-    return pa.Array.from_buffers(pa.string(), len(data), [
-        None, pa.py_buffer(off.astype(np.int32)), pa.py_buffer(b"".join(data))], null_count=0)
+    return arrow_from_numpy(np.asarray(values, dtype=np.dtype(dtype)), mask)
 
 
 def _repeated(value: str, n: int) -> pa.Array:
@@ -187,7 +178,7 @@ def _agents_table(log_id: str, raw: RawLog) -> tuple[pa.Table | None, dict[str, 
     for name in AGENTS_SCHEMA.names[1:]:
         v = getattr(a, name)
         if name in ("agent_id", "category"):
-            cols.append(_strings([str(x) for x in v.tolist()]))
+            cols.append(arrow_strings([str(x) for x in v.tolist()]))
         elif v.dtype == np.float32:
             cols.append(_numeric(v, "float32", mask=~np.isfinite(v)))
         else:
@@ -206,9 +197,9 @@ def _frames_table(log_id: str, raw: RawLog) -> pa.Table | None:
         [
             _repeated(log_id, n),
             _numeric(np.asarray(f.t_ns, np.int64)[order], "int64"),
-            _strings([f.sensor[i] for i in order]),
-            _repeated(own, n) if f.source is None else _strings([f.source[i] for i in order]),
-            _strings([f.format[i] for i in order]),
+            arrow_strings([f.sensor[i] for i in order]),
+            _repeated(own, n) if f.source is None else arrow_strings([f.source[i] for i in order]),
+            arrow_strings([f.format[i] for i in order]),
             _numeric(np.asarray(f.offset, np.int64)[order], "int64"),
         ],
         schema=FRAMES_SCHEMA,
