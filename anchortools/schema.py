@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
+from anchortools.arrow_numpy import numpy_from_arrow
+
 __all__ = [
     "AGENTS_SCHEMA",
     "FORMAT_VERSION",
@@ -181,22 +183,13 @@ def _leaf(values: pa.Array, size: int, length: int, offset: int) -> pa.Array:
     return values.slice(offset * size, length * size)
 
 
-_FLOATS = {pa.float16(): np.float16, pa.float32(): np.float32, pa.float64(): np.float64}
-
-
 def _float_numpy(flat: pa.Array) -> np.ndarray:
-    # float32 without nulls: a read-only view of the buffer (pyarrow's to_numpy would import
-    # pandas, 0.3-0.4 s a process); nulls read as NaN
-    dtype = _FLOATS.get(flat.type)
-    if dtype is None or flat.null_count:
-        return np.asarray(flat.to_numpy(zero_copy_only=False), dtype=np.float32)
-    buf = flat.buffers()[1]
-    if buf is None or not len(flat):
-        return np.zeros(0, np.float32)
-    arr = np.frombuffer(buf, dtype, count=len(flat), offset=flat.offset * np.dtype(dtype).itemsize)
-    if dtype is not np.float32:
-        return arr.astype(np.float32)
-    arr.flags.writeable = False  # the table's memory: read it, never write through it
+    # float32 without nulls: a read-only view of the buffer (no pandas import); nulls NaN
+    arr = numpy_from_arrow(flat)
+    if arr.dtype != np.float32:
+        return np.asarray(arr, dtype=np.float32)
+    if not flat.null_count:
+        arr.flags.writeable = False  # the table's memory: read it, never write through it
     return arr
 
 
