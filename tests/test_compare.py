@@ -29,6 +29,11 @@ TINY = {"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1, "top_m": 4,
 RUNS = (("res", 0, "residual"), ("res", 1, "residual"), ("det", 0, "deterministic"))
 
 
+def _ends(success: list[bool]) -> dict[str, int]:
+    """How the episodes ended: the successful ones completed, the others collided."""
+    return {"completed": sum(success), "collision": len(success) - sum(success)}
+
+
 def _drive_report(path: Path, run: Path, ds: list[float], success: list[bool]) -> None:
     """A drive report of one run: metrics.json with its aggregate, episodes.parquet."""
     path.mkdir()
@@ -37,7 +42,8 @@ def _drive_report(path: Path, run: Path, ds: list[float], success: list[bool]) -
     runs = {"run": {"episodes": n, "ds": {"mean": float(np.mean(ds))},
                     "sr": {"rate": float(np.mean(success))},
                     "efficiency": {"mean": 100.0}, "comfort": {"mean": 0.9},
-                    "abilities": {"Merging": {"rate": float(np.mean(success))}}},
+                    "abilities": {"Merging": {"rate": float(np.mean(success))}},
+                    "ends": _ends(success)},
             "expert": {"episodes": n, "ds": {"mean": 1.0}, "sr": {"rate": 1.0},
                        "efficiency": {"mean": 95.0}, "comfort": {"mean": 0.8},
                        "abilities": {"Merging": {"rate": 1.0}}}}
@@ -47,6 +53,27 @@ def _drive_report(path: Path, run: Path, ds: list[float], success: list[bool]) -
              "success": s if d == "run" else True, "efficiency": 100.0, "comfort": 0.9,
              "ability": "Merging"} for d in ("run", "expert")
             for i, (v, s) in enumerate(zip(ds, success, strict=True))]
+    pq.write_table(pa.Table.from_pylist(rows), path / "episodes.parquet")
+
+
+#: The reference drive's constant-velocity driver on the same four episodes.
+CV_DS = [0.3, 0.3, 1.0, 0.6]
+
+
+def _reference_report(path: Path) -> None:
+    """The reference drivers' report (no trained run): constant velocity with known scores."""
+    path.mkdir()
+    write_manifest(path, "drive", inputs={"runs": {}})
+    success = [v == 1.0 for v in CV_DS]
+    cv = {"episodes": 4, "ds": {"mean": float(np.mean(CV_DS))},
+          "sr": {"rate": float(np.mean(success))}, "efficiency": {"mean": 110.0},
+          "comfort": {"mean": 0.95}, "abilities": {"Merging": {"rate": 0.25}},
+          "ends": _ends(success)}
+    (path / "metrics.json").write_text(json.dumps({"format_version": FORMAT_VERSION,
+                                                     "drivers": {"constant-velocity": cv}}))
+    rows = [{"driver": "constant-velocity", "index": i, "seed": 1000 + i, "ds": v,
+             "success": s, "efficiency": 110.0, "comfort": 0.95, "ability": "Merging"}
+            for i, (v, s) in enumerate(zip(CV_DS, success, strict=True))]
     pq.write_table(pa.Table.from_pylist(rows), path / "episodes.parquet")
 
 
@@ -73,6 +100,8 @@ def grid(tmp_path_factory: pytest.TempPathFactory) -> dict:
     for name, ds in drive.items():
         _drive_report(root / f"{name}.drive", root / name, ds, [v == 1.0 for v in ds])
         reports.append(root / f"{name}.drive")
+    _reference_report(root / "reference.drive")
+    reports.append(root / "reference.drive")
     out = root / "cmp"
     res = CliRunner().invoke(app, ["compare", *map(str, reports), "-o", str(out), "--json",
                                    "--order", "ar / residual,ar / deterministic"])
@@ -137,6 +166,32 @@ def test_closed_loop_and_the_paired_episode_test(grid: dict) -> None:
     summary = (grid["out"] / "summary.md").read_text()
     assert "constant velocity" in summary and "ar / deterministic" in summary
     assert (grid["out"] / "variants.png").stat().st_size > 5_000
+
+
+def test_closed_loop_ends_and_the_paired_test_against_constant_velocity(grid: dict) -> None:
+    """How episodes ended, per run over seeds, and each variant minus the reference drive's
+    constant-velocity driver on the same episodes, recomputed from the scores written."""
+    m, drive = grid["metrics"], grid["drive"]
+    res = m["variants"]["ar / residual"]
+    completed = [sum(v == 1.0 for v in drive[k]) for k in ("res_s0", "res_s1")]
+    assert res["closed_loop"]["ends"]["completed"]["mean"] == pytest.approx(np.mean(completed))
+    assert res["closed_loop"]["ends"]["collision"]["mean"] == pytest.approx(
+        4 - np.mean(completed))
+    cv = m["baselines"]["constant_velocity"]["closed_loop"]
+    assert cv["ds"]["mean"] == pytest.approx(100 * np.mean(CV_DS))
+    assert cv["ends"]["completed"]["mean"] == 1.0
+    seed_mean = (np.asarray(drive["res_s0"]) + np.asarray(drive["res_s1"])) / 2
+    t = res["model_minus_cv_closed_loop"]
+    assert t["ds"]["n"] == 4
+    assert t["ds"]["mean"] == pytest.approx(100 * float((seed_mean - CV_DS).mean()))
+    succ = np.mean([[v == 1.0 for v in drive[k]] for k in ("res_s0", "res_s1")], 0)
+    assert t["success"]["mean"] == pytest.approx(
+        100 * float((succ - np.equal(CV_DS, 1.0)).mean()))
+    det = m["variants"]["ar / deterministic"]["model_minus_cv_closed_loop"]["ds"]
+    assert det["mean"] == pytest.approx(100 * float((np.asarray(drive["det_s0"]) - CV_DS).mean()))
+    summary = (grid["out"] / "summary.md").read_text()
+    assert "How the episodes ended" in summary and "| driver | collision | completed |" in summary
+    assert f"- ar / residual: DS {t['ds']['mean']:+.1f}" in summary
 
 
 def test_paired_bootstrap_properties() -> None:

@@ -310,6 +310,8 @@ def _closed_loop(reps: list[Report], driver: str | None = None) -> dict[str, Any
         "comfort": _ms([_pct(x["comfort"]["mean"]) for x in runs]),
         "abilities": {a: _ms([_pct(x["abilities"][a]["rate"]) for x in runs
                               if a in x.get("abilities", {})]) for a in abilities},
+        "ends": {e: _ms([float((x.get("ends") or {}).get(e, 0)) for x in runs])
+                 for e in sorted({e for x in runs for e in x.get("ends") or {}})},
     }
 
 
@@ -326,10 +328,14 @@ def _per_row(reps: list[Report], key: str, expert: bool) -> dict[Any, float]:
                        for r in reps])
 
 
+def _by_episode(episodes: list[dict[str, Any]], key: str) -> dict[Any, float]:
+    """``key`` per episode (by index and seed)."""
+    return {(int(e["index"]), int(e["seed"])): float(e[key]) for e in episodes}
+
+
 def _per_episode(reps: list[Report], key: str) -> dict[Any, float]:
     """Per-episode ``key`` (episodes by index and seed) averaged over a variant's seeds."""
-    return _seed_mean([{(int(e["index"]), int(e["seed"])): float(e[key]) for e in r.episodes}
-                       for r in reps])
+    return _seed_mean([_by_episode(r.episodes, key) for r in reps])
 
 
 def _paired(a: dict[Any, float], b: dict[Any, float], n: int, scale: float = 1.0
@@ -387,6 +393,15 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
         variants[v] = entry
     all_ev = [r for r in reps if r.kind == "eval"]
     all_dr = [r for r in loaded if r.kind == "drive"]
+    cv_driven = [r for r in all_dr if "constant-velocity" in r.metrics.get("drivers", {})]
+    cv_episodes = _drive_episodes(cv_driven[0].path, "constant-velocity") if cv_driven else []
+    if cv_episodes:  # each variant's closed loop against constant velocity, same episodes
+        for v in seen:
+            if by[v]["drive"]:
+                variants[v]["model_minus_cv_closed_loop"] = {
+                    key: _paired(_per_episode(by[v]["drive"], key),
+                                 _by_episode(cv_episodes, key), bootstrap, scale=100.0)
+                    for key in ("ds", "success")}
     baselines: dict[str, Any] = {}
     if all_ev:
         baselines["constant_velocity"] = {"open_loop": _open_loop(all_ev[:1],
@@ -487,6 +502,19 @@ def summary_markdown(metrics: dict[str, Any]) -> str:
             lines.append(f"| {name} | {c['episodes']} | {_f(c['ds'], 1)} | {_f(c['sr'], 1)} | "
                          f"{_f(c['efficiency'], 1)} | {_f(c['comfort'], 1)} | "
                          + " | ".join(_f(c["abilities"].get(a), 0) for a in abil) + " |")
+        ends = sorted({e for _, c in cl_rows for e in c.get("ends", {})})
+        if ends:
+            lines += ["", "How the episodes ended (episodes per run, mean ± std over seeds):", "",
+                      "| driver | " + " | ".join(e.replace("_", " ") for e in ends) + " |",
+                      "|---" * (1 + len(ends)) + "|"]
+            lines += [f"| {name} | " + " | ".join(_f(c.get("ends", {}).get(e), 1) for e in ends)
+                      + " |" for name, c in cl_rows]
+        vs_cv = [(v, e["model_minus_cv_closed_loop"]) for v, e in metrics["variants"].items()
+                 if "model_minus_cv_closed_loop" in e]
+        if vs_cv:
+            lines += ["", "Model minus constant velocity, per episode (DS points, SR points; "
+                      "* = the interval excludes 0):", ""]
+            lines += [f"- {v}: DS {_t(t['ds'], 1)}, SR {_t(t['success'], 1)}" for v, t in vs_cv]
     if metrics["paired_tests"]:
         lines += ["", "## Adjacent variants, paired (a - b; * = the 95 % interval excludes 0)",
                   "", "| a | b | expert ADE (m) | dream ADE (m) | expert comfort (points) | DS "
