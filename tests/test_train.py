@@ -273,6 +273,45 @@ def test_stage1_from_shares_the_backbone_and_trains_darf_only(tmp_path: Path) ->
     assert not (tmp_path / "bad").exists() and not (tmp_path / "bad2").exists()
 
 
+def test_decision_none_trains_the_stage1_of_query_and_may_share_it(tmp_path: Path) -> None:
+    """Decision ``none`` trains in stage 1 what ``query`` trains: from scratch with one seed the
+    two stage-1 weights are equal, so ``none`` may start from ``query``'s stage 1 (and holds
+    exactly its weights), while ``ar`` may not."""
+    write_synthetic_stores(tmp_path, n_logs=3, duration_s=12.0, sample_every=4, seed=5)
+    write_synthetic_codebook(tmp_path / "cb", k=16)
+    make_dataset(tmp_path / "samples", tmp_path / "cb", tmp_path / "ds", seed=0)
+    tiny = {"hidden": 32, "layers": 1, "heads": 2, "darf_layers": 1, "top_m": 4,
+            "max_prompt_tokens": 48}
+
+    def weights(run: Path) -> dict[str, torch.Tensor]:
+        w = load_file(str(run / "checkpoints" / "last" / "model.safetensors"))
+        return {k: v for k, v in w.items() if not k.startswith("darf.")}
+
+    runs = {}
+    for decision in ("query", "none"):
+        runs[decision] = tmp_path / decision
+        train(tmp_path / "ds", None, runs[decision],
+              TrainConfig(stage1_epochs=2, stage2_epochs=1, batch_size=8,
+                          model={**tiny, "decision": decision}), progress=False)
+    q, n = weights(runs["query"]), weights(runs["none"])
+    assert q.keys() == n.keys() and any(k.startswith("query_head.") for k in q)
+    assert all(torch.equal(q[k], n[k]) for k in q)
+    shared = tmp_path / "none_shared"
+    epochs: list[dict] = []
+    train(tmp_path / "ds", None, shared,
+          TrainConfig(stage1_epochs=2, stage2_epochs=1, batch_size=8,
+                      stage1_from=str(runs["query"]), model={**tiny, "decision": "none"}),
+          progress=False, on_epoch=epochs.append)
+    assert [e["stage"] for e in epochs] == [2]
+    s = weights(shared)
+    assert all(torch.equal(q[k], s[k]) for k in q)
+    with pytest.raises(InputError, match="decision"):
+        train(tmp_path / "ds", None, tmp_path / "ar",
+              TrainConfig(stage1_epochs=2, stage2_epochs=1, stage1_from=str(runs["query"]),
+                          model={**tiny, "decision": "ar"}), progress=False)
+    assert not (tmp_path / "ar").exists()
+
+
 def test_config_file_trains_and_the_saved_config_repeats_the_run(data: dict[str, Path],
                                                                  tmp_path: Path) -> None:
     """``--config`` (TOML): its settings reach the run, flags win over it, the run saves its

@@ -5,6 +5,11 @@ and the decision only, and stage 2 freezes them. A run that differs from another
 settings only may therefore take that run's backbone and decision and train DARF alone. The
 source must be on the same dataset and codebook, agree on every stage-1 setting and have
 finished stage 1; its stage-1 epoch records are copied (marked) into the new run's history.
+
+Decision ``none`` trains in stage 1 exactly what ``query`` does (the query head, as the
+auxiliary head that gives its backbone the same trajectory supervision; only inference differs:
+``none`` hands DARF all K anchors), so a ``none`` run may start from a ``query`` run's stage 1
+and the other way round (:data:`STAGE1_DECISION`; tested to give the same weights).
 """
 
 from __future__ import annotations
@@ -18,7 +23,8 @@ from anchortools.errors import InputError
 from anchortools.model.checkpoint import read_state
 from anchortools.store import file_sha256
 
-__all__ = ["STAGE2_FIELDS", "Stage1Source", "read_stage1_source"]
+__all__ = ["STAGE1_DECISION", "STAGE2_FIELDS", "Stage1Source", "read_stage1_source",
+           "stage1_settings"]
 
 #: ModelConfig fields stage 1 never reads (DARF and inference): they may differ from the source.
 STAGE2_FIELDS = frozenset({
@@ -28,6 +34,18 @@ STAGE2_FIELDS = frozenset({
     "darf_anchor_offset", "darf_anchor_state", "darf_ego_film", "flow_supervision",
     "selection", "noise_scale",
 })
+
+#: The decision whose stage 1 a decision trains (``none`` trains the query head in stage 1).
+STAGE1_DECISION = {"none": "query"}
+
+
+def stage1_settings(model_cfg: dict[str, Any]) -> dict[str, Any]:
+    """The model settings stage 1 reads: every one but :data:`STAGE2_FIELDS`, the decision
+    given as the one stage 1 trains."""
+    out = {k: v for k, v in model_cfg.items() if k not in STAGE2_FIELDS}
+    if "decision" in out:
+        out["decision"] = STAGE1_DECISION.get(out["decision"], out["decision"])
+    return out
 
 
 class Stage1Source:
@@ -60,13 +78,12 @@ class Stage1Source:
             raise InputError(self.run, "--stage1-from: that run used another codebook")
         if src.get("dataset_info_sha256") != info_sha256:
             raise InputError(self.run, "--stage1-from: that run was trained on another dataset")
-        theirs = self.model_config
-        diff = sorted(k for k in set(theirs) | set(model_cfg)
-                      if k not in STAGE2_FIELDS and theirs.get(k) != model_cfg.get(k))
+        theirs, mine = stage1_settings(self.model_config), stage1_settings(model_cfg)
+        diff = sorted(k for k in set(theirs) | set(mine) if theirs.get(k) != mine.get(k))
         if diff:
             k = diff[0]
             raise InputError(self.run, f"--stage1-from: stage-1 setting {k} differs (that run "
-                             f"{theirs.get(k)!r}, this one {model_cfg.get(k)!r})")
+                             f"{self.model_config.get(k)!r}, this one {model_cfg.get(k)!r})")
         their_epochs = int(src.get("train_config", {}).get("stage1_epochs", -1))
         if their_epochs != int(stage1_epochs):
             raise InputError(self.run, f"--stage1-from: that run trained stage 1 for "
