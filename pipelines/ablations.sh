@@ -1,15 +1,19 @@
 #!/usr/bin/env bash
 # The paper's ablation grid (Tables 3 and 4) on simulated data, open loop and closed loop:
 #   corpus (every scenario) -> one split, codebook, dataset -> for every seed, five variants:
-#   decision none | query | ar (flow residual) and flow full | deterministic (decision ar,
-#   sharing ar/residual's stage 1) -> eval (test split) and drive (held-out episodes) per run
-#   -> one table (compare).
+#   decision none | query | ar (flow residual) and flow full | deterministic (decision ar) ->
+#   eval (test split) and drive (held-out episodes) per run -> one table (compare).
+#   Stage 1 is trained once where variants share it: ar/full and ar/deterministic start from
+#   ar/residual's (stage 2 freezes what stage 1 trained), none/residual from query/residual's
+#   (decision none trains the query head in stage 1, as query does).
 # Usage: pipelines/ablations.sh OUT [--size small|full] [--seeds N] [--device cpu|cuda]
 #                               [--workers N]
 #   --size small: a few minutes end to end (tiny corpus and model; what the tests run);
-#   --size full: the ablation corpus (324 episodes of 60 s) and the default model.
+#   --size full: the ablation corpus (324 episodes of 60 s), recovery rows in the train split
+#   (make-dataset --augment shift) and the default model.
 #   --workers N: runs trained side by side (each gets cores / N threads).
-#   env: STAGE1_EPOCHS, STAGE2_EPOCHS, HIDDEN, DRIVE_EPISODES, VARIANTS (decision:flow list).
+#   env: STAGE1_EPOCHS, STAGE2_EPOCHS, HIDDEN, DRIVE_EPISODES, VARIANTS (decision:flow list),
+#   DATASET_ARGS (make-dataset's extra flags; full: --augment shift, "" for none).
 # Re-running resumes: complete stages, runs and reports are skipped, a partial run resumes.
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
@@ -28,10 +32,12 @@ done
 case $SIZE in
   small) SIM=(--episodes 9 --duration 20); K=${K:-16}
          E1=${STAGE1_EPOCHS:-1}; E2=${STAGE2_EPOCHS:-1}; HID=${HIDDEN:-32}
-         DRIVE=${DRIVE_EPISODES:-2}; DRIVE_LIMIT=(--time-limit 20) ;;
+         DRIVE=${DRIVE_EPISODES:-2}; DRIVE_LIMIT=(--time-limit 20)
+         DATASET_ARGS=${DATASET_ARGS-} ;;
   full)  SIM=(--preset ablation); K=${K:-100}
          E1=${STAGE1_EPOCHS:-5}; E2=${STAGE2_EPOCHS:-5}; HID=${HIDDEN:-128}
-         DRIVE=${DRIVE_EPISODES:-18}; DRIVE_LIMIT=() ;;
+         DRIVE=${DRIVE_EPISODES:-18}; DRIVE_LIMIT=()
+         DATASET_ARGS=${DATASET_ARGS---augment shift} ;;
   *) echo "error: --size must be small or full, got $SIZE" >&2; exit 2 ;;
 esac
 VARIANTS=${VARIANTS:-"none:residual query:residual ar:residual ar:full ar:deterministic"}
@@ -53,9 +59,24 @@ stage "$OUT/runs/reference.drive" anchortools drive -o "$OUT/runs/reference.driv
   --planner expert --planner constant-velocity --episodes "$DRIVE" --workers "$WORKERS" \
   "${DRIVE_LIMIT[@]}"
 
+trained() {  # run: its training finished
+  [ -f "$1/manifest.json" ] && grep -q '"complete": true' "$1/manifest.json"
+}
+
 one_run() {  # decision flow seed [run whose stage 1 this one shares]
   local name="$1_$2_s$3" run="$OUT/runs/$1_$2_s$3" share=()
-  [ -n "${4:-}" ] && share=(--stage1-from "$4")
+  rm -f "$run.failed"
+  trap 'touch "$run.failed"' EXIT  # (cleared at the end: a run that stops early is marked)
+  if [ -n "${4:-}" ]; then
+    share=(--stage1-from "$4")
+    until trained "$4"; do  # its source, started earlier in the queue, is still training
+      if [ -f "$4.failed" ]; then
+        echo "error: $4 failed, so $name cannot start from its stage 1" >&2
+        return 1
+      fi
+      sleep 10
+    done
+  fi
   export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
   if [ -f "$run/manifest.json" ] && grep -q '"complete": true' "$run/manifest.json"; then
     echo "== $name: complete, skipped"
@@ -72,28 +93,36 @@ one_run() {  # decision flow seed [run whose stage 1 this one shares]
     --device "$DEVICE" --threads "$THREADS"
   stage "$run.drive" anchortools drive "$run" -o "$run.drive" --planner run --episodes "$DRIVE" \
     --workers 1 --device "$DEVICE" "${DRIVE_LIMIT[@]}"
+  trap - EXIT
 }
 
-# the flow variants of decision ar share ar/residual's stage 1 (as in the paper, stage 2
-# freezes what stage 1 trained), so they start once that run is done
+# a variant whose stage 1 another variant trains starts from that run once it is done: the
+# flow variants of decision ar from ar/residual (as in the paper, stage 2 freezes what stage 1
+# trained), decision none from query with the same flow (none trains the query head in stage 1)
+source_of() {  # decision:flow -> the decision:flow whose stage 1 it shares (or nothing)
+  local src=""
+  case $1 in
+    ar:full|ar:deterministic) src=ar:residual ;;
+    none:*) src=query:${1##*:} ;;
+  esac
+  [[ -n $src && " $VARIANTS " == *" $src "* ]] && echo "$src" || true
+}
 FIRST="" SHARED=""
 for v in $VARIANTS; do
-  case $v in
-    ar:full|ar:deterministic) [[ " $VARIANTS " == *" ar:residual "* ]] && SHARED+=" $v" || FIRST+=" $v" ;;
-    *) FIRST+=" $v" ;;
-  esac
+  if [ -n "$(source_of "$v")" ]; then SHARED+=" $v"; else FIRST+=" $v"; fi
 done
 fail=0
 launch() {  # decision flow seed [source]
   one_run "$@" > "$OUT/runs/$1_$2_s$3.log" 2>&1 &
   while [ "$(jobs -rp | wc -l)" -ge "$LANES" ]; do wait -n || fail=1; done
 }
+# one queue, seed by seed, each source before the runs that share its stage 1 (a sharing run
+# waits in its lane until its source has trained, then trains stage 2 only)
 for seed in $(seq 0 $((SEEDS - 1))); do
-  for v in $FIRST; do launch "${v%%:*}" "${v##*:}" "$seed"; done
-done
-while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || fail=1; done
-for seed in $(seq 0 $((SEEDS - 1))); do
-  for v in $SHARED; do launch "${v%%:*}" "${v##*:}" "$seed" "$OUT/runs/ar_residual_s$seed"; done
+  for v in $FIRST $SHARED; do
+    src=$(source_of "$v")
+    launch "${v%%:*}" "${v##*:}" "$seed" ${src:+"$OUT/runs/${src%%:*}_${src##*:}_s$seed"}
+  done
 done
 while [ "$(jobs -rp | wc -l)" -gt 0 ]; do wait -n || fail=1; done
 if [ "$fail" != 0 ]; then

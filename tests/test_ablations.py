@@ -63,3 +63,25 @@ def test_a_rerun_resumes_and_redoes_nothing(grid: Path) -> None:
     assert len(runs) == len(VARIANTS) and len(before) == 3 * len(VARIANTS) + 1  # + reference
     logs = "".join(p.read_text() for p in (grid / "runs").glob("*_s0.log"))
     assert logs.count("complete, skipped") >= 3 * len(VARIANTS)  # run, eval, drive each
+
+
+def test_runs_that_share_a_stage1_start_from_their_source(grid: Path) -> None:
+    """none/residual starts from query/residual's stage 1, ar/full and ar/deterministic from
+    ar/residual's: each records its source and trained stage 2 only; the sources trained both."""
+    runs = grid / "runs"
+    sources = {"none_residual": "query_residual", "ar_full": "ar_residual",
+               "ar_deterministic": "ar_residual"}
+    for name in ("none_residual", "query_residual", "ar_residual", "ar_full",
+                 "ar_deterministic"):
+        state = json.loads((runs / f"{name}_s0" / "checkpoints" / "last" / "state.json")
+                           .read_text())
+        stages = [e["stage"] for e in json.loads((runs / f"{name}_s0" / "manifest.json")
+                                                 .read_text())["epochs"]]
+        if name in sources:
+            assert Path(state["stage1_from"]["path"]) == (runs / f"{sources[name]}_s0").resolve()
+            assert "from_run" in json.loads((runs / f"{name}_s0" / "manifest.json").read_text()
+                                            )["epochs"][0]
+        else:
+            assert not state.get("stage1_from")
+        assert stages == [1, 2]
+    assert not list(runs.glob("*.failed"))
