@@ -1,6 +1,6 @@
 """The small backbone's ``RUN/tokenizer.json`` is a Hugging Face ``tokenizers`` file: the library
 (and ``transformers``) load it and give our tokenizer's ids for every text; runs written before
-(the plain ``{"num_anchors", "vocab"}`` file) still load, with the same ids."""
+(the plain ``{"num_anchors", "vocab"}`` file) are refused in one line."""
 
 from __future__ import annotations
 
@@ -99,24 +99,16 @@ def test_transformers_loads_the_file_with_the_same_ids(setup: dict) -> None:
     assert fast.pad_token == "<pad>" and fast.pad_token_id == 0 and len(fast) == ours.vocab_size
 
 
-def test_a_run_written_before_loads_with_the_same_tokenizer(setup: dict, tmp_path: Path) -> None:
-    """A run whose tokenizer.json is the old ``{"num_anchors", "vocab"}`` file still loads, with
-    the same vocabulary, ids and weights; only the new file is the ``tokenizers`` format."""
+def test_a_run_written_before_format_2_is_refused_in_one_line(setup: dict,
+                                                               tmp_path: Path) -> None:
+    """A run whose tokenizer.json is the old ``{"num_anchors", "vocab"}`` file (before format 2)
+    is refused naming the file and what to do, not read with a guessed vocabulary."""
     old = tmp_path / "old"
     shutil.copytree(setup["run"], old)
-    new = load_run(setup["run"])
-    vocab = new.model.tokenizer.vocab
+    vocab = load_run(setup["run"]).model.tokenizer.vocab
     (old / "tokenizer.json").write_text(json.dumps({"num_anchors": K, "vocab": vocab}))
-    with pytest.raises(Exception, match="line 1 column"):  # what the audit saw
-        tokenizers.Tokenizer.from_file(str(old / "tokenizer.json"))
-    loaded = load_run(old)
-    assert loaded.model.tokenizer.vocab == vocab and loaded.model.tokenizer.num_anchors == K
-    texts = setup["texts"]["val"] + ODD
-    assert [loaded.model.tokenizer.encode(t) for t in texts] == [
-        new.model.tokenizer.encode(t) for t in texts]
-    for a, b in zip(new.model.state_dict().values(), loaded.model.state_dict().values(),
-                    strict=True):
-        assert torch.equal(a, b)
+    with pytest.raises(InputError, match=r"tokenizer\.json.*before format 2.*retrain"):
+        load_tokenizer(old)
 
 
 def test_every_code_point_splits_alike_in_both_engines() -> None:
@@ -179,9 +171,3 @@ def test_saved_file_round_trips_and_refuses_other_tokenizers(tmp_path: Path) -> 
     p.write_text(json.dumps({"hello": 1}))
     with pytest.raises(InputError, match=r"not a tokenizer file.*retrain"):
         load_tokenizer(p)
-    # the old file: same vocabulary and ids
-    old = tmp_path / "old.json"
-    old.write_text(json.dumps({"num_anchors": K, "vocab": tok.vocab}))
-    assert load_tokenizer(old, K).vocab == tok.vocab
-    assert load_tokenizer(old).encode("speed 53 <ANCHOR> <anchor_2>") == tok.encode(
-        "speed 53 <ANCHOR> <anchor_2>")

@@ -12,8 +12,8 @@ normaliser, post-processor or decoder, and the special tokens (``<pad>``, ``<unk
 gives for every text (tested over every code point). :meth:`Tokenizer.save` writes it in that
 library's format, so ``tokenizers.Tokenizer.from_file(RUN/tokenizer.json)`` and
 ``transformers.PreTrainedTokenizerFast(tokenizer_file=RUN/tokenizer.json)`` load a run's
-tokenizer. :func:`load_tokenizer` also reads the plain ``{"num_anchors", "vocab"}`` file that runs
-wrote before (same vocabulary, same ids).
+tokenizer. The plain ``{"num_anchors", "vocab"}`` file of runs before format 2 is refused with one
+line (those runs are refused as a whole anyway: retrain).
 """
 
 from __future__ import annotations
@@ -145,9 +145,8 @@ def build_tokenizer(prompts: list[str], num_anchors: int) -> Tokenizer:
 
 
 def load_tokenizer(path: str | Path, num_anchors: int | None = None) -> Tokenizer:
-    """Read what :meth:`Tokenizer.save` wrote (a folder or the ``.json`` file): the
-    ``tokenizers`` format, or the ``{"num_anchors", "vocab"}`` file of runs written before it.
-    ``num_anchors`` (the run's model's K), when given, must be the file's.
+    """Read what :meth:`Tokenizer.save` wrote (a folder or the ``.json`` file), in the
+    ``tokenizers`` format. ``num_anchors`` (the run's model's K), when given, must be the file's.
 
     Raises:
         InputError: unreadable, not a tokenizer this package writes, or another K.
@@ -159,15 +158,11 @@ def load_tokenizer(path: str | Path, num_anchors: int | None = None) -> Tokenize
     d = read_json(f, versioned=False)
     if "model" in d:
         vocab, k = _from_tokenizers_json(f, d)
-    elif "vocab" in d and "num_anchors" in d:  # the file runs wrote before the tokenizers format
-        vocab, k = d["vocab"], d["num_anchors"]
-        if not isinstance(vocab, list) or not all(isinstance(w, str) for w in vocab):
-            raise InputError(f, "tokenizer has no 'vocab' list of strings")
-        if not isinstance(k, int) or isinstance(k, bool) or k < 1:
-            raise InputError(f, f"tokenizer num_anchors must be a positive integer, got {k!r}")
+    elif "vocab" in d and "num_anchors" in d:
+        raise InputError(f, "the vocabulary file of a run written before format 2, which this "
+                            "version does not read; retrain the run")
     else:
-        raise InputError(f, "not a tokenizer file (neither the tokenizers format nor the "
-                            "vocabulary file of older runs); retrain the run")
+        raise InputError(f, "not a tokenizer file (not the tokenizers format); retrain the run")
     if num_anchors is not None and k != num_anchors:
         raise InputError(f, f"tokenizer has {k} anchor tokens, the run's model {num_anchors}")
     try:
