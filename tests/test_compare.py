@@ -212,6 +212,8 @@ def test_variant_names_ignore_the_seed_and_name_what_differs() -> None:
     base = TrainConfig(seed=3, model={"decision": "query", "flow": "full"}).to_dict()
     assert variant_of(base) == "query / full"
     assert variant_of(base, [{**base, "seed": 9}]) == "query / full"
+    # the stage-2 cache is exact: its size makes no other variant
+    assert variant_of(base, [{**base, "stage2_cache_mb": 0.0}]) == "query / full"
     other = {**base, "lr": 5e-4}
     assert variant_of(other, [base, other]) == "query / full (lr=0.0005)"
     assert variant_of(base, [base, other]) == "query / full (lr=0.001)"

@@ -164,3 +164,25 @@ def test_a_split_without_rows_is_cached_empty(tmp_path) -> None:
     assert len(out["history"]) == 2
     man = json.loads((tmp_path / "run" / "manifest.json").read_text())
     assert not any("not cached" in w for w in man["warnings"])
+
+
+def test_the_cli_flag_sets_the_cache_and_a_tiny_one_warns(data, tmp_path) -> None:
+    """``train --stage2-cache-mb``: the value reaches the run's saved config; a cache too small
+    for the split is refused with the manifest's warning, 0 turns it off without one; a
+    negative value is a usage error (exit 2, nothing written)."""
+    from typer.testing import CliRunner
+
+    from anchortools.cli.main import app
+
+    base = ["train", str(data["plain"]), "--codebook", str(data["cb"]), "--stage1-epochs", "1",
+            "--stage2-epochs", "1", "--hidden", "32", "--batch-size", "16"]
+    for mb, warned in (("0", False), ("0.000001", True)):
+        out = tmp_path / f"mb{mb}"
+        res = CliRunner().invoke(app, [*base, "-o", str(out), "--stage2-cache-mb", mb])
+        assert res.exit_code == 0, res.output
+        state = json.loads((out / "checkpoints" / "last" / "state.json").read_text())
+        assert state["train_config"]["stage2_cache_mb"] == float(mb)
+        warnings = json.loads((out / "manifest.json").read_text())["warnings"]
+        assert any("not cached" in w for w in warnings) == warned
+    res = CliRunner().invoke(app, [*base, "-o", str(tmp_path / "neg"), "--stage2-cache-mb", "-1"])
+    assert res.exit_code == 2 and not (tmp_path / "neg").exists()

@@ -142,6 +142,13 @@ def train_cmd(
                           f"(little padding; default {_T.length_buckets}); 0: plain shuffled "
                           "batches.", min=0),
     ] = None,
+    stage2_cache_mb: Annotated[
+        float | None,
+        typer.Option("--stage2-cache-mb",
+                     help=f"Memory (MB) for stage 2's cache of the frozen parts' context per "
+                          f"row (default {_T.stage2_cache_mb:g}; exact, refused where it would "
+                          "not be); 0: recompute it every step.", min=0),
+    ] = None,
     lr: Annotated[
         float | None, typer.Option(help=f"AdamW learning rate (default {_T.lr:g}).")
     ] = None,
@@ -246,7 +253,8 @@ def train_cmd(
         "scene": value(scene)}
     given: dict[str, Any] = {
         "stage1_epochs": stage1_epochs, "stage2_epochs": stage2_epochs,
-        "batch_size": batch_size, "length_buckets": length_buckets, "lr": lr, "seed": seed,
+        "batch_size": batch_size, "length_buckets": length_buckets,
+        "stage2_cache_mb": stage2_cache_mb, "lr": lr, "seed": seed,
         "device": value(device),
         "schedule": value(schedule), "select": value(select),
         "stage1_from": str(stage1_from.absolute()) if stage1_from else None}

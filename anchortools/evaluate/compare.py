@@ -31,7 +31,8 @@ from anchortools.store import OutputDir, read_json, write_manifest
 __all__ = ["Report", "compare", "load_report", "paired_bootstrap", "variant_of"]
 
 #: Training settings that do not make a different variant.
-_NOT_VARIANT = {"seed", "device", "stage1_epochs", "stage2_epochs", "stage1_from", "log_every"}
+_NOT_VARIANT = {"seed", "device", "stage1_epochs", "stage2_epochs", "stage1_from", "log_every",
+                "stage2_cache_mb"}
 #: Resolved model settings that the trainer fits or the data fixes, per run: not a variant.
 _FITTED = {"flow_center", "flow_scale", "flow_basis", "candidate_temperature", "noise_scale",
            "selection", "num_anchors", "steps", "history_steps", "max_agents",
