@@ -136,4 +136,6 @@ anchortools compare "$OUT"/runs/*.eval "$OUT"/runs/*.drive -o "$OUT/compare" --o
 python "$HERE/paper_orders.py" "$OUT/compare/metrics.json" > "$OUT/compare/orders.md"
 echo "wall: $(( $(date +%s) - start )) s on $CORES cores ($SIZE, $SEEDS seed(s), $DEVICE)" \
   | tee "$OUT/compare/wall.txt"
-echo "table: $OUT/compare/summary.md; the paper's orders: $OUT/compare/orders.md"
+python "$HERE/grid_times.py" "$OUT" > "$OUT/compare/times.md"
+echo "table: $OUT/compare/summary.md; the paper's orders: $OUT/compare/orders.md;" \
+  "where the time went: $OUT/compare/times.md"

@@ -85,3 +85,29 @@ def test_runs_that_share_a_stage1_start_from_their_source(grid: Path) -> None:
             assert not state.get("stage1_from")
         assert stages == [1, 2]
     assert not list(runs.glob("*.failed"))
+
+
+def test_where_the_time_went_is_read_from_the_stages_records(grid: Path) -> None:
+    """``compare/times.md`` (pipelines/grid_times.py): a row per run whose seconds are those
+    its manifests and drive metrics recorded, a shared stage 1 named instead of timed."""
+    import sys
+
+    sys.path.insert(0, str(REPO / "pipelines"))
+    import grid_times
+
+    text = (grid / "compare" / "times.md").read_text()
+    assert text == grid_times.markdown(grid)
+    rows = {r["run"]: r for r in grid_times.run_times(grid)}
+    assert sorted(rows) == sorted(f"{v.replace(' / ', '_')}_s0" for v in VARIANTS)
+    q = rows["query_residual_s0"]
+    ev = json.loads((grid / "runs" / "query_residual_s0.eval" / "manifest.json").read_text())
+    assert q["eval_s"] == pytest.approx(ev["wall_s"]) and q["eval_s"] > 0
+    dr = json.loads((grid / "runs" / "query_residual_s0.drive" / "metrics.json").read_text())
+    assert q["drive_s"] == pytest.approx(dr["drivers"]["query_residual_s0"]["speed"]["wall_s"])
+    epochs = json.loads((grid / "runs" / "query_residual_s0" / "manifest.json").read_text()
+                        )["epochs"]
+    assert q["stage1_s"] == pytest.approx(sum(e["wall_s"] for e in epochs if e["stage"] == 1))
+    assert rows["none_residual_s0"]["stage1_from"] == "query_residual_s0"
+    assert rows["none_residual_s0"]["stage1_s"] == 0.0
+    assert "| none_residual_s0 | from query_residual_s0 |" in text
+    assert "Lane time of the runs" in text
