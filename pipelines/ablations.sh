@@ -113,7 +113,8 @@ for v in $VARIANTS; do
 done
 fail=0
 launch() {  # decision flow seed [source]
-  one_run "$@" > "$OUT/runs/$1_$2_s$3.log" 2>&1 &
+  # appended: a re-run adds to the log of the run it resumes
+  { echo "== $(date -u +%FT%TZ) ablations.sh"; one_run "$@"; } >> "$OUT/runs/$1_$2_s$3.log" 2>&1 &
   while [ "$(jobs -rp | wc -l)" -ge "$LANES" ]; do wait -n || fail=1; done
 }
 # one queue, seed by seed, each source before the runs that share its stage 1 (a sharing run

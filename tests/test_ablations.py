@@ -63,6 +63,9 @@ def test_a_rerun_resumes_and_redoes_nothing(grid: Path) -> None:
     assert len(runs) == len(VARIANTS) and len(before) == 3 * len(VARIANTS) + 1  # + reference
     logs = "".join(p.read_text() for p in (grid / "runs").glob("*_s0.log"))
     assert logs.count("complete, skipped") >= 3 * len(VARIANTS)  # run, eval, drive each
+    # the re-run appended to each run's log: what the first one did is still there
+    q = (grid / "runs" / "query_residual_s0.log").read_text()
+    assert q.count("ablations.sh") == 2 and "== query_residual_s0: train" in q
 
 
 def test_runs_that_share_a_stage1_start_from_their_source(grid: Path) -> None:
