@@ -23,7 +23,7 @@ def _setup(decision="ar", flow="residual", b=8, seed=4, **kw):
     batch = synthetic_batch(anchors, b, H, A, noise=0.5, seed=seed)
     tok = build_tokenizer(batch["prompt"] + batch["answer"], K)
     cfg = ModelConfig(num_anchors=K, steps=T, history_steps=H, max_agents=A, agent_features=8,
-                      hidden=32, heads=4, top_m=3, decision=decision, flow=flow, **kw)
+                      hidden=32, heads=4, decision=decision, flow=flow, **{"top_m": 3, **kw})
     return AnchorVLA(cfg, anchors, tok), Processor(tok, cfg)(batch), anchors
 
 
@@ -281,3 +281,37 @@ def test_samples_share_the_backbone_pass_and_equal_separate_predictions(flow):
     if flow == "residual":
         assert (pred.samples[0] - pred.samples[1]).abs().max() > 1e-4
     assert model.predict(batch).samples is None
+
+
+@pytest.mark.parametrize("flow", ["residual", "deterministic"])
+def test_samples_of_one_anchor_run_the_flow_on_that_candidate_only(flow):
+    """``sample_anchor_ids``: with M = 1 the samples equal the whole top-M's; with M = 3 a
+    deterministic head's samples are the chosen anchor's candidates; a flow's differ per
+    generator; an anchor outside a row's top-M gives that row NaN."""
+    model, batch, _ = _setup("ar", flow, top_m=1)
+    model.eval()
+
+    def gens() -> tuple[torch.Generator, ...]:
+        return tuple(torch.Generator().manual_seed(10 + k) for k in range(3))
+
+    full = model.predict(batch, noise_scale=0.0, sample_generators=gens())
+    one = model.predict(batch, noise_scale=0.0, sample_generators=gens(),
+                        sample_anchor_ids=full.topm_ids[:, 0])
+    assert full.samples is not None and one.samples is not None
+    torch.testing.assert_close(one.samples, full.samples, rtol=1e-6, atol=1e-6)
+    model, batch, _ = _setup("ar", flow, top_m=3)
+    model.eval()
+    pred = model.predict(batch, noise_scale=0.0)
+    rows = torch.arange(len(pred.chosen))
+    want = pred.topm_ids[rows, 2].clone()  # the third candidate of each row
+    outside = next(k for k in range(K) if k not in pred.topm_ids[0].tolist())
+    want[0] = outside
+    got = model.predict(batch, noise_scale=0.0, sample_generators=gens(),
+                        sample_anchor_ids=want)
+    assert got.samples is not None and got.samples.shape == (3, len(rows), 1, T, 2)
+    assert torch.isnan(got.samples[:, 0]).all() and torch.isfinite(got.samples[:, 1:]).all()
+    if flow == "deterministic":
+        for k in range(3):
+            torch.testing.assert_close(got.samples[k, 1:, 0], pred.candidates[1:, 2])
+    else:
+        assert (got.samples[0, 1:] - got.samples[1, 1:]).abs().max() > 1e-4

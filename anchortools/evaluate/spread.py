@@ -80,9 +80,11 @@ def draw_samples(
     """``(N, S, T, 2)``: ``samples`` predictions per row for its anchor ``anchor_ids[i]`` (the
     chosen anchor of the main pass), each from its own ``torch.Generator`` (``seed + 1 + s``).
 
-    Rows whose anchor is not among a pass's top-M (a decision that is not deterministic) get
-    NaN for that sample. The samples start from the flow's own noise, ``eps ~ N(0, I)``,
-    whatever start the run's plans use (``noise_scale``): the spread is the flow's.
+    Only that anchor's candidate is sampled (the flow runs on one candidate per row, not on
+    the whole top-M: with decision ``none``, M = K). Rows whose anchor is not among a pass's
+    top-M (a decision that is not deterministic) get NaN for that sample. The samples start
+    from the flow's own noise, ``eps ~ N(0, I)``, whatever start the run's plans use
+    (``noise_scale``): the spread is the flow's.
     """
     import torch
     from torch.utils.data import DataLoader
@@ -102,15 +104,11 @@ def draw_samples(
             bs = len(batch["anchor_id"])
             want = ids[start:start + bs]
             start += bs
-            chunk = np.full((bs, samples, trained.model_config.steps, 2), np.nan)
-            # one backbone pass (the answer generated once), S flow draws on it
-            pred = trained.model.predict(b, flow_steps=flow_steps, sample_generators=tuple(gens))
-            topm = pred.topm_ids.detach().cpu().numpy()
-            hit = topm == want[:, None]
-            rows = np.nonzero(hit.any(1))[0]
+            # one backbone pass (the answer generated once), S flow draws on it, of the
+            # wanted anchor's candidate only (NaN where it is not in the row's top-M)
+            pred = trained.model.predict(b, flow_steps=flow_steps, sample_generators=tuple(gens),
+                                         sample_anchor_ids=torch.from_numpy(want).to(dev))
             assert pred.samples is not None
-            draws = pred.samples.detach().float().cpu().numpy()  # (S, B, M, T, 2)
-            for k in range(len(gens)):
-                chunk[rows, k] = draws[k][rows, hit[rows].argmax(1)]
-            out.append(chunk)
+            draws = pred.samples.detach().float().cpu().numpy()  # (S, B, 1, T, 2)
+            out.append(draws[:, :, 0].transpose(1, 0, 2, 3).astype(np.float64))  # (B, S, T, 2)
     return np.concatenate(out) if out else np.zeros((0, samples, 0, 2))

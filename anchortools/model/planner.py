@@ -78,7 +78,8 @@ class Prediction:
     chosen: torch.Tensor  # (B,) index into topm_ids
     answers: list[str] = field(default_factory=list)  # generated text (reason_first), per row
     # (S, B, M, T, 2): candidates from the flow's own noise (eps, noise scale 1), one per
-    # generator passed as ``sample_generators``; the backbone and decision pass is shared
+    # generator passed as ``sample_generators`` ((S, B, 1, T, 2) with ``sample_anchor_ids``);
+    # the backbone and decision pass is shared
     samples: torch.Tensor | None = None
     timings: dict[str, float] = field(default_factory=dict)  # seconds per part, whole batch
 
@@ -593,15 +594,52 @@ class AnchorVLA(nn.Module):
         return conf.argmax(1)
 
     @torch.no_grad()
+    def _samples(self, generators: tuple[torch.Generator, ...], anchor_ids: torch.Tensor | None,
+                 topm: torch.Tensor, cands: torch.Tensor, cand_a: torch.Tensor,
+                 offset: torch.Tensor | None, ctx: torch.Tensor, mask: torch.Tensor,
+                 ego: torch.Tensor | None, steps: int) -> torch.Tensor:
+        """:meth:`predict`'s ``samples``: per generator the candidates from ``z_0 = eps``, of
+        every top-M anchor or, with ``anchor_ids``, of that anchor only (NaN off the top-M)."""
+        b = cand_a.shape[0]
+        miss = None
+        if anchor_ids is not None:
+            hit = topm == anchor_ids.to(topm.device).long()[:, None]  # (B, M)
+            pos = hit.to(torch.uint8).argmax(1)
+            rows = torch.arange(b, device=cand_a.device)
+            miss = ~hit.any(1)
+            cand_a, cands = cand_a[rows, pos][:, None], cands[rows, pos][:, None]
+            offset = None if offset is None else offset[rows, pos][:, None]
+        m = cand_a.shape[1]
+
+        def vel(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return self.darf.velocity(z, t, cand_a, ctx, mask, offset, ego)
+
+        draws = []
+        for g in generators:
+            if self.config.flow == "deterministic":
+                draws.append(cands)
+                continue
+            zs = fm.sample_noise(tuple(cand_a.shape), self.device, g)
+            draws.append(self.flow_output(fm.euler_integrate(vel, zs, steps, (b, m)), cand_a))
+        out = torch.stack(draws)
+        if miss is not None and bool(miss.any()):
+            out = out.clone()
+            out[:, miss] = float("nan")
+        return out
+
     def predict(self, batch: dict, flow_steps: int | None = None,
                 generator: torch.Generator | None = None, noise_scale: float | None = None,
                 selection: str | None = None,
-                sample_generators: tuple[torch.Generator, ...] = ()) -> Prediction:
+                sample_generators: tuple[torch.Generator, ...] = (),
+                sample_anchor_ids: torch.Tensor | None = None) -> Prediction:
         """Top-M anchors, a candidate per anchor from ``z_0 = noise_scale x eps`` by
         ``flow_steps`` Euler steps (decoded by :meth:`flow_output`; one regression pass for
         ``deterministic``), the candidate :meth:`select` picks. Each of ``sample_generators``
         adds one more set of candidates from ``z_0 = eps`` (``Prediction.samples``) on the
-        same backbone pass (DARF's sample spread without generating the answer again).
+        same backbone pass (DARF's sample spread without generating the answer again);
+        with ``sample_anchor_ids (B,)`` only that anchor's candidate per row is sampled
+        (``samples (S, B, 1, T, 2)``, NaN where the anchor is not in the row's top-M): the flow
+        runs on one candidate instead of M.
         ``flow_steps``, ``noise_scale`` and ``selection`` override the config's for this call.
         With ``reason_first`` (and an LM loss to have taught it) the answer is generated first
         and the decision reads the control token after it. ``Prediction.timings`` holds the
@@ -646,15 +684,8 @@ class AnchorVLA(nn.Module):
         cands = self.flow_output(z1, cand_a)
         samples = None
         if sample_generators:
-            draws = []
-            for g in sample_generators:
-                if c.flow == "deterministic":
-                    draws.append(cands)
-                    continue
-                zs = fm.sample_noise(tuple(cand_a.shape), self.device, g)
-                draws.append(self.flow_output(fm.euler_integrate(vel, zs, steps, (b, m)),
-                                              cand_a))
-            samples = torch.stack(draws)
+            samples = self._samples(sample_generators, sample_anchor_ids, topm, cands, cand_a,
+                                    offset, ctx, mask, ego, steps)
         chosen = self.select(conf, logits, topm, selection)
         traj = cands[torch.arange(b, device=self.device), chosen]
         self._sync()
