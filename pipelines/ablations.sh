@@ -42,7 +42,8 @@ case $SIZE in
 esac
 VARIANTS=${VARIANTS:-"none:residual query:residual ar:residual ar:full ar:deterministic"}
 WORKERS=${WORKERS:-2}
-CORES=$(nproc 2>/dev/null || echo 2)
+# the machine's cores (GNU nproc would count OMP_NUM_THREADS instead where it is set)
+CORES=$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo 2)
 THREADS=$(( CORES / LANES > 0 ? CORES / LANES : 1 ))
 export SDL_VIDEODRIVER=${SDL_VIDEODRIVER:-dummy} MPLBACKEND=${MPLBACKEND:-Agg}
 # shellcheck source=pipelines/_stages.sh
@@ -65,8 +66,9 @@ trained() {  # run: its training finished
 
 one_run() {  # decision flow seed [run whose stage 1 this one shares]
   local name="$1_$2_s$3" run="$OUT/runs/$1_$2_s$3" share=()
-  rm -f "$run.failed"
-  trap 'touch "$run.failed"' EXIT  # (cleared at the end: a run that stops early is marked)
+  # (cleared at the end: a run that stops early is marked; the path expanded now, as the
+  # trap runs after the function has returned)
+  trap "touch $(printf %q "$run.failed")" EXIT
   if [ -n "${4:-}" ]; then
     share=(--stage1-from "$4")
     until trained "$4"; do  # its source, started earlier in the queue, is still training
@@ -119,6 +121,7 @@ launch() {  # decision flow seed [source]
 }
 # one queue, seed by seed, each source before the runs that share its stage 1 (a sharing run
 # waits in its lane until its source has trained, then trains stage 2 only)
+rm -f "$OUT"/runs/*.failed  # a failure marks a run for this invocation only
 for seed in $(seq 0 $((SEEDS - 1))); do
   for v in $FIRST $SHARED; do
     src=$(source_of "$v")

@@ -4,6 +4,7 @@ per-run reports, and a re-run that resumes instead of redoing."""
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 from itertools import pairwise
 from pathlib import Path
@@ -114,3 +115,36 @@ def test_where_the_time_went_is_read_from_the_stages_records(grid: Path) -> None
     assert rows["none_residual_s0"]["stage1_s"] == 0.0
     assert "| none_residual_s0 | from query_residual_s0 |" in text
     assert "Lane time of the runs" in text
+
+
+def test_a_failed_source_stops_the_runs_that_share_it_and_a_rerun_recovers(
+        grid: Path, tmp_path: Path) -> None:
+    """A stage-1 source whose training fails is marked ``NAME.failed`` and the run waiting for
+    it stops with one line instead of waiting; once the cause is gone, a re-run trains both
+    (the stale markers cleared)."""
+    out = tmp_path / "grid"
+    (out / "runs").mkdir(parents=True)
+    for stage in ("sim", "logs", "samples", "codebook", "residuals", "dataset"):
+        (out / stage).symlink_to(grid / stage)
+    (out / "runs" / "reference.drive").symlink_to(grid / "runs" / "reference.drive")
+    (out / "runs" / "query_residual_s0").mkdir()  # a run folder with no checkpoint: --resume fails
+
+    def run() -> subprocess.CompletedProcess:
+        return run_pipeline(REPO / "pipelines" / "ablations.sh", out, "--size", "small",
+                            "--seeds", "1", "--workers", "2", WORKERS="2",
+                            VARIANTS="query:residual none:residual")
+
+    res = run()
+    assert res.returncode == 1 and "a run failed" in res.stderr
+    runs = out / "runs"
+    assert (runs / "query_residual_s0.failed").exists()
+    assert (runs / "none_residual_s0.failed").exists()
+    assert "cannot start from its stage 1" in (runs / "none_residual_s0.log").read_text()
+    assert not (runs / "none_residual_s0").exists()
+    shutil.rmtree(runs / "query_residual_s0")
+    res = run()
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert not list(runs.glob("*.failed"))
+    state = json.loads((runs / "none_residual_s0" / "checkpoints" / "last" / "state.json")
+                       .read_text())
+    assert Path(state["stage1_from"]["path"]) == (runs / "query_residual_s0").resolve()
