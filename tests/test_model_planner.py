@@ -283,6 +283,18 @@ def test_samples_share_the_backbone_pass_and_equal_separate_predictions(flow):
     assert model.predict(batch).samples is None
 
 
+
+def test_predict_builds_no_autograd_graph():
+    """Inference runs under ``torch.no_grad`` whatever the caller does: no output (samples of
+    one anchor included) carries a graph back to the weights."""
+    model, batch, _ = _setup("ar", "residual")
+    model.eval()
+    pred = model.predict(batch, sample_generators=(torch.Generator().manual_seed(1),),
+                         sample_anchor_ids=torch.zeros(len(batch["anchor_id"]), dtype=torch.long))
+    outs = [pred.trajectory, pred.candidates, pred.confidence, pred.anchor_logits, pred.samples]
+    assert all(t is not None and not t.requires_grad for t in outs)
+
+
 @pytest.mark.parametrize("flow", ["residual", "deterministic"])
 def test_samples_of_one_anchor_run_the_flow_on_that_candidate_only(flow):
     """``sample_anchor_ids``: with M = 1 the samples equal the whole top-M's; with M = 3 a

@@ -593,7 +593,6 @@ class AnchorVLA(nn.Module):
             return (torch.log_softmax(conf.float(), dim=1) + prior).argmax(1)
         return conf.argmax(1)
 
-    @torch.no_grad()
     def _samples(self, generators: tuple[torch.Generator, ...], anchor_ids: torch.Tensor | None,
                  topm: torch.Tensor, cands: torch.Tensor, cand_a: torch.Tensor,
                  offset: torch.Tensor | None, ctx: torch.Tensor, mask: torch.Tensor,
@@ -627,6 +626,7 @@ class AnchorVLA(nn.Module):
             out[:, miss] = float("nan")
         return out
 
+    @torch.no_grad()
     def predict(self, batch: dict, flow_steps: int | None = None,
                 generator: torch.Generator | None = None, noise_scale: float | None = None,
                 selection: str | None = None,
