@@ -80,7 +80,7 @@ one_run() {  # decision flow seed [run whose stage 1 this one shares]
     done
   fi
   export OMP_NUM_THREADS=$THREADS MKL_NUM_THREADS=$THREADS
-  if [ -f "$run/manifest.json" ] && grep -q '"complete": true' "$run/manifest.json"; then
+  if trained "$run"; then
     echo "== $name: complete, skipped"
   elif [ -d "$run" ]; then
     echo "== $name: resume"
