@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 
 from anchortools import __version__
 from anchortools.arrow_numpy import arrow_from_numpy, arrow_strings, numpy_from_arrow
+from anchortools.background import Background
 from anchortools.errors import CompatibilityError, InputError, one_line
 from anchortools.schema import FORMAT_VERSION
 
@@ -101,41 +102,6 @@ def file_sha256(path: str | Path) -> str:
     h = hashlib.sha256()
     _feed(path, h.update)
     return h.hexdigest()
-
-
-class Background:
-    """``fn(*args)`` started now in a daemon thread; :meth:`result` waits for it and returns
-    its value (or raises its exception).
-
-    For work a stage needs only at the end and that releases the GIL, e.g. hashing its inputs
-    (``hashlib`` and ``xxhash`` do) while the stage reads and computes. As a context manager,
-    leaving the block waits for the thread.
-    """
-
-    def __init__(self, fn: Callable[..., Any], *args: Any) -> None:
-        self._out: list[Any] = []
-        self._err: list[BaseException] = []
-
-        def run() -> None:
-            try:
-                self._out.append(fn(*args))
-            except BaseException as err:  # handed to the caller of result()
-                self._err.append(err)
-
-        self._thread = threading.Thread(target=run, daemon=True)
-        self._thread.start()
-
-    def __enter__(self) -> Background:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._thread.join()  # done, whichever way the block ends (its errors: result())
-
-    def result(self) -> Any:
-        self._thread.join()
-        if self._err:
-            raise self._err[0]
-        return self._out[0]
 
 
 def file_digest(path: str | Path) -> str:
@@ -292,6 +258,7 @@ class OutputLock:
         self.out = Path(os.path.abspath(out))
         self.path = self.out.parent / f".{self.out.name}.lock"
         self._fd: int | None = None
+        self._owner = ""
 
     @property
     def held(self) -> bool:
@@ -307,18 +274,11 @@ class OutputLock:
             except OSError as err:
                 raise InputError(self.out, f"cannot write beside the output: "
                                  f"{err.strerror or err}") from None
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
+            if not _flock_soon(fd, fcntl.LOCK_EX):
                 try:
-                    owner = os.read(fd, 32).decode(errors="replace").strip()
+                    raise self._busy(fd) from None
                 finally:
                     os.close(fd)
-                who = f" (pid {owner})" if owner.isdigit() else ""
-                raise InputError(
-                    self.out, f"another anchortools run{who} is writing this output; "
-                    "wait for it to finish or choose another -o",
-                ) from None
             # the previous holder may have removed the file between our open and our lock
             if _identity(self.path) == (os.fstat(fd).st_dev, os.fstat(fd).st_ino):
                 break
@@ -327,6 +287,34 @@ class OutputLock:
         os.write(fd, f"{os.getpid()}\n".encode())
         self._fd = fd
         return self
+
+    def check_free(self) -> None:
+        """Fail now, without taking the lock, when another process holds it: a stage checks
+        this before its work, so that a second run of it stops at once rather than at the
+        end. (The lock itself is taken when the output is written; this is no promise.)
+
+        Raises:
+            InputError: another process holds the lock.
+        """
+        import fcntl
+
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except OSError:
+            return  # no lock file, so no holder (one that cannot be read: acquire() says so)
+        try:
+            if not _flock_soon(fd, fcntl.LOCK_SH):
+                err = self._busy(fd)
+                if self._owner != str(os.getpid()):  # (this process's own lock is no holder)
+                    raise err from None
+        finally:
+            os.close(fd)  # a shared lock taken here goes with the descriptor
+
+    def _busy(self, fd: int) -> InputError:
+        owner = self._owner = os.read(fd, 32).decode(errors="replace").strip()
+        who = f" (pid {owner})" if owner.isdigit() else ""
+        return InputError(self.out, f"another anchortools run{who} is writing this output; "
+                          "wait for it to finish or choose another -o")
 
     def release(self) -> None:
         if self._fd is None:
@@ -342,6 +330,22 @@ class OutputLock:
 
     def __exit__(self, *exc: Any) -> None:
         self.release()
+
+
+def _flock_soon(fd: int, kind: int, tries: int = 5, pause_s: float = 0.02) -> bool:
+    """``flock(fd, kind)`` without blocking, tried a few times: another run's
+    :meth:`OutputLock.check_free` holds a shared lock for an instant, which is not a
+    writer."""
+    import fcntl
+
+    for i in range(tries):
+        try:
+            fcntl.flock(fd, kind | fcntl.LOCK_NB)
+            return True
+        except BlockingIOError:
+            if i + 1 < tries:
+                time.sleep(pause_s)
+    return False
 
 
 def clean_stale(out: Path) -> bool:
@@ -364,11 +368,11 @@ class OutputDir:
     Use as a context manager: ``with OutputDir(out, overwrite=True, inputs=[src]) as tmp:``.
     Inside, write under ``tmp`` (``.NAME.tmp-PID-HEX`` beside ``out``); on a clean exit it is
     renamed to ``out`` (replacing an earlier anchortools output, of ``kind`` when given, if
-    ``overwrite``), on an
-    exception it is removed and ``out`` is left as it was. Constructing it checks ``out`` (see
-    :func:`check_output`); entering takes the output's lock (:class:`OutputLock`, unless
-    ``lock`` is one already held), removes dead runs' siblings and checks again that no other
-    run has written ``out`` since.
+    ``overwrite``), on an exception it is removed and ``out`` is left as it was. Constructing
+    it checks ``out`` (see :func:`check_output`) and that no other run holds its lock (so a
+    second run stops before its work); entering takes the output's lock (:class:`OutputLock`,
+    unless ``lock`` is one already held), removes dead runs' siblings and checks again that no
+    other run has written ``out`` since.
 
     Raises:
         InputError: ``out`` may not be written (see :func:`check_output`), another run is
@@ -391,6 +395,8 @@ class OutputDir:
         self._seen = _identity(self.out)
         self._lock = lock
         self._own_lock = lock is None
+        if self._own_lock:
+            OutputLock(self.out).check_free()  # a second run stops before its work
         self.tmp = sibling_name(self.out, "tmp")
 
     def __enter__(self) -> Path:

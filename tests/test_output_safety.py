@@ -200,6 +200,74 @@ def test_lock_refuses_a_second_writer(store: Path, tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) in (["cb"], [".cb.lock", "cb"])
 
 
+def test_a_held_lock_stops_a_stage_before_its_work(tmp_path: Path) -> None:
+    """Constructing the stage's OutputDir (before any reading or fitting) already fails while
+    another process holds the lock, naming its pid; this process's own lock is no holder, and
+    once the holder is gone the same construction passes."""
+    out = tmp_path / "out"
+    holder = subprocess.Popen(
+        [sys.executable, "-c",
+         "import time\nfrom anchortools.store import OutputLock\n"
+         f"lock = OutputLock({str(out)!r}).acquire()\nprint('locked', flush=True)\n"
+         "time.sleep(120)\n"],
+        env=_env(), stdout=subprocess.PIPE, text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(InputError, match=f"another anchortools run \\(pid {holder.pid}\\)"):
+            OutputDir(out)
+        with pytest.raises(InputError):
+            OutputLock(out).check_free()
+        OutputDir(out, lock=OutputLock(tmp_path / "other").acquire())  # a held lock: no probe
+    finally:
+        holder.kill()
+        holder.wait()
+    OutputDir(out)  # the holder's flock went with it (its lock file may stay, unlocked)
+    mine = OutputLock(out).acquire()
+    try:
+        OutputLock(out).check_free()  # this process's own lock
+        with OutputDir(out, lock=mine) as tmp:
+            (tmp / "x").write_text("x")
+    finally:
+        mine.release()
+    assert (out / "x").read_text() == "x"
+
+
+def test_failing_command_does_not_abort_under_background_work(tmp_path: Path) -> None:
+    """A command that fails while its background work still runs exits with its own code and
+    one line, whether that work ends within the wait (then the interpreter finalizes as usual)
+    or not (then the process ends at once rather than finalize under a thread in C code)."""
+    script = (
+        "import sys, time\n"
+        "import anchortools.cli.common as c\n"
+        "from anchortools.background import start_thread\n"
+        "from anchortools.errors import InputError\n"
+        "c.SETTLE_S = float(sys.argv[2])\n"
+        "def work():\n    time.sleep(float(sys.argv[1]))\n    print('work done', flush=True)\n"
+        "def stage():\n    start_thread(work)\n    raise InputError('in.bag', 'truncated')\n"
+        "try:\n    c.guarded(stage)\n"
+        "except c.typer.Exit as e:\n    sys.exit(e.exit_code)\n"
+    )
+    for work_s, settle_s, finished in ((0.3, 10.0, True), (60.0, 0.3, False)):
+        t0 = time.monotonic()
+        res = subprocess.run([sys.executable, "-c", script, str(work_s), str(settle_s)],
+                             env=_env(), capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2, res.stderr
+        assert res.stderr.strip().splitlines() == ["error: in.bag: truncated"]
+        assert ("work done" in res.stdout) is finished
+        assert time.monotonic() - t0 < 30
+
+
+def test_settle_waits_for_background_work() -> None:
+    from anchortools.background import Background, settle
+
+    job = Background(time.sleep, 0.5)
+    assert not settle(0.01)
+    assert settle(10.0)
+    assert job.result() is None
+    assert settle(0.0)
+
+
 def test_two_concurrent_make_dataset_runs(store: Path, tmp_path: Path) -> None:
     """Two real processes on the same -o: exactly one writes, the other fails with one line
     (today both printed 'wrote' and the first's output was silently replaced)."""

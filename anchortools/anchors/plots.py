@@ -12,6 +12,7 @@ from typing import BinaryIO
 import numpy as np
 
 from anchortools.anchors.labels import LABELS
+from anchortools.background import start_thread
 
 __all__ = [
     "label_colour",
@@ -56,8 +57,7 @@ def prefetch() -> None:
         with contextlib.suppress(Exception):  # the plotting call imports again and raises
             _plt()
 
-    _prefetching = threading.Thread(target=load, name="matplotlib-import", daemon=True)
-    _prefetching.start()
+    _prefetching = start_thread(load, name="matplotlib-import")
 
 
 def _plt():

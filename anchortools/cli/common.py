@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import signal
 import sys
 import threading
@@ -15,6 +16,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 
+from anchortools.background import settle
 from anchortools.errors import AnchortoolsError, InputError, Interrupted, squash
 
 __all__ = [
@@ -99,14 +101,30 @@ def guarded(fn: Callable[[], T], *, as_json: bool = False) -> T:
         with terminate_as_interrupt():
             return fn()
     except InputError as err:
-        raise fail(str(err), as_json=as_json) from None
+        raise _leaving(fail(str(err), as_json=as_json)) from None
     except AnchortoolsError as err:
-        raise fail(str(err), code=1, as_json=as_json) from None
+        raise _leaving(fail(str(err), code=1, as_json=as_json)) from None
     except KeyboardInterrupt as err:
         signum = int(getattr(err, "signum", signal.SIGINT))
         left = getattr(err, "left", None) or _written_since(t0) or "nothing was written"
         what = "terminated" if signum == signal.SIGTERM else "interrupted"
-        raise fail(f"{what}; {left}", code=128 + signum, as_json=as_json) from None
+        raise _leaving(fail(f"{what}; {left}", code=128 + signum, as_json=as_json)) from None
+
+
+SETTLE_S = 10.0
+
+
+def _leaving(exit_: typer.Exit) -> typer.Exit:
+    """A failing command's way out: the stage's background work (a plot being drawn, inputs
+    being hashed) may still be inside C++ code, and finalizing the interpreter under it can
+    abort the process after the error was printed. Wait for it up to ``SETTLE_S``; past that,
+    end the process now with the command's code (its clean-up has run: temporary output removed,
+    locks released)."""
+    if not settle(SETTLE_S):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(exit_.exit_code)
+    return exit_
 
 
 def emit(summary: dict[str, Any], as_json: bool, human: str, *,
