@@ -43,13 +43,33 @@ def test_orders_are_judged_from_the_means() -> None:
     # Table 3: SR 10 < 20 < 30 follows the paper, DS 40 < 45 > 44 only partly, ADE falls: yes
     assert "| closed-loop SR (%) | 10.000 | 20.000 | 30.000 | yes |" in t3
     assert "| closed-loop DS | 40.000 | 45.000 | 44.000 | partly |" in t3
-    assert "| expert ADE (m) | 0.500 | 0.400 | 0.300 | yes |" in t3
-    assert "| instruction ADE (m) | 0.600 | 0.700 | 0.500 | partly |" in t3
+    assert "| expert ADE (m) | 0.500 | 0.400 | 0.300 | yes | 1 of 2 |" in t3
+    assert "| instruction ADE (m) | 0.600 | 0.700 | 0.500 | partly | – |" in t3
     # Table 4 in the paper's order deterministic, full, residual: SR 5 < 35 > 30
     assert "| closed-loop SR (%) | 5.000 | 35.000 | 30.000 | partly |" in t4
     assert "| expert ADE (m) | 0.250 | 0.350 | 0.300 | partly |" in t4
     assert "| instruction ADE (m) | 0.300 | 0.400 | 0.500 | no |" in t4
     assert lines  # the tables are Markdown rows
+
+
+def test_a_tie_in_the_means_is_no_step_and_resolution_counts_the_paper_side() -> None:
+    """Two seeds of SR 61.1 % against 66.7 % and 55.6 %: equal means up to rounding, which is
+    not a step in either direction; an interval that excludes 0 against the paper's order is
+    resolved, but not for it."""
+    m = _metrics()
+    m["variants"]["ar / full"]["closed_loop"]["sr"]["mean"] = (100 * 12 / 18 + 100 * 10 / 18) / 2
+    m["variants"]["ar / residual"]["closed_loop"]["sr"]["mean"] = 100 * 11 / 18 + 1e-12
+    m["variants"]["ar / deterministic"]["closed_loop"]["sr"]["mean"] = 50.0
+    m["paired_tests"].append({"a": "ar / full", "b": "ar / deterministic",
+                              "success": {"mean": 0.11, "lo": 0.01, "hi": 0.2}})
+    m["paired_tests"].append({"a": "query / residual", "b": "ar / residual",
+                              "success": {"mean": 0.2, "lo": 0.1, "hi": 0.3}})
+    t3, t4 = po.orders(m).split("### Table 4")
+    sr4 = next(ln for ln in t4.splitlines() if ln.startswith("| closed-loop SR"))
+    assert sr4.split(" | ")[4:6] == ["partly", "1 of 2"]  # 50 < 61.1 = 61.1; full - det
+    sr3 = next(ln for ln in t3.splitlines() if ln.startswith("| closed-loop SR"))
+    # none - query tested (not resolved), query - ar resolved against the paper: 0 of 2
+    assert sr3.split(" | ")[5] == "0 of 2"
 
 
 def test_paired_tests_are_signed_better_minus_worse() -> None:
