@@ -166,19 +166,25 @@ def test_check_output_library() -> None:
     assert check_output("/a/bc", inputs=["/a/b", None]) == Path("/a/bc")  # a prefix, no parent
 
 
-def test_lock_refuses_a_second_writer(store: Path, tmp_path: Path) -> None:
-    """A run holds the output's lock in another process: the CLI fails with one line naming
-    it, writes nothing, and succeeds once the holder is gone."""
-    out = tmp_path / "cb"
+def _lock_holder(out: Path) -> subprocess.Popen:
+    """Another process that holds ``out``'s lock (for 120 s), returned once it does."""
     holder = subprocess.Popen(
         [sys.executable, "-c",
-         "import sys, time\nfrom anchortools.store import OutputLock\n"
+         "import time\nfrom anchortools.store import OutputLock\n"
          f"lock = OutputLock({str(out)!r}).acquire()\nprint('locked', flush=True)\n"
          "time.sleep(120)\n"],
         env=_env(), stdout=subprocess.PIPE, text=True,
     )
+    assert holder.stdout is not None and holder.stdout.readline().strip() == "locked"
+    return holder
+
+
+def test_lock_refuses_a_second_writer(store: Path, tmp_path: Path) -> None:
+    """A run holds the output's lock in another process: the CLI fails with one line naming
+    it, writes nothing, and succeeds once the holder is gone."""
+    out = tmp_path / "cb"
+    holder = _lock_holder(out)
     try:
-        assert holder.stdout.readline().strip() == "locked"
         res = subprocess.run(_cli("build-codebook", str(store / "samples"), "-k", "8", "-o",
                                   str(out)), env=_env(), capture_output=True, text=True,
                              timeout=120)
@@ -205,15 +211,8 @@ def test_a_held_lock_stops_a_stage_before_its_work(tmp_path: Path) -> None:
     another process holds the lock, naming its pid; this process's own lock is no holder, and
     once the holder is gone the same construction passes."""
     out = tmp_path / "out"
-    holder = subprocess.Popen(
-        [sys.executable, "-c",
-         "import time\nfrom anchortools.store import OutputLock\n"
-         f"lock = OutputLock({str(out)!r}).acquire()\nprint('locked', flush=True)\n"
-         "time.sleep(120)\n"],
-        env=_env(), stdout=subprocess.PIPE, text=True,
-    )
+    holder = _lock_holder(out)
     try:
-        assert holder.stdout.readline().strip() == "locked"
         with pytest.raises(InputError, match=f"another anchortools run \\(pid {holder.pid}\\)"):
             OutputDir(out)
         with pytest.raises(InputError):
