@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import os
@@ -118,13 +119,20 @@ def _leaving(exit_: typer.Exit) -> typer.Exit:
     """A failing command's way out: the stage's background work (a plot being drawn, inputs
     being hashed) may still be inside C++ code, and finalizing the interpreter under it can
     abort the process after the error was printed. Wait for it up to ``SETTLE_S``; past that,
-    end the process now with the command's code (its clean-up has run: temporary output removed,
-    locks released)."""
+    the process ends with the command's code when the interpreter exits, without finalizing
+    (its clean-up has run by then: temporary output removed, locks released). A caller in the
+    same process (a test's CliRunner) goes on as usual."""
     if not settle(SETTLE_S):
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(exit_.exit_code)
+        atexit.register(_end_unfinalized, exit_.exit_code)
     return exit_
+
+
+def _end_unfinalized(code: int) -> None:
+    if settle(0.0):
+        return  # the work ended meanwhile: finalize as usual
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def emit(summary: dict[str, Any], as_json: bool, human: str, *,
