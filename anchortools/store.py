@@ -258,7 +258,6 @@ class OutputLock:
         self.out = Path(os.path.abspath(out))
         self.path = self.out.parent / f".{self.out.name}.lock"
         self._fd: int | None = None
-        self._owner = ""
 
     @property
     def held(self) -> bool:
@@ -276,7 +275,7 @@ class OutputLock:
                                  f"{err.strerror or err}") from None
             if not _flock_soon(fd, fcntl.LOCK_EX):
                 try:
-                    raise self._busy(fd) from None
+                    raise self._busy(_lock_owner(fd)) from None
                 finally:
                     os.close(fd)
             # the previous holder may have removed the file between our open and our lock
@@ -304,14 +303,13 @@ class OutputLock:
             return  # no lock file, so no holder (one that cannot be read: acquire() says so)
         try:
             if not _flock_soon(fd, fcntl.LOCK_SH):
-                err = self._busy(fd)
-                if self._owner != str(os.getpid()):  # (this process's own lock is no holder)
-                    raise err from None
+                owner = _lock_owner(fd)
+                if owner != str(os.getpid()):  # (this process's own lock is no holder)
+                    raise self._busy(owner) from None
         finally:
             os.close(fd)  # a shared lock taken here goes with the descriptor
 
-    def _busy(self, fd: int) -> InputError:
-        owner = self._owner = os.read(fd, 32).decode(errors="replace").strip()
+    def _busy(self, owner: str) -> InputError:
         who = f" (pid {owner})" if owner.isdigit() else ""
         return InputError(self.out, f"another anchortools run{who} is writing this output; "
                           "wait for it to finish or choose another -o")
@@ -330,6 +328,11 @@ class OutputLock:
 
     def __exit__(self, *exc: Any) -> None:
         self.release()
+
+
+def _lock_owner(fd: int) -> str:
+    """The PID a lock's holder wrote into its lock file (as text; empty when none)."""
+    return os.read(fd, 32).decode(errors="replace").strip()
 
 
 def _flock_soon(fd: int, kind: int, tries: int = 5, pause_s: float = 0.02) -> bool:
