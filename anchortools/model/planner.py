@@ -620,9 +620,8 @@ class AnchorVLA(nn.Module):
                 continue
             zs = fm.sample_noise(tuple(cand_a.shape), self.device, g)
             draws.append(self.flow_output(fm.euler_integrate(vel, zs, steps, (b, m)), cand_a))
-        out = torch.stack(draws)
+        out = torch.stack(draws)  # a new tensor: the NaNs below touch no candidate
         if miss is not None and bool(miss.any()):
-            out = out.clone()
             out[:, miss] = float("nan")
         return out
 
