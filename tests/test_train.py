@@ -182,6 +182,9 @@ def test_cli_train_json_and_existing_run(data: dict[str, Path], tmp_path: Path) 
     assert res.exit_code == 2 and "lr" in res.stderr
     res = CliRunner().invoke(app, [*args, "--overwrite", "--flow", "sideways"])
     assert res.exit_code == 2 and "flow" in res.stderr
+    res = CliRunner().invoke(app, [*args, "--overwrite", "--candidate-sample", "1"])
+    assert res.exit_code == 2 and "candidate_sample" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
     assert (out / "checkpoints/last/state.json").is_file()  # the old run is still there
 
 
@@ -298,13 +301,17 @@ def test_decision_none_trains_the_stage1_of_query_and_may_share_it(tmp_path: Pat
     assert all(torch.equal(q[k], n[k]) for k in q)
     shared = tmp_path / "none_shared"
     epochs: list[dict] = []
+    # a stage-2 setting such as the sampled candidates does not stop the sharing
     train(tmp_path / "ds", None, shared,
           TrainConfig(stage1_epochs=2, stage2_epochs=1, batch_size=8,
-                      stage1_from=str(runs["query"]), model={**tiny, "decision": "none"}),
+                      stage1_from=str(runs["query"]),
+                      model={**tiny, "decision": "none", "candidate_sample": 5}),
           progress=False, on_epoch=epochs.append)
     assert [e["stage"] for e in epochs] == [2]
     s = weights(shared)
     assert all(torch.equal(q[k], s[k]) for k in q)
+    state = json.loads((shared / "checkpoints/last/state.json").read_text())
+    assert state["model_config"]["candidate_sample"] == 5
     with pytest.raises(InputError, match="decision"):
         train(tmp_path / "ds", None, tmp_path / "ar",
               TrainConfig(stage1_epochs=2, stage2_epochs=1, stage1_from=str(runs["query"]),

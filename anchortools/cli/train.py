@@ -194,6 +194,14 @@ def train_cmd(
         typer.Option(help=f"Flow start z0 = noise_scale * eps at inference (default "
                           f"{DEFAULT_NOISE_SCALE:g}, the paper)."),
     ] = None,
+    candidate_sample: Annotated[
+        int | None,
+        typer.Option(min=0, help="Stage 2 trains DARF on a random subset of this many "
+                                 "candidates per row (the matched one kept; the confidence "
+                                 "CE corrected for the sampling) where a row has more: a "
+                                 "cheaper stage 2 for --decision none, whose rows carry all K. "
+                                 "0 (default): every candidate."),
+    ] = None,
     device: Annotated[
         Device | None, typer.Option(help=f"Where training runs (default {_T.device}).")
     ] = None,
@@ -248,7 +256,8 @@ def train_cmd(
         "hidden": hidden, "hf_path": str(hf_path) if hf_path else None,
         "reason_first": reason_first, "selection": value(selection),
         "flow_supervision": value(flow_supervision), "flow_space": value(flow_space),
-        "noise_scale": noise_scale, "vision": value(vision),
+        "noise_scale": noise_scale, "candidate_sample": candidate_sample,
+        "vision": value(vision),
         "vision_path": str(vision_path.absolute()) if vision_path else None,
         "scene": value(scene)}
     given: dict[str, Any] = {

@@ -70,6 +70,12 @@ class ModelConfig:
             replacement from ``softmax(logits / candidate_temperature)`` (Gumbel top-M) so that
             train candidates are as hard as the deterministic top-M at test; 0 takes the plain
             top-M. The trainer calibrates it on the validation split at the start of stage 2.
+        candidate_sample: stage 2 trains DARF on a random subset of this many of a row's
+            candidates (the matched one always among them) where a row has more; 0: on every
+            one. What it saves is the decision ``none``'s cost, whose rows carry all K. The
+            confidence CE over the subset is corrected for the sampling (sampled softmax: each
+            other candidate's logit gains ``log((M - 1) / (S - 1))``, so the subset's partition
+            sum estimates the full one); validation and inference score every candidate.
         darf_ego_token: DARF's context gets one more token, an MLP of the ego state (speed,
             history, target points), beside the backbone's hidden states.
         darf_anchor_offset: DARF's velocity and confidence branches also read each candidate
@@ -135,6 +141,7 @@ class ModelConfig:
     reason_first: bool = True
     max_answer_tokens: int = 48
     candidate_temperature: float = 0.0
+    candidate_sample: int = 0
     darf_ego_token: bool = True
     darf_anchor_offset: bool = True
     darf_anchor_state: bool = True
@@ -214,6 +221,9 @@ class ModelConfig:
              "noise_scale", "must be in [0, 10]")
         need(isinstance(self.candidate_temperature, (int, float))
              and self.candidate_temperature >= 0, "candidate_temperature", "must be >= 0")
+        need(isinstance(self.candidate_sample, int) and not isinstance(self.candidate_sample, bool)
+             and (self.candidate_sample == 0 or self.candidate_sample >= 2), "candidate_sample",
+             "must be 0 (every candidate) or an integer >= 2")
         need(self.vision in VISIONS, "vision", f"must be one of {VISIONS}")
         need(self.vision != "hf" or bool(self.vision_path), "vision_path",
              'is required with vision="hf"')

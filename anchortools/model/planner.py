@@ -36,6 +36,7 @@ The model tokenises nothing: every batch it takes has been through
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -59,7 +60,7 @@ from anchortools.model.heads import ARHead, QueryHead, soft_target_ce, soft_targ
 from anchortools.model.processor import pad_ids, token_rows
 from anchortools.model.vision import VisionEncoder, build_vision
 
-__all__ = ["AnchorVLA", "Prediction", "gumbel_topm", "paper_distance"]
+__all__ = ["AnchorVLA", "Prediction", "gumbel_topm", "paper_distance", "sample_candidates"]
 
 _TENSOR_KEYS = ("trajectory", "history", "target_point", "target_point_next", "speed",
                 "agents", "agents_mask", "topn_ids", "topn_weights", "anchor_id", "command",
@@ -106,6 +107,21 @@ def gumbel_topm(logits: torch.Tensor, m: int, temperature: float,
                    device=generator.device if generator is not None else "cpu")
     g = -torch.log(-torch.log(u.clamp(1e-10, 1 - 1e-7))).to(logits.device)
     return (logits.float() / temperature + g).topk(m, dim=-1).indices
+
+
+def sample_candidates(match: torch.Tensor, m: int, s: int,
+                      generator: torch.Generator | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """A random subset of ``s`` of each row's ``m`` candidates that keeps the row's ``match``
+    (``(B,)`` indices into ``m``): the subset's indices ``(B, s)`` in ascending order, and the
+    match's position in it ``(B,)``. Every other candidate is in it with probability
+    ``(s - 1) / (m - 1)``."""
+    b = match.shape[0]
+    dev = generator.device if generator is not None else torch.device("cpu")
+    keys = torch.rand((b, m), generator=generator, device=dev).to(match.device)
+    keys[torch.arange(b, device=match.device), match] = -1.0  # the match is always drawn
+    idx = keys.topk(s, dim=1, largest=False).indices.sort(dim=1).values
+    return idx, (idx == match[:, None]).int().argmax(dim=1)
 
 
 @dataclass
@@ -457,7 +473,10 @@ class AnchorVLA(nn.Module):
         run under ``torch.no_grad``; in training the top-M is drawn with
         ``candidate_temperature`` (:func:`gumbel_topm`), at validation it is the plain top-M.
         ``context``: the batch's :meth:`stage2_context` where already computed (a cache of
-        it; the frozen parts then do not run)."""
+        it; the frozen parts then do not run). With ``candidate_sample`` ``S`` smaller than a
+        row's candidates, training runs both branches on ``S`` of them (:func:`sample_candidates`,
+        ``k†`` kept) and the confidence CE is the sampled softmax (the others' logits gain
+        ``log((M - 1) / (S - 1))``); ``conf_top1`` is then over the subset."""
         c = self.config
         batch = self._batch(batch)
         with torch.no_grad():
@@ -475,6 +494,15 @@ class AnchorVLA(nn.Module):
         match = paper_distance(gt, cand).argmin(1)  # (B,) index into M
         rows = torch.arange(b, device=gt.device)
         dev = gt.device
+        nearest = batch["anchor_id"].long()
+        nearest_in_topm = (topm == nearest[:, None]).any(1).float().mean()
+        m_all, s = cand.shape[1], c.candidate_sample
+        # a random subset of the candidates (the match kept) where a row has more than that
+        sampled = self.training and 2 <= s < m_all
+        if sampled:
+            keep, match = sample_candidates(match, m_all, s, generator)
+            topm = topm.gather(1, keep)
+            cand = self.anchors[topm]
         # the flow's anchors: the matched one (the paper), or every candidate (topm)
         a = cand if c.flow_supervision == "topm" else cand[rows, match][:, None]  # (B, S, T, 2)
         r = self.flow_target(gt[:, None], a)
@@ -490,15 +518,19 @@ class AnchorVLA(nn.Module):
         v = self.darf.velocity(z, t, a, ctx, mask, off_a, ego)
         flow_l1 = (v - v_star).abs().mean()
         conf = self.darf.confidence(cand, ctx, mask, off)
-        conf_ce = F.cross_entropy(conf, match)
+        scored = conf
+        if sampled:  # sampled softmax: each other candidate stands for (M - 1) / (S - 1)
+            others = torch.ones_like(conf)
+            others[rows, match] = 0.0
+            scored = conf + others * math.log((m_all - 1) / (s - 1))
+        conf_ce = F.cross_entropy(scored, match)
         loss = flow_l1 + conf_ce
-        nearest = batch["anchor_id"].long()
         logs = {
             "loss": float(loss.detach()),
             "flow_l1": float(flow_l1.detach()),
             "conf_ce": float(conf_ce.detach()),
             "conf_top1": float((conf.argmax(1) == match).float().mean()),
-            "nearest_in_topm": float((topm == nearest[:, None]).any(1).float().mean()),
+            "nearest_in_topm": float(nearest_in_topm),
         }
         return loss, logs
 

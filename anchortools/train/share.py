@@ -30,7 +30,7 @@ __all__ = ["STAGE1_DECISION", "STAGE2_FIELDS", "Stage1Source", "read_stage1_sour
 STAGE2_FIELDS = frozenset({
     "flow", "flow_steps", "top_m", "darf_layers", "residual_scale", "full_scale",
     "flow_center", "flow_scale", "flow_basis", "flow_space", "flow_variance",
-    "candidate_temperature", "darf_ego_token",
+    "candidate_temperature", "candidate_sample", "darf_ego_token",
     "darf_anchor_offset", "darf_anchor_state", "darf_ego_film", "flow_supervision",
     "selection", "noise_scale",
 })
