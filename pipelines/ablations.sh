@@ -13,7 +13,9 @@
 #   (make-dataset --augment shift) and the default model.
 #   --workers N: runs trained side by side (each gets cores / N threads).
 #   env: STAGE1_EPOCHS, STAGE2_EPOCHS, HIDDEN, DRIVE_EPISODES, VARIANTS (decision:flow list),
-#   DATASET_ARGS (make-dataset's extra flags; full: --augment shift, "" for none).
+#   DATASET_ARGS (make-dataset's extra flags; full: --augment shift, "" for none),
+#   NONE_CANDIDATES (decision none's stage 2 trains on this many sampled candidates of its K,
+#   train --candidate-sample; default 12, 0 for all K: docs/ablations.md has both measured).
 # Re-running resumes: complete stages, runs and reports are skipped, a partial run resumes.
 set -euo pipefail
 HERE=$(cd "$(dirname "$0")" && pwd)
@@ -41,6 +43,7 @@ case $SIZE in
   *) echo "error: --size must be small or full, got $SIZE" >&2; exit 2 ;;
 esac
 VARIANTS=${VARIANTS:-"none:residual query:residual ar:residual ar:full ar:deterministic"}
+NONE_CANDIDATES=${NONE_CANDIDATES:-12}
 WORKERS=${WORKERS:-2}
 # the machine's cores (GNU nproc would count OMP_NUM_THREADS instead where it is set)
 CORES=$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo 2)
@@ -65,7 +68,9 @@ trained() {  # run: its training finished
 }
 
 one_run() {  # decision flow seed [run whose stage 1 this one shares]
-  local name="$1_$2_s$3" run="$OUT/runs/$1_$2_s$3" share=()
+  local name="$1_$2_s$3" run="$OUT/runs/$1_$2_s$3" share=() sample=()
+  # decision none scores all K candidates: its stage 2 trains on a sampled subset of them
+  [ "$1" = none ] && sample=(--candidate-sample "$NONE_CANDIDATES")
   # (cleared at the end: a run that stops early is marked; the path expanded now, as the
   # trap runs after the function has returned)
   trap "touch $(printf %q "$run.failed")" EXIT
@@ -89,7 +94,7 @@ one_run() {  # decision flow seed [run whose stage 1 this one shares]
     echo "== $name: train"
     anchortools train "$OUT/dataset" --codebook "$OUT/codebook" -o "$run" --decision "$1" \
       --flow "$2" --seed "$3" --stage1-epochs "$E1" --stage2-epochs "$E2" --hidden "$HID" \
-      --device "$DEVICE" "${share[@]}"
+      --device "$DEVICE" "${share[@]}" "${sample[@]}"
   fi
   stage "$run.eval" anchortools eval "$run" --dataset "$OUT/dataset" --split test -o "$run.eval" \
     --device "$DEVICE" --threads "$THREADS"

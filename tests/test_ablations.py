@@ -46,6 +46,9 @@ def test_the_table_holds_every_variant_from_its_own_reports(grid: Path) -> None:
         manifest = json.loads((run / "manifest.json").read_text())
         assert manifest["parameters"]["model"]["decision"] == decision
         assert manifest["parameters"]["model"]["flow"] == flow
+        # decision none's stage 2 trains on 12 sampled candidates of its K = 16
+        state = json.loads((run / "checkpoints/last/state.json").read_text())
+        assert state["model_config"]["candidate_sample"] == (12 if decision == "none" else 0)
     assert {"constant_velocity", "expert"} <= set(m["baselines"])
     assert [(t["a"], t["b"]) for t in m["paired_tests"]] == list(pairwise(VARIANTS))
     assert (grid / "compare" / "wall.txt").read_text().startswith("wall:")
