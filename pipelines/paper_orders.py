@@ -61,13 +61,24 @@ def _better(a: float, b: float, higher: bool) -> bool:
     return b > a if higher else b < a
 
 
+def _resolve(name: str, variants: dict[str, Any]) -> str:
+    """The compared variant that ``name`` (``decision / flow``) stands for: itself, or the one
+    variant of that decision and flow with settings named after it (``none / residual
+    (candidate_sample=12)``); ``name`` when there is none or more than one."""
+    if name in variants:
+        return name
+    found = [v for v in variants if v.startswith(name + " (")]
+    return found[0] if len(found) == 1 else name
+
+
 def orders(metrics: dict[str, Any]) -> str:
     """The Markdown report of :data:`ORDERS` on a compare ``metrics.json``."""
     variants = metrics["variants"]
     tests = metrics.get("paired_tests") or []
     out: list[str] = []
-    for title, chain in ORDERS.items():
+    for title, paper_chain in ORDERS.items():
         out += [f"### {title}", ""]
+        chain = [_resolve(c, variants) for c in paper_chain]
         missing = [c for c in chain if c not in variants]
         if missing:
             out += [f"not measured: no runs of {', '.join(missing)}", ""]

@@ -14,7 +14,8 @@ import pytest
 from anchortools.testing.pipelines import run_pipeline
 
 REPO = Path(__file__).resolve().parents[1]
-VARIANTS = ["none / residual", "query / residual", "ar / residual", "ar / full",
+VARIANTS = ["none / residual (candidate_sample=12)", "query / residual", "ar / residual",
+            "ar / full",
             "ar / deterministic"]
 
 
@@ -35,7 +36,7 @@ def test_the_table_holds_every_variant_from_its_own_reports(grid: Path) -> None:
     m = json.loads((grid / "compare" / "metrics.json").read_text())
     assert list(m["variants"]) == VARIANTS
     for name, v in m["variants"].items():
-        decision, flow = (s.strip() for s in name.split("/"))
+        decision, flow = (s.strip() for s in name.split(" (")[0].split("/"))
         run = grid / "runs" / f"{decision}_{flow}_s0"
         ev = json.loads((Path(f"{run}.eval") / "metrics.json").read_text())
         assert v["open_loop"]["model"]["expert"]["ade"]["mean"] == pytest.approx(
@@ -105,7 +106,7 @@ def test_where_the_time_went_is_read_from_the_stages_records(grid: Path) -> None
     text = (grid / "compare" / "times.md").read_text()
     assert text == grid_times.markdown(grid)
     rows = {r["run"]: r for r in grid_times.run_times(grid)}
-    assert sorted(rows) == sorted(f"{v.replace(' / ', '_')}_s0" for v in VARIANTS)
+    assert sorted(rows) == sorted(f"{v.split(' (')[0].replace(' / ', '_')}_s0" for v in VARIANTS)
     q = rows["query_residual_s0"]
     ev = json.loads((grid / "runs" / "query_residual_s0.eval" / "manifest.json").read_text())
     assert q["eval_s"] == pytest.approx(ev["wall_s"]) and q["eval_s"] > 0

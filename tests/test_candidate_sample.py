@@ -30,19 +30,30 @@ def _setup(b: int = 8, **kw):
     return AnchorVLA(cfg, anchors, tok), Processor(tok, cfg)(batch), anchors
 
 
-def test_the_subset_keeps_the_match_and_draws_the_others_uniformly():
-    b, m, s = 6000, 10, 4
+def test_the_subset_keeps_the_nearest_and_draws_the_rest_uniformly():
+    b, m, s = 6000, 10, 5
     gen = torch.Generator().manual_seed(1)
-    match = torch.randint(0, m, (b,), generator=gen)
-    idx, pos = sample_candidates(match, m, s, gen)
-    assert idx.shape == (b, s) and pos.shape == (b,)
+    dist = torch.rand((b, m), generator=gen)
+    idx, pos, log_w = sample_candidates(dist, s, gen)
+    assert idx.shape == (b, s) and pos.shape == (b,) and log_w.shape == (b, s)
     assert bool((idx[:, 1:] > idx[:, :-1]).all())  # ascending, so no repeats
-    assert bool((idx[torch.arange(b), pos] == match).all())
+    rows = torch.arange(b)
+    assert bool((idx[rows, pos] == dist.argmin(1)).all())
+    h = s // 2
+    hard = dist.topk(h, dim=1, largest=False).indices
     hits = torch.zeros(b, m).scatter_(1, idx, 1.0)
-    others = hits[torch.arange(m)[None] != match[:, None]].reshape(b, m - 1)
-    # every other candidate is drawn with probability (s - 1) / (m - 1) = 1/3
-    rate = others.mean(0)
-    assert float((rate - (s - 1) / (m - 1)).abs().max()) < 0.03
+    assert bool((hits.gather(1, hard) == 1).all())  # the h nearest always
+    w = torch.full((b, m), float("nan")).scatter_(1, idx, log_w)
+    assert bool((w.gather(1, hard) == 0).all())
+    rest = torch.ones(b, m, dtype=torch.bool).scatter_(1, hard, False)
+    assert torch.allclose(w[rest & (hits == 1)], torch.tensor(math.log((m - h) / (s - h))))
+    # every other candidate is drawn with probability (s - h) / (m - h) = 3/8
+    rate = (hits * rest).sum(0) / rest.sum(0)
+    assert float((rate - (s - h) / (m - h)).abs().max()) < 0.03
+    # ties: the match (the first nearest) is kept even where others are as near
+    tied = torch.zeros((4, m))
+    idx, pos, _ = sample_candidates(tied, s, gen)
+    assert bool((idx[torch.arange(4), pos] == 0).all())
 
 
 def test_the_sampled_confidence_ce_estimates_the_full_partition_sum():

@@ -221,6 +221,17 @@ def test_variant_names_ignore_the_seed_and_name_what_differs() -> None:
     cam = {**base, "model": {**base["model"], "vision": "patch", "scene": "none",
                              "image_size": [224, 224]}}
     assert variant_of(cam, [base, cam]) == "query / full (scene=none, vision=patch)"
+    # a setting that differs only from another decision's runs names the run that departs
+    # from the default, not the one that keeps it (an ablation grid's none alone samples)
+    none = {**base, "model": {**base["model"], "decision": "none", "candidate_sample": 12}}
+    assert variant_of(none, [base, none]) == "none / full (candidate_sample=12)"
+    assert variant_of(base, [base, none]) == "query / full"
+    # ... and among runs of the same decision and flow it names both sides, as before
+    none0 = {**none, "model": {**none["model"], "candidate_sample": 0}}
+    assert variant_of(none0, [base, none, none0]) == "none / full (candidate_sample=0)"
+    fast = {**base, "model": {**base["model"], "decision": "ar"}, "lr": 5e-4}
+    assert variant_of(fast, [base, fast]) == "ar / full (lr=0.0005)"
+    assert variant_of(base, [base, fast]) == "query / full"
 
 
 def test_bad_reports_are_one_line_errors(grid: dict, tmp_path: Path) -> None:

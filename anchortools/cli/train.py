@@ -196,9 +196,10 @@ def train_cmd(
     ] = None,
     candidate_sample: Annotated[
         int | None,
-        typer.Option(min=0, help="Stage 2 trains DARF on a random subset of this many "
-                                 "candidates per row (the matched one kept; the confidence "
-                                 "CE corrected for the sampling) where a row has more: a "
+        typer.Option(min=0, help="Stage 2 trains DARF on this many candidates per row (the "
+                                 "half nearest the row's trajectory, the rest drawn; the "
+                                 "confidence CE corrected for the sampling) where a row has "
+                                 "more: a "
                                  "cheaper stage 2 for --decision none, whose rows carry all K. "
                                  "0 (default): every candidate."),
     ] = None,

@@ -115,18 +115,50 @@ def _flat(train_params: dict[str, Any]) -> dict[str, Any]:
     return flat
 
 
+def _base_name(train_params: dict[str, Any]) -> str:
+    model = train_params.get("model") or {}
+    return f"{model.get('decision') or 'ar'} / {model.get('flow') or 'residual'}"
+
+
+def _setting_defaults() -> dict[str, Any]:
+    """The code's default of every training and model setting (what a run given no flag has)."""
+    from dataclasses import MISSING, fields
+
+    from anchortools.model.config import ModelConfig
+    from anchortools.train.config import TrainConfig
+
+    out = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
+    out.update({f.name: f.default for f in fields(ModelConfig) if f.default is not MISSING})
+    return out
+
+
 def variant_of(train_params: dict[str, Any], others: Sequence[dict[str, Any]] = ()) -> str:
     """The variant name of a run from its manifest's ``parameters.train``: decision and flow,
-    then every other setting (the seed, device and epoch counts excepted) whose value differs
-    among ``others`` (the training parameters of the runs compared with it). ``data`` in the
-    parameters holds the run's dataset build parameters (``load_report`` adds them): a setting
-    there that differs appears as ``data.KEY=VALUE``, e.g. ``data.augment.kind=shift``."""
-    model = dict(train_params.get("model") or {})
-    name = f"{model.get('decision') or 'ar'} / {model.get('flow') or 'residual'}"
+    then the other settings (the seed, device and epoch counts excepted) that tell it apart
+    from ``others`` (the training parameters of the runs compared with it): every setting whose
+    value differs among the runs of the same decision and flow, and a setting that differs only
+    from runs of another decision or flow where the run's value is not the code's default (so
+    a grid whose decision ``none`` alone sets ``candidate_sample`` names it on that row only).
+    ``data`` in the parameters holds the run's dataset build parameters (``load_report`` adds
+    them): a setting there that differs appears as ``data.KEY=VALUE``, e.g.
+    ``data.augment.kind=shift``."""
+    name = _base_name(train_params)
     mine = _flat(train_params)
     flats = [_flat(o) for o in others]
+    same = [f for f, o in zip(flats, others, strict=True) if _base_name(o) == name]
+    defaults = _setting_defaults()
     keys = sorted({k for f in [mine, *flats] for k in f})
-    differ = [k for k in keys if any(f.get(k) != mine.get(k) for f in flats)]
+
+    def named(k: str) -> bool:
+        if any(f.get(k) != mine.get(k) for f in same):
+            return True
+        if not any(f.get(k) != mine.get(k) for f in flats):
+            return False
+        if k.startswith("data.") or k not in defaults:
+            return True
+        return mine.get(k) not in (None, defaults[k])  # absent: the default
+
+    differ = [k for k in keys if named(k)]
     extra = [f"{k}={mine.get(k)}" for k in differ if not k.startswith("data.")]
     extra += _data_names(mine, flats, [k for k in differ if k.startswith("data.")])
     return name + (f" ({', '.join(extra)})" if extra else "")

@@ -70,12 +70,13 @@ class ModelConfig:
             replacement from ``softmax(logits / candidate_temperature)`` (Gumbel top-M) so that
             train candidates are as hard as the deterministic top-M at test; 0 takes the plain
             top-M. The trainer calibrates it on the validation split at the start of stage 2.
-        candidate_sample: stage 2 trains DARF on a random subset of this many of a row's
-            candidates (the matched one always among them) where a row has more; 0: on every
-            one. What it saves is the decision ``none``'s cost, whose rows carry all K. The
-            confidence CE over the subset is corrected for the sampling (sampled softmax: each
-            other candidate's logit gains ``log((M - 1) / (S - 1))``, so the subset's partition
-            sum estimates the full one); validation and inference score every candidate.
+        candidate_sample: stage 2 trains DARF on this many of a row's candidates where a row
+            has more (the half nearest its trajectory, the matched one among them, and the rest
+            drawn uniformly); 0: on every one. What it saves is the decision ``none``'s cost,
+            whose rows carry all K. The confidence CE over the subset is corrected for the
+            sampling (a sampled softmax: a drawn candidate's logit gains the log of how many it
+            stands for, so the subset's partition sum estimates the full one); validation and
+            inference score every candidate.
         darf_ego_token: DARF's context gets one more token, an MLP of the ego state (speed,
             history, target points), beside the backbone's hidden states.
         darf_anchor_offset: DARF's velocity and confidence branches also read each candidate

@@ -109,19 +109,30 @@ def gumbel_topm(logits: torch.Tensor, m: int, temperature: float,
     return (logits.float() / temperature + g).topk(m, dim=-1).indices
 
 
-def sample_candidates(match: torch.Tensor, m: int, s: int,
-                      generator: torch.Generator | None = None
-                      ) -> tuple[torch.Tensor, torch.Tensor]:
-    """A random subset of ``s`` of each row's ``m`` candidates that keeps the row's ``match``
-    (``(B,)`` indices into ``m``): the subset's indices ``(B, s)`` in ascending order, and the
-    match's position in it ``(B,)``. Every other candidate is in it with probability
-    ``(s - 1) / (m - 1)``."""
-    b = match.shape[0]
+def sample_candidates(dist: torch.Tensor, s: int, generator: torch.Generator | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A subset of ``s`` of each row's ``M`` candidates, from their distances to the row's
+    target ``dist (B, M)``: the ``h = s // 2`` nearest (the match among them) and ``s - h``
+    drawn uniformly from the rest. Returns the subset's indices ``(B, s)`` in ascending order,
+    the match's position in it ``(B,)`` and each member's log weight ``(B, s)``: 0 for the
+    nearest, ``log((M - h) / (s - h))`` for a drawn one (it stands for that many of the rest:
+    each of them is drawn with probability ``(s - h) / (M - h)``), so that a sum of
+    ``exp(logit + log weight)`` over the subset is an unbiased estimate of the sum over all
+    ``M`` (a sampled softmax with the hard candidates kept)."""
+    b, m = dist.shape
+    h = s // 2
+    rows = torch.arange(b, device=dist.device)
+    match = dist.argmin(dim=1)
+    near = dist.detach().clone()
+    near[rows, match] = -torch.inf  # the match is always among the nearest, ties or not
+    hard = near.topk(h, dim=1, largest=False).indices  # (B, h)
     dev = generator.device if generator is not None else torch.device("cpu")
-    keys = torch.rand((b, m), generator=generator, device=dev).to(match.device)
-    keys[torch.arange(b, device=match.device), match] = -1.0  # the match is always drawn
-    idx = keys.topk(s, dim=1, largest=False).indices.sort(dim=1).values
-    return idx, (idx == match[:, None]).int().argmax(dim=1)
+    keys = torch.rand((b, m), generator=generator, device=dev).to(dist.device)
+    keys.scatter_(1, hard, -1.0)  # below every draw: the nearest first
+    idx, order = keys.topk(s, dim=1, largest=False).indices.sort(dim=1)
+    drawn = (order >= h).float()  # topk's first h are the nearest
+    log_w = drawn * math.log((m - h) / (s - h))
+    return idx, (idx == match[:, None]).int().argmax(dim=1), log_w
 
 
 @dataclass
@@ -474,9 +485,10 @@ class AnchorVLA(nn.Module):
         ``candidate_temperature`` (:func:`gumbel_topm`), at validation it is the plain top-M.
         ``context``: the batch's :meth:`stage2_context` where already computed (a cache of
         it; the frozen parts then do not run). With ``candidate_sample`` ``S`` smaller than a
-        row's candidates, training runs both branches on ``S`` of them (:func:`sample_candidates`,
-        ``k†`` kept) and the confidence CE is the sampled softmax (the others' logits gain
-        ``log((M - 1) / (S - 1))``); ``conf_top1`` is then over the subset."""
+        row's candidates, training runs both branches on ``S`` of them (:func:`sample_candidates`:
+        the ``S // 2`` nearest, ``k†`` among them, and the rest drawn) and the confidence CE is
+        the sampled softmax (a drawn logit gains its log weight); ``conf_top1`` is then over the
+        subset."""
         c = self.config
         batch = self._batch(batch)
         with torch.no_grad():
@@ -491,7 +503,8 @@ class AnchorVLA(nn.Module):
         ctx, mask = self.darf.context(hidden, mask, ego)
         cand = self.anchors[topm]  # (B, M, T, 2)
         gt = batch["trajectory"].float()
-        match = paper_distance(gt, cand).argmin(1)  # (B,) index into M
+        dist = paper_distance(gt, cand)  # (B, M)
+        match = dist.argmin(1)  # (B,) index into M
         rows = torch.arange(b, device=gt.device)
         dev = gt.device
         nearest = batch["anchor_id"].long()
@@ -500,7 +513,7 @@ class AnchorVLA(nn.Module):
         # a random subset of the candidates (the match kept) where a row has more than that
         sampled = self.training and 2 <= s < m_all
         if sampled:
-            keep, match = sample_candidates(match, m_all, s, generator)
+            keep, match, log_w = sample_candidates(dist, s, generator)
             topm = topm.gather(1, keep)
             cand = self.anchors[topm]
         # the flow's anchors: the matched one (the paper), or every candidate (topm)
@@ -519,10 +532,8 @@ class AnchorVLA(nn.Module):
         flow_l1 = (v - v_star).abs().mean()
         conf = self.darf.confidence(cand, ctx, mask, off)
         scored = conf
-        if sampled:  # sampled softmax: each other candidate stands for (M - 1) / (S - 1)
-            others = torch.ones_like(conf)
-            others[rows, match] = 0.0
-            scored = conf + others * math.log((m_all - 1) / (s - 1))
+        if sampled:  # sampled softmax: a drawn candidate stands for (M - h) / (S - h)
+            scored = conf + log_w
         conf_ce = F.cross_entropy(scored, match)
         loss = flow_l1 + conf_ce
         logs = {
