@@ -229,9 +229,10 @@ def test_variant_names_ignore_the_seed_and_name_what_differs() -> None:
     # ... and among runs of the same decision and flow it names both sides, as before
     none0 = {**none, "model": {**none["model"], "candidate_sample": 0}}
     assert variant_of(none0, [base, none, none0]) == "none / full (candidate_sample=0)"
+    # a training setting (no model default to depart from) is named on both
     fast = {**base, "model": {**base["model"], "decision": "ar"}, "lr": 5e-4}
     assert variant_of(fast, [base, fast]) == "ar / full (lr=0.0005)"
-    assert variant_of(base, [base, fast]) == "query / full"
+    assert variant_of(base, [base, fast]) == "query / full (lr=0.001)"
 
 
 def test_bad_reports_are_one_line_errors(grid: dict, tmp_path: Path) -> None:

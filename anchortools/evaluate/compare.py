@@ -120,16 +120,13 @@ def _base_name(train_params: dict[str, Any]) -> str:
     return f"{model.get('decision') or 'ar'} / {model.get('flow') or 'residual'}"
 
 
-def _setting_defaults() -> dict[str, Any]:
-    """The code's default of every training and model setting (what a run given no flag has)."""
+def _model_defaults() -> dict[str, Any]:
+    """The code's default of every model setting (what a run given no flag has)."""
     from dataclasses import MISSING, fields
 
     from anchortools.model.config import ModelConfig
-    from anchortools.train.config import TrainConfig
 
-    out = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
-    out.update({f.name: f.default for f in fields(ModelConfig) if f.default is not MISSING})
-    return out
+    return {f.name: f.default for f in fields(ModelConfig) if f.default is not MISSING}
 
 
 def variant_of(train_params: dict[str, Any], others: Sequence[dict[str, Any]] = ()) -> str:
@@ -137,8 +134,9 @@ def variant_of(train_params: dict[str, Any], others: Sequence[dict[str, Any]] = 
     then the other settings (the seed, device and epoch counts excepted) that tell it apart
     from ``others`` (the training parameters of the runs compared with it): every setting whose
     value differs among the runs of the same decision and flow, and a setting that differs only
-    from runs of another decision or flow where the run's value is not the code's default (so
-    a grid whose decision ``none`` alone sets ``candidate_sample`` names it on that row only).
+    from runs of another decision or flow: a model setting where the run's value is not the
+    model's default (so a grid whose decision ``none`` alone sets ``candidate_sample`` names it
+    on that row only), any other setting on every run.
     ``data`` in the parameters holds the run's dataset build parameters (``load_report`` adds
     them): a setting there that differs appears as ``data.KEY=VALUE``, e.g.
     ``data.augment.kind=shift``."""
@@ -146,7 +144,7 @@ def variant_of(train_params: dict[str, Any], others: Sequence[dict[str, Any]] = 
     mine = _flat(train_params)
     flats = [_flat(o) for o in others]
     same = [f for f, o in zip(flats, others, strict=True) if _base_name(o) == name]
-    defaults = _setting_defaults()
+    defaults = _model_defaults()
     keys = sorted({k for f in [mine, *flats] for k in f})
 
     def named(k: str) -> bool:
