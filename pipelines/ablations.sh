@@ -139,12 +139,8 @@ if [ "$fail" != 0 ]; then
   exit 1
 fi
 
-# compare names a setting that only one variant departs from the default in (none's sampling)
-ORDER=$(for v in $VARIANTS; do
-  printf '%s / %s' "${v%%:*}" "${v##*:}"
-  [ "${v%%:*}" = none ] && [ "$NONE_CANDIDATES" != 0 ] && printf ' (candidate_sample=%s)' "$NONE_CANDIDATES"
-  printf ','
-done)
+# (compare finds `none / residual (candidate_sample=12)` from its bare decision / flow)
+ORDER=$(for v in $VARIANTS; do printf '%s / %s,' "${v%%:*}" "${v##*:}"; done)
 anchortools compare "$OUT"/runs/*.eval "$OUT"/runs/*.drive -o "$OUT/compare" --order "$ORDER" \
   --overwrite
 python "$HERE/paper_orders.py" "$OUT/compare/metrics.json" > "$OUT/compare/orders.md"

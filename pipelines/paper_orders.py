@@ -19,6 +19,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from anchortools.evaluate.compare import resolve_variant
+
 ORDERS = {
     "Table 3, the decision (paper SR 70.91 < 73.81 < 77.28)":
         ["none / residual", "query / residual", "ar / residual"],
@@ -61,16 +63,6 @@ def _better(a: float, b: float, higher: bool) -> bool:
     return b > a if higher else b < a
 
 
-def _resolve(name: str, variants: dict[str, Any]) -> str:
-    """The compared variant that ``name`` (``decision / flow``) stands for: itself, or the one
-    variant of that decision and flow with settings named after it (``none / residual
-    (candidate_sample=12)``); ``name`` when there is none or more than one."""
-    if name in variants:
-        return name
-    found = [v for v in variants if v.startswith(name + " (")]
-    return found[0] if len(found) == 1 else name
-
-
 def orders(metrics: dict[str, Any]) -> str:
     """The Markdown report of :data:`ORDERS` on a compare ``metrics.json``."""
     variants = metrics["variants"]
@@ -78,7 +70,7 @@ def orders(metrics: dict[str, Any]) -> str:
     out: list[str] = []
     for title, paper_chain in ORDERS.items():
         out += [f"### {title}", ""]
-        chain = [_resolve(c, variants) for c in paper_chain]
+        chain = [resolve_variant(c, variants) for c in paper_chain]
         missing = [c for c in chain if c not in variants]
         if missing:
             out += [f"not measured: no runs of {', '.join(missing)}", ""]

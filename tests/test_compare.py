@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from anchortools.cli.main import app
 from anchortools.dataset.build import make_dataset
-from anchortools.evaluate.compare import compare, paired_bootstrap, variant_of
+from anchortools.evaluate.compare import compare, paired_bootstrap, resolve_variant, variant_of
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import write_manifest
 from anchortools.testing.stores import write_synthetic_codebook, write_synthetic_stores
@@ -229,6 +229,13 @@ def test_variant_names_ignore_the_seed_and_name_what_differs() -> None:
     # ... and among runs of the same decision and flow it names both sides, as before
     none0 = {**none, "model": {**none["model"], "candidate_sample": 0}}
     assert variant_of(none0, [base, none, none0]) == "none / full (candidate_sample=0)"
+    # a bare decision / flow stands for the one variant of it (compare's --order)
+    names = ["none / full (candidate_sample=12)", "query / full"]
+    assert resolve_variant("none / full", names) == names[0]
+    assert resolve_variant("query / full", names) == "query / full"
+    assert resolve_variant("ar / full", names) == "ar / full"  # none: left to be refused
+    two = ["ar / full (lr=0.001)", "ar / full (lr=0.0005)"]
+    assert resolve_variant("ar / full", two) == "ar / full"  # ambiguous: not guessed
     # a training setting (no model default to depart from) is named on both
     fast = {**base, "model": {**base["model"], "decision": "ar"}, "lr": 5e-4}
     assert variant_of(fast, [base, fast]) == "ar / full (lr=0.0005)"

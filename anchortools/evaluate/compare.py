@@ -28,7 +28,8 @@ from anchortools.evaluate.baselines import constant_velocity
 from anchortools.schema import FORMAT_VERSION
 from anchortools.store import OutputDir, read_json, write_manifest
 
-__all__ = ["Report", "compare", "load_report", "paired_bootstrap", "variant_of"]
+__all__ = ["Report", "compare", "load_report", "paired_bootstrap", "resolve_variant",
+           "variant_of"]
 
 #: Training settings that do not make a different variant.
 _NOT_VARIANT = {"seed", "device", "stage1_epochs", "stage2_epochs", "stage1_from", "log_every",
@@ -127,6 +128,18 @@ def _model_defaults() -> dict[str, Any]:
     from anchortools.model.config import ModelConfig
 
     return {f.name: f.default for f in fields(ModelConfig) if f.default is not MISSING}
+
+
+def resolve_variant(name: str, variants: Iterable[str]) -> str:
+    """The variant among ``variants`` that ``name`` stands for: itself, or where ``name`` is a
+    bare ``decision / flow``, the one variant of that decision and flow with settings named
+    after it (``none / residual (candidate_sample=12)``); ``name`` when there is none or more
+    than one."""
+    names = list(variants)
+    if name in names:
+        return name
+    found = [v for v in names if v.startswith(name + " (")]
+    return found[0] if len(found) == 1 else name
 
 
 def variant_of(train_params: dict[str, Any], others: Sequence[dict[str, Any]] = ()) -> str:
@@ -383,7 +396,9 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
     ``summary.md`` and ``variants.png``; returns the metrics.
 
     ``order``: the variants' order in the table and in the adjacent-pair tests (default: as
-    first seen). Paired tests use the units (rows, episodes) every seed of both variants has.
+    first seen); a bare ``decision / flow`` stands for the one variant of it
+    (:func:`resolve_variant`). Paired tests use the units (rows, episodes) every seed of both
+    variants has.
 
     Raises:
         InputError: a report that is not one, no reports, or an ``order`` naming an unknown
@@ -401,6 +416,7 @@ def compare(reports: Iterable[str | Path], output: str | Path, *,
         if r.variant not in seen:
             seen.append(r.variant)
     if order:
+        order = [resolve_variant(v, seen) for v in order]
         unknown = [v for v in order if v not in seen]
         if unknown:
             raise InputError(paths[0], f"--order names unknown variant(s) {unknown}; the "
